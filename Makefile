@@ -1,0 +1,34 @@
+# Two set-up commands (README): `make repro` and `make test`. Both bootstrap .venv on first use.
+PY      := .venv/bin/python
+PROFILE ?= default
+STAMP   := .venv/.installed
+
+.PHONY: repro test ui baseline bench clean-venv
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || python3.11 -m venv .venv
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+# dvc repro on the embedded default (or `make repro PROFILE=mini`: runs as a DVC experiment with
+# the overrides of profiles/mini.yaml, leaving params.yaml untouched).
+repro: $(STAMP)
+ifeq ($(PROFILE),default)
+	.venv/bin/dvc repro
+else
+	.venv/bin/dvc exp run $$($(PY) -m pvi.profiles $(PROFILE) --set-args)
+endif
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+# MLflow UI on 127.0.0.1 over the local store (or MLFLOW_TRACKING_URI when set).
+ui: $(STAMP)
+	.venv/bin/mlflow ui --host 127.0.0.1 --port $${PORT:-5000} \
+	  --backend-store-uri $${MLFLOW_TRACKING_URI:-sqlite:///mlflow.db} --default-artifact-root ./mlartifacts
+
+bench: $(STAMP)
+	$(PY) bench/data_pipeline.py
+	$(PY) bench/ingest_nuscenes.py
