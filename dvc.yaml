@@ -99,6 +99,7 @@ stages:
       - pipeline/train.py
       - src/pvi/models
       - src/pvi/train
+      - src/pvi/metrics
       - data/processed/${item.dataset}/windows
       - data/processed/${item.dataset}/splits.parquet
     params:
@@ -123,6 +124,7 @@ stages:
       - pipeline/evaluate.py
       - src/pvi/metrics
       - src/pvi/models
+      - src/pvi/train
       - models/${item.dataset}/${item.run}
       - data/processed/${item.dataset}/windows
       - data/processed/${item.dataset}/splits.parquet
@@ -142,6 +144,7 @@ stages:
     deps:
       - pipeline/report.py
       - src/pvi/report
+      - src/pvi/train/tracking.py
       - reports/metrics
       - reports/dataset_stats.json
     params:

@@ -1,0 +1,41 @@
+"""Stage evaluate@<dataset>-<run>: test-split metrics of one trained run.
+
+    python pipeline/evaluate.py --dataset D --run R --model models/D/R --windows DIR --splits FILE \
+        --out reports/metrics/D/R.json
+
+Params: seed, protocol, evaluate, runs.R.  Writes the metrics JSON (DVC metrics) and logs an MLflow
+run <D>/<R> (stage evaluate) with the metrics and the JSON as an artifact.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from pvi.params import load_params
+from pvi.train.evaluation import evaluate_run
+from pvi.train.runs import DATA_ERRORS
+
+log = logging.getLogger("evaluate")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--model", required=True, help="model folder (train stage)")
+    ap.add_argument("--windows", required=True)
+    ap.add_argument("--splits", required=True)
+    ap.add_argument("--out", required=True, help="metrics JSON")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out, load_params())
+    except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback
+        log.error("%s", exc)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,38 @@
+"""Stage train@<dataset>-<run>: train (or, for the CV baselines, just validate) one run of the matrix.
+
+    python pipeline/train.py --dataset D --run R --windows DIR --splits FILE --out models/D/R
+
+Params: seed, protocol, train, runs.R.  Writes <out>/model.pt and <out>/config.json; logs an
+MLflow run <D>/<R> (stage train).  A killed run resumes from <out>/checkpoint.pt.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from pvi.params import load_params
+from pvi.train.runs import DATA_ERRORS, train_run
+
+log = logging.getLogger("train")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--windows", required=True, help="windows folder (extract stage)")
+    ap.add_argument("--splits", required=True, help="splits parquet (split stage)")
+    ap.add_argument("--out", required=True, help="model folder")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        train_run(args.dataset, args.run, args.windows, args.splits, args.out, load_params())
+    except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback
+        log.error("%s", exc)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,337 @@
+"""The shared model interface: a typed ``Batch`` of windows and the ``Predictor`` base class.
+
+Every method (constant velocity now; Social-GAN, SoPhie, Trajectron++, cVAE, beta-cVAE,
+Joint-beta-cVAE later) is a ``Predictor``:
+
+* ``loss(batch) -> {"loss": total, <term>: value, ...}``: the total to minimise under key ``"loss"``,
+  every other key a term the training loop logs (``train/<term>``);
+* ``sample(batch, n, generator=None) -> (n, A, pred_len, 2)``: absolute future positions of every
+  agent row of the batch, drawn from ``generator`` (a seeded ``torch.Generator``) so evaluation is
+  reproducible.  ``sample`` must never read ``batch.fut`` / ``batch.fut_mask`` (the ground truth).
+
+Interaction flags shared by all methods (the paper's P-P / P-V columns):
+
+* ``pv=False``: the ego rows are removed from the inputs before the model sees them
+  (``Predictor.inputs``); ``sample`` returns NaN for those rows (they are never targets);
+* ``pp=False``: no information may flow between pedestrians/bicyclists; models that pool over
+  neighbours use ``Predictor.interaction_mask`` which encodes both flags.
+
+A batch is flat over agents with per-window offsets ``window_start`` (like Social-GAN's
+``seq_start_end``): agents of window ``w`` are rows ``window_start[w]:window_start[w+1]``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass
+from typing import Any, ClassVar, Iterator, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from pvi.data.schema import CLASS_ID, EGO_INSTANCE
+from pvi.data.windows import Windows
+
+PROTOCOLS = ("leak_free", "paper")  # DESIGN.md, "Evaluation protocol"
+VISUAL_KINDS = ("none", "camera", "lidar", "camera+lidar")
+EGO_CLASS = CLASS_ID[EGO_INSTANCE]
+
+
+def feature_names(protocol: str) -> tuple[str, str]:
+    """The Windows.feats keys (velocity, acceleration) of ``protocol``."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol: unknown value {protocol!r} (known: {', '.join(PROTOCOLS)})")
+    return f"vel_{protocol}", f"acc_{protocol}"
+
+
+def window_rows(window_start: np.ndarray, window_ids: np.ndarray) -> np.ndarray:
+    """Agent rows of the windows ``window_ids`` (in that order), concatenated: (sum of counts,) int64."""
+    window_ids = np.asarray(window_ids, dtype=np.int64)
+    starts = np.asarray(window_start[window_ids], dtype=np.int64)  # (B,)
+    counts = np.asarray(window_start[window_ids + 1], dtype=np.int64) - starts  # (B,)
+    before = np.cumsum(counts) - counts  # (B,) rows of the batch before window i
+    return np.arange(int(counts.sum()), dtype=np.int64) + np.repeat(starts - before, counts)
+
+
+@dataclass
+class Batch:
+    """Windows as tensors, flat over agents (A rows, W windows)."""
+
+    hist: Tensor  # (A, obs_len, 2) absolute positions, 0 where masked
+    hist_mask: Tensor  # (A, obs_len) bool
+    fut: Tensor  # (A, pred_len, 2) ground truth; never read by ``sample``
+    fut_mask: Tensor  # (A, pred_len) bool
+    vel: Tensor  # (A, obs_len, 2) m/s, features of the protocol (0 where masked)
+    acc: Tensor  # (A, obs_len, 2) m/s^2
+    cls: Tensor  # (A,) int64 index into schema.CLASSES
+    is_target: Tensor  # (A,) bool
+    window_start: Tensor  # (W+1,) int64
+    rows: Tensor  # (A,) int64 row of each agent in the source Windows
+    dt: float  # seconds between steps
+
+    @classmethod
+    def from_windows(cls, w: Windows, protocol: str, window_ids: np.ndarray | None = None) -> "Batch":
+        """The windows ``window_ids`` of ``w`` (all when None), with the velocity/acceleration of ``protocol``."""
+        vel_name, acc_name = feature_names(protocol)
+        missing = [n for n in (vel_name, acc_name) if n not in w.feats]
+        if missing:
+            raise ValueError(
+                f"windows lack feature(s) {missing} for protocol {protocol!r} (have: {sorted(w.feats)}); "
+                f"extract.protocols must include {protocol!r}"
+            )
+        if window_ids is None:
+            window_ids = np.arange(w.n_windows, dtype=np.int64)
+        rows = window_rows(w.window_start, window_ids)  # (A,)
+        counts = np.diff(w.window_start)[np.asarray(window_ids, dtype=np.int64)]  # (W,)
+        start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)  # (W+1,)
+
+        def take(arr: np.ndarray, dtype: torch.dtype) -> Tensor:
+            return torch.as_tensor(np.ascontiguousarray(arr[rows]), dtype=dtype)
+
+        return cls(
+            hist=take(w.hist, torch.float32),
+            hist_mask=take(w.hist_mask, torch.bool),
+            fut=take(w.fut, torch.float32),
+            fut_mask=take(w.fut_mask, torch.bool),
+            vel=take(w.feats[vel_name], torch.float32),
+            acc=take(w.feats[acc_name], torch.float32),
+            cls=take(w.cls, torch.int64),
+            is_target=take(w.is_target, torch.bool),
+            window_start=torch.as_tensor(start),
+            rows=torch.as_tensor(rows),
+            dt=float(w.dt),
+        )
+
+    def to(self, device: torch.device | str) -> "Batch":
+        return dataclasses.replace(
+            self, **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self) if f.name != "dt"}
+        )
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.cls.shape[0])
+
+    @property
+    def n_windows(self) -> int:
+        return int(self.window_start.shape[0]) - 1
+
+    @property
+    def obs_len(self) -> int:
+        return int(self.hist.shape[1])
+
+    @property
+    def pred_len(self) -> int:
+        return int(self.fut.shape[1])
+
+    @property
+    def device(self) -> torch.device:
+        return self.hist.device
+
+    def agent_window(self) -> Tensor:
+        """(A,) int64 window index of each agent row."""
+        counts = torch.diff(self.window_start)  # (W,)
+        return torch.repeat_interleave(torch.arange(self.n_windows, device=counts.device), counts)
+
+    def select_agents(self, keep: Tensor) -> "Batch":
+        """The agent rows where ``keep`` (A,) bool is true; windows keep their order (possibly empty)."""
+        window = self.agent_window()  # (A,)
+        counts = torch.bincount(window[keep], minlength=self.n_windows)  # (W,)
+        start = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])  # (W+1,)
+        per_agent = {
+            f.name: getattr(self, f.name)[keep]
+            for f in dataclasses.fields(self)
+            if f.name not in ("window_start", "dt")
+        }
+        return dataclasses.replace(self, window_start=start, **per_agent)
+
+
+def iter_batches(
+    w: Windows,
+    protocol: str,
+    batch_size: int,
+    *,
+    shuffle: bool = False,
+    seed: int | Sequence[int] | None = None,
+    desc: str | None = None,
+) -> Iterator[Batch]:
+    """Batches of ``batch_size`` windows (the last one smaller).
+
+    ``shuffle`` permutes the windows with ``numpy.random.default_rng(seed)``; pass e.g.
+    ``(seed, epoch)`` so an epoch's order depends only on the params, never on how many epochs ran
+    before in this process (a resumed run sees the same order).  ``desc`` shows a tqdm bar.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    order = np.arange(w.n_windows, dtype=np.int64)
+    if shuffle:
+        if seed is None:
+            raise ValueError("iter_batches(shuffle=True) needs a seed")
+        order = np.random.default_rng(seed).permutation(order)
+    chunks = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+    for ids in tqdm(chunks, desc=desc, disable=desc is None, leave=False):
+        yield Batch.from_windows(w, protocol, ids)
+
+
+def config_from_dict(config_cls: type, values: dict[str, Any] | None, owner: str) -> Any:
+    """Build the dataclass ``config_cls`` from a params mapping, raising ValueError naming ``owner``
+    on an unknown or missing field or a value of the wrong type (ints are accepted for floats)."""
+    values = dict(values or {})
+    hints = typing.get_type_hints(config_cls)
+    fields = {f.name: f for f in dataclasses.fields(config_cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ValueError(f"{owner}: unknown config field(s) {unknown} (known: {sorted(fields)})")
+    required = [
+        n for n, f in fields.items()
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING  # type: ignore[misc]
+    ]
+    missing = [n for n in required if n not in values]
+    if missing:
+        raise ValueError(f"{owner}: missing config field(s) {missing}")
+    out = {}
+    for name, value in values.items():
+        out[name] = _coerce(value, hints[name], f"{owner}.{name}")
+    return config_cls(**out)
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], where)
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        return [_coerce(v, args[0], where) for v in value] if args else list(value)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if hint is str and not isinstance(value, str):
+        raise ValueError(f"{where}: expected a string, got {value!r}")
+    return value
+
+
+class Predictor(nn.Module):
+    """Base of every method.  Subclasses set ``Config`` and implement ``_loss`` and ``_sample``
+    (on the batch ``inputs`` returns, i.e. with the ego rows already removed when ``pv`` is false)."""
+
+    Config: ClassVar[type]
+    visual_kinds: ClassVar[tuple[str, ...]] = ("none",)  # which visual inputs the method accepts
+
+    def __init__(self, cfg: Any, pp: bool, pv: bool, visual: str = "none") -> None:
+        super().__init__()
+        name = type(self).__name__
+        if visual not in VISUAL_KINDS:
+            raise ValueError(f"{name}: unknown visual {visual!r} (known: {', '.join(VISUAL_KINDS)})")
+        if visual not in self.visual_kinds:
+            raise ValueError(f"{name}: visual {visual!r} not supported (supported: {', '.join(self.visual_kinds)})")
+        self.cfg, self.pp, self.pv, self.visual = cfg, bool(pp), bool(pv), visual
+
+    # -- what the model may see ------------------------------------------------------------------
+    def inputs(self, batch: Batch) -> tuple[Batch, Tensor | None]:
+        """The batch the model sees and the kept rows (A,) bool (None when nothing is removed)."""
+        if self.pv:
+            return batch, None
+        keep = batch.cls != EGO_CLASS  # (A,)
+        return batch.select_agents(keep), keep
+
+    def interaction_mask(self, batch: Batch) -> Tensor:
+        """(A, A) bool: True where agent j (column) may inform agent i (row): same window, j != i,
+        and j is the ego (only with ``pv``) or j is another agent (only with ``pp``)."""
+        window = batch.agent_window()  # (A,)
+        same = window[:, None] == window[None, :]  # (A, A)
+        same &= ~torch.eye(batch.n_agents, dtype=torch.bool, device=window.device)
+        is_ego = (batch.cls == EGO_CLASS)[None, :]  # (1, A) per column j
+        pv, pp = (torch.tensor(flag, device=window.device) for flag in (self.pv, self.pp))
+        allowed = torch.where(is_ego, pv, pp)  # (1, A)
+        return same & allowed
+
+    # -- the interface ---------------------------------------------------------------------------
+    def loss(self, batch: Batch) -> dict[str, Tensor]:
+        inp, _ = self.inputs(batch)
+        terms = self._loss(inp)
+        if "loss" not in terms:
+            raise KeyError(f"{type(self).__name__}._loss must return the total under key 'loss'")
+        return terms
+
+    def sample(self, batch: Batch, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """(n, A, pred_len, 2) absolute positions; NaN for rows removed from the inputs."""
+        inp, keep = self.inputs(batch)
+        out = self._sample(inp, n, generator)  # (n, A', pred_len, 2)
+        if keep is None:
+            return out
+        full = out.new_full((n, batch.n_agents, batch.pred_len, 2), float("nan"))  # (n, A, pred_len, 2)
+        full[:, keep] = out
+        return full
+
+    @property
+    def n_trainable(self) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    def _loss(self, batch: Batch) -> dict[str, Tensor]:
+        raise NotImplementedError
+
+    def _sample(self, batch: Batch, n: int, generator: torch.Generator | None) -> Tensor:
+        raise NotImplementedError
+
+
+def masked_ade(pred: Tensor, batch: Batch) -> Tensor:
+    """Mean over target agents of the mean L2 error over their observed future steps: () tensor.
+
+    ``pred`` (A, pred_len, 2); 0 when the batch has no target.
+    """
+    err = torch.linalg.vector_norm(pred - batch.fut, dim=-1)  # (A, pred_len)
+    mask = batch.fut_mask & batch.is_target[:, None]  # (A, pred_len)
+    per_agent = (err * mask).sum(1) / mask.sum(1).clamp(min=1)  # (A,)
+    n_targets = batch.is_target.sum().clamp(min=1)
+    return (per_agent * batch.is_target).sum() / n_targets
+
+
+@torch.no_grad()
+def sample_targets(
+    model: Predictor,
+    w: Windows,
+    protocol: str,
+    n: int,
+    batch_size: int,
+    seed: int,
+    device: torch.device | str = "cpu",
+    desc: str | None = None,
+) -> np.ndarray:
+    """(n, T, pred_len, 2) float64 samples for the T target rows of ``w`` (in row order), drawn
+    with a ``torch.Generator`` seeded with ``seed`` and the global torch RNG forked and seeded the
+    same way (for models that draw from it), so training RNG streams are untouched."""
+    device = torch.device(device)
+    was_training = model.training
+    model.eval()
+    targets = np.flatnonzero(np.asarray(w.is_target))  # (T,)
+    out = np.zeros((n, len(targets), w.pred_len, 2), dtype=np.float64)  # (n, T, pred_len, 2)
+    where = np.full(w.n_agents, -1, dtype=np.int64)
+    where[targets] = np.arange(len(targets))
+    fork_devices = [device] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=fork_devices):
+        torch.manual_seed(seed)
+        gen = torch.Generator(device=device).manual_seed(seed)
+        for batch in iter_batches(w, protocol, batch_size, desc=desc):
+            samples = model.sample(batch.to(device), n, generator=gen)  # (n, A, pred_len, 2)
+            tgt = batch.is_target
+            out[:, where[batch.rows[tgt].numpy()]] = samples[:, tgt.to(device)].double().cpu().numpy()
+    model.train(was_training)
+    bad = ~np.isfinite(out).all(axis=(0, 2, 3))  # (T,)
+    if bad.any():
+        raise ValueError(f"{type(model).__name__}.sample returned non-finite positions for {int(bad.sum())} target agents")
+    return out

@@ -1,0 +1,148 @@
+"""Tables as Markdown, CSV and LaTeX (booktabs), written deterministically.
+
+* ``results``: rows = runs (params order), columns = ADE and FDE at each horizon for Best-of-N
+  (the largest N of ``evaluate.n_samples``) per dataset, as in the paper's Tables 2 and 3 (which
+  report FDE; ADE is in its appendix).
+* ``dataset_stats``: the paper's Table 1 (scenes, hours, pedestrian and bicyclist tracks, sensors)
+  from ``reports/dataset_stats.json`` (keys in ``STATS_FIELDS``); a field not found is shown as
+  ``n/a`` and logged.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import pandas as pd
+
+log = logging.getLogger(__name__)
+
+DECIMALS = 2  # the paper's tables print metres to two decimals
+MISSING = "n/a"
+METRICS = ("ade", "fde")
+LEAD = ["run", "method", "pp", "pv"]  # the first columns of the results table
+
+# Table 1 column -> key of a dataset's entry in dataset_stats.json (pvi.data.stats.table1_row; "a.b" = nested).
+# Camera / Lidar: whether sensor files exist on disk (not only rows naming them).
+STATS_FIELDS: dict[str, str] = {
+    "Scenes": "table1.sequences",
+    "Length (h)": "table1.hours",
+    "Pedestrians": "table1.ped_tracks",
+    "Bicyclists": "table1.bike_tracks",
+    "Camera": "table1.sensors.camera.files",
+    "Lidar": "table1.sensors.lidar.files",
+}
+
+
+def metric_name(metric: str, horizon_s: float, n: int) -> str:
+    return f"test/{metric}_{horizon_s:g}s_n{n}"
+
+
+def results_table(long: pd.DataFrame, runs: Sequence[str], horizons_s: Sequence[float], n: int) -> pd.DataFrame:
+    """Wide table: one row per run; columns run, method, pp, pv, then ``<dataset>/<metric>_<h>s_n<N>``."""
+    datasets = sorted(long["dataset"].unique())
+    meta = long.drop_duplicates("run").set_index("run")
+    values = long.set_index(["dataset", "run", "metric"])["value"]
+    rows = []
+    for run in runs:
+        row: dict[str, Any] = {"run": run, "method": meta.at[run, "method"], "pp": meta.at[run, "pp"],
+                               "pv": meta.at[run, "pv"]}
+        for ds in datasets:
+            for m in METRICS:
+                for h in horizons_s:
+                    key = metric_name(m, h, n)
+                    row[f"{ds}/{key.removeprefix('test/')}"] = values.get((ds, run, key), math.nan)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def column_label(column: str) -> str:
+    """``europvi/ade_1s_n20`` -> ``europvi ADE 1s``."""
+    dataset, name = column.split("/", 1)
+    metric, horizon, _ = name.split("_")
+    return f"{dataset} {metric.upper()} {horizon}"
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return MISSING if math.isnan(value) else f"{value:.{DECIMALS}f}"
+    if value is None:
+        return MISSING
+    return str(value)
+
+
+def to_markdown(df: pd.DataFrame, header: Sequence[str] | None = None) -> str:
+    header = list(header or df.columns)
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join(lines) + "\n"
+
+
+def _tex_escape(text: str) -> str:
+    return text.replace("\\", r"\textbackslash{}").replace("_", r"\_").replace("&", r"\&").replace("%", r"\%")
+
+
+def results_to_latex(wide: pd.DataFrame, horizons_s: Sequence[float], n: int) -> str:
+    """booktabs tabular: a header row per dataset spanning its ADE/FDE columns."""
+    lead = LEAD
+    data_cols = [c for c in wide.columns if c not in lead]
+    datasets = list(dict.fromkeys(c.split("/", 1)[0] for c in data_cols))
+    per_ds = len(data_cols) // max(len(datasets), 1)
+    lines = [r"\begin{tabular}{l" + "c" * (len(lead) - 1 + len(data_cols)) + "}", r"\toprule"]
+    spans = " & ".join(rf"\multicolumn{{{per_ds}}}{{c}}{{{_tex_escape(ds)} (Best of $N\!=\!{n}$)}}" for ds in datasets)
+    lines.append(" & " * (len(lead) - 1) + " & " + spans + r" \\")
+    sub = [f"{m.upper()} $t+{h:g}$ s" for _ in datasets for m in METRICS for h in horizons_s]
+    lines.append(" & ".join(["Run", "Method", "P-P", "P-V", *sub]) + r" \\")
+    lines.append(r"\midrule")
+    for row in wide.itertuples(index=False):
+        lines.append(" & ".join(_tex_escape(_fmt(v)) for v in row) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"
+
+
+def write_results(wide: pd.DataFrame, out_dir: str | Path, horizons_s: Sequence[float], n: int) -> list[Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    header = ["Run", "Method", "P-P", "P-V"] + [column_label(c) for c in wide.columns[len(LEAD):]]
+    paths = [out_dir / f"results.{ext}" for ext in ("md", "csv", "tex")]
+    note = (f"Best of N={n} ADE / FDE (m) on the test split at t+{', '.join(f'{h:g}' for h in horizons_s)} s; "
+            "read from the MLflow evaluate runs.\n\n")
+    paths[0].write_text(note + to_markdown(wide, header))
+    wide.to_csv(paths[1], index=False, float_format="%.4f", lineterminator="\n")
+    paths[2].write_text(results_to_latex(wide, horizons_s, n))
+    return paths
+
+
+def _lookup(entry: dict[str, Any], dotted: str) -> Any:
+    node: Any = entry
+    for key in dotted.split("."):
+        if not isinstance(node, dict) or key not in node:
+            return None
+        node = node[key]
+    return node
+
+
+def dataset_stats_table(stats: dict[str, Any]) -> pd.DataFrame:
+    """The paper's Table 1 rows, one per dataset of ``stats`` (the dataset_stats.json mapping)."""
+    rows = []
+    for ds in sorted(k for k, v in stats.items() if isinstance(v, dict)):
+        row: dict[str, Any] = {"Dataset": ds}
+        for column, key in STATS_FIELDS.items():
+            value = _lookup(stats[ds], key)
+            if value is None:
+                log.warning("dataset_stats.json: %s lacks field %s; shown as %s", ds, key, MISSING)
+            row[column] = value
+        rows.append(row)
+    return pd.DataFrame(rows, columns=["Dataset", *STATS_FIELDS])
+
+
+def write_dataset_stats(table: pd.DataFrame, out_dir: str | Path) -> list[Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md, csv = out_dir / "dataset_stats.md", out_dir / "dataset_stats.csv"
+    md.write_text(to_markdown(table))
+    table.to_csv(csv, index=False, lineterminator="\n")
+    return [md, csv]

@@ -1,0 +1,223 @@
+"""The training loop: epochs, model selection, checkpoints and resume.
+
+* Each epoch visits the training windows in an order drawn from ``(seed, epoch)`` only, and
+  optimises ``model.loss(batch)["loss"]`` with Adam (skipped for models without trainable
+  parameters: their loss terms are still computed and logged).  Logged per epoch: the mean over
+  batches of every loss term (``train/<term>``) and the selection split's Best-of-N ADE/FDE at
+  ``val_horizons_s`` (``val/fde_3s_n20``; ``test/...`` under the ``paper`` protocol).
+* Model selection: the epoch with the lowest Best-of-``val_n_samples`` FDE at the last of
+  ``val_horizons_s`` on the validation split (``leak_free``) or the test split (``paper``, as the
+  official code did).  With 0 epochs the initial weights are validated once (step 0) and kept.
+  If the selection split has no target, the last epoch is kept (with a warning).
+* After every epoch a checkpoint (weights, optimizer, RNG states, epoch, best state, history,
+  the caller's ``extra``) is written atomically to ``<out>/checkpoint.pt``; a later call with the
+  same ``fingerprint`` resumes from it and ends with the same weights as an uninterrupted run
+  (the data order depends only on (seed, epoch); validation forks the RNG).  A checkpoint with
+  another fingerprint is ignored (started afresh, with a warning).  When training finishes the
+  selected weights are written to ``<out>/model.pt`` (a plain state_dict) and the checkpoint is
+  removed, so the output folder holds only deterministic files.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from pvi.data.windows import Windows
+from pvi.metrics import summarize
+from pvi.models.base import Predictor, config_from_dict, iter_batches, sample_targets
+from pvi.train.seeding import PURPOSE_VALIDATE, derive_seed, get_rng_state, set_rng_state
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT = "checkpoint.pt"
+MODEL_FILE = "model.pt"
+SELECTION_SPLIT = {"leak_free": "val", "paper": "test"}  # DESIGN.md, "Evaluation protocol"
+
+LogFn = Callable[[dict[str, float], int], None]
+
+
+@dataclass
+class TrainConfig:
+    """params ``train`` merged with ``runs.<run>.train``."""
+
+    device: str  # cpu | cuda
+    epochs: int  # 0: no optimisation, one validation pass
+    batch_size: int  # windows per batch
+    lr: float  # Adam learning rate
+    grad_clip_norm: float | None  # max L2 norm of the gradients, None: no clipping
+    val_n_samples: int  # Best-of-N used for model selection
+    val_horizons_s: list[float]  # horizons of the logged selection metrics; selection uses the last
+
+
+def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
+    return config_from_dict(TrainConfig, {**train, **(overrides or {})}, owner="train")
+
+
+def resolve_device(name: str, owner: str) -> torch.device:
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{owner}: device {name!r} requested but CUDA is not available")
+    return device
+
+
+@dataclass
+class FitResult:
+    finished: bool  # False when stopped by ``stop_after`` (a simulated kill)
+    epochs_done: int
+    best_epoch: int  # 0 = the initial weights
+    best_value: float  # the selection metric of the kept weights (NaN without selection targets)
+    select_metric: str
+    history: list[dict[str, float]] = field(default_factory=list)  # logged metrics, one dict per step
+
+
+def selection_metric(split: str, cfg: TrainConfig) -> str:
+    return f"{split}/fde_{cfg.val_horizons_s[-1]:g}s_n{cfg.val_n_samples}"
+
+
+def validate(model: Predictor, w: Windows, cfg: TrainConfig, *, protocol: str, split: str, seed: int, step: int) -> dict[str, float]:
+    """Best-of-N ADE/FDE (and counts) of ``w``'s targets, sampled with a seed of (seed, step)."""
+    device = resolve_device(cfg.device, "train.device")
+    samples = sample_targets(
+        model, w, protocol, cfg.val_n_samples, cfg.batch_size, derive_seed(seed, PURPOSE_VALIDATE, step), device,
+        desc=f"validate ({split})",
+    )  # (N, T, pred_len, 2)
+    tgt = w.is_target
+    return summarize(
+        samples, w.fut[tgt], w.cls[tgt], w.agents["window"].to_numpy()[tgt],
+        dt=w.dt, n_samples=[cfg.val_n_samples], horizons_s=cfg.val_horizons_s, prefix=split,
+    )
+
+
+def peek_checkpoint(out_dir: str | Path, fingerprint: str) -> dict[str, Any] | None:
+    """The ``extra`` of a resumable checkpoint in ``out_dir`` (None if absent or of other params)."""
+    ckpt = _load_checkpoint(Path(out_dir) / CHECKPOINT, fingerprint)
+    return None if ckpt is None else ckpt["extra"]
+
+
+def _load_checkpoint(path: Path, fingerprint: str) -> dict[str, Any] | None:
+    if not path.exists():
+        return None
+    try:
+        ckpt = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as exc:  # a truncated or foreign file: start afresh, say so
+        log.warning("%s: unreadable checkpoint (%s); starting afresh", path, exc)
+        return None
+    if ckpt.get("fingerprint") != fingerprint:
+        log.warning("%s: checkpoint of other params/data (fingerprint %s != %s); starting afresh",
+                    path, ckpt.get("fingerprint"), fingerprint)
+        return None
+    return ckpt
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train_epoch(model: Predictor, opt: torch.optim.Optimizer | None, w: Windows, cfg: TrainConfig, *,
+                protocol: str, seed: int, epoch: int) -> dict[str, float]:
+    """One pass over ``w``; returns the mean over batches of each loss term as ``train/<term>``."""
+    device = resolve_device(cfg.device, "train.device")
+    model.train()
+    sums: dict[str, float] = {}
+    n_batches = 0
+    batches = iter_batches(w, protocol, cfg.batch_size, shuffle=True, seed=(seed, epoch),
+                           desc=f"epoch {epoch + 1}/{cfg.epochs}")
+    for batch in batches:
+        terms = model.loss(batch.to(device))
+        if opt is not None:
+            opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            if cfg.grad_clip_norm is not None:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+            opt.step()
+        for k, v in terms.items():
+            sums[k] = sums.get(k, 0.0) + float(v.detach())
+        n_batches += 1
+    return {f"train/{k}": v / max(n_batches, 1) for k, v in sorted(sums.items())}
+
+
+def fit(
+    model: Predictor,
+    train_w: Windows,
+    select_w: Windows,
+    cfg: TrainConfig,
+    *,
+    protocol: str,
+    select_split: str,
+    seed: int,
+    out_dir: str | Path,
+    fingerprint: str,
+    log_fn: LogFn | None = None,
+    extra: dict[str, Any] | None = None,
+    stop_after: int | None = None,
+) -> FitResult:
+    """Train ``model`` (seeded and built by the caller), select, write ``<out_dir>/model.pt``.
+
+    ``stop_after=k`` stops after epoch k without finishing (as if killed): the checkpoint stays and
+    a later call resumes.  ``extra`` (JSON-able) is stored in the checkpoint (e.g. the MLflow run id).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(cfg.device, "train.device")
+    model.to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr) if params else None
+    metric = selection_metric(select_split, cfg)
+    log_fn = log_fn or (lambda metrics, step: None)
+
+    ckpt_path = out_dir / CHECKPOINT
+    ckpt = _load_checkpoint(ckpt_path, fingerprint)
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        if opt is not None:
+            opt.load_state_dict(ckpt["optimizer"])
+        set_rng_state(ckpt["rng"])
+        start, best, history = int(ckpt["epoch"]), ckpt["best"], list(ckpt["history"])
+        log.info("%s: resuming after epoch %d of %d", ckpt_path, start, cfg.epochs)
+    else:
+        start, best, history = 0, None, []
+
+    def consider(step: int, metrics: dict[str, float]) -> None:
+        nonlocal best
+        value = metrics.get(metric, math.nan)
+        if not math.isfinite(value):
+            log.warning("selection split %r has no target: keeping the latest weights (step %d)", select_split, step)
+        if best is None or not math.isfinite(value) or value < best["value"]:
+            best = {"epoch": step, "value": value, "state": copy.deepcopy(model.state_dict())}
+
+    def record(step: int, metrics: dict[str, float]) -> None:
+        history.append({"step": step, **metrics})
+        log_fn(metrics, step)
+
+    for epoch in range(start, cfg.epochs):
+        if stop_after is not None and epoch >= stop_after:
+            return FitResult(False, epoch, best["epoch"] if best else -1, best["value"] if best else math.nan, metric, history)
+        metrics = train_epoch(model, opt, train_w, cfg, protocol=protocol, seed=seed, epoch=epoch)
+        metrics.update(validate(model, select_w, cfg, protocol=protocol, split=select_split, seed=seed, step=epoch + 1))
+        record(epoch + 1, metrics)
+        consider(epoch + 1, metrics)
+        _atomic_save({
+            "fingerprint": fingerprint, "epoch": epoch + 1, "model": model.state_dict(),
+            "optimizer": opt.state_dict() if opt is not None else None, "rng": get_rng_state(),
+            "best": best, "history": history, "extra": dict(extra or {}),
+        }, ckpt_path)
+
+    if cfg.epochs == 0:
+        metrics = validate(model, select_w, cfg, protocol=protocol, split=select_split, seed=seed, step=0)
+        record(0, metrics)
+        consider(0, metrics)
+    assert best is not None
+    model.load_state_dict(best["state"])
+    _atomic_save(best["state"], out_dir / MODEL_FILE)
+    ckpt_path.unlink(missing_ok=True)
+    log.info("selected epoch %d (%s = %.4f); wrote %s", best["epoch"], metric, best["value"], out_dir / MODEL_FILE)
+    return FitResult(True, cfg.epochs, int(best["epoch"]), float(best["value"]), metric, history)

@@ -1,0 +1,169 @@
+"""One training run of the train/evaluate matrix (``train@<dataset>-<run>``), logged to MLflow.
+
+``train_run`` resolves the run's params (``runs.<run>`` -> method, pp, pv, visual, model hparams,
+optional ``train`` overrides of params ``train``), loads the windows and splits, trains and
+selects (``pvi.train.loop.fit``), and writes ``<out>/model.pt`` and ``<out>/config.json``.  One
+MLflow run ``<dataset>/<run>`` (stage ``train``) records it; a resumed training continues the
+MLflow run it started (its id is kept in the checkpoint).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from pvi.data.windows import Windows
+from pvi.models import build_model
+from pvi.models.base import PROTOCOLS, config_from_dict, feature_names
+from pvi.params import params_hash
+from pvi.train import tracking
+from pvi.train.loop import MODEL_FILE, SELECTION_SPLIT, FitResult, fit, peek_checkpoint, resolve_train_config
+from pvi.train.seeding import PURPOSE_INIT, derive_seed, seed_everything
+
+log = logging.getLogger(__name__)
+
+CONFIG_FILE = "config.json"
+# What a pipeline script reports as one error line (bad input files, params or MLflow state).
+DATA_ERRORS = (FileNotFoundError, ValueError, KeyError, LookupError)
+SPLITS = ("train", "val", "test")
+# The params keys each stage reads (dvc.yaml); a run's ``params_hash`` tag hashes exactly these.
+STAGE_PARAMS = {"train": ("seed", "protocol", "train"), "evaluate": ("seed", "protocol", "evaluate")}
+
+
+@dataclass
+class RunSpec:
+    """params ``runs.<run>``."""
+
+    method: str
+    pp: bool
+    pv: bool
+    visual: str
+    model: dict[str, Any] = field(default_factory=dict)
+    train: dict[str, Any] = field(default_factory=dict)  # overrides of params ``train``
+
+
+def run_spec(params: dict[str, Any], run: str) -> RunSpec:
+    runs = params.get("runs") or {}
+    if run not in runs:
+        raise ValueError(f"params.yaml: runs.{run} not found (runs: {', '.join(sorted(runs))})")
+    return config_from_dict(RunSpec, runs[run], owner=f"runs.{run}")
+
+
+def stage_params(params: dict[str, Any], stage: str, run: str) -> dict[str, Any]:
+    """The params subtree stage ``stage`` of run ``run`` depends on (its ``params_hash``)."""
+    out = {k: params[k] for k in STAGE_PARAMS[stage]}
+    out[f"runs.{run}"] = params["runs"][run]
+    return out
+
+
+def check_protocol(protocol: str) -> str:
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"params.yaml: protocol {protocol!r} unknown (known: {', '.join(PROTOCOLS)})")
+    return protocol
+
+
+def read_splits(path: str | Path) -> pd.DataFrame:
+    """The splits table (sequence, split), checked."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: splits file not found (run the split stage)")
+    df = pd.read_parquet(path)
+    for col in ("sequence", "split"):
+        if col not in df.columns:
+            raise ValueError(f"{path}: column {col!r} missing (have: {list(df.columns)})")
+    bad = sorted(set(df["split"].astype(str)) - set(SPLITS))
+    if bad:
+        raise ValueError(f"{path}: field 'split' has unknown values {bad} (known: {', '.join(SPLITS)})")
+    dup = df["sequence"][df["sequence"].duplicated()]
+    if len(dup):
+        raise ValueError(f"{path}: field 'sequence' repeats {sorted(map(str, dup.unique()))[:5]}")
+    return df
+
+
+def load_split(windows_dir: str | Path, splits_path: str | Path, split: str, protocol: str) -> Windows:
+    """The windows of ``split``, checked for the protocol's features and finite targets."""
+    w = Windows.load(windows_dir, mmap=True)
+    missing = [f for f in feature_names(protocol) if f not in w.feats]
+    if missing:
+        raise ValueError(f"{windows_dir}: features {missing} missing for protocol {protocol!r} (extract.protocols)")
+    part = w.split(split, read_splits(splits_path))
+    tgt = part.is_target
+    for name in ("fut", "hist"):
+        if not np.isfinite(getattr(part, name)[tgt]).all():
+            raise ValueError(f"{windows_dir}: field {name!r} is not finite for target agents of split {split!r}")
+    log.info("%s: split %s: %d windows, %d targets", windows_dir, split, part.n_windows, int(tgt.sum()))
+    return part
+
+
+def write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
+
+
+def train_run(
+    dataset: str,
+    run: str,
+    windows_dir: str | Path,
+    splits_path: str | Path,
+    out_dir: str | Path,
+    params: dict[str, Any],
+    stop_after: int | None = None,
+) -> FitResult:
+    """Train run ``run`` on ``dataset``; ``stop_after`` simulates a kill after that many epochs."""
+    import mlflow
+
+    out_dir = Path(out_dir)
+    spec = run_spec(params, run)
+    protocol = check_protocol(params["protocol"])
+    seed = int(params["seed"])
+    cfg = resolve_train_config(params["train"], spec.train)
+    select_split = SELECTION_SPLIT[protocol]
+    train_w = load_split(windows_dir, splits_path, "train", protocol)
+    select_w = load_split(windows_dir, splits_path, select_split, protocol)
+
+    config = {
+        "dataset": dataset, "run": run, "method": spec.method, "cfg": spec.model, "pp": spec.pp, "pv": spec.pv,
+        "visual": spec.visual, "protocol": protocol, "seed": seed, "dt": train_w.dt,
+        "obs_len": train_w.obs_len, "pred_len": train_w.pred_len, "train": asdict(cfg),
+        "data_hash": tracking.data_hash(windows_dir, splits_path),
+        "params_hash": params_hash(stage_params(params, "train", run)),
+    }
+    fingerprint = params_hash(config)
+    seed_everything(derive_seed(seed, PURPOSE_INIT))  # before building: the initial weights are seeded
+    model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual)
+
+    experiment_id = tracking.setup_experiment()
+    resume = peek_checkpoint(out_dir, fingerprint) or {}
+    run_id = resume.get("mlflow_run_id")
+    if run_id and not tracking.run_exists(run_id):
+        log.warning("checkpoint's MLflow run %s is not in %s; logging to a new run", run_id, tracking.tracking_uri())
+        run_id = None
+    active = mlflow.start_run(run_id=run_id, experiment_id=experiment_id, run_name=f"{dataset}/{run}")
+    try:
+        mlflow.set_tags(tracking.run_tags(config, stage="train", params_hash=config["params_hash"]))
+        mlflow.log_params(tracking.flatten(config))
+        mlflow.log_param("n_trainable", model.n_trainable)
+        result = fit(
+            model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
+            out_dir=out_dir, fingerprint=fingerprint, extra={"mlflow_run_id": active.info.run_id},
+            log_fn=lambda metrics, step: mlflow.log_metrics(metrics, step=step), stop_after=stop_after,
+        )
+        if result.finished:
+            config["selection"] = {"metric": result.select_metric, "epoch": result.best_epoch,
+                                   "value": round(result.best_value, 6) if math.isfinite(result.best_value) else None}
+            write_json(out_dir / CONFIG_FILE, config)
+            mlflow.log_metric("selected_epoch", result.best_epoch)
+            mlflow.log_artifact(str(out_dir / CONFIG_FILE))
+            mlflow.log_artifact(str(out_dir / MODEL_FILE))
+            log.info("wrote %s and %s (MLflow run %s)", out_dir / MODEL_FILE, out_dir / CONFIG_FILE, active.info.run_id)
+    except BaseException as exc:
+        mlflow.end_run(status="FAILED" if isinstance(exc, Exception) else "KILLED")
+        raise
+    mlflow.end_run(status="FINISHED" if result.finished else "KILLED")
+    return result

@@ -1,0 +1,140 @@
+"""End to end: the real `dvc repro` on the mini profile, in a temporary copy of the repository.
+
+Checks that every declared output exists and is sane, that a second `dvc repro` is a no-op, that
+changing one model param marks only that method's stages as changed, and that forcing the data
+stages again gives byte-identical outputs (same params -> same bytes).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+VENV_BIN = Path(sys.executable).parent
+DATA_STAGES = [f"{s}@{d}" for d in ("europvi", "nuscenes") for s in ("simulate", "ingest", "extract", "split")]
+
+pytestmark = pytest.mark.slow
+
+
+def run(cmd: list[str], cwd: Path, env: dict[str, str]) -> str:
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
+    return proc.stdout + proc.stderr
+
+
+def lock_outs(workdir: Path) -> dict[str, str]:
+    """path -> md5 of every output recorded in dvc.lock."""
+    lock = yaml.safe_load((workdir / "dvc.lock").read_text())
+    return {o["path"]: o["md5"] for st in lock["stages"].values() for o in st.get("outs", [])}
+
+
+@pytest.fixture(scope="module")
+def mini_repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str]]:
+    work = tmp_path_factory.mktemp("mini") / "repo"
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
+    ).stdout.split()
+    for rel in files:
+        src = REPO / rel
+        if src.is_file():
+            (work / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, work / rel)
+    env = dict(os.environ)
+    env["PATH"] = f"{VENV_BIN}{os.pathsep}{env['PATH']}"
+    env["MLFLOW_TRACKING_URI"] = f"sqlite:///{work / 'mlflow-test.db'}"
+    env["GIT_AUTHOR_NAME"] = env["GIT_COMMITTER_NAME"] = "test"
+    env["GIT_AUTHOR_EMAIL"] = env["GIT_COMMITTER_EMAIL"] = "test@example.invalid"
+    run([sys.executable, "-m", "pvi.profiles", "mini", "--write", "params.yaml"], work, env)
+    run(["git", "init", "-q"], work, env)
+    run(["git", "add", "-A"], work, env)
+    run(["git", "commit", "-qm", "mini"], work, env)
+    run(["dvc", "repro"], work, env)
+    return work, env
+
+
+def test_every_declared_output_exists(mini_repo):
+    work, _ = mini_repo
+    lock = yaml.safe_load((work / "dvc.lock").read_text())
+    stages = yaml.safe_load((work / "dvc.yaml").read_text())["stages"]
+    # every stage of dvc.yaml (matrix / foreach expanded) has run
+    for name in stages:
+        assert any(k == name or k.startswith(name + "@") for k in lock["stages"]), f"stage {name} never ran"
+    for st_name, st in lock["stages"].items():
+        for out in st.get("outs", []):
+            assert (work / out["path"]).exists(), f"{st_name}: declared output {out['path']} is missing"
+
+
+def test_outputs_are_sane(mini_repo):
+    work, _ = mini_repo
+    from pvi.data.windows import Windows
+
+    for ds in ("europvi", "nuscenes"):
+        w = Windows.load(work / f"data/processed/{ds}/windows")
+        assert w.n_windows > 0 and w.is_target.sum() > 0, ds
+        assert w.hist.shape == (w.n_agents, w.obs_len, 2)
+        assert all(math.isfinite(v) for v in w.hist[w.hist_mask].ravel()), ds
+        for run_name in yaml.safe_load((work / "params.yaml").read_text())["runs"]:
+            metrics = json.loads((work / f"reports/metrics/{ds}/{run_name}.json").read_text())
+            # displacement errors and counts are finite and >= 0 (a KDE NLL may be negative)
+            values = [v for k, v in _items(metrics) if isinstance(v, (int, float)) and "nll" not in k]
+            assert values and all(math.isfinite(v) and v >= 0 for v in values), (ds, run_name)
+            assert any(k.endswith("fde_3s_n20") for k, _ in _items(metrics)), (ds, run_name)
+    stats = json.loads((work / "reports/dataset_stats.json").read_text())
+    assert {"europvi", "nuscenes"} <= set(stats)
+    assert any((work / "reports/tables").glob("*.md"))
+
+
+def test_second_repro_is_a_noop(mini_repo):
+    work, env = mini_repo
+    out = run(["dvc", "repro"], work, env)
+    assert "Running stage" not in out, out
+
+
+def test_one_model_param_reruns_only_its_stages(mini_repo):
+    work, env = mini_repo
+    params_path = work / "params.yaml"
+    original = params_path.read_text()
+    params = yaml.safe_load(original)
+    params["runs"]["cv_sampled"]["model"]["speed_sigma"] = 0.5
+    params_path.write_text(yaml.safe_dump(params, sort_keys=False))
+    try:
+        status = json.loads(run(["dvc", "status", "--json"], work, env) or "{}")
+    finally:
+        params_path.write_text(original)
+    changed = set(status)
+    assert changed, "changing a model param changed nothing"
+    allowed = {f"{s}@{d}-cv_sampled" for s in ("train", "evaluate") for d in ("europvi", "nuscenes")} | {"report"}
+    assert changed <= allowed, f"unexpected stages changed: {sorted(changed - allowed)}"
+    assert {"train@europvi-cv_sampled", "train@nuscenes-cv_sampled"} <= changed
+
+
+def test_data_stages_are_byte_identical_when_forced(mini_repo):
+    work, env = mini_repo
+    before = lock_outs(work)
+    run(["dvc", "repro", "--force", "--single-item", *DATA_STAGES], work, env)
+    after = lock_outs(work)
+    data_outs = [p for p in before if p.startswith("data/")]
+    assert data_outs
+    diff = [p for p in data_outs if before[p] != after[p]]
+    assert not diff, f"data outputs changed bytes on a forced rerun: {diff}"
+
+
+def _items(obj, prefix=""):
+    """(dotted key, leaf value) pairs of a nested JSON object."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _items(v, f"{prefix}{k}.")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _items(v, f"{prefix}{i}.")
+    else:
+        yield prefix.rstrip("."), obj

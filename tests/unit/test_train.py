@@ -1,0 +1,401 @@
+"""Training loop (selection, checkpoints, resume), seeding, tracking helpers, and the train ->
+evaluate -> report stages end to end on tiny synthetic windows into a temporary MLflow store."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import random
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+import yaml
+from torch import nn
+
+from pvi.models import build_model
+from pvi.models.base import masked_ade
+from pvi.models.cv import CVConfig, ConstantVelocity
+from pvi.train import tracking
+from pvi.train.loop import CHECKPOINT, MODEL_FILE, TrainConfig, fit, peek_checkpoint, resolve_train_config
+from pvi.train.seeding import derive_seed, get_rng_state, seed_everything, set_rng_state
+from synth_windows import splits_for, straight_windows
+
+REPO = Path(__file__).resolve().parents[2]
+SPLIT_OF = {"s0": "train", "s1": "val", "s2": "test"}
+DATASETS = {"europvi": dict(dt=0.1, obs_len=5, pred_len=30, seed=1), "nuscenes": dict(dt=0.5, obs_len=4, pred_len=6, seed=2)}
+RUNS = ("cv", "cv_sampled")
+
+
+def _cfg(**kw) -> TrainConfig:
+    base = dict(device="cpu", epochs=4, batch_size=2, lr=0.05, grad_clip_norm=1.0, val_n_samples=5,
+                val_horizons_s=[1.0, 3.0])
+    return TrainConfig(**{**base, **kw})
+
+
+class NoisyGain(ConstantVelocity):
+    """A trainable toy: CV with a learnable velocity gain and RNG-dependent loss noise (so a resume
+    that lost the RNG state or the optimizer state would end elsewhere)."""
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.gain = nn.Parameter(torch.rand(()))  # drawn from the seeded global RNG
+
+    def predict(self, batch):
+        last = batch.hist[:, -1:]  # (A, 1, 2)
+        return last + self.gain * (super().predict(batch) - last)  # (A, pred_len, 2)
+
+    def _loss(self, batch):
+        ade = masked_ade(self.predict(batch) + 0.05 * torch.randn(batch.n_agents, batch.pred_len, 2), batch)
+        return {"loss": ade, "ade": ade.detach()}
+
+
+def _windows():
+    w = straight_windows(n_windows=9, seed=5)
+    splits = splits_for(w, SPLIT_OF)
+    return w.split("train", splits), w.split("val", splits)
+
+
+def _fit(out, fingerprint="fp", **kw):
+    seed_everything(11)
+    model = NoisyGain(CVConfig(), pp=False, pv=True)
+    train_w, val_w = _windows()
+    res = fit(model, train_w, val_w, _cfg(**{k: v for k, v in kw.items() if k != "stop_after"}), protocol="leak_free",
+              select_split="val", seed=3, out_dir=out, fingerprint=fingerprint, stop_after=kw.get("stop_after"))
+    return model, res
+
+
+# -- seeding ----------------------------------------------------------------------------------
+def test_derive_seed_is_stable_and_distinct():
+    assert derive_seed(1, 2) == derive_seed(1, 2)
+    assert len({derive_seed(1, k) for k in range(20)} | {derive_seed(2, 0)}) == 21
+    assert 0 <= derive_seed(123456789, 7) < 2**31
+
+
+def test_rng_state_round_trip_through_a_weights_only_file(tmp_path):
+    seed_everything(5)
+    state = get_rng_state()
+    expected = (random.random(), np.random.rand(), torch.rand(()).item())
+    torch.save(state, tmp_path / "rng.pt")
+    seed_everything(99)
+    set_rng_state(torch.load(tmp_path / "rng.pt", weights_only=True))
+    assert (random.random(), np.random.rand(), torch.rand(()).item()) == expected
+
+
+# -- loop ---------------------------------------------------------------------------------------
+def test_cv_with_zero_epochs_validates_once_and_writes_the_model(tmp_path):
+    train_w, val_w = _windows()
+    model = build_model("cv", {}, False, False)
+    res = fit(model, train_w, val_w, _cfg(epochs=0), protocol="leak_free", select_split="val", seed=3,
+              out_dir=tmp_path, fingerprint="fp")
+    assert res.finished and res.best_epoch == 0 and res.select_metric == "val/fde_3s_n5"
+    assert [h["step"] for h in res.history] == [0]
+    assert res.history[0]["val/fde_3s_n5"] == pytest.approx(0.0, abs=1e-5)
+    assert res.history[0]["val/n_targets"] == int(val_w.is_target.sum())
+    assert torch.load(tmp_path / MODEL_FILE, weights_only=True) == {}
+    assert not (tmp_path / CHECKPOINT).exists()
+
+
+def test_training_improves_and_selects_the_best_epoch(tmp_path):
+    model, res = _fit(tmp_path)
+    values = [h["val/fde_3s_n5"] for h in res.history]
+    assert [h["step"] for h in res.history] == [1, 2, 3, 4]
+    assert res.best_value == min(values) and res.best_epoch == 1 + values.index(min(values))
+    assert values[-1] < values[0]  # the gain moves towards 1
+    assert set(res.history[0]) >= {"train/loss", "train/ade", "val/ade_1s_n5", "val/fde_1s_n5"}
+    saved = torch.load(tmp_path / MODEL_FILE, weights_only=True)
+    torch.testing.assert_close(saved["gain"], model.gain.detach())
+
+
+def test_killed_run_resumes_to_the_same_weights(tmp_path):
+    full_model, full = _fit(tmp_path / "full")
+    _, part = _fit(tmp_path / "resumed", stop_after=2)
+    assert not part.finished and part.epochs_done == 2
+    assert (tmp_path / "resumed" / CHECKPOINT).exists() and not (tmp_path / "resumed" / MODEL_FILE).exists()
+    ckpt = torch.load(tmp_path / "resumed" / CHECKPOINT, weights_only=True)
+    assert ckpt["epoch"] == 2 and ckpt["optimizer"] is not None and "rng" in ckpt
+    resumed_model, resumed = _fit(tmp_path / "resumed")
+    assert resumed.finished and resumed.history == full.history
+    assert torch.equal(resumed_model.gain, full_model.gain)
+    assert torch.equal(torch.load(tmp_path / "resumed" / MODEL_FILE, weights_only=True)["gain"],
+                       torch.load(tmp_path / "full" / MODEL_FILE, weights_only=True)["gain"])
+
+
+def test_checkpoint_of_other_params_is_ignored(tmp_path):
+    _, full = _fit(tmp_path / "full")
+    _fit(tmp_path / "other", fingerprint="old", stop_after=1)
+    assert peek_checkpoint(tmp_path / "other", "old") == {}
+    assert peek_checkpoint(tmp_path / "other", "new") is None
+    _, fresh = _fit(tmp_path / "other", fingerprint="new")
+    assert fresh.history == full.history  # started afresh, not from the stale epoch
+
+
+def test_empty_selection_split_keeps_the_last_weights(tmp_path, caplog):
+    train_w, val_w = _windows()
+    empty = val_w.select(np.zeros(0, dtype=np.int64))
+    res = fit(build_model("cv", {}, False, False), train_w, empty, _cfg(epochs=2), protocol="leak_free",
+              select_split="val", seed=3, out_dir=tmp_path, fingerprint="fp")
+    assert res.finished and res.best_epoch == 2 and math.isnan(res.best_value)
+    assert res.history[-1]["val/n_targets"] == 0
+    assert "selection split 'val' has no target" in caplog.text
+
+
+def test_read_splits_errors_name_file_and_field(tmp_path):
+    from pvi.train.runs import read_splits
+
+    path = tmp_path / "splits.parquet"
+    pd.DataFrame({"sequence": ["a", "b"], "split": ["train", "holdout"]}).to_parquet(path)
+    with pytest.raises(ValueError, match=r"splits.parquet: field 'split' has unknown values \['holdout'\]"):
+        read_splits(path)
+    pd.DataFrame({"sequence": ["a", "a"], "split": ["train", "test"]}).to_parquet(path)
+    with pytest.raises(ValueError, match="field 'sequence' repeats"):
+        read_splits(path)
+    pd.DataFrame({"seq": ["a"], "split": ["train"]}).to_parquet(path)
+    with pytest.raises(ValueError, match="column 'sequence' missing"):
+        read_splits(path)
+    with pytest.raises(FileNotFoundError, match="run the split stage"):
+        read_splits(tmp_path / "none.parquet")
+
+
+def test_train_config_overrides_and_errors():
+    base = dict(device="cpu", epochs=100, batch_size=64, lr=1e-3, grad_clip_norm=None, val_n_samples=20,
+                val_horizons_s=[1.0, 2.0, 3.0])
+    cfg = resolve_train_config(base, {"epochs": 0})
+    assert cfg.epochs == 0 and cfg.lr == 1e-3 and cfg.grad_clip_norm is None
+    with pytest.raises(ValueError, match=r"train: unknown config field\(s\) \['epoch'\]"):
+        resolve_train_config(base, {"epoch": 0})
+    with pytest.raises(ValueError, match="train.epochs: expected an integer"):
+        resolve_train_config(base, {"epochs": 1.5})
+
+
+# -- tracking helpers ---------------------------------------------------------------------------
+def test_repo_root_uri_and_artifacts(tmp_path, monkeypatch):
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    (tmp_path / "a" / "b").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path / "a" / "b")
+    assert tracking.repo_root() == tmp_path.resolve()
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    assert tracking.tracking_uri() == f"sqlite:///{tmp_path.resolve()}/mlflow.db"
+    assert tracking.artifact_location(tracking.tracking_uri()) == (tmp_path.resolve() / "mlartifacts").as_uri()
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/x/store.db")
+    assert tracking.tracking_uri() == f"sqlite:///{tmp_path}/x/store.db"
+    assert tracking.artifact_location(tracking.tracking_uri()) == (tmp_path.resolve() / "x" / "mlartifacts").as_uri()
+    assert tracking.artifact_location("http://127.0.0.1:5000") is None
+    monkeypatch.chdir("/")
+    with pytest.raises(FileNotFoundError, match="no dvc.yaml"):
+        tracking.repo_root()
+
+
+def test_flatten_and_data_hash(tmp_path):
+    assert tracking.flatten({"b": {"y": [1, 2], "x": True}, "a": 1.5}) == {"a": "1.5", "b.x": "True", "b.y": "[1, 2]"}
+    w = straight_windows(n_windows=3)
+    w.save(tmp_path / "win")
+    splits_for(w, SPLIT_OF).to_parquet(tmp_path / "splits.parquet")
+    h1 = tracking.data_hash(tmp_path / "win", tmp_path / "splits.parquet")
+    assert len(h1) == 16 and h1 == tracking.data_hash(tmp_path / "win", tmp_path / "splits.parquet")
+    w.fut[0, 0, 0] += 1.0  # data change that meta.json does not see
+    w.save(tmp_path / "win")
+    assert tracking.data_hash(tmp_path / "win", tmp_path / "splits.parquet") != h1
+    with pytest.raises(FileNotFoundError, match="empty or missing"):
+        tracking.data_hash(tmp_path / "nothing", tmp_path / "splits.parquet")
+
+
+# -- end to end through MLflow ----------------------------------------------------------------
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"pipeline_{name}", REPO / "pipeline" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+STATS = {ds: {"table1": {"sequences": 3, "hours": 0.0125, "ped_tracks": 12, "bike_tracks": 6,
+                         "sensors": {"camera": {"rows": True, "files": True}, "lidar": {"rows": True, "files": False}}}}
+         for ds in DATASETS}
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory):
+    root = tmp_path_factory.mktemp("repo")
+    shutil.copy(REPO / "dvc.yaml", root / "dvc.yaml")
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    params["evaluate"]["batch_size"] = params["train"]["batch_size"] = 4
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    for ds, kw in DATASETS.items():
+        w = straight_windows(n_windows=9, **kw)
+        w.save(root / f"data/processed/{ds}/windows")
+        splits_for(w, SPLIT_OF).to_parquet(root / f"data/processed/{ds}/splits.parquet")
+    (root / "reports").mkdir()
+    (root / "reports/dataset_stats.json").write_text(json.dumps(STATS))
+    mp = pytest.MonkeyPatch()
+    mp.chdir(root)
+    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root / 'store' / 'mlflow.db'}")
+    (root / "store").mkdir()
+    train, evaluate, report = _script("train"), _script("evaluate"), _script("report")
+    for ds in DATASETS:
+        data = [f"--windows=data/processed/{ds}/windows", f"--splits=data/processed/{ds}/splits.parquet"]
+        for run in RUNS:
+            assert train.main([f"--dataset={ds}", f"--run={run}", *data, f"--out=models/{ds}/{run}"]) == 0
+            assert evaluate.main([f"--dataset={ds}", f"--run={run}", f"--model=models/{ds}/{run}", *data,
+                                  f"--out=reports/metrics/{ds}/{run}.json"]) == 0
+    assert report.main(["--metrics=reports/metrics", "--stats=reports/dataset_stats.json", "--out=reports/tables"]) == 0
+    import mlflow
+
+    yield {"root": root, "params": params, "client": mlflow.MlflowClient(), "exp": tracking.setup_experiment(),
+           "train": train, "evaluate": evaluate, "report": report}
+    mp.undo()
+
+
+def _runs(repo, stage):
+    runs = repo["client"].search_runs([repo["exp"]], filter_string=f"tags.stage = '{stage}'")
+    return {r.data.tags["mlflow.runName"]: r for r in runs}
+
+
+def test_train_runs_are_logged_with_tags_params_metrics_artifacts(repo):
+    runs = _runs(repo, "train")
+    assert set(runs) == {f"{ds}/{r}" for ds in DATASETS for r in RUNS}
+    run = runs["europvi/cv_sampled"]
+    tags = run.data.tags
+    assert {k: tags[k] for k in ("dataset", "method", "run", "pp", "pv", "visual", "protocol", "seed", "stage")} == {
+        "dataset": "europvi", "method": "cv_sampled", "run": "cv_sampled", "pp": "false", "pv": "false",
+        "visual": "none", "protocol": "leak_free", "seed": str(repo["params"]["seed"]), "stage": "train"}
+    assert tags["git_commit"] == "unknown" and len(tags["data_hash"]) == 16 and len(tags["params_hash"]) == 16
+    assert run.data.params["cfg.speed_sigma"] == "0.15" and run.data.params["train.epochs"] == "0"
+    assert run.data.params["dt"] == "0.1" and run.info.status == "FINISHED"
+    assert "val/fde_3s_n20" in run.data.metrics and run.data.metrics["selected_epoch"] == 0
+    assert runs["europvi/cv"].data.metrics["val/fde_3s_n20"] == pytest.approx(0.0, abs=1e-5)
+    artifacts = {a.path for a in repo["client"].list_artifacts(run.info.run_id)}
+    assert artifacts == {"config.json", "model.pt"}
+    out = repo["root"] / "models/europvi/cv_sampled"
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "model.pt"]
+    config = json.loads((out / "config.json").read_text())
+    assert {"method", "cfg", "pp", "pv", "visual", "protocol", "seed", "dataset", "dt", "data_hash"} <= set(config)
+    assert config["data_hash"] == tags["data_hash"] and config["selection"]["metric"] == "val/fde_3s_n20"
+    torch.load(out / "model.pt", weights_only=True)
+
+
+def test_metrics_json_and_evaluate_runs(repo):
+    root, train_runs, eval_runs = repo["root"], _runs(repo, "train"), _runs(repo, "evaluate")
+    assert set(eval_runs) == set(train_runs)
+    for name, run in eval_runs.items():
+        ds, r = name.split("/")
+        data = json.loads((root / f"reports/metrics/{ds}/{r}.json").read_text())
+        keys = {f"test/{m}_{h}s_n{n}" for m in ("ade", "fde") for h in (1, 2, 3) for n in (20, 3)}
+        keys |= {f"test/nll_{h}s" for h in (1, 2, 3)} | {"test/n_targets", "test/ped/fde_3s_n20", "test/bike/nll_3s",
+                                                       "test/ca_0-5m/fde_3s_n3", "test/ca_unknown/n_targets"}
+        assert keys <= set(data), name
+        assert data["data_hash"] == run.data.tags["data_hash"] and data["params_hash"] == run.data.tags["params_hash"]
+        assert run.data.tags["train_run_id"] == train_runs[name].info.run_id
+        numbers = {k: v for k, v in data.items() if isinstance(v, (int, float))}
+        assert numbers == pytest.approx({k: run.data.metrics[k] for k in numbers})
+        assert all(round(v, 4) == v for v in numbers.values())
+        assert {a.path for a in repo["client"].list_artifacts(run.info.run_id)} == {f"{r}.json"}
+    cv = json.loads((root / "reports/metrics/nuscenes/cv.json").read_text())
+    assert cv["test/fde_3s_n20"] == 0.0 and cv["test/nll_3s"] == 20.0
+    assert cv["test/n_targets"] == 9 and cv["test/ped/n_targets"] + cv["test/bike/n_targets"] == 9
+    sampled = json.loads((root / "reports/metrics/nuscenes/cv_sampled.json").read_text())
+    assert 0 < sampled["test/fde_3s_n20"] < sampled["test/fde_3s_n3"]  # more samples, closer best
+
+
+def test_report_tables_come_from_mlflow(repo):
+    tables = repo["root"] / "reports/tables"
+    assert sorted(p.name for p in tables.iterdir()) == [
+        "dataset_stats.csv", "dataset_stats.md", "results.csv", "results.md", "results.tex"]
+    csv = pd.read_csv(tables / "results.csv")
+    assert csv["run"].tolist() == list(RUNS)
+    eval_runs = _runs(repo, "evaluate")
+    for ds in DATASETS:
+        for i, r in enumerate(RUNS):
+            for m in ("ade", "fde"):
+                for h in (1, 2, 3):
+                    expected = eval_runs[f"{ds}/{r}"].data.metrics[f"test/{m}_{h}s_n20"]
+                    assert csv.at[i, f"{ds}/{m}_{h}s_n20"] == pytest.approx(expected, abs=1e-4)
+    md = (tables / "results.md").read_text()
+    assert "| cv_sampled | cv_sampled | false | false |" in md and "europvi FDE 3s" in md
+    assert r"\multicolumn{6}{c}{europvi" in (tables / "results.tex").read_text()
+    stats = pd.read_csv(tables / "dataset_stats.csv")
+    assert stats["Dataset"].tolist() == ["europvi", "nuscenes"] and stats["Pedestrians"].tolist() == [12, 12]
+    assert "| europvi | 3 | 0.01 | 12 | 6 | yes | no |" in (tables / "dataset_stats.md").read_text()
+
+
+def test_report_uses_the_latest_matching_run_and_fails_without_one(repo, tmp_path):
+    from pvi.report.results import collect_results
+
+    root = repo["root"]
+    data = ["--windows=data/processed/nuscenes/windows", "--splits=data/processed/nuscenes/splits.parquet"]
+    assert repo["evaluate"].main(["--dataset=nuscenes", "--run=cv", "--model=models/nuscenes/cv", *data,
+                                  "--out=reports/metrics/nuscenes/cv.json"]) == 0
+    latest = repo["client"].search_runs([repo["exp"]], "tags.stage = 'evaluate' and tags.run = 'cv' and tags.dataset = 'nuscenes'",
+                                        order_by=["attributes.start_time DESC"])
+    assert len(latest) == 2
+    long = collect_results(root / "reports/metrics", list(RUNS))
+    used = long[(long["dataset"] == "nuscenes") & (long["run"] == "cv")]["mlflow_run_id"].unique().tolist()
+    assert used == [latest[0].info.run_id]
+    stale = tmp_path / "metrics"
+    shutil.copytree(root / "reports/metrics", stale)
+    path = stale / "europvi/cv.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "params_hash": "0" * 16}))
+    with pytest.raises(LookupError, match="no finished MLflow evaluate run"):
+        collect_results(stale, list(RUNS))
+    (stale / "europvi/cv.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"metrics of runs \['cv'\] missing"):
+        collect_results(stale, list(RUNS))
+
+
+def test_killed_training_resumes_in_the_same_mlflow_run(repo):
+    from pvi.train.runs import train_run
+
+    root, params = repo["root"], json.loads(json.dumps(repo["params"]))
+    params["runs"]["cv"]["train"] = {"epochs": 3}
+    args = ("nuscenes", "cv", root / "data/processed/nuscenes/windows", root / "data/processed/nuscenes/splits.parquet",
+            root / "models/resume")
+    part = train_run(*args, params, stop_after=1)
+    assert not part.finished and (root / "models/resume" / CHECKPOINT).exists()
+    run_id = peek_checkpoint(root / "models/resume", _fingerprint_of(root / "models/resume"))["mlflow_run_id"]
+    assert repo["client"].get_run(run_id).info.status == "KILLED"
+    done = train_run(*args, params)
+    assert done.finished and [h["step"] for h in done.history] == [1, 2, 3]
+    run = repo["client"].get_run(run_id)
+    assert run.info.status == "FINISHED"
+    assert [m.step for m in repo["client"].get_metric_history(run_id, "val/fde_3s_n20")] == [1, 2, 3]
+    assert json.loads((root / "models/resume/config.json").read_text())["selection"]["epoch"] == 1
+
+
+def _fingerprint_of(out: Path) -> str:
+    return torch.load(out / CHECKPOINT, weights_only=True)["fingerprint"]
+
+
+def test_paper_protocol_selects_on_test_and_evaluate_refuses_an_empty_test_split(repo, tmp_path):
+    from pvi.train.evaluation import evaluate_run
+    from pvi.train.runs import train_run
+
+    root, params = repo["root"], json.loads(json.dumps(repo["params"]))
+    params["protocol"] = "paper"
+    windows, splits = root / "data/processed/europvi/windows", root / "data/processed/europvi/splits.parquet"
+    res = train_run("europvi", "cv", windows, splits, tmp_path / "paper", params)
+    assert res.select_metric == "test/fde_3s_n20"
+    assert json.loads((tmp_path / "paper/config.json").read_text())["protocol"] == "paper"
+    no_test = tmp_path / "no_test.parquet"
+    pd.DataFrame({"sequence": ["s0", "s1", "s2"], "split": ["train", "val", "val"]}).to_parquet(no_test)
+    with pytest.raises(ValueError, match="trained on data"):  # other splits = other data hash
+        evaluate_run("europvi", "cv", tmp_path / "paper", windows, no_test, tmp_path / "m.json", params)
+    train_run("europvi", "cv", windows, no_test, tmp_path / "paper2", {**params, "protocol": "leak_free"})
+    with pytest.raises(ValueError, match="test split .* has no target agent"):
+        evaluate_run("europvi", "cv", tmp_path / "paper2", windows, no_test, tmp_path / "m.json",
+                     {**params, "protocol": "leak_free"})
+    with pytest.raises(ValueError, match=r"model of europvi/cv \(leak_free\), asked to evaluate europvi/cv \(paper\)"):
+        evaluate_run("europvi", "cv", tmp_path / "paper2", windows, no_test, tmp_path / "m.json", params)
+
+
+def test_scripts_report_bad_input_as_one_error_line(repo, caplog):
+    data = ["--windows=data/processed/nuscenes/nothing", "--splits=data/processed/nuscenes/splits.parquet"]
+    assert repo["train"].main(["--dataset=nuscenes", "--run=cv", *data, "--out=models/x"]) == 1
+    assert "nothing: no meta.json" in caplog.text
+    assert repo["train"].main(["--dataset=nuscenes", "--run=sgan", *data, "--out=models/x"]) == 1
+    assert "runs.sgan not found" in caplog.text
+    assert repo["evaluate"].main(["--dataset=nuscenes", "--run=cv", "--model=models/none", *data, "--out=m.json"]) == 1
+    assert "config.json: missing (run the train stage)" in caplog.text
+    assert repo["report"].main(["--metrics=reports/none", "--stats=x.json", "--out=t"]) == 1
+    assert "metrics folder not found" in caplog.text
