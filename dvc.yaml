@@ -45,6 +45,8 @@ stages:
     params:
       - extract.${item.dataset}
       - extract.protocols
+      - extract.keep_classes
+      - extract.dt_rel_tolerance
     outs:
       - data/processed/${item.dataset}/windows
 

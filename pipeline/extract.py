@@ -1,0 +1,50 @@
+"""Stage `extract`: interim tables of one dataset -> windows folder (see pvi.data.extract)."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+from pvi.data.extract import ExtractConfig, extract_windows
+from pvi.data.tracks import read_interim
+from pvi.params import load_params
+
+log = logging.getLogger("extract")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--interim", required=True, type=Path, help="folder with the interim parquet tables")
+    ap.add_argument("--out", required=True, type=Path, help="windows folder to write")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+
+    cfg = ExtractConfig.from_params(load_params(), args.dataset)
+    try:
+        tables = read_interim(args.interim)
+        windows, summary = extract_windows(
+            tables["sequences"], tables["frames"], tables["agents"], cfg, source=str(args.interim / "agents.parquet")
+        )
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        log.error("%s", e)
+        return 1
+    if args.out.exists() and (args.out / "meta.json").exists():
+        shutil.rmtree(args.out)  # a previous windows folder: replace it whole (no stale feature files)
+    windows.save(args.out)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    log.info(
+        "%s: wrote %d windows, %d agent rows, %d targets (%s) to %s; dropped %d of %d candidate windows without a target",
+        args.dataset, summary["n_windows"], summary["n_agent_rows"], summary["n_targets"],
+        summary["targets_per_class"], args.out, summary["windows_dropped_no_target"], summary["candidate_windows"],
+    )  # fmt: skip
+    if summary["agent_rows_excluded_by_class"]:
+        log.info("agent rows of classes outside extract.keep_classes: %s", summary["agent_rows_excluded_by_class"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

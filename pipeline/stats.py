@@ -1,0 +1,38 @@
+"""Stage `stats`: dataset statistics (paper Table 1 row, Fig. 3) -> JSON + figures (see pvi.data.stats)."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from pvi.data.stats import StatsConfig, run_stats, summary_text
+from pvi.params import load_params
+
+log = logging.getLogger("stats")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--interim", required=True, type=Path, help="folder holding data/interim/<dataset>/")
+    ap.add_argument("--processed", required=True, type=Path, help="folder holding data/processed/<dataset>/")
+    ap.add_argument("--out", required=True, type=Path, help="JSON to write")
+    ap.add_argument("--figures", required=True, type=Path, help="folder for the PNG figures and CSV")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    try:
+        cfg = StatsConfig.from_params(load_params())
+        result = run_stats(args.interim, args.processed, args.figures, cfg)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        log.error("%s", e)
+        return 1
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+    print(summary_text(result))
+    log.info("wrote %s and %s/{closest_approach_cdf.png, accel_vs_distance.png, accel_vs_distance.csv}", args.out, args.figures)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,230 @@
+"""Windows from the normalised tables (DESIGN.md, "Normalised data and windows").
+
+For every sequence (sorted by id), the last observed frames ``t`` run from
+``first + min_obs - 1`` in steps of ``stride`` while ``t + pred_len <= last`` (first / last: the
+sequence's frame range).  A window holds every agent of ``keep_classes`` with a row at ``t``: the
+ego first, then the others sorted by instance id as strings (so "12" comes before "3").  Each has
+``obs_len`` observed positions (frames ``t-obs_len+1 .. t``) and ``pred_len`` future positions,
+masked where absent (never interpolated).  Targets are pedestrians / bicyclists with the whole
+future and at least ``min_obs`` contiguous observed steps ending at ``t``.  Windows without a
+target are dropped and counted.
+
+Derivative features per protocol (``Windows.feats``, float32 ``(A, obs_len, 2)``, 0 where masked),
+see ``pvi.data.tracks``:
+  ``vel_leak_free`` / ``acc_leak_free``: backward differences of the observed steps only.
+  ``vel_paper`` / ``acc_paper``: ``np.gradient`` over observed + future positions (as the official
+  code did on whole tracks), sliced to the observed part: they see the first future frames.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from pvi.data import interaction
+from pvi.data.schema import CLASS_ID, EGO_INSTANCE, TARGET_CLASSES
+from pvi.data.tracks import SequenceTracks, backward_derivative, central_derivative, check_agents, iter_sequence_tracks
+from pvi.data.windows import Windows
+
+PROTOCOLS = ("leak_free", "paper")
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    obs_len: int  # observed positions incl. t
+    pred_len: int  # future positions
+    min_obs: int  # contiguous observed steps (ending at t) a target needs
+    stride: int  # frames between consecutive windows of a sequence
+    keep_classes: tuple[str, ...] = ("ego", "ped", "bike")
+    protocols: tuple[str, ...] = PROTOCOLS
+    dt_rel_tolerance: float = 0.0  # allowed relative spread of the sequences' dt around their median
+
+    def __post_init__(self) -> None:
+        for name in ("obs_len", "pred_len", "min_obs", "stride"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"extract param {name!r} must be >= 1, got {getattr(self, name)}")
+        if self.min_obs > self.obs_len:
+            raise ValueError(f"extract param 'min_obs' ({self.min_obs}) exceeds 'obs_len' ({self.obs_len})")
+        unknown = sorted(set(self.protocols) - set(PROTOCOLS))
+        if unknown:
+            raise ValueError(f"extract param 'protocols' has unknown entries {unknown} (known: {list(PROTOCOLS)})")
+        bad = sorted(set(self.keep_classes) - set(CLASS_ID))
+        if bad:
+            raise ValueError(f"extract param 'keep_classes' has unknown classes {bad}")
+
+    @classmethod
+    def from_params(cls, params: dict, dataset: str) -> "ExtractConfig":
+        ex = params["extract"]
+        if dataset not in ex:
+            raise KeyError(f"params.yaml: no section extract.{dataset}")
+        d = ex[dataset]
+        return cls(
+            obs_len=int(d["obs_len"]),
+            pred_len=int(d["pred_len"]),
+            min_obs=int(d["min_obs"]),
+            stride=int(d["stride"]),
+            keep_classes=tuple(ex.get("keep_classes", ("ego", "ped", "bike"))),
+            protocols=tuple(ex.get("protocols", PROTOCOLS)),
+            dt_rel_tolerance=float(ex.get("dt_rel_tolerance", 0.0)),
+        )
+
+
+def _window_frames(n_frames: int, cfg: ExtractConfig) -> np.ndarray:
+    """Local frame indices (0 = first frame of the sequence) of the windows' last observed frame."""
+    return np.arange(cfg.min_obs - 1, n_frames - cfg.pred_len, cfg.stride, dtype=np.int64)
+
+
+def _run_length_ending_at_end(m: np.ndarray) -> np.ndarray:
+    """Number of consecutive True values ending at the last column of ``m (A, L)``."""
+    # position of the last False (or -1): run = L - 1 - that
+    L = m.shape[1]
+    last_false = np.where(~m, np.arange(L), -1).max(axis=1) if L else np.zeros(len(m), np.int64)
+    return (L - 1 - last_false).astype(np.int64)
+
+
+def _sequence_windows(tr: SequenceTracks, cfg: ExtractConfig) -> dict[str, np.ndarray] | None:
+    """The windows of one sequence (arrays over agent rows, before dropping targetless windows)."""
+    ts = _window_frames(tr.n_frames, cfg)  # (W,)
+    if len(tr.instances) == 0 or len(ts) == 0:
+        return None
+    o, p = cfg.obs_len, cfg.pred_len
+    pos = np.pad(tr.pos, ((0, 0), (o - 1, 0), (0, 0)))  # (I, o-1+F, 2): column t+o-1 is frame t
+    mask = np.pad(tr.mask, ((0, 0), (o - 1, 0)))  # (I, o-1+F)
+    present = tr.mask[:, ts]  # (I, W)
+    w_idx, i_idx = np.nonzero(present.T)  # window-major, grid-row order (ego first) within a window
+    span = ts[w_idx][:, None] + np.arange(o + p)[None, :]  # (A, o+p) padded columns t-o+1 .. t+p
+    full = pos[i_idx[:, None], span]  # (A, o+p, 2)
+    full_m = mask[i_idx[:, None], span]  # (A, o+p)
+    hist, hist_m = full[:, :o], full_m[:, :o]
+    fut, fut_m = full[:, o:], full_m[:, o:]
+    cls_names = tr.cls[i_idx]
+    is_target = np.isin(cls_names, TARGET_CLASSES) & fut_m.all(axis=1) & (_run_length_ending_at_end(hist_m) >= cfg.min_obs)
+
+    ego_row = np.flatnonzero(tr.instances == EGO_INSTANCE)
+    dist = np.full(len(i_idx), np.nan)
+    if len(ego_row):
+        e = int(ego_row[0])
+        ego_at = tr.mask[e, ts]  # (W,)
+        ego_xy = tr.pos[e, ts]  # (W, 2)
+        ok = ego_at[w_idx]
+        dist[ok] = np.hypot(*(hist[ok, -1] - ego_xy[w_idx[ok]]).T)
+
+    feats: dict[str, np.ndarray] = {}
+    if "leak_free" in cfg.protocols:
+        v = backward_derivative(hist, hist_m, tr.dt)  # (A, o, 2)
+        feats["vel_leak_free"] = v
+        feats["acc_leak_free"] = backward_derivative(v, hist_m, tr.dt)
+    if "paper" in cfg.protocols:
+        v = central_derivative(full, full_m, tr.dt)  # (A, o+p, 2)
+        feats["vel_paper"] = v[:, :o]
+        feats["acc_paper"] = central_derivative(v, full_m, tr.dt)[:, :o]
+    return {
+        "w": w_idx, "t": ts[w_idx], "instance": tr.instances[i_idx], "cls_name": cls_names,
+        "hist": hist, "hist_mask": hist_m, "fut": fut, "fut_mask": fut_m, "is_target": is_target,
+        "dist_to_ego": dist, **{f"feat:{k}": v for k, v in feats.items()},
+    }  # fmt: skip
+
+
+def extract_windows(
+    sequences: pd.DataFrame, frames: pd.DataFrame, agents: pd.DataFrame, cfg: ExtractConfig, source: str = "agents"
+) -> tuple[Windows, dict]:
+    """All windows of one dataset and a summary dict (counts, for the log).
+
+    Raises ``ValueError`` naming ``source`` and the field for unknown classes, non-finite
+    positions, duplicate frames or sequences without a positive ``dt``; raises if the sequences
+    have different ``dt`` (a Windows holds one ``dt``).
+    """
+    check_agents(agents, sequences, source)
+    dts = sequences["dt"].to_numpy(dtype=np.float64)
+    if len(dts) == 0:
+        raise ValueError("sequences: table is empty, nothing to extract")
+    dt = float(np.median(dts))  # the dataset's frame step; each sequence is differentiated at its own dt
+    if np.abs(dts / dt - 1).max() > cfg.dt_rel_tolerance:
+        raise ValueError(
+            f"sequences: field 'dt' differs between sequences ({dts.min()} .. {dts.max()} s) by more than "
+            f"extract.dt_rel_tolerance={cfg.dt_rel_tolerance} of the median; one dataset needs one frame step"
+        )
+    ca = interaction.closest_approach(agents)[["sequence", "instance", "closest_approach_m"]]
+
+    parts: list[dict] = []
+    win_rows: list[pd.DataFrame] = []
+    n_dropped = 0
+    n_candidates = 0
+    n_seq = sequences["sequence"].nunique()
+    for tr in tqdm(iter_sequence_tracks(sequences, frames, agents, list(cfg.keep_classes)), total=n_seq, desc="extract", unit="seq"):
+        n_ts = len(_window_frames(tr.n_frames, cfg))
+        n_candidates += n_ts
+        part = _sequence_windows(tr, cfg)
+        if part is None:
+            n_dropped += n_ts
+            continue
+        has_target = np.zeros(n_ts, dtype=bool)
+        has_target[part["w"][part["is_target"]]] = True
+        n_dropped += n_ts - int(has_target.sum())
+        keep = has_target[part["w"]]
+        part = {k: v[keep] for k, v in part.items()}
+        if not keep.any():
+            continue
+        _, part["w"] = np.unique(part["w"], return_inverse=True)  # renumber kept windows 0..
+        t_local = part["t"][np.r_[0, np.flatnonzero(np.diff(part["w"])) + 1]]  # (W_seq,)
+        win_rows.append(pd.DataFrame({
+            "sequence": tr.sequence,
+            "frame": (t_local + tr.first_frame).astype(np.int64),
+            "timestamp": tr.timestamps[t_local],
+        }))  # fmt: skip
+        part["sequence"] = np.full(len(part["w"]), tr.sequence, dtype=object)
+        parts.append(part)
+
+    if not parts:
+        raise ValueError(f"{source}: no window has a target (candidates: {n_candidates}); check extract params")
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    windows = pd.concat(win_rows, ignore_index=True)
+    windows.insert(0, "window", np.arange(len(windows), dtype=np.int64))
+    windows["sequence"] = windows["sequence"].astype("string")
+    counts = np.array([int(p["w"].max()) + 1 for p in parts])  # windows per sequence
+    offsets = np.r_[0, np.cumsum(counts)[:-1]]
+    gw = np.concatenate([p["w"] + off for p, off in zip(parts, offsets)])  # (A,) global window id
+    window_start = np.r_[0, np.cumsum(np.bincount(gw, minlength=len(windows)))].astype(np.int64)
+
+    ag = pd.DataFrame({
+        "window": gw.astype(np.int64),
+        "sequence": pd.array(cat["sequence"].astype(str), dtype="string"),
+        "instance": pd.array(cat["instance"].astype(str), dtype="string"),
+        "cls": pd.array(cat["cls_name"].astype(str), dtype="string"),
+        "dist_to_ego": cat["dist_to_ego"].astype(np.float64),
+    })  # fmt: skip
+    ag = ag.merge(ca, on=["sequence", "instance"], how="left", sort=False)
+    ag = ag.rename(columns={"closest_approach_m": "closest_approach"}).drop(columns="sequence")
+    ag["closest_approach"] = ag["closest_approach"].astype(np.float64)
+
+    w = Windows(
+        dt=dt,
+        hist=cat["hist"].astype(np.float32),
+        hist_mask=cat["hist_mask"].astype(bool),
+        fut=cat["fut"].astype(np.float32),
+        fut_mask=cat["fut_mask"].astype(bool),
+        cls=np.array([CLASS_ID[c] for c in cat["cls_name"]], dtype=np.int8),
+        is_target=cat["is_target"].astype(bool),
+        window_start=window_start,
+        windows=windows[["window", "sequence", "frame", "timestamp"]],
+        agents=ag[["window", "instance", "cls", "dist_to_ego", "closest_approach"]],
+        feats={k.split(":", 1)[1]: cat[k].astype(np.float32) for k in sorted(cat) if k.startswith("feat:")},
+    )
+    max_abs = float(np.abs(cat["hist"]).max()) if len(cat["hist"]) else 0.0
+    excluded = agents.loc[~agents["cls"].isin(cfg.keep_classes), "cls"].value_counts().sort_index()
+    summary = {
+        "n_sequences": int(n_seq),
+        "n_windows": int(w.n_windows),
+        "n_agent_rows": int(w.n_agents),
+        "n_targets": int(w.is_target.sum()),
+        "targets_per_class": {c: int(((ag["cls"] == c).to_numpy() & w.is_target).sum()) for c in TARGET_CLASSES},
+        "candidate_windows": int(n_candidates),
+        "windows_dropped_no_target": int(n_dropped),
+        "agent_rows_excluded_by_class": {str(k): int(v) for k, v in excluded.items()},
+        "dt": w.dt,
+        "dt_range": [float(dts.min()), float(dts.max())],
+        "float32_resolution_m": float(np.spacing(np.float32(max_abs))),
+    }
+    return w, summary
