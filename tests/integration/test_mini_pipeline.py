@@ -50,6 +50,7 @@ def mini_repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str,
             shutil.copy2(src, work / rel)
     env = dict(os.environ)
     env["PATH"] = f"{VENV_BIN}{os.pathsep}{env['PATH']}"
+    env["PYTHONPATH"] = str(work / "src")  # the copy's code, not the editable install's
     env["MLFLOW_TRACKING_URI"] = f"sqlite:///{work / 'mlflow-test.db'}"
     env["GIT_AUTHOR_NAME"] = env["GIT_COMMITTER_NAME"] = "test"
     env["GIT_AUTHOR_EMAIL"] = env["GIT_COMMITTER_EMAIL"] = "test@example.invalid"

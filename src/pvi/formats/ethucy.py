@@ -1,0 +1,171 @@
+"""Reader of ETH/UCY trajectory text files (``frame ped_id x y``, metres, no ego).
+
+Layout: the leave-one-out folders ``{eth,hotel,univ,zara1,zara2}/{train,val,test}/*.txt`` (as
+distributed with Social-GAN / Trajectron++), or any folder of ``.txt`` files (searched
+recursively), or a single ``.txt`` file.  Columns are tab- or whitespace-separated; extra columns
+are ignored.
+
+Normalisation:
+* sequence = the file's path relative to the root without ``.txt`` (``"eth/test/biwi_eth"``),
+  ``source_split`` = its folder (``"eth/test"``; ``"unknown"`` for a file at the root),
+  ``location`` = the first folder (the leave-one-out scene) or the file stem;
+* the frame step in frame ids is measured from the data (median positive difference of the
+  distinct frame ids: usually 10); ``timestamp`` = frame id x ``frame_period_s`` (the video frame
+  period; ``frame_period_overrides`` gives another period for files whose stem is a key or starts
+  with ``key_``: the Social-GAN / Trajectron++ files all step 10 ids at 0.04 s, but the original ETH
+  ``obsmat`` steps 6 ids of 15 fps video, ``{biwi_eth: 1/15}``), so that dt = 0.4 s;
+* every row is a pedestrian (``cls`` ped, ``category`` "pedestrian", z 0, yaw and size NaN);
+  ``has_ego`` is False and the frames' ego pose is NaN.
+
+Bad input: a line that is not numbers, or a missing file: ``IngestError`` (file and line).
+NaN/inf positions, non-integer frame ids and a pedestrian listed twice in one frame: the row is
+dropped (``dropped_row``); unsorted frames: sorted (one ``kept`` row per file); frame and track
+gaps: ``kept`` rows.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import pandas as pd
+
+from pvi.data import schema
+from pvi.formats.common import (
+    US_PER_S,
+    IngestError,
+    Quarantine,
+    Reader,
+    Tables,
+    check_frame_steps,
+    finish,
+    first_unsorted,
+    frame_numbers,
+    frame_step,
+    later_duplicates,
+    nonfinite_rows,
+    quarantine_track_gaps,
+)
+
+SUFFIX = ".txt"
+N_COLUMNS = 4  # frame, ped_id, x, y
+CATEGORY = "pedestrian"
+UNKNOWN = "unknown"
+
+
+@dataclass(frozen=True)
+class EthUcyReader(Reader):
+    """Reads every ``*.txt`` under a root (or one file)."""
+
+    frame_period_s: float  # seconds per frame id (25 fps video: 0.04)
+    frame_period_overrides: dict[str, float]  # file-stem prefix -> seconds per frame id
+
+    name: ClassVar[str] = "ethucy"
+
+    def read(self, root: str | Path) -> Tables:
+        root = Path(root)
+        if root.is_file():
+            files, base = [root], root.parent
+        elif root.is_dir():
+            files, base = sorted(root.rglob(f"*{SUFFIX}"), key=lambda p: p.relative_to(root).as_posix()), root
+        else:
+            raise IngestError(root, "raw", "ETH/UCY file or folder not found")
+        if not files:
+            raise IngestError(root, "raw", f"no {SUFFIX} files found")
+        q = Quarantine()
+        seqs, frames, agents = [], [], []
+        for path in files:
+            rel = path.relative_to(base).with_suffix("")
+            s, f, a = self._read_file(path, rel.as_posix(), q)
+            seqs.append(s)
+            frames.append(f)
+            agents.append(a)
+        return finish(q, sequences=pd.DataFrame(seqs, columns=list(schema.SEQUENCES)),
+                      frames=pd.concat(frames, ignore_index=True),
+                      agents=pd.concat(agents, ignore_index=True),
+                      sensors=schema.empty("sensors"), calibrations=schema.empty("calibrations"))
+
+    def period(self, stem: str) -> float:
+        """Seconds per frame id of a file: the longest matching override prefix, else the default."""
+        hits = [k for k in self.frame_period_overrides if stem == k or stem.startswith(f"{k}_")]
+        return float(self.frame_period_overrides[max(hits, key=len)]) if hits else float(self.frame_period_s)
+
+    def _read_file(self, path: Path, seq: str, q: Quarantine
+                   ) -> tuple[dict[str, Any], pd.DataFrame, pd.DataFrame]:
+        data = _parse(path)  # (N, 5) frame, ped, x, y, line
+        rec = np.array([f"{seq} line {n}" for n in data[:, 4].astype(np.int64)], dtype=object)
+        keep = np.ones(len(data), bool)
+
+        def drop(mask: np.ndarray, field: str, reason: str) -> None:
+            nonlocal keep
+            mask = mask & keep
+            q.add_many(path, field, rec[mask], reason, "dropped_row")
+            keep &= ~mask
+
+        drop(nonfinite_rows(data[:, 2:4]), "x,y", "non-finite position: NaN or inf; row dropped")
+        ids = data[:, :2]
+        drop(nonfinite_rows(ids) | (ids != np.round(ids)).any(axis=1), "frame,ped_id",
+             "non-integer id: frame or ped_id is not a whole number; row dropped")
+        frame_id = np.where(keep, data[:, 0], 0).astype(np.int64)
+        ped = np.where(keep, data[:, 1], 0).astype(np.int64)
+        dup = np.zeros(len(data), bool)
+        k = np.flatnonzero(keep)
+        dup[k] = later_duplicates(frame_id[k], ped[k])
+        drop(dup, "frame,ped_id", "duplicate annotation: pedestrian listed twice in one frame; "
+                                  "repeat dropped")
+        k = np.flatnonzero(keep)
+        bad = first_unsorted(frame_id[k])
+        if bad >= 0:
+            q.add(path, "frame", rec[k[bad]], f"unsorted frames: frame {frame_id[k[bad]]} after a "
+                                               f"later one; sorted", "kept")
+        k = k[np.argsort(frame_id[k], kind="stable")]
+        period = self.period(Path(seq).name)
+        uniq = np.unique(frame_id[k])  # (F,)
+        ts = np.rint(uniq * period * US_PER_S).astype(np.int64)  # (F,)
+        try:
+            dt = frame_step(ts)
+            fr, steps = frame_numbers(ts, dt)
+            check_frame_steps(q, path, "frame", seq, ts, fr, steps, dt, self.frame_step_tolerance,
+                              labels=uniq)
+        except ValueError:
+            dt, fr = np.nan, np.zeros(len(ts), np.int64)
+            q.add(path, "frame", seq, "single frame: dt cannot be measured; NaN", "kept")
+        pos = np.searchsorted(uniq, frame_id[k])
+        parts = Path(seq).parts
+        seq_row = {"dataset": self.name, "sequence": seq,
+                   "source_split": "/".join(parts[:-1]) or UNKNOWN,
+                   "location": parts[0] if len(parts) > 1 else parts[-1],
+                   "dt": dt, "n_frames": len(uniq), "has_ego": False}
+        frames = pd.DataFrame({"sequence": seq, "frame": fr, "timestamp": ts,
+                               "t": (ts - ts[0]) / US_PER_S if len(ts) else np.zeros(0),
+                               "ego_x": np.nan, "ego_y": np.nan, "ego_z": np.nan, "ego_yaw": np.nan})
+        agents = pd.DataFrame({"sequence": seq, "frame": fr[pos], "timestamp": ts[pos],
+                               "instance": ped[k].astype(str), "cls": "ped", "category": CATEGORY,
+                               "x": data[k, 2], "y": data[k, 3], "z": 0.0, "yaw": np.nan,
+                               "width": np.nan, "length": np.nan, "height": np.nan})
+        quarantine_track_gaps(q, path, agents)
+        return seq_row, frames, agents
+
+
+def _parse(path: Path) -> np.ndarray:
+    """(N, 5) float64: frame, ped_id, x, y, line number; blank lines skipped."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise IngestError(path, "-", "file not found") from None
+    except UnicodeDecodeError:
+        raise IngestError(path, "-", "not a text file") from None
+    rows = []
+    for n, line in enumerate(text.splitlines(), start=1):
+        cols = line.split()
+        if not cols:
+            continue
+        if len(cols) < N_COLUMNS:
+            raise IngestError(path, f"line {n}", f"expected {N_COLUMNS} columns (frame ped_id x y), "
+                                                 f"got {len(cols)}: {line.strip()!r}")
+        try:
+            rows.append([float(c) for c in cols[:N_COLUMNS]] + [n])
+        except ValueError:
+            raise IngestError(path, f"line {n}", f"not numbers: {line.strip()!r}") from None
+    return np.asarray(rows, dtype=np.float64).reshape(-1, N_COLUMNS + 1)

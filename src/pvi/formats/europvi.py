@@ -1,0 +1,382 @@
+"""Reader of the official Euro-PVI trajectory release (``train.json`` + ``valtest.json``).
+
+Each file is ``{"seq_ts_dict": {"<seq_idx>": ["<ts>", ...]}, "ts_anno_dict": {"<ts>":
+{"annotations": [{"inst_id": int, "pos": [x, y, (z)], "class": "ego"|"ped"|"bike"}]}}}``;
+``inst_id`` 0 is the ego-vehicle, positions are metres in one absolute frame per sequence.
+
+Normalisation:
+* sequence id ``"<file stem>/<seq_idx>"`` (``"train/12"``), ``source_split`` the file stem;
+* timestamps are integer strings in the unit ``timestamp_unit`` (``auto``: the unit that puts the
+  median frame step, pooled over both files, inside ``auto_step_range_s``; it is an error when no
+  unit or several do); converted to int64 microseconds (``ns`` is floored to whole microseconds);
+* ``dt`` per sequence from its own timestamps (``frame_step``), so 5 Hz or 15 Hz data read as well
+  as the official 10 Hz; a one-frame sequence gets the median dt of the dataset (quarantine "kept");
+* instance ``"ego"`` for ``inst_id`` 0 (class ego), ``str(inst_id)`` otherwise; ``category`` is
+  the raw class; ``z`` is ``pos[2]`` or 0; yaw and box size are not in the format (NaN), except the
+  ego yaw, taken from the optional pose file (below).
+
+Ego pose (a layout we define, the release's sensor layout is not public):
+``<root>/<sensors_dir>/<file stem>/<seq_idx>/pose.json`` =
+``{"frame": "world", "poses": {"<ts>": {"translation": [x, y, z], "rotation": [w, x, y, z]}}}``
+(vehicle-to-world).  Only the heading is taken from it; the ego position stays the annotated
+``inst_id`` 0 position.  Camera/lidar files are not read yet (empty sensors/calibrations tables).
+
+Bad input:
+* unreadable file / missing ``seq_ts_dict`` / non-integer timestamp: ``IngestError``;
+* duplicate timestamp in a sequence: the repeat is dropped (quarantine ``dropped_row``);
+* unsorted timestamps: sorted, one ``kept`` row per sequence saying so;
+* malformed annotation, NaN/inf position, unknown class, ``class: ego`` with ``inst_id`` != 0,
+  an instance annotated twice in one frame: that annotation dropped (``dropped_row``);
+* a frame without the ego (``inst_id`` 0): the frame is KEPT for the other agents with the ego pose
+  NaN in ``frames`` and no ego row in ``agents`` (``kept`` row); extraction masks the ego there;
+* ``ts_anno_dict`` entries no sequence lists: dropped (one ``dropped_row`` per timestamp);
+* frame gaps and track gaps: kept, one ``kept`` row each noting the number of missing frames.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from pvi.data import schema
+from pvi.formats.common import (
+    US_PER_S,
+    IngestError,
+    Quarantine,
+    Reader,
+    Tables,
+    check_frame_steps,
+    finish,
+    first_unsorted,
+    frame_numbers,
+    frame_step,
+    later_duplicates,
+    load_json,
+    nonfinite_rows,
+    quarantine_track_gaps,
+    yaw_from_quaternion,
+)
+
+FILES = ("train", "valtest")  # file stems of the release, in this order
+EGO_INST_ID = 0
+FILE_CLASSES = ("ego", "ped", "bike")  # the classes the format defines (they equal schema classes)
+UNIT_US = {"s": 1_000_000, "ms": 1_000, "us": 1}  # microseconds per unit; "ns" divides by 1000
+NS_PER_US = 1_000
+UNITS = ("s", "ms", "us", "ns")
+POSE_FILE = "pose.json"
+POSE_FRAME = "world"
+LOCATION = "unknown"  # the release does not say where each sequence was recorded
+PROGRESS_MIN = 50  # sequences before a progress bar is worth showing
+ANN_COLUMNS = ["sequence", "frame", "timestamp", "inst", "cls", "x", "y", "z", "record"]
+
+
+@dataclass(frozen=True)
+class EuroPVIReader(Reader):
+    """Reads ``<root>/train.json`` and ``<root>/valtest.json`` (+ optional ego pose files)."""
+
+    timestamp_unit: str  # auto | s | ms | us | ns
+    auto_step_range_s: tuple[float, float]  # [lo, hi] the median step must fall in for "auto"
+    sensors_dir: str  # folder of per-sequence sensor files, relative to root (or absolute)
+
+    name: ClassVar[str] = "europvi"
+
+    def __post_init__(self) -> None:
+        if self.timestamp_unit not in ("auto", *UNITS):
+            raise ValueError(f"datasets.europvi.timestamp_unit: {self.timestamp_unit!r} is not one of "
+                             f"auto|{'|'.join(UNITS)}")
+
+    # ------------------------------------------------------------------------------------------
+    def read(self, root: str | Path) -> Tables:
+        root = Path(root)
+        if not root.is_dir():
+            raise IngestError(root, "raw", "Euro-PVI folder not found")
+        q = Quarantine()
+        docs = []
+        for stem in FILES:
+            path = root / f"{stem}.json"
+            if not path.exists():
+                raise IngestError(path, "-", "file not found (a Euro-PVI folder holds train.json and "
+                                             "valtest.json)")
+            docs.append((stem, path, *_parse_doc(path, load_json(path))))
+        unit = self._unit(docs)
+        parts = [self._read_file(root, stem, path, seq_ts, ts_anno, unit, q)
+                 for stem, path, seq_ts, ts_anno in docs]
+        seq_rows, frames, agents = (pd.concat([p[i] for p in parts], ignore_index=True)
+                                    for i in range(3))
+        # one-frame sequences: dt cannot be measured, use the dataset's median
+        one = seq_rows["dt"].isna()
+        if one.any():
+            fallback = float(seq_rows.loc[~one, "dt"].median()) if (~one).any() else np.nan
+            file_of = {stem: path for stem, path, _, _ in docs}
+            for stem, seqs in seq_rows[one].groupby("source_split", sort=True)["sequence"]:
+                q.add_many(file_of[stem], "seq_ts_dict", seqs.tolist(),
+                           f"single frame: dt cannot be measured, set to the dataset median "
+                           f"{fallback:.6g} s", "kept")
+            seq_rows.loc[one, "dt"] = fallback
+        return finish(q, sequences=seq_rows, frames=frames, agents=agents,
+                      sensors=schema.empty("sensors"), calibrations=schema.empty("calibrations"))
+
+    # ------------------------------------------------------------------------------------------
+    def _unit(self, docs: list[tuple[str, Path, dict, dict]]) -> str:
+        """The timestamp unit: the param, or the one unit putting the median step in range."""
+        if self.timestamp_unit != "auto":
+            return self.timestamp_unit
+        steps = []
+        for _, path, seq_ts, _ in docs:
+            for seq_idx, ts in seq_ts.items():
+                raw = np.unique(_ints(ts, path, seq_idx))
+                steps.append(np.diff(raw))
+        pooled = np.concatenate(steps) if steps else np.zeros(0, np.int64)
+        files = ", ".join(str(p) for _, p, _, _ in docs)
+        if len(pooled) == 0:
+            raise IngestError(files, "seq_ts_dict", "cannot infer the timestamp unit: no sequence has "
+                                                    "two frames; set datasets.europvi.timestamp_unit")
+        med = float(np.median(pooled))
+        lo, hi = self.auto_step_range_s
+        as_s = {u: med * (UNIT_US[u] if u in UNIT_US else 1 / NS_PER_US) / US_PER_S for u in UNITS}
+        fits = [u for u, s in as_s.items() if lo <= s <= hi]
+        if len(fits) != 1:
+            what = "is ambiguous" if fits else "fits no unit"
+            raise IngestError(files, "seq_ts_dict",
+                              f"timestamp unit {what}: median step {med:g} would be "
+                              + ", ".join(f"{s:g} s in {u}" for u, s in as_s.items())
+                              + f" (auto accepts [{lo}, {hi}] s); set datasets.europvi.timestamp_unit")
+        return fits[0]
+
+    # ------------------------------------------------------------------------------------------
+    def _read_file(self, root: Path, stem: str, path: Path, seq_ts: dict[str, Any],
+                   ts_anno: dict[str, Any], unit: str, q: Quarantine
+                   ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+        seq_rows: list[dict[str, Any]] = []
+        frame_parts: list[pd.DataFrame] = []
+        rows: list[tuple[Any, ...]] = []  # one per annotation, columns ANN_COLUMNS
+        used: set[str] = set()
+        for seq_idx in tqdm(sorted(seq_ts, key=_seq_sort_key), desc=f"{path.name} sequences",
+                            leave=False, disable=len(seq_ts) < PROGRESS_MIN):
+            seq = f"{stem}/{seq_idx}"
+            ts_str = [str(t) for t in seq_ts[seq_idx]]
+            raw = _ints(seq_ts[seq_idx], path, seq_idx)  # (F,)
+            if len(raw) == 0:
+                q.add(path, f"seq_ts_dict/{seq_idx}", seq, "empty sequence: no timestamps; dropped",
+                      "dropped_sequence")
+                continue
+            dup = later_duplicates(raw)
+            if dup.any():
+                q.add_many(path, f"seq_ts_dict/{seq_idx}", [f"{seq} @ {t}" for t in raw[dup]],
+                           "duplicate timestamp: listed twice in the sequence; the repeat is dropped",
+                           "dropped_row")
+                raw, ts_str = raw[~dup], [t for t, d in zip(ts_str, dup) if not d]
+            bad = first_unsorted(raw)
+            if bad >= 0:
+                q.add(path, f"seq_ts_dict/{seq_idx}", f"{seq} @ {raw[bad]}",
+                      f"unsorted timestamps: first out of order at position {bad}; sorted", "kept")
+                order = np.argsort(raw, kind="stable")
+                raw, ts_str = raw[order], [ts_str[i] for i in order]
+            ts_us = _to_us(raw, unit)  # (F,)
+            try:
+                dt = frame_step(ts_us)
+                frames, steps = frame_numbers(ts_us, dt)
+                check_frame_steps(q, path, f"seq_ts_dict/{seq_idx}", seq, ts_us, frames, steps, dt,
+                                  self.frame_step_tolerance, labels=raw)
+            except ValueError:  # one frame: dt filled in by read()
+                dt, frames = np.nan, np.zeros(len(ts_us), np.int64)
+            used.update(ts_str)
+            for fr, t_us, t in zip(frames, ts_us, ts_str):
+                entry = ts_anno.get(t)
+                if entry is None:
+                    q.add(path, "ts_anno_dict", f"{seq} @ {t}",
+                          "missing frame annotations: timestamp listed in seq_ts_dict has no "
+                          "ts_anno_dict entry; frame kept without agents", "kept")
+                    continue
+                annots = entry.get("annotations") if isinstance(entry, dict) else None
+                if not isinstance(annots, list):
+                    raise IngestError(path, f"ts_anno_dict/{t}/annotations", "missing or not a list")
+                for k, a in enumerate(annots):
+                    rec = f"{seq} @ {t} #{k}"
+                    parsed = _annotation(a)
+                    if isinstance(parsed, str):
+                        q.add(path, f"ts_anno_dict/{t}/annotations/{parsed}", rec,
+                              f"malformed annotation: {parsed!r} missing or of the wrong type", "dropped_row")
+                        continue
+                    rows.append((seq, fr, t_us, *parsed, rec))
+            seq_rows.append({"dataset": self.name, "sequence": seq, "source_split": stem,
+                             "location": LOCATION, "dt": dt, "n_frames": len(ts_us), "has_ego": True})
+            frame_parts.append(pd.DataFrame({"sequence": seq, "frame": frames, "timestamp": ts_us,
+                                             "t": (ts_us - ts_us[0]) / US_PER_S,
+                                             "raw_ts": raw}))
+        unused = sorted(set(ts_anno) - used, key=_seq_sort_key)
+        q.add_many(path, "ts_anno_dict", unused,
+                   "unreferenced timestamp: no sequence of seq_ts_dict lists it; its annotations are "
+                   "dropped", "dropped_row")
+        frames = (pd.concat(frame_parts, ignore_index=True) if frame_parts else
+                  schema.empty("frames").assign(raw_ts=pd.Series(dtype="int64")))
+        agents = _clean_annotations(pd.DataFrame.from_records(rows, columns=ANN_COLUMNS), path, q)
+        frames = _attach_ego(frames, agents, path, q)
+        self._attach_pose(root, stem, path, frames, agents, q)
+        quarantine_track_gaps(q, path, agents)
+        return pd.DataFrame(seq_rows, columns=list(schema.SEQUENCES)), frames, agents
+
+    # ------------------------------------------------------------------------------------------
+    def _attach_pose(self, root: Path, stem: str, path: Path, frames: pd.DataFrame,
+                     agents: pd.DataFrame, q: Quarantine) -> None:
+        """Ego yaw from ``<sensors_dir>/<stem>/<seq_idx>/pose.json`` where that file exists (in place)."""
+        base = Path(self.sensors_dir) if Path(self.sensors_dir).is_absolute() else root / self.sensors_dir
+        yaw = np.full(len(frames), np.nan)  # (F,)
+        for seq, idx in frames.groupby("sequence", sort=True).indices.items():
+            pose_path = base / stem / seq.split("/", 1)[1] / POSE_FILE
+            if not pose_path.exists():
+                continue
+            by_ts = _read_pose(pose_path)
+            raw = frames["raw_ts"].to_numpy()[idx]
+            got = np.array([by_ts.get(int(t), np.nan) for t in raw])
+            missing = np.isnan(got)
+            q.add_many(pose_path, "poses", [f"{seq} @ {t}" for t in raw[missing]],
+                       "missing ego pose: no pose for this timestamp; ego yaw NaN", "kept")
+            yaw[idx] = got
+        frames["ego_yaw"] = yaw
+        ego = agents["instance"] == schema.EGO_INSTANCE
+        key = frames.set_index(["sequence", "frame"])["ego_yaw"]
+        agents.loc[ego, "yaw"] = key.reindex(pd.MultiIndex.from_arrays(
+            [agents.loc[ego, "sequence"], agents.loc[ego, "frame"]])).to_numpy()
+
+
+# ----------------------------------------------------------------------------------------------
+def _parse_doc(path: Path, doc: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    if not isinstance(doc, dict):
+        raise IngestError(path, "-", "expected a JSON object with seq_ts_dict and ts_anno_dict")
+    for key in ("seq_ts_dict", "ts_anno_dict"):
+        if not isinstance(doc.get(key), dict):
+            raise IngestError(path, key, "missing or not a JSON object")
+    for seq_idx, ts in doc["seq_ts_dict"].items():
+        if not isinstance(ts, list):
+            raise IngestError(path, f"seq_ts_dict/{seq_idx}", "expected a list of timestamps")
+    return doc["seq_ts_dict"], doc["ts_anno_dict"]
+
+
+def _seq_sort_key(s: str) -> tuple[int, int, str]:
+    """Numeric ids in numeric order, then anything else by text (deterministic either way)."""
+    return (0, int(s), "") if s.isdigit() else (1, 0, s)
+
+
+def _ints(ts: list[Any], path: Path, seq_idx: str) -> np.ndarray:
+    """Integer-string timestamps (plain JSON integers are accepted too) -> int64."""
+    out = np.empty(len(ts), np.int64)  # (F,)
+    for i, t in enumerate(ts):
+        try:
+            if isinstance(t, (bool, float)) or not isinstance(t, (str, int)):
+                raise TypeError
+            out[i] = int(t)
+        except (TypeError, ValueError, OverflowError):
+            raise IngestError(path, f"seq_ts_dict/{seq_idx}",
+                              f"timestamp {t!r} is not an integer string") from None
+    return out
+
+
+def _to_us(raw: np.ndarray, unit: str) -> np.ndarray:
+    if unit == "ns":
+        return raw // NS_PER_US
+    return raw * UNIT_US[unit]
+
+
+def _annotation(a: Any) -> tuple[int, str, float, float, float] | str:
+    """(inst_id, class, x, y, z) or the name of the first malformed field."""
+    if not isinstance(a, dict):
+        return "annotation"
+    inst = a.get("inst_id")
+    if isinstance(inst, float) and inst.is_integer():
+        inst = int(inst)
+    if isinstance(inst, bool) or not isinstance(inst, int):
+        return "inst_id"
+    c = a.get("class")
+    if not isinstance(c, str):
+        return "class"
+    pos = a.get("pos")
+    if not isinstance(pos, list) or len(pos) < 2:
+        return "pos"
+    try:
+        x, y = float(pos[0]), float(pos[1])
+        z = float(pos[2]) if len(pos) > 2 else 0.0
+    except (TypeError, ValueError):
+        return "pos"
+    return inst, c, x, y, z
+
+
+def _clean_annotations(ann: pd.DataFrame, path: Path, q: Quarantine) -> pd.DataFrame:
+    """Quarantine bad annotation rows (one row each, first reason wins) -> schema AGENTS rows."""
+    n = len(ann)
+    keep = np.ones(n, bool)
+    rec = ann["record"].to_numpy(dtype=object) if n else np.zeros(0, object)
+
+    def drop(mask: np.ndarray, field: str, reasons: str | list[str]) -> None:
+        """Quarantine and drop the rows of ``mask`` (a subset of the rows still kept)."""
+        nonlocal keep
+        q.add_many(path, field, rec[mask], reasons, "dropped_row")
+        keep &= ~mask
+
+    if n:
+        xyz = ann[["x", "y", "z"]].to_numpy(dtype=np.float64)  # (N, 3)
+        drop(nonfinite_rows(xyz), "pos", "non-finite position: NaN or inf in pos; annotation dropped")
+        cls = ann["cls"].to_numpy(dtype=object)
+        unknown = keep & ~np.isin(cls, FILE_CLASSES)
+        drop(unknown, "class", [f"unknown class: {c!r} (expected one of {'|'.join(FILE_CLASSES)}); "
+                                f"annotation dropped" for c in cls[unknown]])
+        inst = ann["inst"].to_numpy(dtype=np.int64)
+        drop(keep & (cls == "ego") & (inst != EGO_INST_ID), "class",
+             "ego class on a non-ego instance: class 'ego' but inst_id != 0; annotation dropped")
+        wrong = keep & (inst == EGO_INST_ID) & (cls != "ego")
+        q.add_many(path, "class", rec[wrong], [f"ego class mismatch: inst_id 0 has class {c!r}; "
+                                               f"read as the ego" for c in cls[wrong]], "kept")
+        dup = np.zeros(n, bool)
+        kidx = np.flatnonzero(keep)
+        dup[kidx] = later_duplicates(ann["sequence"].to_numpy()[kidx], ann["frame"].to_numpy()[kidx],
+                                     inst[kidx])
+        drop(dup, "inst_id", "duplicate annotation: instance annotated twice in one frame; repeat dropped")
+    a = ann[keep].reset_index(drop=True)
+    is_ego = a["inst"].to_numpy() == EGO_INST_ID
+    return pd.DataFrame({
+        "sequence": a["sequence"], "frame": a["frame"], "timestamp": a["timestamp"],
+        "instance": np.where(is_ego, schema.EGO_INSTANCE, a["inst"].astype(str).to_numpy()),
+        "cls": np.where(is_ego, "ego", a["cls"].to_numpy(dtype=object)),
+        "category": a["cls"], "x": a["x"], "y": a["y"], "z": a["z"],
+        "yaw": np.nan, "width": np.nan, "length": np.nan, "height": np.nan,
+    })
+
+
+def _attach_ego(frames: pd.DataFrame, agents: pd.DataFrame, path: Path, q: Quarantine) -> pd.DataFrame:
+    """Ego position per frame from the ego rows; frames without one keep NaN (quarantine "kept")."""
+    ego = agents[agents["instance"] == schema.EGO_INSTANCE].set_index(["sequence", "frame"])
+    at = ego.reindex(pd.MultiIndex.from_arrays([frames["sequence"], frames["frame"]]))
+    frames = frames.assign(ego_x=at["x"].to_numpy(), ego_y=at["y"].to_numpy(),
+                           ego_z=at["z"].to_numpy(), ego_yaw=np.nan)
+    missing = frames["ego_x"].isna().to_numpy()
+    q.add_many(path, "ts_anno_dict", [f"{s} @ {t}" for s, t in
+                                      zip(frames["sequence"][missing], frames["raw_ts"][missing])],
+               "missing ego: no inst_id 0 annotation in this frame; frame kept with ego pose NaN",
+               "kept")
+    return frames
+
+
+def _read_pose(path: Path) -> dict[int, float]:
+    """``{raw timestamp: ego yaw}`` of one pose file."""
+    doc = load_json(path)
+    if not isinstance(doc, dict) or not isinstance(doc.get("poses"), dict):
+        raise IngestError(path, "poses", "missing or not a JSON object")
+    if doc.get("frame") != POSE_FRAME:
+        raise IngestError(path, "frame", f"expected {POSE_FRAME!r}, got {doc.get('frame')!r}")
+    keys = list(doc["poses"])
+    rot = []
+    for k in keys:
+        r = doc["poses"][k].get("rotation") if isinstance(doc["poses"][k], dict) else None
+        if not (isinstance(r, list) and len(r) == 4):
+            raise IngestError(path, f"poses/{k}/rotation", "expected a quaternion [w, x, y, z]")
+        rot.append(r)
+    try:
+        ts = [int(k) for k in keys]
+        quat = np.asarray(rot, dtype=np.float64).reshape(-1, 4)  # (P, 4)
+    except (TypeError, ValueError):
+        raise IngestError(path, "poses", "timestamps must be integer strings and rotations numbers") from None
+    return dict(zip(ts, yaw_from_quaternion(quat).tolist()))

@@ -1,0 +1,96 @@
+"""The ingest stage's library side: reader options from params, the raw-folder check, one run.
+
+``pipeline/ingest.py`` only parses arguments and prints; everything it does is here (testable).
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from pvi.formats import build_reader
+from pvi.formats.common import IngestError, Tables, summarise, write_tables
+
+PIPELINE_KEYS = ("source", "raw", "val_ids")  # keys of datasets.<D> that are not reader options
+SIM_MARKER = "NOT_SIMULATED.txt"  # what the simulate stage leaves when source is real
+
+
+def reader_options(params: dict[str, Any], dataset: str) -> dict[str, Any]:
+    """Options of dataset ``dataset``'s reader: ``ingest.<dataset>`` (defaults for formats not in
+    ``datasets``), overridden by ``datasets.<dataset>`` without the pipeline keys, plus the shared
+    ``ingest.frame_step_tolerance``."""
+    ingest = params.get("ingest") or {}
+    opts = dict(ingest.get(dataset) or {})
+    ds = (params.get("datasets") or {}).get(dataset) or {}
+    opts.update({k: v for k, v in ds.items() if k not in PIPELINE_KEYS})
+    opts["frame_step_tolerance"] = ingest["frame_step_tolerance"]
+    if "auto_step_range_s" in opts:
+        opts["auto_step_range_s"] = tuple(opts["auto_step_range_s"])
+    return opts
+
+
+def check_raw(raw: str | Path, dataset: str) -> Path:
+    """The raw path, or ``IngestError`` when it is missing or only holds the simulator's marker."""
+    raw = Path(raw)
+    if not raw.exists():
+        raise IngestError(raw, f"datasets.{dataset}.raw", "raw data path not found")
+    if raw.is_dir() and (raw / SIM_MARKER).exists() and [p.name for p in raw.iterdir()] == [SIM_MARKER]:
+        raise IngestError(raw, f"datasets.{dataset}.raw",
+                          f"datasets.{dataset}.raw points at the simulator's folder but source is real "
+                          f"(only {SIM_MARKER} is there): set datasets.{dataset}.raw to your copy of "
+                          f"the data")
+    return raw
+
+
+def run(dataset: str, raw: str | Path, out: str | Path, params: dict[str, Any]) -> tuple[Tables, list[Path]]:
+    """Read ``raw`` with the reader of ``dataset`` and write the tables under ``out``."""
+    reader = build_reader(dataset, **reader_options(params, dataset))
+    tables = reader.read(check_raw(raw, dataset))
+    return tables, write_tables(tables, out)
+
+
+def format_summary(dataset: str, tables: Tables, written: list[Path]) -> str:
+    """A readable summary: counts per class, sequences, dt, quarantine counts by reason."""
+    s = summarise(tables)
+    lines = [f"ingest {dataset}: {s['sequences']} sequences {s['source_splits']}, {s['frames']} frames"]
+    if s["dt_s"]:
+        lines.append("  dt [s]: min {min:.4g}  median {median:.4g}  max {max:.4g}".format(**s["dt_s"]))
+    lines.append(f"  agent rows per class: {s['agent_rows_per_class']}")
+    lines.append(f"  tracks per class:     {s['tracks_per_class']}")
+    lines.append(f"  sensors: {s['sensor_rows']} rows ({s['sensor_files_existing']} files exist), "
+                 f"{s['calibrations']} calibrations")
+    lines.append(f"  quarantine: {s['quarantine_rows']} rows")
+    lines += [f"    {n:8d}  {k}" for k, n in s["quarantine_by_reason"].items()]
+    lines += [f"  wrote {p} ({p.stat().st_size} bytes)" for p in written]
+    return "\n".join(lines)
+
+
+def format_rows(q: pd.DataFrame, limit: int) -> str:
+    """The first ``limit`` quarantine rows, one per line."""
+    rows = [f"  {r.file} | {r.field} | {r.record} | {r.action} | {r.reason}"
+            for r in q.head(limit).itertuples(index=False)]
+    if len(q) > limit:
+        rows.append(f"  ... and {len(q) - limit} more (see {q.attrs.get('csv', 'quarantine.csv')})")
+    return "\n".join(rows)
+
+
+def main(dataset: str, raw: str, out: str, params: dict[str, Any], strict: bool) -> int:
+    """Run the stage; exit code 0 ok, 1 strict and quarantined rows, 2 a data error."""
+    try:
+        tables, written = run(dataset, raw, out, params)
+    except IngestError as e:
+        print(f"ingest {dataset}: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # unknown format / reader options: a params problem
+        print(f"ingest {dataset}: error in params: {e}", file=sys.stderr)
+        return 2
+    print(format_summary(dataset, tables, written))
+    if strict and len(tables.quarantine):
+        q = tables.quarantine
+        q.attrs["csv"] = str(Path(out) / "quarantine.csv")
+        print(f"ingest {dataset}: strict mode: {len(q)} quarantine row(s):\n"
+              f"{format_rows(q, int(params['ingest']['max_rows_printed']))}", file=sys.stderr)
+        return 1
+    return 0
