@@ -10,52 +10,294 @@ datasets:
     source: simulated       # simulated | real
     raw: data/raw/europvi   # folder ingest reads; for real data, the path of your copy
     timestamp_unit: auto    # unit of the integer timestamp strings: auto | s | ms | us | ns
+    auto_step_range_s: [0.02, 2.0]   # auto: the unit that puts the median frame step in this range
+    sensors_dir: sensors    # per-sequence sensor files (pose.json), relative to raw (or absolute)
     val_ids: data/europvi_val_ids.json   # official validation sequence ids of valtest.json
   nuscenes:
     source: simulated
     raw: data/raw/nuscenes  # the dataroot (holds v1.0-*/, samples/, maps/)
     version: v1.0-trainval  # v1.0-mini | v1.0-trainval
+    json_chunk_mb: 16       # JSON parsed at once per table (bounds ingest's peak memory)
 
 seed: 20210619
 
 simulate:
+  workers: 2                     # processes over sequences (the bytes written do not depend on it)
   europvi:
-    n_train: 792
-    n_valtest: 285
+    n_train: 792                 # sequences of train.json (ids 0..n_train-1)
+    n_valtest: 285               # sequences of valtest.json (ids: pvi.sim.europvi.valtest_ids)
+    locations:                   # share of sequences; Belgium drives on the right
+      brussels: {weight: 0.6, drive_side: right, utc_offset_h: 2, vehicle: pvi1}
+      leuven: {weight: 0.4, drive_side: right, utc_offset_h: 2, vehicle: pvi1}
+    start_time_us: 1557730800000000   # 2019-05-13T07:00Z: first frame of the first sequence
+    gap_s: [20.0, 600.0]         # idle time between consecutive sequences of the timeline
     duration_s: [4.0, 11.0]      # uniform range of sequence lengths
-    peds_per_seq: [2, 12]        # uniform integer range of pedestrians spawned
-    bikes_per_seq: [0, 3]
-    street_width_m: [6.0, 9.0]   # carriageway width (narrow European streets)
-    sidewalk_width_m: [2.0, 4.0]
-    ego_speed_mps: [4.0, 9.0]
-    parked_car_prob: 0.5         # per 6 m of kerb
-    obstacles_per_seq: [1, 4]
-    crosswalks_per_seq: [0, 2]
-    cross_prob: 0.55             # fraction of pedestrians whose intent is to cross
-    ego_reaction_gain: 1.0       # strength of the pedestrians' reaction to the ego
-    ego_yield: true              # ego brakes for pedestrians (time-to-collision rule)
-    annotation_noise_m: 0.03
+    dt_s: 0.1                    # simulation step
+    frame_step_s: 0.1            # annotated frames (10 Hz)
+    burn_in_s: 1.0               # simulated before the first frame so that motion is settled
+    origin_range_m: 2000.0       # |offset| of a sequence's world origin (per axis)
+    world:
+      curved_prob: 0.3
+      curvature_per_m: [0.0008, 0.004]   # |1 / radius| of curved streets (250 .. 1250 m)
+      street_width_m: [6.0, 9.0]         # carriageway, kerb to kerb (narrow European streets)
+      one_way_below_m: 7.5               # narrower carriageways are one-way, the ego in the middle
+      lane_width_m: 3.0
+      ego_kerb_lane_prob: 1.0
+      sidewalk_width_m: [2.0, 4.0]
+      plaza_width_m: [0.0, 0.0]          # open pedestrian area between sidewalk and facade
+      kerb_height_m: 0.12
+      margin_m: 40.0                     # street before the ego's start and after its travel
+      building_height_m: [6.0, 18.0]
+      building_block_m: [6.0, 20.0]
+      side_street_prob: 0.4
+      side_street_width_m: [5.0, 8.0]
+      parking_side_prob: 0.5
+      parking_lane_width_m: 2.0
+      parking_slot_m: 6.0
+      parked_car_prob: 0.5               # per parking slot
+      obstacles_per_seq: [1, 4]          # poles, bins, bollards, trees
+      crosswalks_per_seq: [0, 2]
+      crosswalk_width_m: [3.0, 4.0]
+      static_objects_per_seq: [0, 0]     # annotated barriers / cones (not a Euro-PVI class)
+    ego:
+      speed_mps: [4.0, 9.0]              # desired speed
+      initial_speed_frac: [0.7, 1.0]
+      length_m: 4.7
+      width_m: 1.85
+      height_m: 1.6
+      rear_overhang_m: 1.0               # rear bumper to the reference point (rear axle)
+      yield_to_vru: true                 # yield at crosswalks and to predicted conflicts
+      stop_prob: 0.0                     # sequences with a red light ahead
+      stop_duration_s: [5.0, 15.0]
+      stop_distance_m: [15.0, 40.0]
+      pose_noise_m: 0.0
+    idm:
+      accel_mps2: 1.5
+      comfort_decel_mps2: 2.5
+      max_decel_mps2: 6.0
+      min_gap_m: 2.0
+      headway_s: 1.2
+      delta: 4.0
+      corridor_margin_m: 0.4
+      predict_horizon_s: 3.0
+      conflict_margin_s: 1.0
+    vehicles:                            # other moving vehicles (not annotated in Euro-PVI)
+      per_seq: [0, 0]
+      speed_mps: [6.0, 10.0]
+      truck_prob: 0.1
+      spacing_m: [8.0, 30.0]
+      same_lane_prob: 0.2
+    peds:
+      per_seq: [2, 10]
+      speed_mps: [1.0, 1.6]              # heterogeneous desired speeds
+      radius_m: [0.22, 0.28]
+      child_prob: 0.05
+      intent_weights: {walk: 0.25, cross: 0.55, turn: 0.08, stand: 0.12}
+      crosswalk_prob: 0.5                # crossers that use a crosswalk when there is one
+      group_prob: 0.15
+      group_size: [2, 3]
+      critical_gap_s: [0.5, 2.5]         # wanted beyond the time to clear the vehicle's lane
+      decision_distance_m: 2.5
+      hurry_factor: 1.5
+      hurry_ttc_s: 2.0
+      stand_duration_s: [2.0, 20.0]
+      conflict_prob: 0.7                 # crossers timed to meet the ego (interaction selection)
+      conflict_time_s: [0.0, 4.0]        # when a timed crosser reaches the kerb
+      conflict_lead_s: [0.0, 3.0]        # the ego's remaining free-flow time to the crossing then
+      approach_m: [0.0, 12.0]            # untimed crossers walk this far along before crossing
+      spawn_behind_m: 10.0
+      spawn_ahead_m: 10.0
+      sidewalk_frac: [0.35, 0.85]        # lateral place on the sidewalk: 0 kerb .. 1 facade
+      plaza_prob: 0.0
+    bikes:
+      per_seq: [0, 3]
+      speed_mps: [3.0, 6.0]
+      intent_weights: {along: 0.45, oncoming: 0.25, merge: 0.2, cross: 0.1}
+      kerb_offset_m: 0.9
+      swerve_m: 0.6
+      overtake_slow: 0.8
+      critical_gap_s: [0.3, 1.5]
+      ahead_m: [5.0, 30.0]
+    social_force:
+      tau_ped_s: 0.5
+      tau_bike_s: 1.0
+      ped_a: 2.1                         # Helbing-Molnar pedestrian repulsion
+      ped_b_m: 0.3
+      anisotropy: 0.35
+      ped_anticipation_s: 1.0            # collision prediction horizon of agent-agent forces
+      contact_k: 60.0
+      wall_a: 10.0
+      wall_b_m: 0.2
+      vehicle_a: 5.0
+      vehicle_b_m: 0.8
+      anticipation_s: 1.5
+      ego_reaction_gain: 1.0             # scales the reactions of peds/bikes to vehicles
+      slow_near_vehicle: 0.5
+      slow_range_m: 2.0
+      max_speed_factor: 1.3
+      max_accel_ped_mps2: 2.0
+      max_accel_bike_mps2: 2.0
+      group_a: 0.5
+      lookahead_m: 2.0
+    annotation:
+      range_m: 40.0
+      noise_m: 0.0015                    # white jitter (annotated tracks are fitted and smooth)
+      noise_per_m: 0.00005
+      drift_m: 0.04                      # slowly varying box-fit bias: most of the error
+      drift_tau_s: 1.0
+      dropout_prob: 0.03                 # per track: one occlusion gap
+      dropout_frames: [2, 6]
+      moving_speed_mps: 0.3
   nuscenes:
-    n_train: 700
+    n_train: 700                 # the first n_train official v1.0-trainval train scenes
     n_val: 150
-    duration_s: 20.0
-    peds_per_seq: [3, 15]
-    bikes_per_seq: [0, 1]
-    vehicles_per_seq: [2, 8]
-    static_objects_per_seq: [4, 20]   # barriers, cones (annotated like nuScenes)
-    street_width_m: [14.0, 22.0]      # wide multi-lane roads
-    sidewalk_width_m: [3.0, 6.0]
-    ego_speed_mps: [6.0, 13.0]
-    parked_car_prob: 0.3
-    obstacles_per_seq: [1, 4]
-    crosswalks_per_seq: [0, 1]
-    cross_prob: 0.1
-    ego_reaction_gain: 0.2
-    ego_yield: true
-    annotation_noise_m: 0.05
+    locations:                   # share of logs
+      boston-seaport: {weight: 0.55, drive_side: right, utc_offset_h: -4, vehicle: n008}
+      singapore-onenorth: {weight: 0.2, drive_side: left, utc_offset_h: 8, vehicle: n015}
+      singapore-queenstown: {weight: 0.15, drive_side: left, utc_offset_h: 8, vehicle: n015}
+      singapore-hollandvillage: {weight: 0.1, drive_side: left, utc_offset_h: 8, vehicle: n015}
+    start_time_us: 1526000000000000   # 2018-05-11
+    gap_s: [0.0, 0.0]            # (scenes: nuscenes.scene_gap_s)
+    duration_s: [20.0, 20.0]
+    dt_s: 0.1
+    frame_step_s: 0.5            # keyframes (2 Hz)
+    burn_in_s: 1.0
+    origin_range_m: 0.0          # (scenes are placed on the location's map: nuscenes.map_extent_m)
+    world:
+      curved_prob: 0.2
+      curvature_per_m: [0.0008, 0.003]
+      street_width_m: [14.0, 22.0]       # wide multi-lane roads
+      one_way_below_m: 0.0
+      lane_width_m: 3.5
+      ego_kerb_lane_prob: 0.9
+      sidewalk_width_m: [3.0, 6.0]
+      plaza_width_m: [0.0, 20.0]
+      kerb_height_m: 0.15
+      margin_m: 60.0
+      building_height_m: [10.0, 40.0]
+      building_block_m: [15.0, 50.0]
+      side_street_prob: 0.5
+      side_street_width_m: [8.0, 14.0]
+      parking_side_prob: 0.4
+      parking_lane_width_m: 2.2
+      parking_slot_m: 6.5
+      parked_car_prob: 0.3
+      obstacles_per_seq: [1, 4]
+      crosswalks_per_seq: [0, 1]
+      crosswalk_width_m: [3.0, 5.0]
+      static_objects_per_seq: [0, 12]    # [75, 95]: ~1.2 M sample_annotation rows like v1.0-trainval
+    ego:
+      speed_mps: [6.0, 13.0]
+      initial_speed_frac: [0.7, 1.0]
+      length_m: 4.9
+      width_m: 1.9
+      height_m: 1.7
+      rear_overhang_m: 1.0
+      yield_to_vru: true
+      stop_prob: 0.3
+      stop_duration_s: [5.0, 25.0]
+      stop_distance_m: [20.0, 60.0]
+      pose_noise_m: 0.0
+    idm:
+      accel_mps2: 1.5
+      comfort_decel_mps2: 2.5
+      max_decel_mps2: 6.0
+      min_gap_m: 2.0
+      headway_s: 1.4
+      delta: 4.0
+      corridor_margin_m: 0.4
+      predict_horizon_s: 3.0
+      conflict_margin_s: 1.0
+    vehicles:
+      per_seq: [2, 8]
+      speed_mps: [6.0, 13.0]
+      truck_prob: 0.15
+      spacing_m: [10.0, 40.0]
+      same_lane_prob: 0.2
+    peds:
+      per_seq: [4, 16]
+      speed_mps: [1.0, 1.6]
+      radius_m: [0.22, 0.28]
+      child_prob: 0.05
+      intent_weights: {walk: 0.5, cross: 0.15, turn: 0.05, stand: 0.3}
+      crosswalk_prob: 0.7
+      group_prob: 0.15
+      group_size: [2, 3]
+      critical_gap_s: [1.0, 3.0]
+      decision_distance_m: 2.5
+      hurry_factor: 1.5
+      hurry_ttc_s: 2.0
+      stand_duration_s: [5.0, 30.0]
+      conflict_prob: 0.3
+      conflict_time_s: [0.0, 10.0]
+      conflict_lead_s: [0.0, 3.0]
+      approach_m: [0.0, 12.0]
+      spawn_behind_m: 40.0
+      spawn_ahead_m: 40.0
+      sidewalk_frac: [0.3, 0.9]
+      plaza_prob: 0.7
+    bikes:
+      per_seq: [0, 1]
+      speed_mps: [3.0, 6.0]
+      intent_weights: {along: 0.5, oncoming: 0.4, merge: 0.05, cross: 0.05}
+      kerb_offset_m: 0.9
+      swerve_m: 0.5
+      overtake_slow: 0.9
+      critical_gap_s: [1.0, 3.0]
+      ahead_m: [10.0, 60.0]
+    social_force:
+      tau_ped_s: 0.5
+      tau_bike_s: 1.0
+      ped_a: 2.1
+      ped_b_m: 0.3
+      anisotropy: 0.35
+      ped_anticipation_s: 1.0            # collision prediction horizon of agent-agent forces
+      contact_k: 60.0
+      wall_a: 10.0
+      wall_b_m: 0.2
+      vehicle_a: 3.0
+      vehicle_b_m: 0.8
+      anticipation_s: 1.5
+      ego_reaction_gain: 0.2             # weak reactions
+      slow_near_vehicle: 0.3
+      slow_range_m: 2.0
+      max_speed_factor: 1.3
+      max_accel_ped_mps2: 2.0
+      max_accel_bike_mps2: 2.0
+      group_a: 0.5
+      lookahead_m: 2.0
+    annotation:
+      range_m: 50.0
+      noise_m: 0.04
+      noise_per_m: 0.0006
+      drift_m: 0.03
+      drift_tau_s: 2.0
+      dropout_prob: 0.02
+      dropout_frames: [1, 2]
+      moving_speed_mps: 0.3
+    nuscenes:                    # format details
+      scenes_per_log: 12
+      scene_gap_s: [5.0, 120.0]
+      log_gap_s: [3600.0, 259200.0]
+      map_extent_m: 2000.0       # each location's map covers [0, extent]^2 (global frame)
+      map_resolution_m: 1.0      # m per pixel of the semantic_prior PNGs (real: 0.1)
+      lidar_pts_per_m2_at_1m: 3000.0
+      radar_pts_per_m2_at_1m: 20.0
+      cam_offset_us: [30000, 40000]     # CAM_FRONT fires this long before the LIDAR_TOP keyframe
+      keyframe_jitter_us: 0
 
 ingest:
   strict: false          # true: any quarantine row fails the stage
+  frame_step_tolerance: 0.3   # a frame step further than this (x dt) from a whole number is reported
+  max_rows_printed: 50   # quarantine rows listed on the terminal (all are in quarantine.csv)
+  # Reader options of formats that are not (yet) in `datasets` (adding datasets.ethucy with raw:
+  # would add its DVC stages; keys given there override these).
+  ethucy:
+    frame_period_s: 0.04       # seconds per frame id (25 fps video: 10 ids = 0.4 s)
+    # file-stem prefix -> seconds per frame id, for files on another frame clock.  The Social-GAN /
+    # Trajectron++ files need none (all step 10 ids = 0.4 s); the original ETH obsmat (ids step 6
+    # at 15 fps) needs {biwi_eth: 0.0666666667}.
+    frame_period_overrides: {}
 
 extract:
   europvi:
@@ -68,16 +310,28 @@ extract:
     pred_len: 6          # 3 s at 2 Hz
     min_obs: 2           # at least 1 s observed (0.5 s of motion)
     stride: 1
+  ethucy:
+    obs_len: 8           # 3.2 s at 2.5 Hz (Social-GAN protocol)
+    pred_len: 12         # 4.8 s
+    min_obs: 8
+    stride: 1
   protocols: [leak_free, paper]
+  keep_classes: [ego, ped, bike]   # classes that enter windows (vehicles / other are left out)
+  dt_rel_tolerance: 0.02           # sequences' measured dt may differ this much (relative) from their median
 
 split:
   nuscenes_val_fraction: 0.15   # of the official train scenes, held out for model selection
+  europvi_require_all_val_ids: true   # error if an official val id is not a valtest sequence
+  ethucy_test_scene: eth        # held-out scene of the leave-one-out protocol (eth|hotel|univ|zara1|zara2)
 
 stats:
   accel_smooth_s: 0.5           # centred moving average before differentiating (Fig. 3 right)
   distance_bins_m: [0, 5, 8, 12, 20, 30, 50]
   brake_decel_mps2: 1.0
   brake_radius_m: 10.0
+  closest_within_m: [8.0, 20.0]   # report the fraction of tracks whose closest approach is within each
+  figure_dpi: 100
+  json_digits: 4                # floats in dataset_stats.json are rounded to this many decimals
 
 protocol: leak_free             # leak_free | paper (DESIGN.md, "Evaluation protocol")
 
@@ -89,16 +343,107 @@ models:
     speed_sigma: 0.15          # relative speed noise (fraction of observed speed)
     heading_sigma_rad: 0.15    # heading noise (rad)
     min_speed_mps: 0.3         # below this speed the noise is absolute (m/s)
+  cvae: &cvae                  # pvi.models.cvae (no interactions: pp/pv false)
+    beta: 1.0                  # KL weight: the plain ELBO
+    loss_classes: [ped, bike]  # agents whose future NLL is trained
+    latent_dim: 32             # z per agent (paper appendix)
+    embed_dim: 32              # Linear(4 -> 32) input embedding of the encoders
+    hidden: 128                # encoder / posterior / decoder LSTM units (paper appendix)
+    class_dim: 8               # class embedding concatenated to every encoder step (0: none)
+    mlp_hidden: 128            # prior / posterior MLP hidden units (-> 2 * latent_dim)
+    vel_scale_mps: 2.0         # velocity scale of the encoder inputs and decoder outputs (m/s)
+    acc_scale_mps2: 2.0        # acceleration scale of the encoder inputs (m/s^2)
+    sigma_min_m: 0.01          # lower bound of the decoder's position sigma (m)
+    rho_max: 0.95              # |rho| bound of the decoder's bivariate Gaussian
+    sample_noise: false        # sample: false = decoder mean per z; true = add its position noise
+    lr_decay_per_step: 0.9999  # exponential lr decay per optimiser step (paper appendix)
+  beta_cvae: &beta_cvae        # the same model with beta 0.1
+    <<: *cvae
+    beta: 0.1                  # paper: 0.08-0.12 works
+  joint_beta_cvae: &joint_beta_cvae   # pvi.models.joint_cvae (paper Eq. 2-5); paper: train.lr 3.0e-3
+    <<: *cvae
+    beta: 0.1                  # paper: 0.08-0.12 works
+    loss_classes: [ego, ped, bike]   # the ego's future is a training target (never a test input)
+    attn_hidden: 64            # social / latent attention hidden units (paper appendix)
+    pos_scale_m: 10.0          # relative positions are divided by this in the attention keys (m)
+  trajectron_pp: &trajectron_pp   # pvi.models.trajectron (released config/config.json, pedestrians); train.lr 1.0e-3
+    history_dim: 32            # enc_rnn_dim_history: LSTM over [position, velocity, acceleration]
+    edge_dim: 32               # enc_rnn_dim_edge: one LSTM per edge type (PED-PED if pp, PED-EGO if pv)
+    future_dim: 32             # enc_rnn_dim_future: bi-LSTM over the future (posterior)
+    decoder_dim: 128           # dec_rnn_dim: GRU decoder
+    n_latent: 25               # K: discrete latent values
+    p_z_x_hidden: 32           # p(z|x) MLP hidden units
+    q_z_xy_hidden: 32          # q(z|x,y) MLP hidden units (issue; released config: null = 0, one Linear)
+    rnn_dropout: 0.25          # 1 - rnn dropout_keep_prob 0.75
+    mlp_dropout: 0.1           # 1 - MLP_dropout_keep_prob 0.9
+    log_p_yt_max: 6.0          # per-step log-likelihood clip
+    kl_min: 0.07               # free bits: batch-mean KL clamped below
+    kl_weight_start: 0.0       # KL weight: sigmoid from start ...
+    kl_weight: 100.0           # ... to this, ...
+    kl_crossover: 400.0        # ... centred at this optimiser step, ...
+    kl_sigmoid_divisor: 4.0    # ... width kl_crossover / divisor
+    z_logit_clip_start: 0.05   # latent logit clip (training): sigmoid from start ...
+    z_logit_clip_final: 5.0    # ... to this, ...
+    z_logit_clip_crossover: 300.0   # ... centred at this step, ...
+    z_logit_clip_divisor: 5.0  # ... width crossover / divisor
+    ped_radius_m: 10.0         # PED-PED attention radius (nuScenes preprocessing; ETH/UCY 3.0)
+    ego_radius_m: 20.0         # PED-VEHICLE attention radius (nuScenes preprocessing)
+    ped_pos_std: 1.0           # future position standardisation (m)
+    ped_vel_std: 2.0           # pedestrian velocity standardisation (m/s)
+    ped_acc_std: 1.0           # pedestrian acceleration standardisation (m/s^2)
+    ego_vel_std: 15.0          # vehicle velocity standardisation (m/s)
+    ego_acc_std: 4.0           # vehicle acceleration standardisation (m/s^2)
+    lr_decay_per_step: 0.9999  # learning_decay_rate per optimiser step
+    min_lr: 1.0e-5             # min_learning_rate: floor of the decayed lr
+    grad_clip_value: 1.0       # grad_clip, BY VALUE (the run's train.grad_clip_norm should stay null)
+  social_gan: &social_gan     # pvi.models.social_gan (released SGAN-20VP-20); train.lr 1.0e-3 is the generator's
+    embedding_dim: 16          # Linear(2 -> 16) of velocities / relative positions
+    encoder_h_dim: 32          # encoder LSTM (encoder_h_dim_g)
+    decoder_h_dim: 32          # decoder LSTM (decoder_h_dim_g)
+    mlp_dim: 64                # context MLP and discriminator classifier hidden units
+    bottleneck_dim: 32         # pooled social vector
+    pool_hidden_dim: 512       # pre-pooling MLP hidden layer (hard-coded in the release)
+    noise_dim: 8
+    noise_mix_type: global     # global: one noise vector per window | agent
+    disc_h_dim: 64             # discriminator LSTM (encoder_h_dim_d), d_type local
+    best_k: 20                 # variety loss: best of k samples
+    l2_weight: 1.0             # variety loss weight (l2_loss_weight)
+    d_steps: 2                 # discriminator updates per generator update
+    d_lr: 1.0e-3               # discriminator Adam lr
+    g_clip_norm: 1.5           # generator gradient L2 clip (the run's train.grad_clip_norm must stay null)
+    d_clip_norm: null          # discriminator clip (released: none)
+    real_label_min: 0.7        # label smoothing: real targets ~ U(0.7, 1.2)
+    real_label_max: 1.2
+  sophie: &sophie              # pvi.models.sophie: Social-GAN losses, social attention; visual none until the BEV exists
+    <<: *social_gan
+    encoder_h_dim: 64          # SoPhie: hidden 64
+    decoder_h_dim: 64
+    disc_h_dim: 64
+    n_slots: 64                # distance-ordered neighbour slots incl. self (public code MAX_PEDS)
 
 # The train/evaluate matrix: every run below is trained and evaluated on every dataset.
 # Stage names are train@<dataset>-<run>; MLflow run names <dataset>/<run>.
+# method: a key of pvi.models.MODELS; pp / pv: pedestrian-pedestrian / pedestrian-ego interactions
+# (pv: false removes the ego from the inputs); visual: none | camera | lidar | camera+lidar;
+# model: the method's hyper-parameters; train (optional): overrides of the `train` section.
 runs:
-  cv:         {method: cv, pp: false, pv: false, visual: none, model: *cv}
-  cv_sampled: {method: cv_sampled, pp: false, pv: false, visual: none, model: *cv_sampled}
+  cv:         {method: cv, pp: false, pv: false, visual: none, model: *cv, train: {epochs: 0}}
+  cv_sampled: {method: cv_sampled, pp: false, pv: false, visual: none, model: *cv_sampled, train: {epochs: 0}}
 
 train:
   device: cpu                  # cpu | cuda
+  epochs: 100                  # 0: no optimisation, the initial weights are validated once
+  batch_size: 64               # windows per batch
+  lr: 1.0e-3                   # Adam
+  grad_clip_norm: null         # max gradient L2 norm; null = no clipping
+  val_n_samples: 20            # model selection: Best-of-N FDE at the last of val_horizons_s
+  val_horizons_s: [1.0, 2.0, 3.0]   # selection metrics logged per epoch (val/ade_1s_n20, ...)
 
 evaluate:
-  n_samples: [20, 3]
-  horizons_s: [1.0, 2.0, 3.0]
+  n_samples: [20, 3]           # Best-of-N; max(n_samples) are drawn, smaller N use the first ones
+  horizons_s: [1.0, 2.0, 3.0]  # seconds after the last observed frame
+  best_of: agent               # agent: per-agent minimum | scene: Social-GAN's scene-joint minimum
+  nll_log_pdf_min: -20.0       # KDE log-density clip (Trajectron++)
+  distance_bins_m: [0, 5, 8, 12, 20, 30, 50]   # closest-approach bins of the error-vs-distance breakdown
+  batch_size: 64               # windows per batch
+  device: cpu                  # cpu | cuda

@@ -5,10 +5,21 @@ from typing import Any
 
 from pvi.models.base import Predictor, config_from_dict
 from pvi.models.cv import ConstantVelocity, ConstantVelocitySampled
+from pvi.models.cvae import CVAE
+from pvi.models.joint_cvae import JointCVAE
+from pvi.models.social_gan import SocialGAN
+from pvi.models.sophie import SoPhie
+from pvi.models.trajectron import Trajectron
 
 MODELS: dict[str, type[Predictor]] = {
     "cv": ConstantVelocity,
     "cv_sampled": ConstantVelocitySampled,
+    "cvae": CVAE,  # beta from params (1)
+    "beta_cvae": CVAE,  # the same class, beta 0.1
+    "joint_beta_cvae": JointCVAE,
+    "trajectron_pp": Trajectron,
+    "social_gan": SocialGAN,
+    "sophie": SoPhie,
 }
 
 

@@ -16,6 +16,15 @@
   another fingerprint is ignored (started afresh, with a warning).  When training finishes the
   selected weights are written to ``<out>/model.pt`` (a plain state_dict) and the checkpoint is
   removed, so the output folder holds only deterministic files.
+* Training hook (for methods whose step is not "one loss, one optimiser", e.g. the GANs' separate
+  discriminator updates): a model that defines ``training_step(batch, optimizers, step) -> dict of
+  terms`` also defines ``configure_optimizers(cfg: TrainConfig) -> dict[str, Optimizer]``; the loop
+  then builds the optimisers with the latter, calls the former once per batch instead of its own
+  zero_grad/backward/clip/step (the model does all of that itself, ``train.grad_clip_norm``
+  included), logs the returned terms like loss terms, and checkpoints every optimiser.  ``step``
+  is the global batch index ``epoch * batches_per_epoch + i`` (the same after a resume), so
+  per-step schedules can be computed from it without extra state.  Models without the hook train
+  exactly as before.
 """
 from __future__ import annotations
 
@@ -35,6 +44,8 @@ from pvi.models.base import Predictor, config_from_dict, iter_batches, sample_ta
 from pvi.train.seeding import PURPOSE_VALIDATE, derive_seed, get_rng_state, set_rng_state
 
 log = logging.getLogger(__name__)
+
+Optimizers = torch.optim.Optimizer | dict[str, torch.optim.Optimizer]
 
 CHECKPOINT = "checkpoint.pt"
 MODEL_FILE = "model.pt"
@@ -122,7 +133,34 @@ def _atomic_save(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def train_epoch(model: Predictor, opt: torch.optim.Optimizer | None, w: Windows, cfg: TrainConfig, *,
+def make_optimizers(model: Predictor, cfg: TrainConfig) -> Optimizers | None:
+    """The model's own optimisers when it has the training hook (module docstring), else Adam over
+    the trainable parameters (None when there are none)."""
+    if hasattr(model, "training_step"):
+        return model.configure_optimizers(cfg)
+    params = [p for p in model.parameters() if p.requires_grad]
+    return torch.optim.Adam(params, lr=cfg.lr) if params else None
+
+
+def _optimizer_state(opt: Optimizers | None) -> Any:
+    if isinstance(opt, dict):
+        return {name: o.state_dict() for name, o in sorted(opt.items())}
+    return opt.state_dict() if opt is not None else None
+
+
+def _load_optimizer_state(opt: Optimizers | None, state: Any) -> None:
+    if isinstance(opt, dict):
+        for name, o in opt.items():
+            o.load_state_dict(state[name])
+    elif opt is not None:
+        opt.load_state_dict(state)
+
+
+def batches_per_epoch(w: Windows, cfg: TrainConfig) -> int:
+    return math.ceil(w.n_windows / cfg.batch_size)
+
+
+def train_epoch(model: Predictor, opt: Optimizers | None, w: Windows, cfg: TrainConfig, *,
                 protocol: str, seed: int, epoch: int) -> dict[str, float]:
     """One pass over ``w``; returns the mean over batches of each loss term as ``train/<term>``."""
     device = resolve_device(cfg.device, "train.device")
@@ -131,9 +169,14 @@ def train_epoch(model: Predictor, opt: torch.optim.Optimizer | None, w: Windows,
     n_batches = 0
     batches = iter_batches(w, protocol, cfg.batch_size, shuffle=True, seed=(seed, epoch),
                            desc=f"epoch {epoch + 1}/{cfg.epochs}")
-    for batch in batches:
-        terms = model.loss(batch.to(device))
-        if opt is not None:
+    hook = getattr(model, "training_step", None)
+    step0 = epoch * batches_per_epoch(w, cfg)
+    for i, batch in enumerate(batches):
+        if hook is not None:
+            terms = hook(batch.to(device), opt, step0 + i)
+        else:
+            terms = model.loss(batch.to(device))
+        if hook is None and opt is not None:
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
             if cfg.grad_clip_norm is not None:
@@ -169,8 +212,7 @@ def fit(
     out_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.device, "train.device")
     model.to(device)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr) if params else None
+    opt = make_optimizers(model, cfg)
     metric = selection_metric(select_split, cfg)
     log_fn = log_fn or (lambda metrics, step: None)
 
@@ -178,8 +220,7 @@ def fit(
     ckpt = _load_checkpoint(ckpt_path, fingerprint)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
-        if opt is not None:
-            opt.load_state_dict(ckpt["optimizer"])
+        _load_optimizer_state(opt, ckpt["optimizer"])
         set_rng_state(ckpt["rng"])
         start, best, history = int(ckpt["epoch"]), ckpt["best"], list(ckpt["history"])
         log.info("%s: resuming after epoch %d of %d", ckpt_path, start, cfg.epochs)
@@ -207,7 +248,7 @@ def fit(
         consider(epoch + 1, metrics)
         _atomic_save({
             "fingerprint": fingerprint, "epoch": epoch + 1, "model": model.state_dict(),
-            "optimizer": opt.state_dict() if opt is not None else None, "rng": get_rng_state(),
+            "optimizer": _optimizer_state(opt), "rng": get_rng_state(),
             "best": best, "history": history, "extra": dict(extra or {}),
         }, ckpt_path)
 

@@ -1,0 +1,204 @@
+"""cVAE and beta-cVAE: the paper's non-interacting ablations of Joint-beta-cVAE (Eq. 1).
+
+One class, two registry entries: ``cvae`` (ELBO, beta = 1) and ``beta_cvae`` (beta = 0.1, the
+paper's Joint-beta-cVAE value; 0.08-0.12 works).  Per agent i, independently:
+
+* observation encoder x_i = LSTM(128)(Linear(4 -> 32)([v, a]) ++ class embedding) over the observed
+  velocity and acceleration features of the protocol (scaled by ``vel_scale_mps`` /
+  ``acc_scale_mps2``; masked steps leave the state unchanged);
+* conditional prior p(z_i | x_i) = N(mu, diag exp(logvar)) from MLP(128 -> 128 -> 64), latent 32;
+* posterior q(z_i | x_i, y_i) from MLP(128 -> 128 -> 64) on a second encoder, LSTM(128) over the
+  observed velocities followed by the future velocities (ground truth; training only);
+* decoder LSTM(128) on [x_i, z_i] repeated over the horizon -> per step 5 outputs: a velocity (in
+  units of ``vel_scale_mps``) integrated from the last observed position into the mean position,
+  and (sigma_x, sigma_y, rho) of a bivariate Gaussian on that position (learned observation noise,
+  Lucas et al. 2019);
+* loss = (sum over loss agents and observed future steps of the position NLL
+  + beta * sum over all agents of KL(q || p)) / number of loss agents (agents of ``loss_classes``
+  with at least one observed future step).  Logged terms: ``nll``, ``kl`` (per loss agent) and
+  ``ade`` (mean position decoded from the posterior sample, target agents).
+
+Departures from / choices beyond the paper (which gives only the Joint-beta-cVAE sizes):
+* the posterior MLP reads the posterior LSTM state only (it already encodes the observed
+  velocities); the class embedding (``class_dim``) is concatenated to every encoder step's input;
+* the paper "alternately optimizes the posterior and the prior"; here both are optimised jointly
+  by one gradient step on the ELBO;
+* ``sample`` draws z from the prior and returns the decoder's mean trajectory per z
+  (``sample_noise: true`` adds the per-step position noise instead, independent across steps);
+* Adam with an exponential lr decay per step (``lr_decay_per_step``, the paper's 0.9999) through
+  the training loop's hook (``configure_optimizers`` / ``training_step``, see ``pvi.train.loop``);
+  the paper's lr 3e-3 is ``train.lr`` of the run.
+
+No interactions: the model refuses ``pp`` or ``pv`` true (the ego would only be one more
+independent agent), so moving any other agent never changes an agent's prediction.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor, nn
+
+from pvi.data.schema import CLASS_ID
+from pvi.models.base import Batch, Predictor, masked_ade
+from pvi.models.layers import (
+    BIVARIATE_DIM,
+    BivariateGaussian,
+    MaskedEncoder,
+    future_velocity,
+    kl_diag_gaussian,
+    mlp,
+    observation_features,
+    sample_diag_gaussian,
+)
+
+OBS_FEATURES = 4  # [vx, vy, ax, ay]
+VEL_FEATURES = 2  # [vx, vy] of the posterior encoder
+
+
+@dataclass
+class CVAEConfig:
+    beta: float = 1.0  # KL weight: 1 = ELBO (cvae); 0.1 = beta_cvae (paper: 0.08-0.12)
+    latent_dim: int = 32  # z per agent (paper appendix)
+    embed_dim: int = 32  # Linear(4 -> 32) input embedding of the encoders
+    hidden: int = 128  # encoder, posterior and decoder LSTM units (paper appendix)
+    class_dim: int = 8  # class embedding concatenated to every encoder step (0: none)
+    mlp_hidden: int = 128  # prior / posterior MLP hidden units (-> 2 * latent_dim)
+    vel_scale_mps: float = 2.0  # velocities are divided by this before encoding; decoder velocity unit
+    acc_scale_mps2: float = 2.0  # accelerations are divided by this before encoding
+    sigma_min_m: float = 0.01  # lower bound of the position noise sigma (m)
+    rho_max: float = 0.95  # |rho| bound of the bivariate Gaussian
+    loss_classes: list[str] = field(default_factory=lambda: ["ped", "bike"])  # agents whose future NLL is trained
+    sample_noise: bool = False  # sample: add the decoder's position noise (else the mean per z)
+    lr_decay_per_step: float = 0.9999  # exponential lr decay per optimiser step (paper appendix)
+
+
+class TrajectoryDecoder(nn.Module):
+    """LSTM(hidden) on a context repeated over the horizon -> per-step bivariate Gaussian over the
+    position relative to the last observed one (mean = integrated velocities)."""
+
+    def __init__(self, in_dim: int, hidden: int, vel_scale_mps: float, sigma_min_m: float, rho_max: float) -> None:
+        super().__init__()
+        self.lstm = nn.LSTM(in_dim, hidden, batch_first=True)
+        self.head = nn.Linear(hidden, BIVARIATE_DIM)
+        self.vel_scale, self.sigma_min, self.rho_max = vel_scale_mps, sigma_min_m, rho_max
+
+    def forward(self, ctx: Tensor, pred_len: int, dt: float) -> BivariateGaussian:
+        """``ctx`` (B, in_dim) -> Gaussians with mu (B, pred_len, 2) in metres from the last position."""
+        out, _ = self.lstm(ctx[:, None].expand(-1, pred_len, -1))  # (B, pred_len, hidden)
+        raw = self.head(out)  # (B, pred_len, 5)
+        mu = torch.cumsum(raw[..., :2] * (self.vel_scale * dt), dim=1)  # (B, pred_len, 2) integrated displacements
+        return BivariateGaussian.from_raw(raw, mu, self.sigma_min, self.rho_max)
+
+
+class CVAE(Predictor):
+    """cVAE / beta-cVAE (independent latents per agent)."""
+
+    Config = CVAEConfig
+    interacts: ClassVar[bool] = False  # subclasses that model interactions set True
+
+    def __init__(self, cfg: CVAEConfig, pp: bool, pv: bool, visual: str = "none") -> None:
+        super().__init__(cfg, pp=pp, pv=pv, visual=visual)
+        name = type(self).__name__
+        if not self.interacts and (self.pp or self.pv):
+            raise ValueError(f"{name} models no interactions: use pp: false, pv: false (got pp={pp}, pv={pv})")
+        unknown = sorted(set(cfg.loss_classes) - set(CLASS_ID))
+        if unknown:
+            raise ValueError(f"{name}: loss_classes has unknown class(es) {unknown} (known: {sorted(CLASS_ID)})")
+        self.encoder = MaskedEncoder(OBS_FEATURES, cfg.embed_dim, cfg.hidden, cfg.class_dim)  # x_i
+        self.posterior_encoder = MaskedEncoder(VEL_FEATURES, cfg.embed_dim, cfg.hidden, cfg.class_dim)  # (x_i, y_i)
+        self.decoder = TrajectoryDecoder(cfg.hidden + cfg.latent_dim, cfg.hidden, cfg.vel_scale_mps, cfg.sigma_min_m, cfg.rho_max)
+        self._build_latents()
+
+    def _build_latents(self) -> None:
+        cfg: CVAEConfig = self.cfg
+        self.prior = mlp([cfg.hidden, cfg.mlp_hidden, 2 * cfg.latent_dim])
+        self.posterior = mlp([cfg.hidden, cfg.mlp_hidden, 2 * cfg.latent_dim])
+
+    # -- encoders ----------------------------------------------------------------------------------
+    def encode(self, batch: Batch) -> Tensor:
+        """(A, hidden) observation encodings."""
+        cfg: CVAEConfig = self.cfg
+        x = observation_features(batch, cfg.vel_scale_mps, cfg.acc_scale_mps2)  # (A, obs_len, 4)
+        return self.encoder(x, batch.hist_mask, batch.cls)
+
+    def encode_posterior(self, batch: Batch) -> Tensor:
+        """(A, hidden) the posterior LSTM over observed then future velocities (reads the future)."""
+        fut_vel, fut_mask = future_velocity(batch)  # (A, pred_len, 2), (A, pred_len)
+        obs_vel = batch.vel * batch.hist_mask[..., None]  # (A, obs_len, 2)
+        seq = torch.cat([obs_vel, fut_vel], dim=1) / self.cfg.vel_scale_mps  # (A, obs_len + pred_len, 2)
+        mask = torch.cat([batch.hist_mask, fut_mask], dim=1)  # (A, obs_len + pred_len)
+        return self.posterior_encoder(seq, mask, batch.cls)
+
+    # -- latents (overridden by the joint model) ---------------------------------------------------
+    def latents_train(self, batch: Batch, x_enc: Tensor) -> tuple[Tensor, Tensor]:
+        """z (A, latent) drawn from the posterior and KL(q || p) (A,) per agent."""
+        q = self.posterior(self.encode_posterior(batch))  # (A, 2L)
+        p = self.prior(x_enc)  # (A, 2L)
+        mu_q, logvar_q = q.chunk(2, dim=-1)
+        mu_p, logvar_p = p.chunk(2, dim=-1)
+        z = sample_diag_gaussian(mu_q, logvar_q)  # (A, L)
+        return z, kl_diag_gaussian(mu_q, logvar_q, mu_p, logvar_p)
+
+    def latents_prior(self, batch: Batch, x_enc: Tensor, n: int, generator: torch.Generator | None) -> Tensor:
+        """(n, A, latent) z drawn from the prior."""
+        mu_p, logvar_p = self.prior(x_enc).chunk(2, dim=-1)  # (A, L) each
+        shape = (n, *mu_p.shape)
+        return sample_diag_gaussian(mu_p.expand(shape), logvar_p.expand(shape), generator)
+
+    # -- the interface -----------------------------------------------------------------------------
+    def decode(self, batch: Batch, x_enc: Tensor, z: Tensor) -> BivariateGaussian:
+        """``x_enc`` (A, H), ``z`` (..., A, L) -> Gaussians with mu (..., A, pred_len, 2) relative to the last position."""
+        lead = z.shape[:-2]
+        ctx = torch.cat([x_enc.expand(*lead, -1, -1), z], dim=-1).reshape(-1, x_enc.shape[-1] + z.shape[-1])  # (B, H + L)
+        g = self.decoder(ctx, batch.pred_len, batch.dt)
+        shape = (*lead, batch.n_agents, batch.pred_len)
+        return BivariateGaussian(g.mu.reshape(*shape, 2), g.sigma.reshape(*shape, 2), g.rho.reshape(shape))
+
+    def _loss(self, batch: Batch) -> dict[str, Tensor]:
+        cfg: CVAEConfig = self.cfg
+        x_enc = self.encode(batch)  # (A, H)
+        z, kl = self.latents_train(batch, x_enc)  # (A, L), (A,)
+        g = self.decode(batch, x_enc, z)  # mu (A, pred_len, 2)
+        rel_fut = batch.fut - batch.hist[:, -1:]  # (A, pred_len, 2) relative to the last observed position
+        classes = torch.tensor([CLASS_ID[c] for c in cfg.loss_classes], dtype=batch.cls.dtype, device=batch.device)
+        agents = torch.isin(batch.cls, classes) & batch.fut_mask.any(1)  # (A,) loss agents
+        step_mask = batch.fut_mask & agents[:, None]  # (A, pred_len)
+        nll = (g.nll(rel_fut) * step_mask).sum()  # () masked steps contribute 0
+        n = agents.sum().clamp(min=1)
+        nll, kl_sum = nll / n, kl.sum() / n
+        ade = masked_ade(batch.hist[:, -1:] + g.mu, batch).detach()
+        return {"loss": nll + cfg.beta * kl_sum, "nll": nll.detach(), "kl": kl_sum.detach(), "ade": ade}
+
+    def _sample(self, batch: Batch, n: int, generator: torch.Generator | None) -> Tensor:
+        x_enc = self.encode(batch)  # (A, H)
+        z = self.latents_prior(batch, x_enc, n, generator)  # (n, A, L)
+        g = self.decode(batch, x_enc, z)  # mu (n, A, pred_len, 2)
+        rel = g.sample(generator) if self.cfg.sample_noise else g.mu  # (n, A, pred_len, 2)
+        return batch.hist[None, :, -1:] + rel
+
+    # -- training hook (pvi.train.loop) ------------------------------------------------------------
+    def configure_optimizers(self, train_cfg: Any) -> dict[str, torch.optim.Optimizer]:
+        """Adam(``train.lr``; the paper uses 3e-3) over all parameters; ``training_step`` decays its
+        lr per step and applies ``train.grad_clip_norm``."""
+        self._grad_clip_norm = train_cfg.grad_clip_norm
+        opt = torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=train_cfg.lr)
+        for group in opt.param_groups:
+            group["base_lr"] = train_cfg.lr
+        return {"adam": opt}
+
+    def training_step(self, batch: Batch, optimizers: dict[str, torch.optim.Optimizer], step: int) -> dict[str, Tensor]:
+        """One Adam step on the ELBO with lr = train.lr * lr_decay_per_step ** step (``step``: the
+        loop's global batch index, so a resumed run continues the same schedule)."""
+        opt = optimizers["adam"]
+        lr = 0.0
+        for group in opt.param_groups:
+            group["lr"] = lr = group["base_lr"] * self.cfg.lr_decay_per_step**step
+        terms = self.loss(batch)
+        opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        if getattr(self, "_grad_clip_norm", None) is not None:
+            nn.utils.clip_grad_norm_(self.parameters(), self._grad_clip_norm)
+        opt.step()
+        return {**terms, "loss": terms["loss"].detach(), "lr": torch.tensor(lr)}

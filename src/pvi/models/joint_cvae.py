@@ -1,0 +1,175 @@
+"""Joint-beta-cVAE (the paper's method, Eq. 2-5 and appendix): a joint latent space over the
+agents of a window, factorised autoregressively over agents.
+
+Per window with agents ordered 1..n (the ego first when ``pv``, then the others in window row
+order, i.e. by instance id as strings; the paper notes the factorisation is agnostic to the order):
+
+* x_i: the cVAE observation encoder (Linear(4 -> 32) + LSTM(128), class embedding; ``cvae.CVAE``);
+* s_i: social attention of agent i over all agents j != i of its window allowed by
+  ``Predictor.interaction_mask`` (pp / pv), additive with 64 hidden units, keyed on x_i, x_j and
+  the relative last observed position p_j - p_i (divided by ``pos_scale_m``); values x_j;
+* joint prior (Eq. 4) p(z_i | z_<i, X) = N(MLP([x_i, s_i, c^p_i])), with
+  c^p_i = sum_{j<i} a^p_ij [x_j, z_j] an additive attention (64 hidden units, keyed as above) over
+  the earlier allowed agents; MLP 416 -> 128 -> 64 (mean and log-variance of a 32-d latent);
+* joint posterior (Eq. 3) q(z_i | z_<i, X, Y) = N(MLP([h_i, s_i, c^q_i])) where h_i is the
+  posterior LSTM(128) over agent i's observed VELOCITIES then its future velocities (the released
+  code feeds the observed acceleration there; this follows the paper), and
+  c^q_i = sum_{j<i} a^q_ij [h_j, z_j] (its own attention, same keys); MLP 416 -> 128 -> 64;
+* decoder p(y_i | z_i, x_i): the cVAE decoder on [x_i, z_i] (the paper: conditioning on Z_<=i, X
+  is sufficient; here the other agents reach y_i only through z_i, which is how the joint latent
+  space carries the interactions);
+* loss (Eq. 5) = (sum_i NLL(y_i) over the loss agents' observed future steps
+  + beta * sum_i KL(q_i || p_i) over every agent of the window) / number of loss agents, the prior
+  evaluated on the posterior's z_<i (teacher forcing); beta = 0.1.  The ego's future is a training
+  target (``loss_classes`` includes ego) but never an input of ``sample``.
+
+The attention weights depend only on X (encodings and positions), so they are computed once per
+batch for all pairs; only the latent part of the context is filled in slot by slot (the loop runs
+over agent slots, vectorised over windows and samples).  Attention includes a learned "nobody" slot
+(see ``layers.AdditiveAttention``): the first agent of a window, or one with no allowed neighbour,
+gets a zero context.  With ``pp`` and ``pv`` false no information flows between agents and the
+model reduces to a cVAE with zero contexts.
+
+Departures: as in ``cvae`` (joint optimisation instead of the paper's alternating one, decoder
+mean per sample unless ``sample_noise``; lr decay per step through the training loop's hook).
+
+Visual conditioning (camera crop / lidar BEV of the target through a small VGG-like CNN) is not
+implemented yet (depends on the sensors issue): only ``visual: none`` is accepted.  The place to add
+it is ``visual_features`` (a (A, visual_dim) tensor per agent, ``visual_dim`` set in
+``_build_latents``): it is already concatenated to the prior and posterior MLP inputs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import torch
+from torch import Tensor, nn
+
+from pvi.models.base import EGO_CLASS, Batch
+from pvi.models.cvae import CVAE, CVAEConfig
+from pvi.models.layers import (
+    AdditiveAttention,
+    WindowPadding,
+    kl_diag_gaussian,
+    mlp,
+    relative_last_positions,
+    sample_diag_gaussian,
+)
+
+REL_DIM = 2  # relative position (x, y) in the attention keys
+
+
+@dataclass
+class JointCVAEConfig(CVAEConfig):
+    beta: float = 0.1  # KL weight (paper: 0.08-0.12 works)
+    attn_hidden: int = 64  # hidden units of the social and latent attentions (paper appendix)
+    pos_scale_m: float = 10.0  # relative positions are divided by this before the attention keys
+    loss_classes: list[str] = field(default_factory=lambda: ["ego", "ped", "bike"])  # the ego's future is trained too
+
+
+@dataclass
+class Scene:
+    """What the latent chain needs of a batch, per window slot (W windows, N slots)."""
+
+    pad: WindowPadding
+    x: Tensor  # (W, N, H) observation encodings
+    own: Tensor  # (W, N, H + V) [social context s_i, visual features] shared by prior and posterior
+    w_prior: Tensor  # (W, N, N) prior attention weights over earlier agents (0 elsewhere)
+    w_post: Tensor  # (W, N, N) posterior attention weights over earlier agents
+
+
+class JointCVAE(CVAE):
+    """Joint-beta-cVAE."""
+
+    Config = JointCVAEConfig
+    interacts: ClassVar[bool] = True
+    visual_kinds = ("none",)  # camera / lidar: later (sensors issue)
+
+    def _build_latents(self) -> None:
+        cfg: JointCVAEConfig = self.cfg
+        h, lat = cfg.hidden, cfg.latent_dim
+        self.visual_dim = 0  # width of visual_features (0 while only visual "none" exists)
+        self.social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
+        self.prior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
+        self.posterior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
+        in_dim = h + (h + self.visual_dim) + (h + lat)  # [x_i or h_i, s_i (+ visual), context over [h_j, z_j]]: 416
+        self.prior = mlp([in_dim, cfg.mlp_hidden, 2 * lat])
+        self.posterior = mlp([in_dim, cfg.mlp_hidden, 2 * lat])
+
+    def visual_features(self, batch: Batch) -> Tensor | None:
+        """(A, visual_dim) visual conditioning of each agent; None without a visual input."""
+        return None
+
+    # -- the scene -----------------------------------------------------------------------------
+    def scene(self, batch: Batch, x_enc: Tensor) -> Scene:
+        cfg: JointCVAEConfig = self.cfg
+        pad = WindowPadding(batch.window_start, order=(batch.cls != EGO_CLASS).to(torch.int64))  # ego in slot 0
+        x = pad.pad(x_enc)  # (W, N, H)
+        rel = relative_last_positions(pad.pad(batch.hist[:, -1]) / cfg.pos_scale_m)  # (W, N, N, 2) p_j - p_i
+        allowed = pad.pad_pairs(self.interaction_mask(batch))  # (W, N, N) j may inform i
+        n = pad.n_slots
+        earlier = allowed & torch.ones((n, n), dtype=torch.bool, device=batch.device).tril(-1)  # (W, N, N) j < i
+        own = [self.social(x, x, rel, allowed, x)]  # (W, N, H)
+        visual = self.visual_features(batch)
+        if visual is not None:
+            own.append(pad.pad(visual))  # (W, N, V)
+        return Scene(
+            pad=pad, x=x, own=torch.cat(own, dim=-1),
+            w_prior=self.prior_attn.weights(x, x, rel, earlier),
+            w_post=self.posterior_attn.weights(x, x, rel, earlier),
+        )
+
+    @staticmethod
+    def chain(head: nn.Module, own: Tensor, w: Tensor, h: Tensor, generator: torch.Generator | None
+              ) -> tuple[Tensor, Tensor, Tensor]:
+        """Draw z slot by slot: z_k ~ N(head([own_k, sum_{j<k} w_kj [h_j, z_j]])).
+
+        ``own`` (B, N, D), ``w`` (B, N, N) (zero for j >= k), ``h`` (B, N, H) -> z, mu, logvar (B, N, L).
+        """
+        lat = head[-1].out_features // 2
+        if own.shape[1] == 0:  # no agent in any window
+            empty = own.new_zeros((own.shape[0], 0, lat))
+            return empty, empty, empty
+        fixed = torch.cat([own, w @ h], dim=-1)  # (B, N, D + H) the part of the input known upfront
+        zs: list[Tensor] = []
+        mus: list[Tensor] = []
+        logvars: list[Tensor] = []
+        for k in range(own.shape[1]):
+            if zs:
+                cz = (w[:, k, :k, None] * torch.stack(zs, dim=1)).sum(1)  # (B, L) attended earlier latents
+            else:
+                cz = own.new_zeros((own.shape[0], lat))  # (B, L) nobody earlier
+            mu, logvar = head(torch.cat([fixed[:, k], cz], dim=-1)).chunk(2, dim=-1)  # (B, L) each
+            zs.append(sample_diag_gaussian(mu, logvar, generator))
+            mus.append(mu)
+            logvars.append(logvar)
+        return torch.stack(zs, 1), torch.stack(mus, 1), torch.stack(logvars, 1)
+
+    # -- latents -------------------------------------------------------------------------------
+    def latents_train(self, batch: Batch, x_enc: Tensor) -> tuple[Tensor, Tensor]:
+        sc = self.scene(batch, x_enc)
+        h = sc.pad.pad(self.encode_posterior(batch))  # (W, N, H)
+        z, mu_q, logvar_q = self.chain(self.posterior, torch.cat([h, sc.own], -1), sc.w_post, h, None)  # (W, N, L)
+        mu_p, logvar_p = self.prior_given(sc, z)  # (W, N, L) each, on the posterior's z_<i
+        kl = kl_diag_gaussian(mu_q, logvar_q, mu_p, logvar_p)  # (W, N)
+        return sc.pad.unpad(z), sc.pad.unpad(kl)
+
+    def prior_given(self, sc: Scene, z: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and log-variance (W, N, L) of every p(z_i | z_<i, X) for given latents ``z``
+        (W, N, L) at once (teacher forcing: the same inputs as ``chain`` builds slot by slot)."""
+        ctx = sc.w_prior @ torch.cat([sc.x, z], dim=-1)  # (W, N, H + L) attended [x_j, z_j], j < i
+        mu, logvar = self.prior(torch.cat([sc.x, sc.own, ctx], dim=-1)).chunk(2, dim=-1)
+        return mu, logvar
+
+    def latents_prior(self, batch: Batch, x_enc: Tensor, n: int, generator: torch.Generator | None) -> Tensor:
+        sc = self.scene(batch, x_enc)
+        w_, n_ = sc.pad.n_windows, sc.pad.n_slots
+
+        def rep(t: Tensor) -> Tensor:  # (W, ...) -> (n * W, ...) sample-major
+            return t.unsqueeze(0).expand(n, *t.shape).reshape(n * w_, *t.shape[1:])
+
+        own = torch.cat([sc.x, sc.own], dim=-1)  # (W, N, H + H + V)
+        z, _, _ = self.chain(self.prior, rep(own), rep(sc.w_prior), rep(sc.x), generator)  # (n * W, N, L)
+        z = z.reshape(n, w_, n_, z.shape[-1])  # (n, W, N, L)
+        return z[:, sc.pad.window, sc.pad.slot]  # (n, A, L)

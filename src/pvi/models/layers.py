@@ -1,0 +1,225 @@
+"""Small layers shared by the methods (owned by the cVAE family; others may APPEND, never edit).
+
+* ``BivariateGaussian``: a 2-d Gaussian per agent and step parameterised by
+  (mu_x, mu_y, sigma_x, sigma_y, rho), built from 5 raw network outputs (``from_raw``), with its
+  negative log-likelihood and reparameterised sampling.
+* ``observation_features`` / ``future_velocity``: what the encoders read (observed velocity and
+  acceleration scaled to O(1); future per-step velocities from the ground truth, for posteriors
+  only: ``sample`` must never call ``future_velocity``).
+* ``MaskedEncoder``: Linear(in -> embed) + ReLU + LSTM(hidden) over a masked sequence with a class
+  embedding concatenated to every step's input; masked steps leave the LSTM state unchanged
+  (an agent with no observed step encodes to the zero state).  The cVAE observation encoder is
+  ``MaskedEncoder(4, 32, 128, ...)`` over [velocity, acceleration].
+* ``kl_diag_gaussian``: KL(q || p) between diagonal Gaussians given by mean and log-variance.
+* ``mlp``: Linear/ReLU stacks.
+* ``WindowPadding``: the flat agent rows of a ``Batch`` as a padded (W, N, ...) layout (N = most
+  agents in a window) for per-window attention, and back.
+* ``AdditiveAttention``: Bahdanau-style scores ``w^T tanh(W_q q_i + W_k k_j + W_r r_ij)`` keyed on
+  the encodings of both agents and their relative position ``r_ij``, softmax over the allowed
+  agents ``j`` plus one learned "nobody" slot whose value is zero.  The extra slot is a departure
+  from plain additive attention: without it an agent with exactly one allowed neighbour would give
+  it weight 1 whatever its position (so the relative position could not matter), and an agent
+  with none would have an undefined softmax.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from pvi.data.schema import CLASSES
+
+BIVARIATE_DIM = 5  # raw outputs per step: mu_x, mu_y, sigma_x, sigma_y, rho
+N_CLASSES = len(CLASSES)
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+# -- bivariate Gaussian --------------------------------------------------------------------------
+@dataclass
+class BivariateGaussian:
+    """A 2-d Gaussian with correlation, batched over any leading shape (...)."""
+
+    mu: Tensor  # (..., 2)
+    sigma: Tensor  # (..., 2) > 0
+    rho: Tensor  # (...) in (-1, 1)
+
+    @classmethod
+    def from_raw(cls, raw: Tensor, mu: Tensor, sigma_min: float, rho_max: float) -> "BivariateGaussian":
+        """``raw`` (..., 5) network outputs of which [2:5] give sigma and rho; ``mu`` (..., 2) the mean
+        (the caller decides how raw[..., :2] becomes the mean, e.g. integrated displacements).
+        sigma = sigma_min + softplus(raw), rho = rho_max * tanh(raw): bounded away from degeneracy."""
+        sigma = sigma_min + F.softplus(raw[..., 2:4])  # (..., 2)
+        rho = rho_max * torch.tanh(raw[..., 4])  # (...)
+        return cls(mu=mu, sigma=sigma, rho=rho)
+
+    def nll(self, y: Tensor) -> Tensor:
+        """(...) negative log-density of ``y`` (..., 2)."""
+        d = (y - self.mu) / self.sigma  # (..., 2) standardised residuals
+        one_m_r2 = 1.0 - self.rho**2  # (...)
+        quad = (d[..., 0] ** 2 + d[..., 1] ** 2 - 2.0 * self.rho * d[..., 0] * d[..., 1]) / one_m_r2  # (...)
+        log_det = 2.0 * torch.log(self.sigma).sum(-1) + torch.log(one_m_r2)  # (...) log |Sigma|
+        return 0.5 * (quad + log_det) + LOG_2PI
+
+    def sample(self, generator: torch.Generator | None = None) -> Tensor:
+        """(..., 2) one draw per element (reparameterised: differentiable in mu, sigma, rho)."""
+        eps = torch.randn(self.mu.shape, generator=generator, device=self.mu.device, dtype=self.mu.dtype)  # (..., 2)
+        e0, e1 = eps[..., 0], eps[..., 1]
+        x = self.mu[..., 0] + self.sigma[..., 0] * e0
+        y = self.mu[..., 1] + self.sigma[..., 1] * (self.rho * e0 + torch.sqrt(1.0 - self.rho**2) * e1)
+        return torch.stack([x, y], dim=-1)
+
+
+# -- inputs --------------------------------------------------------------------------------------
+def observation_features(batch, vel_scale: float, acc_scale: float) -> Tensor:
+    """(A, obs_len, 4) [velocity / vel_scale, acceleration / acc_scale] (0 where masked).
+    ``batch`` is a ``pvi.models.base.Batch``."""
+    feats = torch.cat([batch.vel / vel_scale, batch.acc / acc_scale], dim=-1)  # (A, obs_len, 4)
+    return feats * batch.hist_mask[..., None]
+
+
+def future_velocity(batch) -> tuple[Tensor, Tensor]:
+    """Ground-truth per-step future velocities (A, pred_len, 2) in m/s and their mask (A, pred_len)
+    (both endpoints observed; the first step starts at the last observed position).  Reads
+    ``batch.fut``: for training posteriors only, never for ``sample``."""
+    prev = torch.cat([batch.hist[:, -1:], batch.fut[:, :-1]], dim=1)  # (A, pred_len, 2)
+    prev_mask = torch.cat([batch.hist_mask[:, -1:], batch.fut_mask[:, :-1]], dim=1)  # (A, pred_len)
+    mask = batch.fut_mask & prev_mask  # (A, pred_len)
+    vel = (batch.fut - prev) / batch.dt * mask[..., None]  # (A, pred_len, 2)
+    return vel, mask
+
+
+def relative_last_positions(last: Tensor) -> Tensor:
+    """``last`` (..., N, 2) positions at the last observed frame -> (..., N, N, 2) with
+    [..., i, j, :] = last_j - last_i (where agent j is as seen from agent i)."""
+    return last[..., None, :, :] - last[..., :, None, :]
+
+
+# -- encoders and heads --------------------------------------------------------------------------
+def mlp(dims: list[int]) -> nn.Sequential:
+    """Linear layers of sizes ``dims`` with ReLU between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class MaskedEncoder(nn.Module):
+    """Linear(in_dim -> embed_dim) + ReLU, concatenated with a class embedding, into an
+    LSTM(hidden); the final hidden state (A, hidden) is the encoding.  Steps where ``mask`` is
+    False do not update the state.  ``class_dim = 0`` disables the class embedding."""
+
+    def __init__(self, in_dim: int, embed_dim: int, hidden: int, class_dim: int) -> None:
+        super().__init__()
+        self.embed = nn.Linear(in_dim, embed_dim)
+        self.class_embed = nn.Embedding(N_CLASSES, class_dim) if class_dim > 0 else None
+        self.lstm = nn.LSTM(embed_dim + class_dim, hidden, batch_first=True)
+        self.hidden = hidden
+
+    def forward(self, x: Tensor, mask: Tensor, cls: Tensor) -> Tensor:
+        """``x`` (A, T, in_dim), ``mask`` (A, T) bool, ``cls`` (A,) int64 -> (A, hidden)."""
+        e = F.relu(self.embed(x))  # (A, T, embed_dim)
+        if self.class_embed is not None:
+            c = self.class_embed(cls)[:, None].expand(-1, x.shape[1], -1)  # (A, T, class_dim)
+            e = torch.cat([e, c], dim=-1)  # (A, T, embed_dim + class_dim)
+        if bool(mask.all()):  # fast path: one fused LSTM call
+            _, (h, _) = self.lstm(e)  # h (1, A, hidden)
+            return h[0]
+        h = e.new_zeros((1, x.shape[0], self.hidden))  # (1, A, hidden)
+        c_state = torch.zeros_like(h)
+        for t in range(x.shape[1]):  # masked steps keep the previous state
+            _, (h_new, c_new) = self.lstm(e[:, t : t + 1], (h, c_state))
+            m = mask[None, :, t, None]  # (1, A, 1)
+            h, c_state = torch.where(m, h_new, h), torch.where(m, c_new, c_state)
+        return h[0]
+
+
+def kl_diag_gaussian(mu_q: Tensor, logvar_q: Tensor, mu_p: Tensor, logvar_p: Tensor) -> Tensor:
+    """(...) KL(N(mu_q, exp(logvar_q)) || N(mu_p, exp(logvar_p))) summed over the last dim."""
+    var_ratio = torch.exp(logvar_q - logvar_p)  # (..., D)
+    maha = (mu_q - mu_p) ** 2 * torch.exp(-logvar_p)  # (..., D)
+    return 0.5 * (var_ratio + maha - 1.0 - (logvar_q - logvar_p)).sum(-1)
+
+
+def sample_diag_gaussian(mu: Tensor, logvar: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """(..., D) reparameterised draw mu + exp(logvar / 2) * eps."""
+    eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+    return mu + torch.exp(0.5 * logvar) * eps
+
+
+# -- per-window layout ---------------------------------------------------------------------------
+class WindowPadding:
+    """Flat agent rows (A, ...) <-> padded per-window slots (W, N, ...), N = most agents in a window.
+
+    ``order`` (A,) optional int64 sort key within each window: slot k of a window holds its agent
+    with the k-th smallest key (ties by row); default: row order.
+    """
+
+    def __init__(self, window_start: Tensor, order: Tensor | None = None) -> None:
+        counts = torch.diff(window_start)  # (W,)
+        self.n_windows = int(counts.shape[0])
+        self.n_slots = int(counts.max()) if self.n_windows else 0
+        device = window_start.device
+        window = torch.repeat_interleave(torch.arange(self.n_windows, device=device), counts)  # (A,)
+        row_slot = torch.arange(window.shape[0], device=device) - window_start[window]  # (A,) slot in row order
+        if order is not None:  # two stable sorts: by order key, then by window (ties keep row order)
+            ranked = torch.argsort(order, stable=True)  # (A,) rows
+            ranked = ranked[torch.argsort(window[ranked], stable=True)]  # (A,) window-major, by key
+            row_slot = torch.empty_like(row_slot)
+            row_slot[ranked] = torch.arange(window.shape[0], device=device) - window_start[window[ranked]]
+        self.window, self.slot = window, row_slot  # (A,), (A,)
+        self.valid = torch.zeros((self.n_windows, self.n_slots), dtype=torch.bool, device=device)  # (W, N)
+        self.valid[window, row_slot] = True
+
+    def pad(self, x: Tensor, fill: float = 0.0) -> Tensor:
+        """(A, ...) -> (W, N, ...) with ``fill`` in empty slots."""
+        out = x.new_full((self.n_windows, self.n_slots, *x.shape[1:]), fill)
+        out[self.window, self.slot] = x
+        return out
+
+    def unpad(self, xp: Tensor) -> Tensor:
+        """(W, N, ...) -> (A, ...)."""
+        return xp[self.window, self.slot]
+
+    def pad_pairs(self, m: Tensor) -> Tensor:
+        """An (A, A) per-pair tensor (e.g. ``Predictor.interaction_mask``) -> (W, N, N), only
+        same-window pairs kept (False / 0 elsewhere)."""
+        out = m.new_zeros((self.n_windows, self.n_slots, self.n_slots))
+        same = self.window[:, None] == self.window[None, :]  # (A, A)
+        i, j = torch.nonzero(same, as_tuple=True)
+        out[self.window[i], self.slot[i], self.slot[j]] = m[i, j]
+        return out
+
+
+class AdditiveAttention(nn.Module):
+    """Additive attention of each query agent i over key agents j, keyed on both encodings and the
+    relative position r_ij, with one learned "nobody" slot (value zero).  Returns the weights so a
+    caller can attend over values that are filled in later (the autoregressive latent chain)."""
+
+    def __init__(self, query_dim: int, key_dim: int, rel_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.q = nn.Linear(query_dim, hidden)
+        self.k = nn.Linear(key_dim, hidden, bias=False)
+        self.r = nn.Linear(rel_dim, hidden, bias=False)
+        self.nobody = nn.Parameter(torch.zeros(hidden))  # key of the empty slot
+        self.v = nn.Linear(hidden, 1, bias=False)
+
+    def weights(self, query: Tensor, key: Tensor, rel: Tensor, mask: Tensor) -> Tensor:
+        """``query`` (..., Nq, Dq), ``key`` (..., Nk, Dk), ``rel`` (..., Nq, Nk, R), ``mask``
+        (..., Nq, Nk) bool -> (..., Nq, Nk) weights, zero where masked; each row sums to 1 minus
+        the weight of the "nobody" slot."""
+        q = self.q(query)  # (..., Nq, H)
+        pair = q[..., :, None, :] + self.k(key)[..., None, :, :] + self.r(rel)  # (..., Nq, Nk, H)
+        score = self.v(torch.tanh(pair))[..., 0]  # (..., Nq, Nk)
+        score = score.masked_fill(~mask, float("-inf"))
+        empty = self.v(torch.tanh(q + self.nobody))  # (..., Nq, 1)
+        w = torch.softmax(torch.cat([score, empty], dim=-1), dim=-1)  # (..., Nq, Nk + 1)
+        return w[..., :-1]
+
+    def forward(self, query: Tensor, key: Tensor, rel: Tensor, mask: Tensor, value: Tensor) -> Tensor:
+        """(..., Nq, Dv) the weighted sum of ``value`` (..., Nk, Dv)."""
+        return self.weights(query, key, rel, mask) @ value

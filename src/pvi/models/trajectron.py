@@ -1,0 +1,405 @@
+"""Trajectron++ (Salzmann, Ivanovic, Chakravarty, Pavone, ECCV 2020), pedestrian configuration.
+
+The method (numbers from the released ``config/config.json`` and ``trajectron/model/mgcvae.py`` of
+StanfordASL/Trajectron-plus-plus; the values live in params ``models.trajectron_pp``):
+
+* Node state [position, velocity, acceleration] (6-d), standardised as the released preprocessing
+  does: positions relative to the node's last observed position divided by the PED-PED attention
+  radius, velocity / 2, acceleration / 1.  History encoder LSTM(32) over the observed run of states.
+* Edges: one LSTM(32) per edge type (PED-PED when ``pp``, PED-EGO when ``pv``) over
+  [sum of the standardised neighbour states of that type, the node's own standardised state] per
+  observed step.  Neighbours are the agents within the type's attention radius at the last observed
+  frame (nuScenes preprocessing: 10 m PED-PED, 20 m PED-VEHICLE); their states are made relative
+  to the node's current state (positions, velocities and accelerations) and divided by
+  [radius, velocity std, acceleration std] of the neighbour's type (VEHICLE: 15, 4).  An edge
+  type without any neighbour encodes to zero.  The edge-type encodings are combined by additive
+  attention (Bahdanau, internal size (32 + 32) / 2, no biases) queried with the history encoding.
+  x = [edge influence (32), history (32)].
+* Future encoder: bi-LSTM(32) over the standardised future positions (relative to the last observed
+  position), forward initial state Linear(state -> 32) of the current standardised state, backward
+  zero; y_e = [h_fwd, h_bwd, c_fwd, c_bwd] (128).
+* Discrete latent z with K = 25 values.  p(z|x): Linear(64 -> 32) + ReLU + dropout + Linear(-> 25);
+  q(z|x, y): the same on [x, y_e] (192 -> 32 -> 25).  Logits are made zero-mean and, in training,
+  clipped to +-c with c annealed (sigmoid from 0.05 to 5.0, centre step 300, width 300 / 5).
+* Decoder: GRUCell(128) with initial state Linear([z, x] -> 128) and input [z, x, a_{t-1}]
+  (a_0 = Linear(state -> 2) of the current standardised state); each step gives a bivariate Gaussian
+  over the velocity (mu, log sigma, tanh correlation), and the decoder is fed a reparameterised draw
+  of it.  Single-integrator dynamics: positions are the last observed position plus dt times the
+  cumulative velocities, and the position covariance the cumulative dt^2-scaled velocity covariances
+  (the released Kalman integration with F = [I, dt I]).
+* Training loss, as the released ``train_loss``: the decoder runs once per latent value; per future
+  step, log sum_k q(k|x, y) N(y_t; mu_k,t, Sigma_k,t) clipped above at ``log_p_yt_max`` (6), summed
+  over steps and averaged over targets; KL(q || p) averaged over targets and clamped below at
+  ``kl_min`` (0.07, free bits); the mutual information I(x; z) of p (entropy of the batch-mean
+  prior minus the mean prior entropy) is added:
+  ``loss = -(log_lik - kl_weight * max(KL, kl_min) + I_p)`` with ``kl_weight`` annealed by a sigmoid
+  from 0 to 100 centred at step 400 with width 400 / 4.
+* Sampling (``full_dist=False``, the released Best-of-N evaluation): z ~ p(z|x), the decoder rolls
+  out with its own draws fed back, and the returned velocities are a second draw from each step's
+  Gaussian (as ``p_y_xz`` in PREDICT mode does), integrated from the last observed position.
+* Optimisation (released ``train.py``): Adam, lr 1e-3 decayed by 0.9999 per step (floored at 1e-5,
+  ``min_learning_rate`` of the config), gradients clipped BY VALUE at 1.0, all inside the training
+  loop's hook (``configure_optimizers`` / ``training_step``, see ``pvi.train.loop``).  The hook also
+  sets ``schedule_step`` (the loop's global batch index) from which the KL weight and the logit clip
+  are annealed; step i (0-based) uses the schedules at i + 1, as the released code steps its
+  annealers before each loss.  A ``loss`` call outside the hook uses the last step set (0 for a
+  fresh model).
+
+Departures from the released code (also see params ``models.trajectron_pp``):
+
+* Bicyclists (and any other non-ego agent) are PEDESTRIAN nodes: one model, and every non-ego
+  neighbour is on the PED-PED edge type.  The ego is a neighbour node (edge type PED-EGO), never a
+  conditioned robot future (``incl_robot_node`` false, as the pedestrian config).  No map.
+* Binary edges: a neighbour is in or out by its distance at the last observed frame; the released
+  edge addition/removal filters (a 4-step ramp of edge weights) are not modelled.
+* A neighbour's steps where it was not observed are left out of the neighbour sum (the released code
+  pads them with zero states before making them relative, i.e. with a position at the world origin).
+* The history covers the run of observed steps ending at the last observed frame (the released
+  ``first_history_index``); observed steps before a gap are ignored.
+* q(z|x, y) has a 32-unit hidden layer as the issue asks (``q_z_xy_hidden``); the released
+  config.json has ``q_z_xy_MLP_dims: null`` (``q_z_xy_hidden: 0`` reproduces that: one Linear).
+* No data augmentation by scene rotation; no Gumbel-softmax temperature (unused by the exact
+  enumeration over K in the released code).
+* Ego rows (with ``pv``) are encoded and sampled like pedestrians; they are never targets, so the
+  loss and the metrics ignore them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.nn.utils.rnn import pack_padded_sequence
+
+from pvi.models.base import EGO_CLASS, Batch, Predictor
+from pvi.models.layers import BivariateGaussian
+
+STATE_DIM = 6  # [x, y, vx, vy, ax, ay]
+MIN_VARIANCE = 1e-8  # released GMM2D.from_log_pis_mus_cov_mats: variance clamp
+MIN_ONE_MINUS_RHO2 = 1e-5  # released GMM2D: 1 - rho^2 clamp ("otherwise log can be nan")
+
+
+@dataclass
+class TrajectronConfig:
+    """Hyper-parameters; the defaults are the released pedestrian config (params: models.trajectron_pp)."""
+
+    history_dim: int = 32  # enc_rnn_dim_history: LSTM over the node's states
+    edge_dim: int = 32  # enc_rnn_dim_edge: one LSTM per edge type
+    future_dim: int = 32  # enc_rnn_dim_future: bi-LSTM over the future (posterior only)
+    decoder_dim: int = 128  # dec_rnn_dim: GRU
+    n_latent: int = 25  # K values of the discrete latent (N = 1)
+    p_z_x_hidden: int = 32  # p_z_x_MLP_dims
+    q_z_xy_hidden: int = 32  # issue: 32; released q_z_xy_MLP_dims null = 0 (a single Linear)
+    rnn_dropout: float = 0.25  # 1 - rnn_kwargs.dropout_keep_prob (0.75)
+    mlp_dropout: float = 0.1  # 1 - MLP_dropout_keep_prob (0.9)
+    log_p_yt_max: float = 6.0  # log_p_yt_xz_max: per-step log-likelihood clip
+    kl_min: float = 0.07  # free bits: the batch-mean KL is clamped below
+    kl_weight_start: float = 0.0  # KL weight sigmoid annealing: start
+    kl_weight: float = 100.0  # ... final value
+    kl_crossover: float = 400.0  # ... centre (optimiser steps)
+    kl_sigmoid_divisor: float = 4.0  # ... width = kl_crossover / kl_sigmoid_divisor
+    z_logit_clip_start: float = 0.05  # latent logit clip sigmoid annealing (training only): start
+    z_logit_clip_final: float = 5.0  # ... final value
+    z_logit_clip_crossover: float = 300.0  # ... centre (optimiser steps)
+    z_logit_clip_divisor: float = 5.0  # ... width = crossover / divisor
+    ped_radius_m: float = 10.0  # PED-PED attention radius (nuScenes preprocessing; ETH/UCY: 3.0)
+    ego_radius_m: float = 20.0  # PED-VEHICLE attention radius (nuScenes preprocessing)
+    ped_pos_std: float = 1.0  # standardisation of the future positions (posterior input), m
+    ped_vel_std: float = 2.0  # PEDESTRIAN velocity standardisation, m/s
+    ped_acc_std: float = 1.0  # PEDESTRIAN acceleration standardisation, m/s^2
+    ego_vel_std: float = 15.0  # VEHICLE velocity standardisation (nuScenes), m/s
+    ego_acc_std: float = 4.0  # VEHICLE acceleration standardisation (nuScenes), m/s^2
+    lr_decay_per_step: float = 0.9999  # learning_decay_rate: exponential lr decay per optimiser step
+    min_lr: float = 1.0e-5  # min_learning_rate: floor of the decayed lr
+    grad_clip_value: float = 1.0  # grad_clip: every gradient element clipped into [-1, 1]
+
+
+def sigmoid_anneal(step: float, start: float, finish: float, centre: float, divisor: float) -> float:
+    """The released ``sigmoid_anneal``: start + (finish - start) * sigmoid((step - centre) / (centre / divisor))."""
+    width = centre / divisor
+    return start + (finish - start) * float(torch.sigmoid(torch.tensor((step - centre) / width, dtype=torch.float64)))
+
+
+def last_hidden(lstm: nn.LSTM, x: Tensor, run: Tensor, state: tuple[Tensor, Tensor] | None = None) -> Tensor:
+    """Final hidden state (R, H) of the unidirectional ``lstm`` over the steps of ``x`` (R, T, D)
+    where ``run`` (R, T) bool is true; ``run`` must be a suffix (the steps ending at the last one).
+    Rows are moved to the front and packed, so the LSTM starts at each row's first step."""
+    lengths = run.sum(1).clamp(min=1)  # (R,) at least the last step
+    n_rows, n_steps = run.shape
+    if n_rows == 0:
+        return x.new_zeros((0, lstm.hidden_size))
+    if bool((lengths == n_steps).all()):
+        _, (h, _) = lstm(x, state)  # h (1, R, H)
+        return h[-1]
+    first = n_steps - lengths  # (R,)
+    idx = (torch.arange(n_steps, device=x.device)[None] + first[:, None]).clamp(max=n_steps - 1)  # (R, T)
+    front = torch.gather(x, 1, idx[..., None].expand(-1, -1, x.shape[-1]))  # (R, T, D) valid steps first
+    packed = pack_padded_sequence(front, lengths.cpu(), batch_first=True, enforce_sorted=False)
+    _, (h, _) = lstm(packed, state)  # h (1, R, H) in the original row order
+    return h[-1]
+
+
+def observed_run(mask: Tensor) -> Tensor:
+    """(A, T) bool: the contiguous observed steps ending at the last one."""
+    return torch.flip(torch.cumprod(torch.flip(mask.to(torch.int64), [1]), 1), [1]).bool()
+
+
+class EdgeTypeAttention(nn.Module):
+    """Released Trajectron++ ``AdditiveAttention`` over the edge-type encodings: score
+    v^T tanh(W1 e_k + W2 h), softmax over the edge types, weighted sum.  (Not the shared
+    ``layers.AdditiveAttention``: that one attends over agents, keyed on relative positions, with a
+    "nobody" slot.)"""
+
+    def __init__(self, edge_dim: int, query_dim: int) -> None:
+        super().__init__()
+        inner = (edge_dim + query_dim) // 2
+        self.w1 = nn.Linear(edge_dim, inner, bias=False)
+        self.w2 = nn.Linear(query_dim, inner, bias=False)
+        self.v = nn.Linear(inner, 1, bias=False)
+
+    def forward(self, edges: Tensor, query: Tensor) -> Tensor:
+        """``edges`` (R, E, D), ``query`` (R, Q) -> (R, D)."""
+        score = self.v(torch.tanh(self.w1(edges) + self.w2(query)[:, None]))  # (R, E, 1)
+        return (torch.softmax(score, dim=1) * edges).sum(1)  # (R, D)
+
+
+def latent_head(in_dim: int, hidden: int, n_latent: int, dropout: float) -> nn.Sequential:
+    """Linear -> ReLU -> dropout -> Linear to the K logits; a single Linear when ``hidden`` is 0."""
+    if hidden == 0:
+        return nn.Sequential(nn.Linear(in_dim, n_latent))
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, n_latent))
+
+
+class Trajectron(Predictor):
+    Config = TrajectronConfig
+
+    def __init__(self, cfg: TrajectronConfig, pp: bool, pv: bool, visual: str = "none") -> None:
+        super().__init__(cfg, pp, pv, visual)
+        c = cfg
+        # edge types this configuration may use: PED-PED needs pp, PED-EGO needs pv
+        self.edge_types = [name for name, on in (("ped", self.pp), ("ego", self.pv)) if on]
+        self.history = nn.LSTM(STATE_DIM, c.history_dim, batch_first=True)
+        self.edges = nn.ModuleDict({e: nn.LSTM(2 * STATE_DIM, c.edge_dim, batch_first=True) for e in self.edge_types})
+        self.edge_attention = EdgeTypeAttention(c.edge_dim, c.history_dim) if self.edge_types else None
+        x_dim = c.edge_dim + c.history_dim
+        self.future = nn.LSTM(2, c.future_dim, batch_first=True, bidirectional=True)
+        self.future_h0 = nn.Linear(STATE_DIM, c.future_dim)
+        self.future_c0 = nn.Linear(STATE_DIM, c.future_dim)
+        self.p_z_x = latent_head(x_dim, c.p_z_x_hidden, c.n_latent, c.mlp_dropout)
+        self.q_z_xy = latent_head(x_dim + 4 * c.future_dim, c.q_z_xy_hidden, c.n_latent, c.mlp_dropout)
+        zx_dim = c.n_latent + x_dim
+        self.dec_h0 = nn.Linear(zx_dim, c.decoder_dim)
+        self.dec_a0 = nn.Linear(STATE_DIM, 2)  # released decoder/state_action
+        self.dec_cell = nn.GRUCell(zx_dim + 2, c.decoder_dim)
+        self.dec_out = nn.Linear(c.decoder_dim, 5)  # mu (2), log sigma (2), correlation (1) of the velocity
+        self.dropout = nn.Dropout(c.rnn_dropout)
+        self.schedule_step = 0  # optimiser step of the annealing schedules, set by ``training_step``
+
+    # -- schedules and training-loop hooks -------------------------------------------------------
+    def kl_weight(self, step: int) -> float:
+        c = self.cfg
+        return sigmoid_anneal(step, c.kl_weight_start, c.kl_weight, c.kl_crossover, c.kl_sigmoid_divisor)
+
+    def z_logit_clip(self, step: int) -> float:
+        c = self.cfg
+        return sigmoid_anneal(step, c.z_logit_clip_start, c.z_logit_clip_final, c.z_logit_clip_crossover,
+                              c.z_logit_clip_divisor)
+
+    def configure_optimizers(self, train_cfg: Any) -> dict[str, torch.optim.Optimizer]:
+        """Adam(``train.lr``, released 1e-3) over all parameters (the training loop's hook, see
+        ``pvi.train.loop``).  Gradients are clipped by this model's ``grad_clip_value`` (released:
+        by value), so a non-null ``train.grad_clip_norm`` is refused rather than silently ignored."""
+        if train_cfg.grad_clip_norm is not None:
+            raise ValueError(
+                f"train.grad_clip_norm = {train_cfg.grad_clip_norm}: {type(self).__name__} clips its gradients by value "
+                f"with its own grad_clip_value ({self.cfg.grad_clip_value}); set train.grad_clip_norm to null for this run"
+            )
+        opt = torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=train_cfg.lr)
+        for group in opt.param_groups:
+            group["base_lr"] = train_cfg.lr
+        return {"adam": opt}
+
+    def training_step(self, batch: Batch, optimizers: dict[str, torch.optim.Optimizer], step: int) -> dict[str, Tensor]:
+        """One Adam step (``step``: the loop's global batch index, the same after a resume):
+        lr = max(train.lr * lr_decay_per_step ** step, min_lr), the annealed KL weight and logit
+        clip of step + 1, gradients clipped by value at ``grad_clip_value``."""
+        c = self.cfg
+        opt = optimizers["adam"]
+        lr = 0.0
+        for group in opt.param_groups:
+            group["lr"] = lr = max(group["base_lr"] * c.lr_decay_per_step**step, c.min_lr)
+        self.schedule_step = step
+        terms = self.loss(batch)
+        opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        nn.utils.clip_grad_value_(self.parameters(), c.grad_clip_value)
+        opt.step()
+        return {**terms, "loss": terms["loss"].detach(), "lr": torch.tensor(lr)}
+
+    # -- encoders --------------------------------------------------------------------------------
+    def _std(self, kind: str, device: torch.device) -> Tensor:
+        """(6,) standardisation of a node's (``ped``) or a neighbour's (``ped``/``ego``) state."""
+        c = self.cfg
+        if kind == "ped":
+            r, v, a = c.ped_radius_m, c.ped_vel_std, c.ped_acc_std
+        else:
+            r, v, a = c.ego_radius_m, c.ego_vel_std, c.ego_acc_std
+        return torch.tensor([r, r, v, v, a, a], device=device)
+
+    def _encode(self, batch: Batch, rows: Tensor) -> tuple[Tensor, Tensor]:
+        """x (R, 64) and the current standardised state (R, 6) of the agent ``rows`` (R,) int64."""
+        c = self.cfg
+        state = torch.cat([batch.hist, batch.vel, batch.acc], dim=-1)  # (A, T, 6) raw, 0 where masked
+        mask = batch.hist_mask.to(state.dtype)  # (A, T)
+        now = state[:, -1]  # (A, 6) state at the last observed frame
+        node = state[rows]  # (R, T, 6)
+        run = observed_run(batch.hist_mask[rows])  # (R, T)
+        rel_pos = torch.zeros_like(now[rows])  # (R, 6)
+        rel_pos[:, :2] = now[rows, :2]
+        x_st = (node - rel_pos[:, None]) / self._std("ped", state.device) * run[..., None]  # (R, T, 6)
+        h_hist = self.dropout(last_hidden(self.history, x_st, run))  # (R, history_dim)
+
+        if self.edge_types:
+            allowed = self.interaction_mask(batch)[rows]  # (R, A)
+            last = batch.hist[:, -1]  # (A, 2)
+            dist = torch.cdist(last[rows], last)  # (R, A)
+            is_ego = batch.cls == EGO_CLASS  # (A,)
+            masked_state = state * mask[..., None]  # (A, T, 6)
+            encoded = []
+            for kind in self.edge_types:  # at most 2 edge types
+                radius = c.ego_radius_m if kind == "ego" else c.ped_radius_m
+                of_kind = is_ego if kind == "ego" else ~is_ego  # (A,)
+                w = (allowed & of_kind[None] & (dist <= radius)).to(state.dtype)  # (R, A) edges
+                # sum_j w_ij m_jt (s_jt - now_i) / std: neighbour states relative to the node's current state
+                summed = torch.einsum("ra,atd->rtd", w, masked_state)  # (R, T, 6) sum_j w_ij m_jt s_jt
+                summed = summed - (w @ mask)[..., None] * now[rows][:, None]  # (R, T, 6) minus sum_j w_ij m_jt now_i
+                summed = summed / self._std(kind, state.device) * run[..., None]  # (R, T, 6)
+                enc = last_hidden(self.edges[kind], torch.cat([summed, x_st], dim=-1), run)  # (R, edge_dim)
+                has_edge = (w.sum(1) > 0).to(state.dtype)[:, None]  # (R, 1) released edge mask, clamped to 1
+                encoded.append(self.dropout(enc) * has_edge)
+            influence = self.dropout(self.edge_attention(torch.stack(encoded, dim=1), h_hist))  # (R, edge_dim)
+        else:
+            influence = h_hist.new_zeros((len(rows), c.edge_dim))  # (R, edge_dim)
+        return torch.cat([influence, h_hist], dim=-1), x_st[:, -1]  # (R, 64), (R, 6)
+
+    def _encode_future(self, batch: Batch, rows: Tensor, now_st: Tensor) -> Tensor:
+        """y_e (R, 4 * future_dim) of the ground-truth future (training only)."""
+        y_st = (batch.fut[rows] - batch.hist[rows, -1:]) / self.cfg.ped_pos_std  # (R, P, 2)
+        h_fwd, c_fwd = self.future_h0(now_st), self.future_c0(now_st)  # (R, F) each; the backward direction starts at 0
+        h0, c0 = torch.stack([h_fwd, torch.zeros_like(h_fwd)]), torch.stack([c_fwd, torch.zeros_like(c_fwd)])  # (2, R, F)
+        _, (h, cell) = self.future(y_st, (h0, c0))  # (2, R, F) each
+        return self.dropout(torch.cat([h[0], h[1], cell[0], cell[1]], dim=-1))  # (R, 4F)
+
+    def _log_probs(self, head: nn.Module, h: Tensor, clip: float | None) -> Tensor:
+        """(R, K) log-probabilities from zero-mean (and, in training, clipped) logits."""
+        logits = head(h)  # (R, K)
+        logits = logits - logits.mean(-1, keepdim=True)
+        if clip is not None:
+            logits = logits.clamp(-clip, clip)
+        return torch.log_softmax(logits, dim=-1)
+
+    # -- decoder ---------------------------------------------------------------------------------
+    @staticmethod
+    def _velocity_gaussian(raw: Tensor) -> BivariateGaussian:
+        """Per-step velocity Gaussian from the 5 decoder outputs (..., 5)."""
+        return BivariateGaussian(mu=raw[..., :2], sigma=torch.exp(raw[..., 2:4]), rho=torch.tanh(raw[..., 4]))
+
+    def _decode(self, x: Tensor, now_st: Tensor, agent: Tensor, latent: Tensor, pred_len: int,
+                generator: torch.Generator | None) -> Tensor:
+        """Raw per-step outputs (M, P, 5) of M decoder rows, row m decoding agent ``agent[m]`` of
+        ``x`` (R, 64) / ``now_st`` (R, 6) with latent value ``latent[m]``, feeding back one draw of
+        each step's velocity Gaussian.
+
+        The cell is ``nn.GRUCell``'s math written out so that the input projection of the constant
+        [z, x] part is computed once per agent and latent value instead of at every step (z is
+        one-hot, so its projection is a column of the weights); numerically it is the GRUCell on
+        [z, x, a_{t-1}]."""
+        k, x_dim = self.cfg.n_latent, x.shape[-1]
+        cell = self.dec_cell
+        w_ih, w_hh, b_ih, b_hh = cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh
+        w0 = self.dec_h0.weight  # (D, K + 64)
+        h = (x @ w0[:, k:].T + self.dec_h0.bias)[agent] + w0[:, :k].T[latent]  # (M, D) = dec_h0([z, x])
+        g_const = (x @ w_ih[:, k : k + x_dim].T + b_ih)[agent] + w_ih[:, :k].T[latent]  # (M, 3D)
+        w_a = w_ih[:, k + x_dim :].T  # (2, 3D) input weights of the fed-back velocity
+        a = self.dec_a0(now_st)[agent]  # (M, 2)
+        outs = []
+        for _ in range(pred_len):  # autoregressive over the horizon
+            g_in = torch.addmm(g_const, a, w_a)  # (M, 3D)
+            g_h = torch.addmm(b_hh, h, w_hh.T)  # (M, 3D)
+            i_r, i_z, i_n = g_in.chunk(3, dim=1)
+            h_r, h_z, h_n = g_h.chunk(3, dim=1)
+            reset, update = torch.sigmoid(i_r + h_r), torch.sigmoid(i_z + h_z)  # (M, D)
+            cand = torch.tanh(i_n + reset * h_n)  # (M, D)
+            h = cand + update * (h - cand)  # (M, D) = (1 - update) * cand + update * h
+            raw = self.dec_out(h)  # (M, 5)
+            a = self._velocity_gaussian(raw).sample(generator)  # (M, 2)
+            outs.append(raw)
+        return torch.stack(outs, dim=1)  # (M, P, 5)
+
+    @staticmethod
+    def _position_gaussian(raw: Tensor, last: Tensor, dt: float) -> BivariateGaussian:
+        """Single-integrator position Gaussian (..., P) from velocity outputs ``raw`` (..., P, 5)
+        and last observed positions ``last`` (..., 2)."""
+        vel = Trajectron._velocity_gaussian(raw)
+        mu = last[..., None, :] + torch.cumsum(vel.mu, dim=-2) * dt  # (..., P, 2)
+        sx, sy = vel.sigma[..., 0], vel.sigma[..., 1]  # (..., P)
+        var_x = torch.cumsum(sx**2, -1) * dt**2  # (..., P)
+        var_y = torch.cumsum(sy**2, -1) * dt**2
+        cov = torch.cumsum(vel.rho * sx * sy, -1) * dt**2
+        sigma = torch.stack([var_x, var_y], dim=-1).clamp(min=MIN_VARIANCE).sqrt()  # (..., P, 2)
+        rho_max = (1.0 - MIN_ONE_MINUS_RHO2) ** 0.5
+        rho = (cov / sigma.prod(-1)).clamp(-rho_max, rho_max)  # (..., P)
+        return BivariateGaussian(mu=mu, sigma=sigma, rho=rho)
+
+    # -- the interface ---------------------------------------------------------------------------
+    def _loss(self, batch: Batch) -> dict[str, Tensor]:
+        c = self.cfg
+        step = self.schedule_step + 1  # the released annealers are stepped before each loss
+        clip = self.z_logit_clip(step) if self.training else None
+        kl_weight = self.kl_weight(step)
+        rows = torch.nonzero(batch.is_target).flatten()  # (R,)
+        if len(rows) == 0:  # nothing to predict: a zero that keeps the graph
+            zero = self.dec_out.weight.sum() * 0.0
+            return {"loss": zero, "nll": zero.detach(), "kl": zero.detach(), "mi_p": zero.detach(),
+                    "kl_weight": torch.tensor(kl_weight)}
+        x, now_st = self._encode(batch, rows)  # (R, 64), (R, 6)
+        y_e = self._encode_future(batch, rows, now_st)  # (R, 128)
+        log_q = self._log_probs(self.q_z_xy, torch.cat([x, y_e], dim=-1), clip)  # (R, K)
+        log_p = self._log_probs(self.p_z_x, x, clip)  # (R, K)
+
+        k, n_rows = c.n_latent, len(rows)
+        agent = torch.arange(n_rows, device=x.device).repeat_interleave(k)  # (R*K,) row r*K + j: agent r ...
+        latent = torch.arange(k, device=x.device).repeat(n_rows)  # (R*K,) ... with latent value j
+        raw = self._decode(x, now_st, agent, latent, batch.pred_len, None)  # (R*K, P, 5)
+        raw = raw.view(n_rows, k, batch.pred_len, 5)  # (R, K, P, 5)
+        pos = self._position_gaussian(raw, batch.hist[rows, -1][:, None], batch.dt)  # (R, K, P)
+        log_n = -pos.nll(batch.fut[rows][:, None])  # (R, K, P)
+        log_py = torch.logsumexp(log_q[..., None] + log_n, dim=1).clamp(max=c.log_p_yt_max)  # (R, P)
+        fut_mask = batch.fut_mask[rows].to(log_py.dtype)  # (R, P)
+        log_lik = (log_py * fut_mask).sum(1).mean()
+
+        q = log_q.exp()  # (R, K)
+        kl = (q * (log_q - log_p)).sum(-1).mean()  # batch-mean KL(q || p)
+        p = log_p.exp()  # (R, K)
+        p_mean = p.mean(0)  # (K,)
+        mi_p = -torch.special.xlogy(p_mean, p_mean).sum() + (p * log_p).sum(-1).mean()  # H(mean p) - mean H(p)
+        loss = -(log_lik - kl_weight * kl.clamp(min=c.kl_min) + mi_p)
+        return {"loss": loss, "nll": -log_lik.detach(), "kl": kl.detach(), "mi_p": mi_p.detach(),
+                "kl_weight": torch.tensor(kl_weight)}
+
+    def _sample(self, batch: Batch, n: int, generator: torch.Generator | None) -> Tensor:
+        n_rows, pred_len = batch.n_agents, batch.pred_len
+        if n_rows == 0:
+            return batch.hist.new_zeros((n, 0, pred_len, 2))
+        rows = torch.arange(n_rows, device=batch.device)  # (A,)
+        x, now_st = self._encode(batch, rows)  # (A, 64), (A, 6)
+        log_p = self._log_probs(self.p_z_x, x, None)  # (A, K)
+        draws = torch.multinomial(log_p.exp(), n, replacement=True, generator=generator)  # (A, n) z ~ p(z|x)
+        latent = draws.T.reshape(-1)  # (n*A,) sample-major
+        agent = torch.arange(n_rows, device=x.device).repeat(n)  # (n*A,)
+        raw = self._decode(x, now_st, agent, latent, pred_len, generator)  # (n*A, P, 5)
+        vel = self._velocity_gaussian(raw).sample(generator)  # (n*A, P, 2) the returned draw
+        last = batch.hist[:, -1].repeat(n, 1)  # (n*A, 2)
+        pos = last[:, None] + torch.cumsum(vel, dim=1) * batch.dt  # (n*A, P, 2)
+        return pos.view(n, n_rows, pred_len, 2)

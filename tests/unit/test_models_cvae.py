@@ -1,0 +1,310 @@
+"""Shared layers (pvi.models.layers) and the cVAE / beta-cVAE ablations (pvi.models.cvae)."""
+from __future__ import annotations
+
+import dataclasses
+import io
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import MultivariateNormal, Normal, kl_divergence
+
+from pvi.data.schema import CLASS_ID
+from pvi.models import MODELS, Batch, build_model
+from pvi.models.cvae import CVAE
+from pvi.models.layers import (
+    AdditiveAttention,
+    BivariateGaussian,
+    MaskedEncoder,
+    WindowPadding,
+    future_velocity,
+    kl_diag_gaussian,
+    relative_last_positions,
+)
+from pvi.params import load_params
+from synth_windows import splits_for, straight_windows
+
+TINY = dict(latent_dim=4, embed_dim=8, hidden=16, class_dim=2, mlp_hidden=16)
+EGO = CLASS_ID["ego"]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models run fastest (and least disturbed by a loaded machine) on one thread."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def batch_of(n_windows: int = 4, agents: int = 3, seed: int = 0, **kw) -> Batch:
+    return Batch.from_windows(straight_windows(n_windows=n_windows, agents_per_window=agents, seed=seed, **kw), "leak_free")
+
+
+def seeded(method: str, cfg: dict, pp: bool, pv: bool, seed: int = 0):
+    torch.manual_seed(seed)
+    return build_model(method, cfg, pp, pv)
+
+
+def samples(model, batch: Batch, n: int = 6, seed: int = 3) -> torch.Tensor:
+    model.eval()
+    with torch.no_grad():
+        return model.sample(batch, n, torch.Generator().manual_seed(seed))
+
+
+def moved(batch: Batch, row: int, offset: tuple[float, float]) -> Batch:
+    """The batch with agent ``row`` translated by ``offset`` (its velocities unchanged)."""
+    d = torch.tensor(offset)
+    hist, fut = batch.hist.clone(), batch.fut.clone()
+    hist[row] += d
+    fut[row] += d
+    return dataclasses.replace(batch, hist=hist, fut=fut)
+
+
+def overfit(model, batch: Batch, steps: int, lr: float) -> tuple[dict, dict]:
+    """First and mean-of-last-10 loss terms of ``steps`` Adam steps on one batch."""
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    first, last = None, []
+    for _ in range(steps):
+        terms = model.loss(batch)
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+        vals = {k: float(v.detach()) for k, v in terms.items()}
+        first = first or vals
+        last.append(vals)
+    return first, {k: float(np.mean([v[k] for v in last[-10:]])) for k in first}
+
+
+def train_steps(model, batch: Batch, steps: int) -> None:
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(steps):
+        opt.zero_grad()
+        model.loss(batch)["loss"].backward()
+        opt.step()
+
+
+# -- layers -----------------------------------------------------------------------------------
+def test_bivariate_nll_matches_torch_and_samples_have_its_covariance():
+    mu = torch.tensor([[0.5, -1.0], [2.0, 0.0], [0.0, 0.0]])
+    sigma = torch.tensor([[1.0, 2.0], [0.3, 0.5], [1.5, 1.5]])
+    rho = torch.tensor([0.0, 0.8, -0.6])
+    g = BivariateGaussian(mu, sigma, rho)
+    y = torch.tensor([[1.0, 1.0], [2.2, -0.3], [-1.0, 2.0]])
+    for k in range(3):
+        cov = torch.tensor([[sigma[k, 0] ** 2, rho[k] * sigma[k, 0] * sigma[k, 1]],
+                            [rho[k] * sigma[k, 0] * sigma[k, 1], sigma[k, 1] ** 2]])
+        ref = -MultivariateNormal(mu[k], cov).log_prob(y[k])
+        assert g.nll(y)[k].item() == pytest.approx(ref.item(), rel=1e-5)
+    big = BivariateGaussian(torch.tensor([1.0, -2.0]).expand(100_000, 2), torch.tensor([2.0, 0.5]).expand(100_000, 2),
+                            torch.full((100_000,), 0.7))
+    s = big.sample(torch.Generator().manual_seed(0))  # (100000, 2)
+    np.testing.assert_allclose(s.mean(0).numpy(), [1.0, -2.0], atol=0.03)
+    np.testing.assert_allclose(torch.cov(s.T).numpy(), [[4.0, 0.7], [0.7, 0.25]], rtol=0.03, atol=0.01)
+
+
+def test_bivariate_from_raw_bounds_sigma_and_rho():
+    raw = torch.tensor([[0.0, 0.0, -50.0, 50.0, 30.0]])
+    g = BivariateGaussian.from_raw(raw, torch.zeros(1, 2), sigma_min=0.01, rho_max=0.95)
+    assert g.sigma[0, 0].item() == pytest.approx(0.01, abs=1e-6) and g.sigma[0, 1].item() == pytest.approx(50.01, rel=1e-5)
+    assert g.rho.item() == pytest.approx(0.95)
+
+
+def test_kl_diag_gaussian_matches_torch():
+    gen = torch.Generator().manual_seed(0)
+    mq, lq, mp, lp = (torch.randn(5, 3, generator=gen) for _ in range(4))
+    ref = kl_divergence(Normal(mq, (0.5 * lq).exp()), Normal(mp, (0.5 * lp).exp())).sum(-1)
+    torch.testing.assert_close(kl_diag_gaussian(mq, lq, mp, lp), ref)
+    assert kl_diag_gaussian(mq, lq, mq, lq).abs().max().item() < 1e-6
+
+
+def test_masked_encoder_ignores_masked_steps_and_fast_path_agrees():
+    torch.manual_seed(0)
+    enc = MaskedEncoder(4, 8, 16, 2)
+    x = torch.randn(3, 5, 4)
+    cls = torch.tensor([1, 2, 1])
+    full = enc(x, torch.ones(3, 5, dtype=torch.bool), cls)  # fast path
+    mask = torch.ones(3, 5, dtype=torch.bool)
+    mask[1, :2] = False  # agent 1 appears at step 2
+    mask[2] = False  # agent 2 never observed
+    loop = enc(x, mask, cls)  # masked loop
+    torch.testing.assert_close(loop[0], full[0])  # same math on both paths
+    x2 = x.clone()
+    x2[1, :2] = 99.0  # garbage at masked steps
+    torch.testing.assert_close(enc(x2, mask, cls), loop)
+    torch.testing.assert_close(loop[1], enc(x[1:2, 2:], torch.ones(1, 3, dtype=torch.bool), cls[1:2])[0])
+    assert (loop[2] == 0).all()
+    assert not torch.allclose(loop[1], full[1])
+
+
+def test_future_velocity_hand_computed():
+    b = batch_of(1, 1, pred_len=3)
+    fut_mask = b.fut_mask.clone()
+    fut_mask[1, 1] = False
+    b = dataclasses.replace(b, fut_mask=fut_mask)
+    vel, mask = future_velocity(b)
+    assert mask[1].tolist() == [True, False, False]  # step 2 missing: steps 2 and 3 lack an endpoint
+    true_v = b.vel[1, -1]  # straight tracks: constant velocity
+    torch.testing.assert_close(vel[1, 0], true_v, atol=1e-4, rtol=1e-4)
+    assert (vel[1, 1:] == 0).all()
+
+
+def test_window_padding_round_trip_order_and_pairs():
+    start = torch.tensor([0, 3, 5])
+    pad = WindowPadding(start, order=torch.tensor([1, 0, 1, 1, 0]))  # rows 1 and 4 first in their windows
+    assert pad.slot.tolist() == [1, 0, 2, 1, 0] and pad.n_slots == 3
+    assert pad.valid.tolist() == [[True, True, True], [True, True, False]]
+    x = torch.arange(5.0)[:, None]
+    torch.testing.assert_close(pad.unpad(pad.pad(x)), x)
+    assert pad.pad(x)[0, :, 0].tolist() == [1.0, 0.0, 2.0]
+    m = torch.arange(25.0).view(5, 5)
+    pp = pad.pad_pairs(m)
+    assert pp[0, 0, 1].item() == m[1, 0].item() and pp[1, 0, 1].item() == m[4, 3].item()
+    assert pp[1, 2].abs().sum() == 0 and pp[1, :, 2].abs().sum() == 0  # empty slot
+    assert WindowPadding(start).slot.tolist() == [0, 1, 2, 0, 1]
+
+
+def test_additive_attention_masks_and_nobody_slot():
+    torch.manual_seed(0)
+    att = AdditiveAttention(4, 4, 2, 8)
+    x = torch.randn(1, 3, 4)
+    rel = relative_last_positions(torch.randn(1, 3, 2))  # (1, 3, 3, 2)
+    assert rel[0, 0, 2].tolist() == pytest.approx((rel[0, 2, 0] * -1).tolist())
+    mask = torch.tensor([[[False, True, True], [False, False, False], [True, False, False]]])
+    w = att.weights(x, x, rel, mask)  # (1, 3, 3)
+    assert (w[~mask] == 0).all() and (w[mask] > 0).all()
+    assert (w.sum(-1) < 1).all()  # the nobody slot keeps some weight
+    assert (att(x, x, rel, mask, torch.randn(1, 3, 5))[0, 1] == 0).all()  # no allowed key: zero context
+    rel2 = rel.clone()
+    rel2[0, 2, 0] += 1.0  # the only neighbour of agent 2 moves: its weight changes
+    assert att.weights(x, x, rel2, mask)[0, 2, 0] != w[0, 2, 0]
+
+
+# -- cVAE / beta-cVAE -------------------------------------------------------------------------
+def test_registry_params_and_flags():
+    assert MODELS["cvae"] is CVAE and MODELS["beta_cvae"] is CVAE
+    params = load_params()["models"]
+    assert build_model("cvae", params["cvae"], False, False).cfg.beta == 1.0
+    assert build_model("beta_cvae", params["beta_cvae"], False, False).cfg.beta == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="no interactions"):
+        build_model("cvae", {}, True, False)
+    with pytest.raises(ValueError, match="no interactions"):
+        build_model("beta_cvae", {}, False, True)
+    with pytest.raises(ValueError, match=r"loss_classes has unknown class\(es\) \['car'\]"):
+        build_model("cvae", {"loss_classes": ["car"]}, False, False)
+    with pytest.raises(ValueError, match="visual 'camera' not supported"):
+        build_model("cvae", {}, False, False, visual="camera")
+
+
+@pytest.mark.parametrize("method", ["cvae", "beta_cvae"])
+def test_paper_default_config_shapes(method):
+    params = load_params()["models"][method]
+    model = seeded(method, params, False, False)
+    assert model.encoder.embed.in_features == 4 and model.encoder.embed.out_features == 32
+    assert model.encoder.lstm.hidden_size == 128 and model.decoder.lstm.hidden_size == 128
+    assert model.prior[-1].out_features == 64 and model.posterior[0].in_features == 128
+    for obs_len, pred_len, dt in ((5, 30, 0.1), (10, 6, 0.5)):
+        b = batch_of(3, 4, obs_len=obs_len, pred_len=pred_len, dt=dt)
+        terms = model.loss(b)
+        assert set(terms) == {"loss", "nll", "kl", "ade"} and all(v.shape == () for v in terms.values())
+        assert torch.isfinite(terms["loss"]) and terms["kl"] >= 0
+        out = samples(model, b, n=7)
+        assert out.shape == (7, b.n_agents, pred_len, 2)
+        ego = b.cls == EGO
+        assert torch.isnan(out[:, ego]).all() and torch.isfinite(out[:, ~ego]).all()
+
+
+def test_samples_differ_are_seeded_and_never_read_the_future():
+    model = seeded("beta_cvae", TINY, False, False)
+    b = batch_of()
+    out = samples(model, b, n=5)
+    tgt = b.is_target
+    assert (out[:, tgt] - out[:1, tgt]).abs().amax(dim=(1, 2, 3))[1:].min() > 1e-4  # 5 different futures
+    torch.testing.assert_close(samples(model, b, n=5), out, equal_nan=True)  # same generator seed, same samples
+    blind = dataclasses.replace(b, fut=torch.full_like(b.fut, float("nan")), fut_mask=torch.zeros_like(b.fut_mask))
+    torch.testing.assert_close(samples(model, blind, n=5), out, equal_nan=True)
+    assert not torch.allclose(samples(model, b, n=5, seed=4)[:, tgt], out[:, tgt])
+    noisy = seeded("beta_cvae", {**TINY, "sample_noise": True}, False, False)
+    assert not torch.allclose(samples(noisy, b, n=5)[:, tgt], out[:, tgt])
+
+
+def test_masked_history_gives_finite_loss_and_samples():
+    b = batch_of()
+    mask = b.hist_mask.clone()
+    mask[1, :3] = False
+    mask[2, :4] = False
+    fut_mask = b.fut_mask.clone()
+    fut_mask[3, 10:] = False
+    b = dataclasses.replace(b, hist_mask=mask, fut_mask=fut_mask)
+    model = seeded("cvae", TINY, False, False)
+    assert torch.isfinite(model.loss(b)["loss"])
+    assert torch.isfinite(samples(model, b)[:, b.cls != EGO]).all()
+
+
+def test_overfits_eight_windows():
+    model = seeded("beta_cvae", TINY, False, False)
+    first, last = overfit(model, batch_of(8, 3), steps=150, lr=1e-2)
+    assert first["loss"] > 0 and last["loss"] < 0.5 * first["loss"]
+    assert last["ade"] < 0.5 * first["ade"]
+
+
+def test_no_interactions_moving_other_agents_changes_nothing():
+    model = seeded("cvae", TINY, False, False)
+    b = batch_of(2, 3)
+    base = samples(model, b)
+    for row in (0, 2):  # the ego (removed) and another pedestrian
+        out = samples(model, moved(b, row, (4.0, -3.0)))
+        torch.testing.assert_close(out[:, 1], base[:, 1])
+
+
+def test_same_seed_same_weights_after_ten_steps_and_state_dict_round_trip():
+    b = batch_of()
+    a, c, other = (seeded("cvae", TINY, False, False, seed=s) for s in (1, 1, 2))
+    for m, s in ((a, 7), (c, 7), (other, 8)):
+        torch.manual_seed(s)
+        train_steps(m, b, 10)
+    for k, v in a.state_dict().items():
+        torch.testing.assert_close(v, c.state_dict()[k], rtol=0, atol=0)
+    assert any(not torch.equal(v, other.state_dict()[k]) for k, v in a.state_dict().items())
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    fresh = seeded("cvae", TINY, False, False, seed=9)
+    fresh.load_state_dict(torch.load(buf, weights_only=True))
+    torch.testing.assert_close(samples(fresh, b), samples(a, b), rtol=0, atol=0, equal_nan=True)
+
+
+def test_training_hook_decays_lr_per_step_and_clips():
+    model = seeded("cvae", {**TINY, "lr_decay_per_step": 0.5}, False, False)
+    opts = model.configure_optimizers(_train_cfg(lr=0.004, grad_clip_norm=1e-3))
+    b = batch_of(1, 1)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    terms = model.training_step(b, opts, 3)
+    assert opts["adam"].param_groups[0]["lr"] == pytest.approx(0.0005) and terms["lr"].item() == pytest.approx(0.0005)
+    assert not terms["loss"].requires_grad and {"nll", "kl", "ade"} <= set(terms)
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])).item() <= 1e-3 * 1.001
+    assert any(not torch.equal(v, model.state_dict()[k]) for k, v in before.items())
+    assert model.training_step(b, opts, 0)["lr"].item() == pytest.approx(0.004)  # from the step, not a counter
+
+
+def test_fit_trains_through_the_hook(tmp_path):
+    from pvi.train.loop import fit
+
+    w = straight_windows(n_windows=6, seed=5)
+    splits = splits_for(w, {"s0": "train", "s1": "val", "s2": "test"})
+    tr, va = w.split("train", splits), w.split("val", splits)
+    model = seeded("beta_cvae", TINY, False, False)
+    res = fit(model, tr, va, _train_cfg(epochs=2), protocol="leak_free", select_split="val", seed=1,
+              out_dir=tmp_path, fingerprint="f")
+    assert res.finished and len(res.history) == 2
+    lrs = [h["train/lr"] for h in res.history]
+    assert lrs[0] == pytest.approx(0.003) and lrs[1] < lrs[0]  # decayed per step, logged per epoch
+    assert (tmp_path / "model.pt").exists()
+
+
+def _train_cfg(**kw):
+    from pvi.train.loop import TrainConfig
+
+    base = dict(device="cpu", epochs=1, batch_size=2, lr=0.003, grad_clip_norm=None, val_n_samples=3, val_horizons_s=[1.0, 3.0])
+    return TrainConfig(**{**base, **kw})

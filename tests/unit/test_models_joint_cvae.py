@@ -1,0 +1,191 @@
+"""Joint-beta-cVAE (pvi.models.joint_cvae): shapes, the autoregressive chain, P-P / P-V flags."""
+from __future__ import annotations
+
+import dataclasses
+import io
+
+import pytest
+import torch
+
+from pvi.models import MODELS, Batch, build_model
+from pvi.models.joint_cvae import JointCVAE
+from pvi.params import load_params
+from test_models_cvae import EGO, TINY, batch_of, moved, one_thread, overfit, samples, seeded, train_steps  # noqa: F401
+
+JTINY = {**TINY, "attn_hidden": 8}
+M = "joint_beta_cvae"
+PED, OTHER = 1, 2  # rows of window 0 (row 0 is the ego)
+
+
+def changed(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max().detach())
+
+
+def ped_view(model, b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """Agent PED's samples relative to its last position (n, pred_len, 2) and its prior latents
+    (n, L), both drawn with the same generator seed."""
+    rel = samples(model, b)[:, PED] - b.hist[PED, -1]
+    inp, _ = model.inputs(b)
+    with torch.no_grad():
+        z = model.latents_prior(inp, model.encode(inp), 6, torch.Generator().manual_seed(3))  # (n, A', L)
+    row = int(torch.nonzero(inp.rows == b.rows[PED])[0, 0])
+    return rel, z[:, row]
+
+
+def assert_moves(model, b: Batch, b_moved: Batch, expect: bool) -> None:
+    (rel, z), (rel2, z2) = ped_view(model, b), ped_view(model, b_moved)
+    if expect:  # small at initialisation, but a blocked path gives bit-identical outputs (below)
+        assert changed(z, z2) > 1e-6 and changed(rel, rel2) > 1e-6
+    else:
+        torch.testing.assert_close(rel2, rel, rtol=0, atol=0)
+        torch.testing.assert_close(z2, z, rtol=0, atol=0)
+
+
+def test_registry_params_and_visual():
+    assert MODELS[M] is JointCVAE
+    cfg = build_model(M, load_params()["models"][M], True, True).cfg
+    assert cfg.beta == pytest.approx(0.1) and "ego" in cfg.loss_classes
+    with pytest.raises(ValueError, match="visual 'camera' not supported"):
+        build_model(M, {}, True, True, visual="camera")
+
+
+@pytest.mark.parametrize("pv", [True, False])
+def test_paper_default_config_shapes(pv):
+    model = seeded(M, load_params()["models"][M], True, pv)
+    for mlp in (model.prior, model.posterior):  # appendix: MLP 416 -> 128 -> 64
+        assert [mlp[0].in_features, mlp[0].out_features, mlp[-1].out_features] == [416, 128, 64]
+    assert model.social.q.out_features == 64 and model.prior_attn.q.out_features == 64
+    for obs_len, pred_len, dt in ((5, 30, 0.1), (10, 6, 0.5)):
+        b = batch_of(3, 7, obs_len=obs_len, pred_len=pred_len, dt=dt)
+        terms = model.loss(b)
+        assert set(terms) == {"loss", "nll", "kl", "ade"} and torch.isfinite(terms["loss"]) and terms["kl"] >= 0
+        out = samples(model, b, n=4)
+        assert out.shape == (4, b.n_agents, pred_len, 2)
+        ego = b.cls == EGO
+        assert torch.isfinite(out[:, ~ego]).all()
+        assert torch.isfinite(out[:, ego]).all() if pv else torch.isnan(out[:, ego]).all()
+
+
+def test_samples_differ_are_seeded_and_never_read_the_future():
+    model = seeded(M, JTINY, True, True)
+    b = batch_of()
+    out = samples(model, b, n=5)
+    tgt = b.is_target
+    assert (out[:, tgt] - out[:1, tgt]).abs().amax(dim=(1, 2, 3))[1:].min() > 1e-4  # 5 different futures
+    torch.testing.assert_close(samples(model, b, n=5), out)
+    blind = dataclasses.replace(b, fut=torch.full_like(b.fut, float("nan")), fut_mask=torch.zeros_like(b.fut_mask))
+    torch.testing.assert_close(samples(model, blind, n=5), out)  # the ego's future included
+
+
+def test_overfits_eight_windows():
+    model = seeded(M, JTINY, True, True)
+    first, last = overfit(model, batch_of(8, 3), steps=150, lr=1e-2)
+    assert first["loss"] > 0 and last["loss"] < 0.5 * first["loss"]
+    assert last["ade"] < 0.5 * first["ade"]
+
+
+@pytest.mark.parametrize("pp", [False, True])
+def test_pv_moving_the_ego_changes_a_pedestrian_only_with_pv(pp):
+    b = batch_of(2, 3)
+    ego_moved = moved(b, 0, (3.0, -4.0))
+    assert_moves(seeded(M, JTINY, pp, True), b, ego_moved, expect=True)
+    assert_moves(seeded(M, JTINY, pp, False), b, ego_moved, expect=False)
+
+
+@pytest.mark.parametrize("pv", [False, True])
+def test_pp_moving_another_pedestrian_changes_nothing_without_pp(pv):
+    b = batch_of(2, 3)
+    other_moved = moved(b, OTHER, (3.0, -4.0))
+    assert_moves(seeded(M, JTINY, False, pv), b, other_moved, expect=False)
+    with_pp = seeded(M, JTINY, True, pv)
+    assert_moves(with_pp, b, other_moved, expect=True)
+    # windows never inform each other
+    torch.testing.assert_close(samples(with_pp, b)[:, 4:], samples(with_pp, other_moved)[:, 4:], rtol=0, atol=0, equal_nan=True)
+
+
+def test_ego_future_is_a_training_target_only_with_pv():
+    b = batch_of(2, 3)
+    fut = b.fut.clone()
+    fut[0] += torch.linspace(0, 5, b.pred_len)[:, None]  # the ego brakes differently
+    other = dataclasses.replace(b, fut=fut)
+    for pv in (True, False):
+        model = seeded(M, JTINY, True, pv)
+        torch.manual_seed(0)
+        nll = model.loss(b)["nll"]
+        torch.manual_seed(0)
+        nll_other = model.loss(other)["nll"]
+        assert (abs(float(nll - nll_other)) > 1e-3) == pv
+
+
+def test_ego_takes_the_first_slot():
+    b = batch_of(2, 3)
+    perm = torch.tensor([2, 0, 1, 3, 5, 7, 4, 6])  # the ego is row 1 of window 0 and row 2 of window 1
+    fields = {f.name: getattr(b, f.name)[perm] for f in dataclasses.fields(b) if f.name not in ("window_start", "dt")}
+    shuffled = dataclasses.replace(b, **fields)
+    model = seeded(M, JTINY, True, True)
+    sc = model.scene(shuffled, model.encode(shuffled))
+    ego = shuffled.cls == EGO
+    assert ego.tolist() == [False, True, False, False, False, False, True, False]
+    assert sc.pad.slot.tolist() == [1, 0, 2, 3, 1, 2, 0, 3]  # the ego first, then row order
+    # every weight on a later (or the same) slot is zero: the chain is autoregressive
+    assert (torch.triu(sc.w_prior[0]) == 0).all() and (torch.triu(sc.w_post[0]) == 0).all()
+
+
+def test_chain_is_causal_over_slots():
+    model = seeded(M, JTINY, True, True)
+    b = batch_of(3, 4)
+    sc = model.scene(b, model.encode(b))
+    own = torch.cat([sc.x, sc.own], -1)
+    z, mu, _ = model.chain(model.prior, own, sc.w_prior, sc.x, torch.Generator().manual_seed(0))
+    own2 = own.clone()
+    own2[:, 3:] += 1.0  # change what slots 3.. see
+    z2, mu2, _ = model.chain(model.prior, own2, sc.w_prior, sc.x, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(z2[:, :3], z[:, :3])
+    assert changed(mu2[:, 3:], mu[:, 3:]) > 1e-4
+    # the prior of slot k depends on the latents drawn before it
+    z3, mu3, _ = model.chain(model.prior, own, sc.w_prior, sc.x, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(mu3[:, 0], mu[:, 0])
+    assert changed(mu3[:, 1:], mu[:, 1:]) > 1e-5
+    # training's teacher-forced prior (used in the KL) is the prior the chain samples from
+    mu_tf, logvar_tf = model.prior_given(sc, z)
+    _, mu_c, logvar_c = model.chain(model.prior, own, sc.w_prior, sc.x, torch.Generator().manual_seed(0))
+    valid = sc.pad.valid
+    torch.testing.assert_close(mu_tf[valid], mu_c[valid])
+    torch.testing.assert_close(logvar_tf[valid], logvar_c[valid])
+
+
+def test_same_seed_same_weights_after_ten_steps_and_state_dict_round_trip():
+    b = batch_of()
+    a, c, other = (seeded(M, JTINY, True, True, seed=s) for s in (1, 1, 2))
+    for m in (a, c, other):
+        torch.manual_seed(7)
+        train_steps(m, b, 10)
+    for k, v in a.state_dict().items():
+        torch.testing.assert_close(v, c.state_dict()[k], rtol=0, atol=0)
+    assert any(not torch.equal(v, other.state_dict()[k]) for k, v in a.state_dict().items())
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    fresh = seeded(M, JTINY, True, True, seed=9)
+    fresh.load_state_dict(torch.load(buf, weights_only=True))
+    torch.testing.assert_close(samples(fresh, b), samples(a, b), rtol=0, atol=0)
+
+
+def test_uneven_windows_and_masked_history():
+    w_big, w_small = batch_of(1, 5, seed=1), batch_of(1, 1, seed=2)
+    fields = {f.name: torch.cat([getattr(w_big, f.name), getattr(w_small, f.name)])
+              for f in dataclasses.fields(w_big) if f.name not in ("window_start", "dt")}
+    b = dataclasses.replace(w_big, window_start=torch.tensor([0, 6, 8]), **fields)
+    mask = b.hist_mask.clone()
+    mask[2, :3] = False
+    b = dataclasses.replace(b, hist_mask=mask)
+    model = seeded(M, JTINY, True, True)
+    assert torch.isfinite(model.loss(b)["loss"])
+    out = samples(model, b)
+    assert out.shape == (6, 8, b.pred_len, 2) and torch.isfinite(out).all()
+    # pv false: the one-agent window keeps its pedestrian, the windows stay separate
+    no_ego = seeded(M, JTINY, True, False)
+    assert torch.isfinite(no_ego.loss(b)["loss"])
+    assert torch.isfinite(samples(no_ego, b)[:, b.cls != EGO]).all()
+    only_ego = b.select_agents(b.cls == EGO)  # pv false leaves nobody at all
+    assert torch.isnan(samples(no_ego, only_ego)).all()

@@ -1,0 +1,317 @@
+"""Social-GAN: shapes, sampling, information flow (pp / pv), the variety loss, the GAN training
+hook through the training loop (including kill + resume), determinism and state_dict round trips.
+
+The ``check_*`` helpers are shared with test_models_sophie.py (SoPhie is a SocialGAN subclass)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pvi.data.schema import CLASS_ID
+from pvi.models import Batch, build_model
+from pvi.models.layers import future_velocity
+from pvi.models.social_gan import SocialGAN, SocialGANConfig
+from pvi.train.loop import CHECKPOINT, MODEL_FILE, TrainConfig, fit
+from synth_windows import splits_for, straight_windows
+
+EGO, PED = CLASS_ID["ego"], CLASS_ID["ped"]
+
+
+@pytest.fixture(autouse=True)
+def single_thread():
+    """Tiny models: one intra-op thread is fastest, and robust on a loaded machine (OpenMP
+    barriers of 2 threads competing with other processes slow small LSTMs down 10-100x)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# tiny sizes for the tests whose assertion does not depend on size
+TINY = dict(embedding_dim=8, encoder_h_dim=16, decoder_h_dim=16, mlp_dim=16, bottleneck_dim=8,
+            pool_hidden_dim=16, noise_dim=4, disc_h_dim=16, best_k=4)
+
+
+def train_cfg(**kw) -> TrainConfig:
+    base = dict(device="cpu", epochs=2, batch_size=4, lr=1e-3, grad_clip_norm=None, val_n_samples=3, val_horizons_s=[1.0])
+    return TrainConfig(**{**base, **kw})
+
+
+def batch_of(w) -> Batch:
+    return Batch.from_windows(w, "leak_free")
+
+
+def masked_history(w, seed: int = 0):
+    """``w`` with part of every non-ego history missing (nuScenes-like: agents appear late)."""
+    rng = np.random.default_rng(seed)
+    first = rng.integers(0, w.obs_len - 1, size=w.n_agents)  # first observed step
+    first[w.cls == EGO] = 0
+    w.hist_mask[:] = np.arange(w.obs_len)[None] >= first[:, None]
+    w.hist[~w.hist_mask] = 0.0
+    for f in w.feats.values():
+        f[~w.hist_mask] = 0.0
+    return w
+
+
+def draw(model, batch: Batch, n: int = 4, seed: int = 0) -> torch.Tensor:
+    with torch.no_grad():
+        return model.sample(batch, n, generator=torch.Generator().manual_seed(seed))
+
+
+def moved(w, row: int, offset=(2.0, -1.5)):
+    """A copy of ``w`` with agent ``row`` translated (history and future)."""
+    import copy
+
+    w2 = copy.deepcopy(w)
+    w2.hist[row] += np.asarray(offset, np.float32) * w2.hist_mask[row][:, None]
+    w2.fut[row] += np.asarray(offset, np.float32) * w2.fut_mask[row][:, None]
+    return w2
+
+
+# -- shared checks (also used by test_models_sophie.py) ----------------------------------------
+def check_default_shapes(method: str, cfg: dict) -> None:
+    """Paper-size model on Euro-PVI-like and nuScenes-like (masked history) windows."""
+    for kw, mask in ((dict(obs_len=5, pred_len=30, dt=0.1), False), (dict(obs_len=10, pred_len=6, dt=0.5), True)):
+        w = straight_windows(n_windows=3, agents_per_window=4, **kw)
+        b = batch_of(masked_history(w) if mask else w)
+        for pv in (True, False):
+            torch.manual_seed(0)
+            model = build_model(method, cfg, pp=True, pv=pv)
+            terms = model.loss(b)
+            assert set(terms) == {"loss", "variety", "g_adv"} and all(torch.isfinite(v) for v in terms.values())
+            s = draw(model, b, 5)
+            assert s.shape == (5, b.n_agents, b.pred_len, 2)
+            ego = b.cls == EGO
+            assert torch.isfinite(s[:, ~ego]).all()
+            assert torch.isnan(s[:, ego]).all() != pv  # pv false: ego rows are not predicted
+            assert torch.isfinite(model.discriminator_loss(b))
+
+
+def check_sampling(model) -> None:
+    """n different futures; the same generator seed gives the same ones; the future is never read."""
+    w = straight_windows(n_windows=3, agents_per_window=3)
+    b = batch_of(w)
+    s = draw(model, b, 6)
+    finals = s[:, b.is_target, -1].permute(1, 0, 2)  # (T, 6, 2)
+    pair = torch.cdist(finals, finals)  # (T, 6, 6)
+    assert (pair + torch.eye(6) > 1e-6).all()  # pairwise different futures for every target
+    torch.testing.assert_close(s, draw(model, b, 6), rtol=0, atol=0)
+    assert not torch.equal(s, draw(model, b, 6, seed=1))
+    b.fut.fill_(float("nan"))  # sample must not read the ground truth
+    b.fut_mask.fill_(False)
+    torch.testing.assert_close(draw(model, b, 6), s, rtol=0, atol=0)
+
+
+def check_information_flow(method: str, cfg: dict) -> None:
+    """Moving the ego changes a pedestrian's samples iff pv; moving another pedestrian iff pp."""
+    w = straight_windows(n_windows=2, agents_per_window=3, seed=3)  # rows: ego ped bike ped | ...
+    ego, ped, other = 0, 1, 3
+    assert w.cls[ego] == EGO and w.cls[ped] == PED and w.cls[other] == PED
+    for pp in (False, True):
+        for pv in (False, True):
+            torch.manual_seed(0)
+            model = build_model(method, cfg, pp=pp, pv=pv)
+            base = draw(model, batch_of(w))[:, ped]
+            by_ego = draw(model, batch_of(moved(w, ego)))[:, ped]
+            by_other = draw(model, batch_of(moved(w, other)))[:, ped]
+            assert (not torch.equal(base, by_ego)) == pv, (pp, pv)
+            assert (not torch.equal(base, by_other)) == pp, (pp, pv)
+            # the other window never matters
+            far = draw(model, batch_of(moved(w, 5)))[:, ped]  # a pedestrian of window 1
+            torch.testing.assert_close(far, base, rtol=0, atol=0)
+
+
+def check_row_order_invariance(method: str, cfg: dict) -> None:
+    """Permuting the agent rows inside a window permutes the predictions (per-window noise kept)."""
+    w = straight_windows(n_windows=1, agents_per_window=4, seed=7)
+    perm = np.array([2, 0, 4, 1, 3])
+    w2 = w.select(np.array([0]))  # a copy
+    for name in ("hist", "hist_mask", "fut", "fut_mask", "cls", "is_target"):
+        setattr(w2, name, getattr(w, name)[perm])
+    w2.feats = {k: v[perm] for k, v in w.feats.items()}
+    torch.manual_seed(0)
+    model = build_model(method, cfg, pp=True, pv=True)
+    a, b = draw(model, batch_of(w)), draw(model, batch_of(w2))
+    torch.testing.assert_close(b, a[:, perm], rtol=1e-5, atol=1e-5)
+
+
+def check_overfits(method: str, cfg: dict, steps: int) -> None:
+    """The variety (best-of-k) loss drops by at least half on 8 windows; the total too."""
+    w = straight_windows(n_windows=8, agents_per_window=3, pred_len=12, seed=1)
+    b = batch_of(w)
+    torch.manual_seed(0)
+    model = build_model(method, cfg, pp=True, pv=True)
+    opts = model.configure_optimizers(train_cfg(lr=3e-3))
+    first = model.training_step(b, opts, 0)
+    for step in range(1, steps):
+        last = model.training_step(b, opts, step)
+    assert set(last) == {"loss", "variety", "g_adv", "d_loss"}
+    assert last["variety"] < 0.5 * first["variety"], (first, last)
+    assert last["loss"] < 0.5 * first["loss"], (first, last)
+
+
+def check_seeded_training(method: str, cfg: dict) -> None:
+    """Same seed -> same weights after 10 steps (another seed -> others); state_dict round trip."""
+
+    def trained(seed: int):
+        torch.manual_seed(seed)
+        model = build_model(method, cfg, pp=True, pv=True)
+        opts = model.configure_optimizers(train_cfg())
+        b = batch_of(straight_windows(n_windows=4, agents_per_window=3, pred_len=8))
+        for step in range(10):
+            model.training_step(b, opts, step)
+        return model
+
+    a, b, c = trained(5), trained(5), trained(6)
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+    assert any(not torch.equal(v, c.state_dict()[k]) for k, v in a.state_dict().items())
+    return a
+
+
+def check_state_dict_round_trip(method: str, cfg: dict, model, tmp_path) -> None:
+    torch.save(model.state_dict(), tmp_path / "m.pt")
+    torch.manual_seed(123)
+    fresh = build_model(method, cfg, pp=True, pv=True)
+    fresh.load_state_dict(torch.load(tmp_path / "m.pt", weights_only=True))
+    b = batch_of(straight_windows(n_windows=2))
+    torch.testing.assert_close(draw(fresh, b), draw(model, b), rtol=0, atol=0)
+
+
+def check_loop_resume(method: str, cfg: dict, tmp_path) -> None:
+    """Through ``fit`` (the training hook): a run killed after epoch 1 resumes to the same weights."""
+    w = straight_windows(n_windows=9, agents_per_window=2, pred_len=10, seed=5)
+    splits = splits_for(w, {"s0": "train", "s1": "val", "s2": "test"})
+    train_w, val_w = w.split("train", splits), w.split("val", splits)
+
+    def run(out, stop_after=None):
+        torch.manual_seed(11)
+        model = build_model(method, cfg, pp=True, pv=True)
+        res = fit(model, train_w, val_w, train_cfg(epochs=2, batch_size=2), protocol="leak_free", select_split="val",
+                  seed=3, out_dir=out, fingerprint="fp", stop_after=stop_after)
+        return model, res
+
+    full_model, full = run(tmp_path / "full")
+    assert full.finished and {"train/loss", "train/variety", "train/g_adv", "train/d_loss"} <= set(full.history[0])
+    _, part = run(tmp_path / "resumed", stop_after=1)
+    assert not part.finished
+    ckpt = torch.load(tmp_path / "resumed" / CHECKPOINT, weights_only=True)
+    assert set(ckpt["optimizer"]) == {"discriminator", "generator"}
+    resumed_model, resumed = run(tmp_path / "resumed")
+    assert resumed.history == full.history
+    saved_full = torch.load(tmp_path / "full" / MODEL_FILE, weights_only=True)
+    saved_resumed = torch.load(tmp_path / "resumed" / MODEL_FILE, weights_only=True)
+    for k, v in saved_full.items():
+        assert torch.equal(v, saved_resumed[k]), k
+
+
+# -- Social-GAN ----------------------------------------------------------------------------------
+def test_default_config_shapes():
+    assert SocialGANConfig().encoder_h_dim == 32 and SocialGANConfig().best_k == 20
+    check_default_shapes("social_gan", {})
+
+
+def test_sampling():
+    torch.manual_seed(0)
+    check_sampling(build_model("social_gan", TINY, pp=True, pv=True))
+
+
+def test_information_flow_follows_pp_and_pv():
+    check_information_flow("social_gan", {})  # paper sizes: with 8 pooled dims an agent may win no max
+
+
+def test_row_order_invariance():
+    check_row_order_invariance("social_gan", TINY)
+
+
+def test_overfits_eight_windows():
+    check_overfits("social_gan", {**TINY, "encoder_h_dim": 32, "decoder_h_dim": 32}, steps=200)
+
+
+def test_seeded_training_and_state_dict_round_trip(tmp_path):
+    model = check_seeded_training("social_gan", TINY)
+    check_state_dict_round_trip("social_gan", TINY, model, tmp_path)
+
+
+def test_fit_through_the_hook_resumes(tmp_path):
+    check_loop_resume("social_gan", TINY, tmp_path)
+
+
+def test_variety_loss_is_the_per_window_best_of_k():
+    """Hand-computed: per window, the minimum over k of the summed squared velocity errors of its
+    targets, divided by their number of future steps, summed over windows; the ego does not count.
+    The second decode (with gradient) gets the noise of each window's best sample and the last."""
+    w = straight_windows(n_windows=2, agents_per_window=2, pred_len=3, dt=0.5, seed=2)  # rows: e p b | e p b
+    b = batch_of(w)
+    model = build_model("social_gan", {**TINY, "best_k": 3}, pp=True, pv=True)
+    true_v = torch.as_tensor(np.diff(np.concatenate([w.hist[:, -1:], w.fut], 1), axis=1) / w.dt)  # (A, 3, 2)
+    e = torch.tensor([[9.0, 1.0, 2.0, 9.0, 0.5, 0.5],  # (k, A) error added to every step and coordinate
+                      [9.0, 0.0, 3.0, 9.0, 1.0, 1.0],
+                      [0.0, 2.0, 0.0, 0.0, 0.0, 2.0]])
+    fake = true_v[None] + e[:, :, None, None]  # (k, A, 3, 2)
+    rows = torch.arange(b.n_agents)
+    noises = []
+
+    def decode(batch, ctx, z):  # a decoder that maps sample k's noise to fake[k]
+        if not noises:
+            noises.append(z)
+            return fake
+        k_of = (z[:, None] == noises[0][None]).all(-1).to(torch.int64).argmax(1)  # (m, A) sample of each noise row
+        noises.append(k_of)
+        return fake[k_of, rows]
+
+    model.decode = decode
+    terms = model.loss(b)
+    # window 0 (targets 1, 2): sums 6 * (1 + 4) = 30, 6 * (0 + 9) = 54, 6 * (4 + 0) = 24 -> 24 (sample 2)
+    # window 1 (targets 4, 5): 6 * (0.25 + 0.25) = 3, 6 * (1 + 1) = 12, 6 * (0 + 4) = 24 -> 3 (sample 0)
+    assert terms["variety"].item() == pytest.approx(24 / 6 + 3 / 6, rel=1e-5)
+    assert noises[1].tolist() == [[2, 2, 2, 0, 0, 0], [2] * 6]  # [best of the agent's window, last]
+
+
+def test_config_and_train_errors():
+    with pytest.raises(ValueError, match="noise_mix_type 'ped' unknown"):
+        build_model("social_gan", {"noise_mix_type": "ped"}, True, True)
+    with pytest.raises(ValueError, match="must exceed noise_dim"):
+        build_model("social_gan", {"decoder_h_dim": 8, "noise_dim": 8}, True, True)
+    model = build_model("social_gan", TINY, True, True)
+    with pytest.raises(ValueError, match="train.grad_clip_norm = 1.0.*g_clip_norm"):
+        model.configure_optimizers(train_cfg(grad_clip_norm=1.0))
+    with pytest.raises(ValueError, match="visual 'lidar' not supported"):
+        build_model("social_gan", {}, True, True, visual="lidar")
+
+
+def test_agent_noise_mix_draws_per_agent():
+    b = batch_of(straight_windows(n_windows=2, agents_per_window=2))
+    glob = build_model("social_gan", TINY, True, True).noise(b, 3, torch.Generator().manual_seed(0))  # (3, A, Z)
+    assert glob.shape == (3, b.n_agents, TINY["noise_dim"])
+    window = b.agent_window()
+    assert torch.equal(glob[:, window == 0], glob[:, :1].expand(-1, 3, -1))  # shared within a window
+    per = build_model("social_gan", {**TINY, "noise_mix_type": "agent"}, True, True).noise(b, 3, torch.Generator().manual_seed(0))
+    assert not torch.equal(per[:, 0], per[:, 1])
+
+
+def test_discriminator_learns_to_separate():
+    """Discriminator-only updates teach it to score real futures above generated ones."""
+    torch.manual_seed(0)
+    model = build_model("social_gan", TINY, True, True)
+    opts = model.configure_optimizers(train_cfg())
+    b = batch_of(straight_windows(n_windows=4, agents_per_window=3, pred_len=8))
+    real, _ = future_velocity(b)
+
+    def margin() -> float:
+        with torch.no_grad():
+            fake = model.decode(b, model.encode(b), model.noise(b, 1))[0]
+            return (model._discriminate(b, real).mean() - model._discriminate(b, fake).mean()).item()
+
+    before = margin()
+    for _ in range(150):
+        loss = model.discriminator_loss(b)
+        opts["discriminator"].zero_grad()
+        loss.backward()
+        opts["discriminator"].step()
+    assert margin() > before + 1.0
+
+
+def test_is_a_social_gan():
+    assert isinstance(build_model("social_gan", {}, True, True), SocialGAN)
