@@ -9,9 +9,12 @@ stages:
     deps:
       - pipeline/simulate.py
       - src/pvi/sim
+      - src/pvi/formats/nuscenes_splits.json   # official scene names of the nuScenes profile
+      - data/europvi_val_ids.json              # valtest.json must hold the official val ids
     params:
       - seed
       - datasets.${item.dataset}.source
+      - datasets.europvi.val_ids
       - simulate.${item.dataset}
     outs:
       - data/raw/${item.dataset}

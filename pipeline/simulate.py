@@ -1,0 +1,40 @@
+"""DVC stage `simulate`: write the embedded default raw logs of one dataset.
+
+    python pipeline/simulate.py --dataset {europvi|nuscenes} --out data/raw/<dataset>
+
+Reads params.yaml (`seed`, `simulate.<dataset>`, `datasets.<dataset>.source`, and for Euro-PVI
+`datasets.europvi.val_ids`).  When the dataset's source is not `simulated`, only
+`<out>/NOT_SIMULATED.txt` is written.  See `pvi.sim` for what is simulated and the formats.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+from pvi.params import load_params
+from pvi.sim.generate import simulate_dataset
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", required=True, choices=["europvi", "nuscenes"])
+    ap.add_argument("--out", required=True, help="output folder (data/raw/<dataset>)")
+    ap.add_argument("--params", default="params.yaml")
+    ap.add_argument("--workers", type=int, default=None, help="processes (default: simulate.workers)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    t0 = time.perf_counter()
+    try:
+        summary = simulate_dataset(args.dataset, load_params(args.params), args.out, workers=args.workers)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"simulate: error: {e}", file=sys.stderr)
+        return 2
+    logging.getLogger("simulate").info("%s done in %.1f s: %s", args.dataset, time.perf_counter() - t0,
+                                       {k: v for k, v in summary.items() if k != "table_bytes"})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

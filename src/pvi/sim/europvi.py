@@ -1,0 +1,102 @@
+"""Writer of the Euro-PVI trajectory release format (and our ego pose files).
+
+Layout under ``<out>/``::
+
+    train.json, valtest.json     {"seq_ts_dict": {"<seq_idx>": ["<ts>", ...]},
+                                  "ts_anno_dict": {"<ts>": {"annotations": [
+                                      {"inst_id": int, "pos": [x, y, z], "class": "ego"|"ped"|"bike"}]}}}
+    sensors/<file>/<seq_idx>/pose.json
+                                 {"frame": "world", "poses": {"<ts>": {"translation": [x, y, z],
+                                                                       "rotation": [w, x, y, z]}}}
+    sim/world/<file>/<seq_idx>.json   the world description (``pvi.sim.world``)
+
+* timestamps: integer strings, microseconds since the epoch, exact 100000 us steps; sequences of a
+  file never overlap in time, so a timestamp is unique within its file;
+* ``inst_id`` 0 is the ego in every frame (its ``pos`` = the reference point, rear axle at ground
+  level, equal to the pose translation); other ids 1.. are unique within a sequence;
+* ``pos`` of a pedestrian / bicyclist is its box centre; positions are rounded to 0.1 mm;
+* the pose is vehicle-to-world (vehicle frame x forward, y left, z up), yaw-only.
+
+Sequence ids: train.json uses 0..n_train-1; valtest.json uses ``valtest_ids`` (below).
+Camera and lidar files are not written (a later issue renders them).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import orjson
+
+from pvi.sim.annotate import POS_DECIMALS, SeqLog, yaw_quaternions
+from pvi.sim.world import dump_world
+
+FILES = ("train", "valtest")
+
+
+def valtest_ids(n_valtest: int, val_ids: list[int] | tuple[int, ...]) -> list[int]:
+    """Sequence ids of valtest.json, sorted.
+
+    Rule: when ``n_valtest`` >= the number of official validation ids, all of them plus the
+    ``n_valtest - len(val_ids)`` smallest non-negative integers that are not validation ids
+    (the official val ids then select exactly the validation sequences and the rest is the test
+    split: 100 + 185 for the real sizes).  Smaller profiles take ``0 .. n_valtest - 1``, which
+    mixes validation ids (1, 3, 4, ...) and test ids, so both splits stay non-empty.
+    """
+    if n_valtest < 0:
+        raise ValueError(f"n_valtest must be >= 0, got {n_valtest}")
+    val = sorted({int(v) for v in val_ids})
+    if any(v < 0 for v in val):
+        raise ValueError("validation ids must be non-negative")
+    if n_valtest < len(val):
+        return list(range(n_valtest))
+    val_set = set(val)
+    extra, k = [], 0
+    while len(extra) < n_valtest - len(val):
+        if k not in val_set:
+            extra.append(k)
+        k += 1
+    return sorted(val + extra)
+
+
+def _strip(blob: bytes) -> bytes:
+    """The inside of a JSON object / array (its braces removed)."""
+    return blob[1:-1]
+
+
+def fragments(log: SeqLog) -> tuple[bytes, bytes]:
+    """(``seq_ts_dict`` entry, ``ts_anno_dict`` entries) of one sequence, as JSON fragments."""
+    ts = [str(int(t)) for t in log.timestamps]
+    seq_part = _strip(orjson.dumps({log.seq_id: ts}))
+    ego = np.round(log.ego_xyz, POS_DECIMALS).tolist()
+    pos = np.round(log.ann_xyz, POS_DECIMALS).tolist()
+    frames: list[list[dict]] = [[{"inst_id": 0, "pos": ego[f], "class": "ego"}] for f in range(log.n_frames)]
+    for k in range(len(log.ann_frame)):
+        j = int(log.ann_inst[k])
+        frames[int(log.ann_frame[k])].append({"inst_id": j + 1, "pos": pos[k], "class": log.inst_cls[j]})
+    anno = {t: {"annotations": a} for t, a in zip(ts, frames)}
+    return seq_part, _strip(orjson.dumps(anno))
+
+
+def pose_json(log: SeqLog) -> bytes:
+    """The ego pose file of one sequence (vehicle-to-world, yaw-only quaternion)."""
+    quats = yaw_quaternions(log.ego_yaw)
+    trans = np.round(log.ego_xyz, POS_DECIMALS).tolist()
+    poses = {str(int(t)): {"translation": trans[f], "rotation": quats[f]} for f, t in enumerate(log.timestamps)}
+    return orjson.dumps({"frame": "world", "poses": poses})
+
+
+def write_sequence_files(out: Path, log: SeqLog) -> list[Path]:
+    """Per-sequence files: the pose and the world JSON."""
+    pose = out / "sensors" / log.split / log.seq_id / "pose.json"
+    world = out / "sim" / "world" / log.split / f"{log.seq_id}.json"
+    for path, blob in ((pose, pose_json(log)), (world, dump_world(log.world))):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(blob)
+    return [pose, world]
+
+
+def write_trajectory_file(path: Path, parts: list[tuple[bytes, bytes]]) -> None:
+    """``train.json`` / ``valtest.json`` from the sequences' fragments, in the given order."""
+    seq = b",".join(p[0] for p in parts)
+    anno = b",".join(p[1] for p in parts if p[1])
+    path.write_bytes(b'{"seq_ts_dict":{' + seq + b'},"ts_anno_dict":{' + anno + b"}}")
