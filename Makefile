@@ -2,6 +2,8 @@
 PY      := .venv/bin/python
 PROFILE ?= default
 STAMP   := .venv/.installed
+# stage commands run `python`: the venv's, also when the venv is not activated
+export PATH := $(CURDIR)/.venv/bin:$(PATH)
 
 .PHONY: repro test ui baseline bench clean-venv
 
@@ -12,14 +14,17 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-# dvc repro on the embedded default (or `make repro PROFILE=mini`: runs as a DVC experiment with
-# the overrides of profiles/mini.yaml, leaving params.yaml untouched).
+# dvc repro on the embedded default, or `make repro PROFILE=mini`: a DVC experiment in the
+# workspace with the overrides of profiles/mini.yaml (params.yaml then holds them; see README).
+# `dvc repro` saves outputs into the cache by copying; the relink makes the workspace files
+# hardlinks into the cache (cache.type in .dvc/config) so nothing is stored twice.
 repro: $(STAMP)
 ifeq ($(PROFILE),default)
-	.venv/bin/dvc repro
+	dvc repro
 else
-	.venv/bin/dvc exp run $$($(PY) -m pvi.profiles $(PROFILE) --set-args)
+	dvc exp run $$($(PY) -m pvi.profiles $(PROFILE) --set-args)
 endif
+	dvc checkout --relink -q
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
