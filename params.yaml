@@ -137,6 +137,7 @@ simulate:
       max_speed_factor: 1.3
       max_accel_ped_mps2: 2.0
       max_accel_bike_mps2: 2.0
+      max_total_accel_bike_mps2: 4.0     # a bike brakes / swerves at most this hard (no 2 g spikes)
       group_a: 0.5
       lookahead_m: 2.0
     annotation:
@@ -264,6 +265,7 @@ simulate:
       max_speed_factor: 1.3
       max_accel_ped_mps2: 2.0
       max_accel_bike_mps2: 2.0
+      max_total_accel_bike_mps2: 4.0     # a bike brakes / swerves at most this hard (no 2 g spikes)
       group_a: 0.5
       lookahead_m: 2.0
     annotation:

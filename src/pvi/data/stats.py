@@ -231,27 +231,32 @@ def plot_closest_approach_cdf(closest: dict[str, np.ndarray], path: Path, dpi: i
 
 
 def plot_accel_vs_distance(accel: pd.DataFrame, path: Path, dpi: int) -> None:
-    """Fig. 3 right: max (solid) and mean (dashed) acceleration per distance bin, per group and dataset.
+    """Fig. 3 right: per distance bin, the maximum (top row, as the paper plots it) and the mean
+    (bottom row: the maximum is set by a few frames, the mean shows the trend) acceleration, per
+    group (pedestrians + bicyclists vs their distance to the ego; the ego vs its nearest one) and
+    dataset.
 
     ``accel``: long table with columns dataset, group, lo, hi, count, mean, max, median.
     """
     plt = _figure_module()
     groups = list(GROUPS)
-    fig, axes = plt.subplots(1, len(groups), figsize=(9, 3.5), sharex=True)
+    fig, axes = plt.subplots(2, len(groups), figsize=(9, 6), sharex=True, squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, group in zip(axes, groups):
-        for i, name in enumerate(sorted(accel["dataset"].unique())):
-            t = accel[(accel["dataset"] == name) & (accel["group"] == group)]
-            mid = (t["lo"] + t["hi"]) / 2
-            c = colours[i % len(colours)]
-            ax.plot(mid, t["max"], "-o", color=c, label=f"{name} max")
-            ax.plot(mid, t["mean"], "--s", color=c, label=f"{name} mean")
-        ax.set_title({"ped_bike": "pedestrians + bicyclists (vs distance to ego)", "ego": "ego (vs nearest ped/bike)"}[group], fontsize=9)
-        ax.set_xlabel("distance (m)")
-        ax.set_ylabel("acceleration (m/s²)")
-        ax.grid(alpha=0.3)
-    if axes[0].get_legend_handles_labels()[0]:
-        axes[0].legend(fontsize=7)
+    titles = {"ped_bike": "pedestrians + bicyclists (vs distance to ego)", "ego": "ego (vs nearest ped/bike)"}
+    for col, group in enumerate(groups):
+        for row, stat in enumerate(("max", "mean")):
+            ax = axes[row][col]
+            for i, name in enumerate(sorted(accel["dataset"].unique())):
+                t = accel[(accel["dataset"] == name) & (accel["group"] == group)]
+                mid = (t["lo"] + t["hi"]) / 2
+                ax.plot(mid, t[stat], "-o" if stat == "max" else "--s", color=colours[i % len(colours)], label=name)
+            ax.set_title(f"{stat}: {titles[group]}", fontsize=9)
+            ax.set_ylabel(f"{stat} acceleration (m/s²)")
+            ax.grid(alpha=0.3)
+            if row == 1:
+                ax.set_xlabel("distance (m)")
+    if axes[0][0].get_legend_handles_labels()[0]:
+        axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=dpi, metadata={"Software": None})
     plt.close(fig)

@@ -147,6 +147,7 @@ class SocialForceConfig:
     max_speed_factor: float  # speed cap as a multiple of the desired speed
     max_accel_ped_mps2: float  # cap of the driving force
     max_accel_bike_mps2: float
+    max_total_accel_bike_mps2: float  # cap of a bicyclist's total acceleration (braking / swerving limit of a bike)
     group_a: float  # attraction to the group centroid
     lookahead_m: float  # carrot distance along the route
 

@@ -437,6 +437,9 @@ class Engine:
             mag = np.where(dist_b < FORCE_RANGE_M, mag, 0.0)
             forces += (mag[..., None] * n_b).sum(axis=1)
 
+        # bicyclists cannot brake or swerve harder than a bike can (the repulsions are pedestrian-sized)
+        fn = np.linalg.norm(forces, axis=-1)
+        forces *= np.where(self.is_bike, np.minimum(1.0, sf.max_total_accel_bike_mps2 / np.maximum(fn, EPS)), 1.0)[:, None]
         vel_new = vel + dt * forces
         cap = self.v0 * np.maximum(f, 1.0) * sf.max_speed_factor
         sp = np.linalg.norm(vel_new, axis=-1)
