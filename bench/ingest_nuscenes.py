@@ -204,7 +204,7 @@ def child(root: Path, chunk_mb: float, write: bool) -> None:
             t1 = time.perf_counter()
             write_tables(tables, out)
             t_write = time.perf_counter() - t1
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
+    peak = peak_rss_bytes()
     print(json.dumps({"chunk_mb": opts["json_chunk_mb"], "read_s": t_read, "read_cpu_s": c_read,
                       "write_s": t_write, "peak_rss_bytes": peak,
                       "agents": len(tables.agents), "frames": len(tables.frames),
@@ -212,9 +212,40 @@ def child(root: Path, chunk_mb: float, write: bool) -> None:
                       "quarantine": len(tables.quarantine)}))
 
 
+SIM_STATIC_OBJECTS = (75, 95)  # barriers/cones per scene that bring the simulator to ~1.2 M annotations
+
+
+def simulate_trainval(root: Path) -> dict[str, int]:
+    """The simulator's nuScenes profile with enough static objects for v1.0-trainval's annotation
+    count, written under ``root``; returns the record counts of the three big tables."""
+    from pvi.params import load_params
+    from pvi.sim.generate import simulate_dataset
+
+    params = load_params(REPO / "params.yaml")
+    params["datasets"]["nuscenes"]["source"] = "simulated"
+    params["datasets"]["europvi"]["val_ids"] = str(REPO / params["datasets"]["europvi"]["val_ids"])
+    params["simulate"]["nuscenes"]["world"]["static_objects_per_seq"] = list(SIM_STATIC_OBJECTS)
+    simulate_dataset("nuscenes", params, root)
+    return {t: len(orjson.loads((root / VERSION / f"{t}.json").read_bytes()))
+            for t in ("sample_annotation", "sample_data", "ego_pose")}
+
+
+def peak_rss_bytes() -> int:
+    """This process's peak resident set size.  VmHWM from /proc (Linux) is reset by exec; the
+    ``ru_maxrss`` of getrusage is not (it would count the parent's memory before the exec)."""
+    status = Path("/proc/self/status")
+    if status.exists():
+        for line in status.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--layout", choices=sorted(KEY_CHANNELS), default="real")
+    p.add_argument("--layout", choices=sorted(KEY_CHANNELS) + ["simulator"], default="real",
+                   help="simulator: let the built-in simulator write trainval-size tables "
+                        f"(simulate.nuscenes.world.static_objects_per_seq={list(SIM_STATIC_OBJECTS)})")
     p.add_argument("--data", default=None, help="cache folder (default /tmp/pvi_bench_nuscenes_<layout>)")
     p.add_argument("--chunk-mb", type=float, default=None,
                    help="datasets.nuscenes.json_chunk_mb (default: the value in params.yaml)")
@@ -232,7 +263,7 @@ def main() -> None:
     if a.regenerate or not marker.exists() or json.loads(marker.read_text()).get("spec") != spec:
         print(f"generating {root} ({a.layout} layout) ...", file=sys.stderr)
         t0 = time.perf_counter()
-        counts = generate(root, a.layout)
+        counts = simulate_trainval(root) if a.layout == "simulator" else generate(root, a.layout)
         marker.write_text(json.dumps({"spec": spec, "counts": counts}))
         print(f"generated in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     counts = json.loads(marker.read_text())["counts"]
