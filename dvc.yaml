@@ -43,7 +43,11 @@ stages:
       --interim data/interim/${item.dataset} --out data/processed/${item.dataset}/windows
     deps:
       - pipeline/extract.py
-      - src/pvi/data
+      - src/pvi/data/extract.py
+      - src/pvi/data/tracks.py
+      - src/pvi/data/interaction.py
+      - src/pvi/data/schema.py
+      - src/pvi/data/windows.py
       - data/interim/${item.dataset}
     params:
       - extract.${item.dataset}
@@ -84,6 +88,7 @@ stages:
       - data/processed/nuscenes
     params:
       - stats
+      - datasets
     metrics:
       - reports/dataset_stats.json:
           cache: false

@@ -7,7 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
-from pvi.data.stats import StatsConfig, run_stats, summary_text
+from pvi.data.stats import StatsConfig, data_source, run_stats, summary_text
 from pvi.params import load_params
 
 log = logging.getLogger("stats")
@@ -22,8 +22,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     try:
-        cfg = StatsConfig.from_params(load_params())
+        params = load_params()
+        cfg = StatsConfig.from_params(params)
         result = run_stats(args.interim, args.processed, args.figures, cfg)
+        for name, stats in result.items():  # provenance: simulated or the path of a real copy
+            stats["data"] = data_source(params, name)
     except (FileNotFoundError, KeyError, ValueError) as e:
         log.error("%s", e)
         return 1

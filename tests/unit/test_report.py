@@ -71,19 +71,21 @@ def test_write_results_is_deterministic(tmp_path):
 def test_dataset_stats_table(tmp_path, caplog):
     stats = {
         "europvi": {"table1": {"sequences": 1077, "hours": 2.2049, "ped_tracks": 6177, "bike_tracks": 1581,
-                               "sensors": {"camera": {"rows": True, "files": True}, "lidar": {"rows": True, "files": True}}}},
+                               "sensors": {"camera": {"rows": True, "files": True}, "lidar": {"rows": True, "files": True}}},
+                    "data": "simulated"},
         "nuscenes": {"table1": {"sequences": 850, "hours": 4.72, "ped_tracks": 9142, "bike_tracks": 550,
-                                "sensors": {"camera": {"rows": True, "files": False}}}},
+                                "sensors": {"camera": {"rows": True, "files": False}}},
+                     "data": "real: /data/nuscenes"},
     }
     with caplog.at_level(logging.WARNING):
         table = dataset_stats_table(stats)
-    assert table.columns.tolist() == ["Dataset", "Scenes", "Length (h)", "Pedestrians", "Bicyclists", "Camera", "Lidar"]
+    assert table.columns.tolist() == ["Dataset", "Scenes", "Length (h)", "Pedestrians", "Bicyclists", "Camera", "Lidar", "Data"]
     assert table["Scenes"].tolist() == [1077, 850]
     assert "nuscenes lacks field table1.sensors.lidar.files" in caplog.text
     md, csv = write_dataset_stats(table, tmp_path)
     text = md.read_text().splitlines()
-    assert text[2] == "| europvi | 1077 | 2.20 | 6177 | 1581 | yes | yes |"
-    assert text[3] == "| nuscenes | 850 | 4.72 | 9142 | 550 | no | n/a |"
+    assert text[2] == "| europvi | 1077 | 2.20 | 6177 | 1581 | yes | yes | simulated |"
+    assert text[3] == "| nuscenes | 850 | 4.72 | 9142 | 550 | no | n/a | real: /data/nuscenes |"
     assert pd.read_csv(csv)["Bicyclists"].tolist() == [1581, 550]
 
 

@@ -169,3 +169,13 @@ def test_stats_stage_end_to_end_deterministic(tmp_path: Path, monkeypatch):
     # missing interim root
     assert stage.main(["--interim", str(tmp_path / "none"), "--processed", str(processed),
                        "--out", str(tmp_path / "x.json"), "--figures", str(tmp_path / "f")]) == 1  # fmt: skip
+
+
+def test_data_source_says_simulated_or_real_path():
+    from pvi.data.stats import data_source
+
+    params = {"datasets": {"europvi": {"source": "simulated", "raw": "data/raw/europvi"},
+                           "nuscenes": {"source": "real", "raw": "/data/nuscenes"}}}
+    assert data_source(params, "europvi") == "simulated"
+    assert data_source(params, "nuscenes") == "real: /data/nuscenes"
+    assert data_source(params, "ethucy").startswith("unknown")

@@ -262,6 +262,14 @@ def plot_accel_vs_distance(accel: pd.DataFrame, path: Path, dpi: int) -> None:
     plt.close(fig)
 
 
+def data_source(params: dict[str, Any], dataset: str) -> str:
+    """Where a dataset's raw logs came from: ``simulated`` or ``real: <path>`` (params ``datasets``)."""
+    ds = (params.get("datasets") or {}).get(dataset)
+    if ds is None:
+        return "unknown (not in params datasets)"
+    return "simulated" if ds.get("source") == "simulated" else f"real: {ds.get('raw')}"
+
+
 def run_stats(interim_root: Path, processed_root: Path, figures: Path, cfg: StatsConfig) -> dict[str, Any]:
     """Statistics of every dataset folder present under ``interim_root``; writes the figures + CSV."""
     present = [d for d in DATASETS if (interim_root / d).is_dir()]

@@ -32,6 +32,7 @@ STATS_FIELDS: dict[str, str] = {
     "Bicyclists": "table1.bike_tracks",
     "Camera": "table1.sensors.camera.files",
     "Lidar": "table1.sensors.lidar.files",
+    "Data": "data",
 }
 
 
