@@ -4,6 +4,11 @@
 
 Params: seed, protocol, train, runs.R.  Writes <out>/model.pt and <out>/config.json; logs an
 MLflow run <D>/<R> (stage train).  A killed run resumes from <out>/checkpoint.pt.
+
+Several processes (CPU/gloo or one GPU each/nccl, pvi.train.distributed); the ``--`` is needed
+because torchrun would read ``--run`` as an abbreviation of its own ``--run-path``:
+
+    torchrun --nproc_per_node=2 pipeline/train.py -- --dataset D --run R --windows DIR --splits FILE --out DIR
 """
 from __future__ import annotations
 

@@ -156,8 +156,13 @@ def iter_batches(
     shuffle: bool = False,
     seed: int | Sequence[int] | None = None,
     desc: str | None = None,
+    shard: tuple[int, int] | None = None,
 ) -> Iterator[Batch]:
     """Batches of ``batch_size`` windows (the last one smaller).
+
+    ``shard=(rank, world_size)`` yields only rank's part of each batch (``numpy.array_split`` of
+    the batch's windows into ``world_size`` contiguous parts), so the ranks of a distributed run
+    together see exactly the batches of a single process (``pvi.train.distributed``).
 
     ``shuffle`` permutes the windows with ``numpy.random.default_rng(seed)``; pass e.g.
     ``(seed, epoch)`` so an epoch's order depends only on the params, never on how many epochs ran
@@ -171,6 +176,9 @@ def iter_batches(
             raise ValueError("iter_batches(shuffle=True) needs a seed")
         order = np.random.default_rng(seed).permutation(order)
     chunks = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+    if shard is not None:
+        rank, world_size = shard
+        chunks = [np.array_split(ids, world_size)[rank] for ids in chunks]
     for ids in tqdm(chunks, desc=desc, disable=desc is None, leave=False):
         yield Batch.from_windows(w, protocol, ids)
 

@@ -25,6 +25,15 @@
   is the global batch index ``epoch * batches_per_epoch + i`` (the same after a resume), so
   per-step schedules can be computed from it without extra state.  Models without the hook train
   exactly as before.
+* Multi-process training (``torchrun --nproc_per_node=K pipeline/train.py ...``, the process group
+  set up by ``pvi.train.distributed.process_group``, gloo on cpu, nccl on cuda): each rank trains on
+  a disjoint part of every global batch of ``train.batch_size`` windows, models without the hook
+  through ``DistributedDataParallel`` (their loss as ``LossModule.forward``), hook models with
+  their gradients all-reduced just before each optimiser step (``GradSync``); rank losses are
+  weighted by their share of the batch's target agents so K processes end with the weights of one
+  process (tests/unit/test_ddp.py).  Rank 0 validates and broadcasts its metrics (same selection
+  on every rank) and alone writes checkpoints and ``model.pt``.  Details and departures:
+  ``pvi.train.distributed``.  Without a process group nothing of this runs.
 """
 from __future__ import annotations
 
@@ -37,10 +46,14 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
+from torch.nn.parallel import DistributedDataParallel
 
 from pvi.data.windows import Windows
 from pvi.metrics import summarize
 from pvi.models.base import Predictor, config_from_dict, iter_batches, sample_targets
+from pvi.train.distributed import (
+    GradSync, LossModule, World, all_reduce_sums, barrier, broadcast_from_main, check_shardable, shard_weight, world,
+)
 from pvi.train.seeding import PURPOSE_VALIDATE, derive_seed, get_rng_state, set_rng_state
 
 log = logging.getLogger(__name__)
@@ -160,32 +173,70 @@ def batches_per_epoch(w: Windows, cfg: TrainConfig) -> int:
     return math.ceil(w.n_windows / cfg.batch_size)
 
 
+@dataclass
+class _Distributed:
+    """What ``train_epoch`` needs to train one rank of a process group (``pvi.train.distributed``)."""
+
+    world: World
+    loss_module: torch.nn.Module | None  # the DDP-wrapped ``LossModule`` (models without the hook)
+    grad_sync: GradSync | None  # hook models: the optimisers' gradient sync
+
+
 def train_epoch(model: Predictor, opt: Optimizers | None, w: Windows, cfg: TrainConfig, *,
-                protocol: str, seed: int, epoch: int) -> dict[str, float]:
-    """One pass over ``w``; returns the mean over batches of each loss term as ``train/<term>``."""
+                protocol: str, seed: int, epoch: int, ddp: _Distributed | None = None) -> dict[str, float]:
+    """One pass over ``w``; returns the mean over batches of each loss term as ``train/<term>``
+    (under ``ddp``: this rank's shard of every batch, terms combined over the ranks)."""
     device = resolve_device(cfg.device, "train.device")
     model.train()
     sums: dict[str, float] = {}
     n_batches = 0
+    shard = None if ddp is None else (ddp.world.rank, ddp.world.world_size)
     batches = iter_batches(w, protocol, cfg.batch_size, shuffle=True, seed=(seed, epoch),
-                           desc=f"epoch {epoch + 1}/{cfg.epochs}")
+                           desc=f"epoch {epoch + 1}/{cfg.epochs}", shard=shard)
     hook = getattr(model, "training_step", None)
     step0 = epoch * batches_per_epoch(w, cfg)
     for i, batch in enumerate(batches):
+        batch = batch.to(device)
+        weight = 1.0  # this rank's share of the global batch
+        if ddp is not None:
+            weight = shard_weight(int(batch.is_target.sum()), device)
+            if ddp.grad_sync is not None:
+                ddp.grad_sync.scale = weight * ddp.world.world_size
         if hook is not None:
-            terms = hook(batch.to(device), opt, step0 + i)
+            terms = hook(batch, opt, step0 + i)
+        elif ddp is not None and ddp.loss_module is not None:
+            terms = ddp.loss_module(batch)
         else:
-            terms = model.loss(batch.to(device))
+            terms = model.loss(batch)
         if hook is None and opt is not None:
             opt.zero_grad(set_to_none=True)
-            terms["loss"].backward()
+            loss = terms["loss"] if ddp is None else terms["loss"] * (weight * ddp.world.world_size)
+            loss.backward()
             if cfg.grad_clip_norm is not None:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
             opt.step()
         for k, v in terms.items():
-            sums[k] = sums.get(k, 0.0) + float(v.detach())
+            sums[k] = sums.get(k, 0.0) + (float(v.detach()) if ddp is None else float(v.detach()) * weight)
         n_batches += 1
+    if ddp is not None:
+        sums = all_reduce_sums(sums, device)
     return {f"train/{k}": v / max(n_batches, 1) for k, v in sorted(sums.items())}
+
+
+def _setup_distributed(model: Predictor, opt: Optimizers | None, train_w: Windows, cfg: TrainConfig) -> _Distributed | None:
+    """None in a single process; else the DDP wrapper or the hook models' gradient sync."""
+    wd = world()
+    if wd.world_size == 1:
+        return None
+    check_shardable(train_w.n_windows, cfg.batch_size, wd.world_size)
+    if opt is None:  # nothing to synchronise (e.g. the CV baselines)
+        return _Distributed(wd, None, None)
+    if hasattr(model, "training_step"):
+        return _Distributed(wd, None, GradSync(list(opt.values()) if isinstance(opt, dict) else [opt]))
+    device = resolve_device(cfg.device, "train.device")
+    ids = [device.index if device.index is not None else torch.cuda.current_device()] if device.type == "cuda" else None
+    wrapped = DistributedDataParallel(LossModule(model), device_ids=ids, find_unused_parameters=True)
+    return _Distributed(wd, wrapped, None)
 
 
 def fit(
@@ -226,6 +277,16 @@ def fit(
         log.info("%s: resuming after epoch %d of %d", ckpt_path, start, cfg.epochs)
     else:
         start, best, history = 0, None, []
+    ddp = _setup_distributed(model, opt, train_w, cfg)
+    main = ddp is None or ddp.world.is_main
+
+    def validate_all(step: int) -> dict[str, float]:  # under DDP: rank 0's metrics on every rank
+        metrics = validate(model, select_w, cfg, protocol=protocol, split=select_split, seed=seed, step=step) if main else None
+        return metrics if ddp is None else broadcast_from_main(metrics)
+
+    def save(obj: Any, path: Path) -> None:
+        if main:
+            _atomic_save(obj, path)
 
     def consider(step: int, metrics: dict[str, float]) -> None:
         nonlocal best
@@ -242,23 +303,29 @@ def fit(
     for epoch in range(start, cfg.epochs):
         if stop_after is not None and epoch >= stop_after:
             return FitResult(False, epoch, best["epoch"] if best else -1, best["value"] if best else math.nan, metric, history)
-        metrics = train_epoch(model, opt, train_w, cfg, protocol=protocol, seed=seed, epoch=epoch)
-        metrics.update(validate(model, select_w, cfg, protocol=protocol, split=select_split, seed=seed, step=epoch + 1))
+        metrics = train_epoch(model, opt, train_w, cfg, protocol=protocol, seed=seed, epoch=epoch, ddp=ddp)
+        metrics.update(validate_all(epoch + 1))
         record(epoch + 1, metrics)
         consider(epoch + 1, metrics)
-        _atomic_save({
+        save({
             "fingerprint": fingerprint, "epoch": epoch + 1, "model": model.state_dict(),
             "optimizer": _optimizer_state(opt), "rng": get_rng_state(),
             "best": best, "history": history, "extra": dict(extra or {}),
         }, ckpt_path)
 
     if cfg.epochs == 0:
-        metrics = validate(model, select_w, cfg, protocol=protocol, split=select_split, seed=seed, step=0)
+        metrics = validate_all(0)
         record(0, metrics)
         consider(0, metrics)
     assert best is not None
     model.load_state_dict(best["state"])
-    _atomic_save(best["state"], out_dir / MODEL_FILE)
-    ckpt_path.unlink(missing_ok=True)
-    log.info("selected epoch %d (%s = %.4f); wrote %s", best["epoch"], metric, best["value"], out_dir / MODEL_FILE)
+    save(best["state"], out_dir / MODEL_FILE)
+    if main:
+        ckpt_path.unlink(missing_ok=True)
+    if ddp is not None:
+        if ddp.grad_sync is not None:
+            ddp.grad_sync.remove()
+        barrier()  # no rank returns before rank 0 wrote model.pt
+    if main:
+        log.info("selected epoch %d (%s = %.4f); wrote %s", best["epoch"], metric, best["value"], out_dir / MODEL_FILE)
     return FitResult(True, cfg.epochs, int(best["epoch"]), float(best["value"]), metric, history)

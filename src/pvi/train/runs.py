@@ -4,7 +4,9 @@
 optional ``train`` overrides of params ``train``), loads the windows and splits, trains and
 selects (``pvi.train.loop.fit``), and writes ``<out>/model.pt`` and ``<out>/config.json``.  One
 MLflow run ``<dataset>/<run>`` (stage ``train``) records it; a resumed training continues the
-MLflow run it started (its id is kept in the checkpoint).
+MLflow run it started (its id is kept in the checkpoint).  Launched by ``torchrun`` with several
+processes, every rank trains its shard and only rank 0 logs to MLflow and writes config.json
+(``pvi.train.distributed``).
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from pvi.models import build_model
 from pvi.models.base import PROTOCOLS, config_from_dict, feature_names
 from pvi.params import params_hash
 from pvi.train import tracking
+from pvi.train.distributed import process_group
 from pvi.train.loop import MODEL_FILE, SELECTION_SPLIT, FitResult, fit, peek_checkpoint, resolve_train_config
 from pvi.train.seeding import PURPOSE_INIT, derive_seed, seed_everything
 
@@ -116,8 +119,6 @@ def train_run(
     stop_after: int | None = None,
 ) -> FitResult:
     """Train run ``run`` on ``dataset``; ``stop_after`` simulates a kill after that many epochs."""
-    import mlflow
-
     out_dir = Path(out_dir)
     spec = run_spec(params, run)
     protocol = check_protocol(params["protocol"])
@@ -138,6 +139,20 @@ def train_run(
     seed_everything(derive_seed(seed, PURPOSE_INIT))  # before building: the initial weights are seeded
     model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual)
 
+    with process_group(cfg.device) as wd:
+        if not wd.is_main:  # torchrun rank > 0: trains its shard; rank 0 logs and writes (pvi.train.distributed)
+            return fit(model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
+                       out_dir=out_dir, fingerprint=fingerprint, stop_after=stop_after)
+        return _fit_logged(model, train_w, select_w, cfg, config, out_dir, fingerprint, stop_after)
+
+
+def _fit_logged(model: Any, train_w: Windows, select_w: Windows, cfg: Any, config: dict[str, Any],
+                out_dir: Path, fingerprint: str, stop_after: int | None) -> FitResult:
+    """``fit`` inside the run's MLflow run (started, or continued after a resume); writes config.json."""
+    import mlflow
+
+    dataset, run, protocol, seed = config["dataset"], config["run"], config["protocol"], config["seed"]
+    select_split = SELECTION_SPLIT[protocol]
     experiment_id = tracking.setup_experiment()
     resume = peek_checkpoint(out_dir, fingerprint) or {}
     run_id = resume.get("mlflow_run_id")
