@@ -9,7 +9,9 @@ stages:
     deps:
       - pipeline/simulate.py
       - src/pvi/sim
+      - src/pvi/data/splits.py                 # load_val_ids
       - src/pvi/formats/nuscenes_splits.json   # official scene names of the nuScenes profile
+      - src/pvi/formats/nuscenes.py            # official_scene_lists
       - data/europvi_val_ids.json              # valtest.json must hold the official val ids
     params:
       - seed

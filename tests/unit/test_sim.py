@@ -21,7 +21,8 @@ from pvi.sim import engine as eng
 from pvi.sim.config import load_config
 from pvi.sim.engine import simulate
 from pvi.sim.europvi import valtest_ids
-from pvi.sim.generate import (build_scenario, load_val_ids, nuscenes_scene_names, plan_jobs, simulate_dataset,
+from pvi.data.splits import load_val_ids
+from pvi.sim.generate import (build_scenario, nuscenes_scene_names, plan_jobs, simulate_dataset,
                               simulate_tables, jobs_from_params)
 from pvi.sim.nuscenes import TABLES, token
 from pvi.sim.scenario import AgentSpec, Scenario, VehicleSpec

@@ -31,7 +31,7 @@ def test_europvi_counts_792_100_185():
     assert counts == {"train": 792, "val": 100, "test": 185}
     assert info["missing_val_ids"] == 0
     val_idx = set(table.loc[table["split"] == "val", "sequence"].str.split("/").str[1])
-    assert val_idx == set(ids)
+    assert val_idx == {str(i) for i in ids}
     # train/<id> with an id that is also a val id stays in train
     assert table.set_index("sequence").loc[f"train/{ids[0]}", "split"] == "train"
 

@@ -30,8 +30,9 @@ import pandas as pd
 SPLITS = ("train", "val", "test")
 
 
-def load_val_ids(path: str | Path) -> list[str]:
-    """Official Euro-PVI validation ids (``val_seq_ids`` of the JSON file) as strings."""
+def load_val_ids(path: str | Path) -> list[int]:
+    """Official Euro-PVI validation ids (``val_seq_ids`` of the JSON file): the one loader of that
+    file (the simulator numbers its valtest sequences with it too)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: Euro-PVI validation id file not found (params datasets.europvi.val_ids)")
@@ -41,7 +42,9 @@ def load_val_ids(path: str | Path) -> list[str]:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(obj, dict) or not isinstance(obj.get("val_seq_ids"), list):
         raise ValueError(f"{path}: field 'val_seq_ids' missing or not a list")
-    ids = [str(i) for i in obj["val_seq_ids"]]
+    ids = obj["val_seq_ids"]
+    if not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
+        raise ValueError(f"{path}: field 'val_seq_ids' must be a list of integers")
     if len(set(ids)) != len(ids):
         raise ValueError(f"{path}: field 'val_seq_ids' has duplicate ids")
     return ids
@@ -69,8 +72,9 @@ def _unknown(sequences: pd.DataFrame, known: set[str], source: str) -> None:
         raise ValueError(f"{source}: field 'source_split' has values {bad} this dataset's splitter does not know (known: {sorted(known)})")
 
 
-def split_europvi(sequences: pd.DataFrame, val_ids: list[str], require_all_val_ids: bool, source: str = "sequences") -> tuple[pd.DataFrame, dict]:
+def split_europvi(sequences: pd.DataFrame, val_ids: list[int], require_all_val_ids: bool, source: str = "sequences") -> tuple[pd.DataFrame, dict]:
     """Euro-PVI split; ``require_all_val_ids``: error if a val id is not among the valtest sequences."""
+    val_ids = [str(i) for i in val_ids]  # compared with the seq_idx part of "valtest/<seq_idx>"
     _check(sequences, source)
     _unknown(sequences, {"train", "valtest"}, source)
     src = sequences["source_split"].astype(str).to_numpy()

@@ -92,11 +92,17 @@ def category_class(category: str, without_rider: bool = False) -> str:
     return "other"
 
 
+def official_scene_lists() -> dict[str, list[str]]:
+    """``{split: [scene names in the official order]}`` for every official split list."""
+    data = json.loads(resources.files("pvi.formats").joinpath(SPLITS_FILE).read_text())
+    return {k: [f"scene-{int(n):04d}" for n in v] for k, v in data.items() if not k.startswith("_")}
+
+
 def official_splits(version: str) -> dict[str, str]:
     """``{scene name: split}`` of the official lists for ``version`` (all lists if unknown)."""
-    data = json.loads(resources.files("pvi.formats").joinpath(SPLITS_FILE).read_text())
-    keys = VERSION_SPLITS.get(version, tuple(k for k in data if not k.startswith("_")))
-    return {f"scene-{n:04d}": k for k in keys for n in data[k]}
+    lists = official_scene_lists()
+    keys = VERSION_SPLITS.get(version, tuple(lists))
+    return {name: k for k in keys for name in lists[k]}
 
 
 # ---- column converters: (values, field, path) -> array ---------------------------------------

@@ -16,12 +16,10 @@ clock.
 """
 from __future__ import annotations
 
-import json
 import logging
 import multiprocessing as mp
 import shutil
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -31,6 +29,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from pvi.data import schema
+from pvi.data.splits import load_val_ids  # the one loader of the official val id file
 from pvi.sim import europvi as eu
 from pvi.sim import nuscenes as nu
 from pvi.sim.annotate import POS_DECIMALS, SeqLog, annotate
@@ -84,30 +83,16 @@ def _duration(cfg: SimConfig, rng: np.random.Generator) -> float:
     return frames * cfg.frame_step_s
 
 
-def load_val_ids(path: str | Path) -> list[int]:
-    """The official Euro-PVI validation ids (``val_seq_ids`` of the JSON file)."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-        ids = data["val_seq_ids"]
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: Euro-PVI validation id file not found") from None
-    except (ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{path}: field 'val_seq_ids' missing or not JSON ({e})") from None
-    if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
-        raise ValueError(f"{path}: field 'val_seq_ids' must be a list of integers")
-    return ids
-
-
 def nuscenes_scene_names(n_train: int, n_val: int) -> dict[str, list[str]]:
     """The first ``n_train`` / ``n_val`` official v1.0-trainval scene names of each split."""
-    splits = json.loads(resources.files("pvi.formats").joinpath("nuscenes_splits.json").read_text())
+    from pvi.formats.nuscenes import official_scene_lists
+
+    lists = official_scene_lists()
     out = {}
     for split, n in (("train", n_train), ("val", n_val)):
-        numbers = splits[split]
-        if n > len(numbers):
-            raise ValueError(f"simulate.nuscenes.n_{split}: {n} > {len(numbers)} official {split} scenes")
-        out[split] = [f"scene-{int(k):04d}" for k in numbers[:n]]
+        if n > len(lists[split]):
+            raise ValueError(f"simulate.nuscenes.n_{split}: {n} > {len(lists[split])} official {split} scenes")
+        out[split] = lists[split][:n]
     return out
 
 
