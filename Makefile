@@ -34,6 +34,11 @@ ui: $(STAMP)
 	.venv/bin/mlflow ui --host 127.0.0.1 --port $${PORT:-5000} \
 	  --backend-store-uri $${MLFLOW_TRACKING_URI:-sqlite:///mlflow.db} --default-artifact-root ./mlartifacts
 
+# CI regression check baseline: the mini profile in a temporary copy -> tests/regression/mini_baseline.json
+# (prints the diff against the previous one; README "Regression check").
+baseline: $(STAMP)
+	$(PY) tests/regression/make_baseline.py
+
 bench: $(STAMP)
 	$(PY) bench/data_pipeline.py
 	$(PY) bench/ingest_nuscenes.py

@@ -149,6 +149,142 @@ stages:
       - reports/metrics/${item.dataset}/${item.run}.json:
           cache: false
 
+  # ---- experiments (issue 5, section 2; README "Experiments") ----
+  resample:            # Euro-PVI at the nuScenes frame rate (2 Hz)
+    cmd: python pipeline/resample.py --interim data/interim/europvi --out data/interim/europvi_2hz
+    deps:
+      - pipeline/resample.py
+      - src/pvi/experiments/resample.py
+      - src/pvi/data/tracks.py
+      - data/interim/europvi
+    params:
+      - transfer.resample
+    outs:
+      - data/interim/europvi_2hz
+
+  extract_experiment:  # windows with the experiments' settings (pipeline/extract.py --params-section)
+    foreach:
+      europvi_2hz:         {dataset: europvi, interim: data/interim/europvi_2hz, section: transfer.extract}
+      joint-europvi_2hz:   {dataset: europvi, interim: data/interim/europvi_2hz, section: joint.extract}
+      joint-nuscenes:      {dataset: nuscenes, interim: data/interim/nuscenes, section: joint.extract}
+    do:
+      cmd: >-
+        python pipeline/extract.py --dataset ${item.dataset} --interim ${item.interim}
+        --params-section ${item.section} --out data/processed/experiments/${key}/windows
+      deps:
+        - pipeline/extract.py
+        - src/pvi/data/extract.py
+        - src/pvi/data/tracks.py
+        - src/pvi/data/interaction.py
+        - src/pvi/data/schema.py
+        - src/pvi/data/windows.py
+        - ${item.interim}
+      params:
+        - ${item.section}
+        - extract.protocols
+        - extract.keep_classes
+        - extract.dt_rel_tolerance
+      outs:
+        - data/processed/experiments/${key}/windows
+
+  combine:             # joint training sets (sequence ids prefixed with the part's name)
+    foreach:
+      nuscenes: >-
+        --part nuscenes data/processed/experiments/joint-nuscenes/windows data/processed/nuscenes/splits.parquet
+      nuscenes+europvi: >-
+        --part nuscenes data/processed/experiments/joint-nuscenes/windows data/processed/nuscenes/splits.parquet
+        --part europvi_2hz data/processed/experiments/joint-europvi_2hz/windows data/processed/europvi/splits.parquet
+    do:
+      cmd: python pipeline/combine.py ${item} --out data/processed/experiments/train-${key}
+      deps:
+        - pipeline/combine.py
+        - src/pvi/experiments/combine.py
+        - data/processed/experiments/joint-nuscenes/windows
+        - data/processed/experiments/joint-europvi_2hz/windows
+        - data/processed/nuscenes/splits.parquet
+        - data/processed/europvi/splits.parquet
+      outs:
+        - data/processed/experiments/train-${key}
+
+  train_joint:
+    matrix:
+      train_set: [nuscenes, nuscenes+europvi]
+      run: ${joint.runs}
+    cmd: >-
+      python pipeline/train.py --dataset ${item.train_set} --run ${item.run}
+      --windows data/processed/experiments/train-${item.train_set}/windows
+      --splits data/processed/experiments/train-${item.train_set}/splits.parquet
+      --out models/joint/${item.train_set}/${item.run}
+    deps:
+      - pipeline/train.py
+      - src/pvi/models
+      - src/pvi/train
+      - src/pvi/metrics
+      - data/processed/experiments/train-${item.train_set}
+    params:
+      - seed
+      - protocol
+      - train
+      - runs.${item.run}
+    outs:
+      - models/joint/${item.train_set}/${item.run}
+
+  evaluate_joint:      # on the nuScenes test split, 1 s observation
+    matrix:
+      train_set: [nuscenes, nuscenes+europvi]
+      run: ${joint.runs}
+    cmd: >-
+      python pipeline/evaluate.py --dataset ${item.train_set} --run ${item.run}
+      --model models/joint/${item.train_set}/${item.run}
+      --windows data/processed/experiments/joint-nuscenes/windows
+      --splits data/processed/nuscenes/splits.parquet
+      --experiment joint --eval-dataset nuscenes
+      --out reports/metrics/joint/${item.train_set}-${item.run}.json
+    deps:
+      - pipeline/evaluate.py
+      - src/pvi/metrics
+      - src/pvi/models
+      - src/pvi/train
+      - models/joint/${item.train_set}/${item.run}
+      - data/processed/experiments/joint-nuscenes/windows
+      - data/processed/nuscenes/splits.parquet
+    params:
+      - seed
+      - protocol
+      - evaluate
+      - joint
+      - runs.${item.run}
+    metrics:
+      - reports/metrics/joint/${item.train_set}-${item.run}.json:
+          cache: false
+
+  evaluate_transfer:   # nuScenes-trained runs on the Euro-PVI test split at 2 Hz
+    foreach: ${transfer.runs}
+    do:
+      cmd: >-
+        python pipeline/evaluate.py --dataset nuscenes --run ${item} --model models/nuscenes/${item}
+        --windows data/processed/experiments/europvi_2hz/windows
+        --splits data/processed/europvi/splits.parquet
+        --experiment transfer --eval-dataset europvi_2hz
+        --out reports/metrics/transfer/${item}.json
+      deps:
+        - pipeline/evaluate.py
+        - src/pvi/metrics
+        - src/pvi/models
+        - src/pvi/train
+        - models/nuscenes/${item}
+        - data/processed/experiments/europvi_2hz/windows
+        - data/processed/europvi/splits.parquet
+      params:
+        - seed
+        - protocol
+        - evaluate
+        - transfer
+        - runs.${item}
+      metrics:
+        - reports/metrics/transfer/${item}.json:
+            cache: false
+
   report:
     cmd: >-
       python pipeline/report.py --metrics reports/metrics --stats reports/dataset_stats.json

@@ -449,3 +449,36 @@ evaluate:
   distance_bins_m: [0, 5, 8, 12, 20, 30, 50]   # closest-approach bins of the error-vs-distance breakdown
   batch_size: 64               # windows per batch
   device: cpu                  # cpu | cuda
+
+# Transfer experiment (paper Table 4 + appendix; README "Experiments"): runs trained on nuScenes
+# (train@nuscenes-<run>) evaluated on the Euro-PVI test split resampled to the nuScenes frame rate.
+transfer:
+  resample:                    # data/interim/europvi -> data/interim/europvi_2hz (stage resample)
+    target_dt_s: 0.5           # nuScenes keyframes: 2 Hz (every 5th Euro-PVI frame)
+    rel_tolerance: 0.02        # target_dt_s / dt must be a whole number to this relative precision
+  extract:                     # windows of Euro-PVI @ 2 Hz: the nuScenes settings where they apply
+    obs_len: 2                 # 0.5 s = 2 frames at 2 Hz: as long as Euro-PVI's own observation (0.5 s)
+    pred_len: 6                # 3 s at 2 Hz (horizons are in seconds: evaluate.horizons_s)
+    min_obs: 2                 # both observed frames
+    stride: 1                  # 0.5 s between windows, as Euro-PVI's stride 5 at 10 Hz
+  runs: [tpp_pp, tpp_pppv, jbcvae_pp, jbcvae_pppv]   # keys of `runs` (models/nuscenes/<run>)
+
+# Joint training (appendix): Joint-beta-cVAE trained on nuScenes + Euro-PVI @ 2 Hz (and, for the
+# reference row, on nuScenes alone with the same windows), evaluated on the nuScenes test split
+# with a 1 s observation.
+joint:
+  extract:                     # windows of both datasets for joint training / its evaluation
+    obs_len: 3                 # 1 s of observation at 2 Hz: t - 1 s, t - 0.5 s, t
+    pred_len: 6                # 3 s at 2 Hz
+    min_obs: 2                 # Euro-PVI tracks with 0.5 s of observation are kept (masked)
+    stride: 1
+  runs: [jbcvae_pp, jbcvae_pppv]   # keys of `runs`; trained on each train set of dvc.yaml combine
+
+# ETH/UCY leave-one-out (not a DVC stage: `python pipeline/ethucy.py --root <folder> --out <folder>`
+# on a user's copy of the files; README "Experiments").  Windows: extract.ethucy; reader: ingest.ethucy.
+ethucy_experiment:
+  scenes: [eth, hotel, univ, zara1, zara2]   # held-out scene folders under --root
+  runs: [cv, sgan_pp, tpp_pp, jbcvae_pp]     # keys of `runs`, P-P only (pv: false)
+  n_samples: 20                # Best-of-20 ADE / FDE (the published tables)
+  best_of: agent               # agent: per-agent minimum | scene: Social-GAN's scene-joint minimum
+  frame_step_s: 0.4            # 2.5 Hz annotation: horizon = extract.ethucy.pred_len x this (4.8 s)

@@ -4,7 +4,16 @@
         --out reports/metrics/D/R.json
 
 Params: seed, protocol, evaluate, runs.R.  Writes the metrics JSON (DVC metrics) and logs an MLflow
-run <D>/<R> (stage evaluate) with the metrics and the JSON as an artifact.
+run <D>/<method>[+variant] (stage evaluate) with the metrics and the JSON as an artifact.
+
+Transfer / joint experiments (README "Experiments"): the model trained on D evaluated on another
+dataset's windows, e.g. the nuScenes model on Euro-PVI resampled to 2 Hz:
+
+    python pipeline/evaluate.py --dataset nuscenes --run R --model models/nuscenes/R \
+        --windows data/processed/europvi_2hz/windows --splits data/processed/europvi/splits.parquet \
+        --experiment transfer --eval-dataset europvi_2hz --out reports/metrics/transfer/R.json
+
+(params section <experiment> is then read too).
 """
 from __future__ import annotations
 
@@ -27,10 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--windows", required=True)
     ap.add_argument("--splits", required=True)
     ap.add_argument("--out", required=True, help="metrics JSON")
+    ap.add_argument("--experiment", default="in_domain", help="MLflow tag experiment: in_domain | transfer | joint")
+    ap.add_argument("--eval-dataset", help="dataset of --windows when it is not --dataset (tag eval_dataset)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out, load_params())
+        evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out, load_params(),
+                     experiment=args.experiment, eval_dataset=args.eval_dataset)
     except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback
         log.error("%s", exc)
         return 1

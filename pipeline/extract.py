@@ -20,10 +20,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--interim", required=True, type=Path, help="folder with the interim parquet tables")
     ap.add_argument("--out", required=True, type=Path, help="windows folder to write")
+    ap.add_argument("--params-section", help="dotted params key of the window settings to use instead of "
+                    "extract.<dataset> (experiments: transfer.extract, joint.extract)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
 
-    cfg = ExtractConfig.from_params(load_params(), args.dataset)
+    params = load_params()
+    if args.params_section:
+        section = params
+        for key in args.params_section.split("."):
+            section = section[key]
+        params["extract"] = {**params["extract"], args.dataset: section}
+    cfg = ExtractConfig.from_params(params, args.dataset)
     try:
         tables = read_interim(args.interim)
         windows, summary = extract_windows(

@@ -5,3 +5,7 @@ simulate.europvi.n_valtest: 6
 simulate.nuscenes.n_train: 4
 simulate.nuscenes.n_val: 2
 split.europvi_require_all_val_ids: false
+# Transfer / joint experiments on the runs this branch has (the models branch adds tpp_*/jbcvae_*;
+# after it lands these may name them: their mini training is then part of the regression check).
+transfer.runs: [cv_sampled]
+joint.runs: [cv_sampled]

@@ -8,27 +8,15 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
+from mini_run import run
 
-REPO = Path(__file__).resolve().parents[2]
-VENV_BIN = Path(sys.executable).parent
 DATA_STAGES = [f"{s}@{d}" for d in ("europvi", "nuscenes") for s in ("simulate", "ingest", "extract", "split")]
 
 pytestmark = pytest.mark.slow
-
-
-def run(cmd: list[str], cwd: Path, env: dict[str, str]) -> str:
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
-    return proc.stdout + proc.stderr
 
 
 def lock_outs(workdir: Path) -> dict[str, str]:
@@ -38,28 +26,9 @@ def lock_outs(workdir: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def mini_repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str]]:
-    work = tmp_path_factory.mktemp("mini") / "repo"
-    files = subprocess.run(
-        ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
-    ).stdout.split()
-    for rel in files:
-        src = REPO / rel
-        if src.is_file():
-            (work / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, work / rel)
-    env = dict(os.environ)
-    env["PATH"] = f"{VENV_BIN}{os.pathsep}{env['PATH']}"
-    env["PYTHONPATH"] = str(work / "src")  # the copy's code, not the editable install's
-    env["MLFLOW_TRACKING_URI"] = f"sqlite:///{work / 'mlflow-test.db'}"
-    env["GIT_AUTHOR_NAME"] = env["GIT_COMMITTER_NAME"] = "test"
-    env["GIT_AUTHOR_EMAIL"] = env["GIT_COMMITTER_EMAIL"] = "test@example.invalid"
-    run([sys.executable, "-m", "pvi.profiles", "mini", "--write", "params.yaml"], work, env)
-    run(["git", "init", "-q"], work, env)
-    run(["git", "add", "-A"], work, env)
-    run(["git", "commit", "-qm", "mini"], work, env)
-    run(["dvc", "repro"], work, env)
-    return work, env
+def mini_repo(mini_run_session) -> tuple[Path, dict[str, str]]:
+    """The session's one mini run (tests/conftest.py)."""
+    return mini_run_session.work, mini_run_session.env
 
 
 def test_every_declared_output_exists(mini_repo):

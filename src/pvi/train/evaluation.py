@@ -5,9 +5,17 @@ N = max(``evaluate.n_samples``) samples per test target with a seed derived from
 (the smaller N use the first N samples), computes every metric of ``pvi.metrics.summarize``
 (prefix ``test``) and writes them as JSON (sorted keys, floats rounded to 1e-4) together with the
 ``data_hash`` and ``params_hash`` strings the report uses to find the matching MLflow run.
-The MLflow run ``<dataset>/<run>`` (stage ``evaluate``) carries the train run's tags plus
+The MLflow run ``<dataset>/<method>[+variant]`` (``tracking.run_name``, stage ``evaluate``) carries the train run's tags plus
 ``train_run_id`` (the latest finished train run with the same data and train params, or
-``unknown``).
+``unknown``) and the experiment tags ``experiment`` / ``train_dataset`` / ``eval_dataset``.
+
+Experiments (issue 5, section 2; README "Experiments"): ``experiment="in_domain"`` (the
+evaluate matrix) requires the test windows to be the data the model was trained on (same
+``data_hash``).  ``transfer`` / ``joint`` evaluate a model on another dataset's windows
+(``eval_dataset``): the data check is then that the windows have the model's frame step ``dt``
+and ``pred_len`` (horizons are in seconds, so in-domain and transfer numbers compare); the
+evaluation's ``params_hash`` also covers the experiment's params section.  ``ethucy`` (the
+ETH/UCY leave-one-out, ``pvi.experiments.ethucy``) tests on the model's own data like ``in_domain``.
 """
 from __future__ import annotations
 
@@ -31,6 +39,11 @@ from pvi.train.seeding import PURPOSE_EVALUATE, derive_seed
 log = logging.getLogger(__name__)
 
 ROUND_DIGITS = 4  # metrics JSON precision (1e-4 m): stable across platforms
+IN_DOMAIN = "in_domain"
+EXPERIMENTS = (IN_DOMAIN, "transfer", "joint", "ethucy")  # MLflow tag ``experiment``
+SAME_DATA = (IN_DOMAIN, "ethucy")  # experiments that test on the data the model was trained on
+PARAMS_SECTION = {"transfer": "transfer", "joint": "joint", "ethucy": "ethucy_experiment"}
+DT_REL_TOL = 1e-6  # a transfer evaluation needs the model's frame step (float noise only)
 
 
 @dataclass
@@ -77,11 +90,17 @@ def evaluate_run(
     splits_path: str | Path,
     out_json: str | Path,
     params: dict[str, Any],
+    experiment: str = IN_DOMAIN,
+    eval_dataset: str | None = None,
 ) -> dict[str, Any]:
-    """Evaluate run ``run`` on ``dataset``'s test split; returns what was written to ``out_json``."""
+    """Evaluate run ``run`` trained on ``dataset`` on the test split of ``windows_dir`` (dataset
+    ``eval_dataset``, default ``dataset``); returns what was written to ``out_json``."""
     import mlflow
 
     out_json = Path(out_json)
+    if experiment not in EXPERIMENTS:
+        raise ValueError(f"experiment {experiment!r} unknown (known: {', '.join(EXPERIMENTS)})")
+    eval_dataset = eval_dataset or dataset
     run_spec(params, run)  # checks the run exists in params
     protocol = check_protocol(params["protocol"])
     seed = int(params["seed"])
@@ -94,10 +113,12 @@ def evaluate_run(
             f"asked to evaluate {dataset}/{run} ({protocol})"
         )
     data_hash = tracking.data_hash(windows_dir, splits_path)
-    if data_hash != config["data_hash"]:
+    if experiment in SAME_DATA and data_hash != config["data_hash"]:
         raise ValueError(f"{Path(model_dir) / CONFIG_FILE}: trained on data {config['data_hash']}, "
                          f"windows/splits now hash to {data_hash} (re-run the train stage)")
     test_w = load_split(windows_dir, splits_path, "test", protocol)
+    if experiment not in SAME_DATA:
+        check_transfer_data(config, test_w, Path(model_dir) / CONFIG_FILE, windows_dir)
     tgt = test_w.is_target
     if not tgt.any():
         raise ValueError(f"{windows_dir}: the test split of {splits_path} has no target agent")
@@ -115,22 +136,44 @@ def evaluate_run(
         closest_approach=test_w.agents["closest_approach"].to_numpy(dtype=float)[tgt],
         distance_bins_m=ecfg.distance_bins_m,
     ))
-    eval_hash = params_hash(stage_params(params, "evaluate", run))
+    hashed = stage_params(params, "evaluate", run)
+    if experiment in PARAMS_SECTION:
+        section = PARAMS_SECTION[experiment]
+        if section not in params:
+            raise KeyError(f"params.yaml: section {section!r} missing (experiment {experiment})")
+        hashed[section] = params[section]
+    eval_hash = params_hash(hashed)
     result: dict[str, Any] = {**metrics, "data_hash": data_hash, "params_hash": eval_hash}
     write_json(out_json, result)
     log.info("wrote %s (%d metrics, %d targets)", out_json, len(metrics), int(tgt.sum()))
 
     experiment_id = tracking.setup_experiment()
     train_run = tracking.find_latest_run(experiment_id, {
-        "stage": "train", "dataset": dataset, "run": run, "data_hash": data_hash, "params_hash": config["params_hash"],
+        "stage": "train", "dataset": dataset, "run": run, "data_hash": config["data_hash"],
+        "params_hash": config["params_hash"],
     })
-    tags = tracking.run_tags({**config, "data_hash": data_hash}, stage="evaluate", params_hash=eval_hash)
+    tags = tracking.run_tags({**config, "dataset": eval_dataset, "data_hash": data_hash},
+                             stage="evaluate", params_hash=eval_hash)
+    tags.update(experiment=experiment, train_dataset=dataset, eval_dataset=eval_dataset)
     tags["train_run_id"] = train_run.info.run_id if train_run else "unknown"
     if train_run is None:
-        log.warning("no finished MLflow train run for %s/%s with data %s: train_run_id=unknown", dataset, run, data_hash)
-    with mlflow.start_run(experiment_id=experiment_id, run_name=f"{dataset}/{run}", tags=tags) as active:
+        log.warning("no finished MLflow train run for %s/%s with data %s: train_run_id=unknown",
+                    dataset, run, config["data_hash"])
+    name = tracking.run_name(config, dataset=eval_dataset, trained_on=None if experiment in SAME_DATA else dataset)
+    with mlflow.start_run(experiment_id=experiment_id, run_name=name, tags=tags) as active:
         mlflow.log_params(tracking.flatten({"evaluate": asdict(ecfg), "cfg": config["cfg"], "seed": seed}))
         mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
         mlflow.log_artifact(str(out_json))
         log.info("MLflow evaluate run %s", active.info.run_id)
     return result
+
+
+def check_transfer_data(config: dict[str, Any], test_w: Any, cfg_path: Path, windows_dir: str | Path) -> None:
+    """A model evaluated on other data needs windows at its frame step and prediction length."""
+    for key, have in (("dt", float(test_w.dt)), ("pred_len", int(test_w.pred_len))):
+        want = config.get(key)
+        if want is None:
+            raise ValueError(f"{cfg_path}: field {key!r} missing")
+        if abs(float(want) - have) > DT_REL_TOL * abs(float(want)):
+            raise ValueError(f"{windows_dir}: windows have {key}={have}, the model of {cfg_path} was trained with "
+                             f"{key}={want} (resample / extract the evaluation data to match)")

@@ -3,7 +3,7 @@
 ``train_run`` resolves the run's params (``runs.<run>`` -> method, pp, pv, visual, model hparams,
 optional ``train`` overrides of params ``train``), loads the windows and splits, trains and
 selects (``pvi.train.loop.fit``), and writes ``<out>/model.pt`` and ``<out>/config.json``.  One
-MLflow run ``<dataset>/<run>`` (stage ``train``) records it; a resumed training continues the
+MLflow run ``<dataset>/<method>[+variant]`` (``tracking.run_name``; stage ``train``) records it; a resumed training continues the
 MLflow run it started (its id is kept in the checkpoint).  Launched by ``torchrun`` with several
 processes, every rank trains its shard and only rank 0 logs to MLflow and writes config.json
 (``pvi.train.distributed``).
@@ -159,7 +159,7 @@ def _fit_logged(model: Any, train_w: Windows, select_w: Windows, cfg: Any, confi
     if run_id and not tracking.run_exists(run_id):
         log.warning("checkpoint's MLflow run %s is not in %s; logging to a new run", run_id, tracking.tracking_uri())
         run_id = None
-    active = mlflow.start_run(run_id=run_id, experiment_id=experiment_id, run_name=f"{dataset}/{run}")
+    active = mlflow.start_run(run_id=run_id, experiment_id=experiment_id, run_name=tracking.run_name(config))
     try:
         mlflow.set_tags(tracking.run_tags(config, stage="train", params_hash=config["params_hash"]))
         mlflow.log_params(tracking.flatten(config))

@@ -132,6 +132,17 @@ def run_tags(config: Mapping[str, Any], *, stage: str, params_hash: str, root: P
     return tags
 
 
+def run_name(config: Mapping[str, Any], dataset: str | None = None, trained_on: str | None = None) -> str:
+    """``<dataset>/<method>[+pp][+pv][+<visual>]`` (README, "MLflow"), e.g.
+    ``europvi/joint_beta_cvae+pp+pv``; with ``trained_on`` (a transfer / joint evaluation)
+    `` <- <training dataset>`` is appended.  The run key is the tag ``run``."""
+    variant = "".join(f"+{k}" for k in ("pp", "pv") if config[k])
+    if str(config["visual"]) != "none":
+        variant += f"+{config['visual']}"
+    name = f"{dataset or config['dataset']}/{config['method']}{variant}"
+    return f"{name} <- {trained_on}" if trained_on else name
+
+
 def find_latest_run(experiment_id: str, tags: Mapping[str, str]) -> Any | None:
     """The most recently started FINISHED run of the experiment with all ``tags``, or None."""
     import mlflow

@@ -1,0 +1,79 @@
+"""The regression comparison: a mini run's numbers against tests/regression/mini_baseline.json.
+
+Baseline format (written by ``make baseline``)::
+
+    {"metrics": {"<file under reports/metrics>:<key>": value, ...},   # e.g. "europvi/cv.json:test/fde_3s_n20"
+     "stats":   {"<dotted key of reports/dataset_stats.json>": value, ...}}
+
+Rules (tolerances.yaml): a metric is worse when it is HIGHER than the baseline by more than
+max(abs, rel * |baseline|) (every metric is an error or an NLL); counts (``*n_targets``) must be
+equal; a statistic fails when it moves either way by more than its tolerance; a baseline key the
+new run lacks fails; a new key the baseline lacks is listed (not a failure).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+HERE = Path(__file__).resolve().parent
+BASELINE = HERE / "mini_baseline.json"
+TOLERANCES = HERE / "tolerances.yaml"
+
+
+def load_tolerances(path: Path = TOLERANCES) -> dict[str, Any]:
+    return yaml.safe_load(path.read_text())
+
+
+def allowed(base: float, tol: dict[str, float]) -> float:
+    return max(float(tol["abs"]), float(tol["rel"]) * abs(base))
+
+
+def compare(baseline: dict, new: dict, tol: dict) -> tuple[list[str], list[str]]:
+    """(failures, notes): one line per failing metric/statistic naming key, baseline, new value and
+    tolerance; notes list keys the baseline does not have."""
+    failures: list[str] = []
+    notes: list[str] = []
+    count_suffix = tol["metrics"]["count_suffix"]
+    for section in ("metrics", "stats"):
+        base, cur, t = baseline.get(section, {}), new.get(section, {}), tol[section]
+        for key in sorted(base):
+            b = base[key]
+            if key not in cur:
+                failures.append(f"{section} {key}: in the baseline ({b}) but missing from the new run")
+                continue
+            v = cur[key]
+            if section == "metrics" and key.endswith(count_suffix):
+                if v != b:
+                    failures.append(f"metric {key}: baseline {b}, new {v}, tolerance 0 (a count must not change)")
+                continue
+            a = allowed(b, t)
+            if section == "metrics" and v - b > a:
+                failures.append(f"metric {key}: baseline {b}, new {v} (worse by {v - b:.6g}), "
+                                f"tolerance {a:.6g} = max(abs {t['abs']}, rel {t['rel']} x |baseline|)")
+            elif section == "stats" and abs(v - b) > a:
+                failures.append(f"statistic {key}: baseline {b}, new {v} (drift {v - b:+.6g}), "
+                                f"tolerance {a:.6g} = max(abs {t['abs']}, rel {t['rel']} x |baseline|)")
+        notes += [f"{section} {key}: new ({cur[key]}), not in the baseline" for key in sorted(set(cur) - set(base))]
+    return failures, notes
+
+
+def diff_lines(old: dict, new: dict) -> list[str]:
+    """Every key whose value differs between two baselines (added, removed, changed)."""
+    lines = []
+    for section in ("metrics", "stats"):
+        a, b = old.get(section, {}), new.get(section, {})
+        for key in sorted(set(a) | set(b)):
+            if key not in b:
+                lines.append(f"- {section} {key}: {a[key]}")
+            elif key not in a:
+                lines.append(f"+ {section} {key}: {b[key]}")
+            elif a[key] != b[key]:
+                lines.append(f"~ {section} {key}: {a[key]} -> {b[key]}")
+    return lines
+
+
+def write_baseline(snap: dict, path: Path = BASELINE) -> None:
+    path.write_text(json.dumps(snap, indent=1, sort_keys=True) + "\n")

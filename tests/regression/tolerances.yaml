@@ -1,0 +1,15 @@
+# Tolerances of the CI regression check (tests/regression/test_mini_regression.py, README
+# "Regression check").  The mini run is deterministic on CPU (two runs give identical metrics and
+# byte-identical data), so the only slack needed is for platform float differences below the
+# metrics JSON precision (1e-4) -- tight on purpose.
+metrics:
+  # A metric (ade/fde/nll: lower is better) FAILS when new > baseline + max(abs, rel * |baseline|).
+  # Improvements never fail (regenerate the baseline with `make baseline` to lock them in).
+  abs: 2.0e-4            # twice the metrics JSON rounding (1e-4 m / nats)
+  rel: 1.0e-3            # 0.1 %
+  # Counts (keys ending in n_targets) are data, not quality: any change fails.
+  count_suffix: n_targets
+stats:
+  # A data statistic FAILS when |new - baseline| > max(abs, rel * |baseline|) (either direction).
+  abs: 2.0e-4            # twice the dataset_stats.json rounding (stats.json_digits: 4)
+  rel: 1.0e-3
