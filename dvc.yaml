@@ -149,6 +149,7 @@ stages:
       - reports/metrics/${item.dataset}/${item.run}.json:
           cache: false
 
+
   # ---- experiments (issue 5, section 2; README "Experiments") ----
   resample:            # Euro-PVI at the nuScenes frame rate (2 Hz)
     cmd: python pipeline/resample.py --interim data/interim/europvi --out data/interim/europvi_2hz
@@ -288,16 +289,48 @@ stages:
   report:
     cmd: >-
       python pipeline/report.py --metrics reports/metrics --stats reports/dataset_stats.json
-      --out reports/tables
+      --interim data/interim --processed data/processed --tables reports/tables
+      --figures reports/figures/report --plots reports/plots --report reports/REPORT.md
     deps:
       - pipeline/report.py
       - src/pvi/report
       - src/pvi/train/tracking.py
+      - src/pvi/train/evaluation.py   # load_model (qualitative figure)
+      - src/pvi/models                # sampling the qualitative examples
+      - src/pvi/data                  # Fig. 2 kinematics, windows (qualitative)
       - reports/metrics
       - reports/dataset_stats.json
+      - data/interim/europvi
+      - data/interim/nuscenes
+      - data/processed/europvi
+      - data/processed/nuscenes
     params:
+      - datasets
+      - seed
+      - protocol
       - runs
       - evaluate
+      - report
     outs:
       - reports/tables:
           cache: false
+      - reports/figures/report:
+          cache: false
+      - reports/plots:
+          cache: false
+      - reports/REPORT.md:
+          cache: false
+
+# `dvc plots show` (README, "Report"): data written by the report stage.
+plots:
+  - reports/plots/training:
+      x: epoch
+      y: [train_loss, select_metric]
+      title: Training curves (train loss, selection val FDE) per run
+  - error_vs_distance:
+      x: distance_m
+      y:
+        reports/plots/error_vs_distance.csv: [europvi_joint_beta_cvae, europvi_beta_cvae, nuscenes_joint_beta_cvae, nuscenes_beta_cvae]
+      title: Fig. 6 -- Best-of-20 FDE at 3 s vs closest approach to the ego
+      x_label: closest approach, bin lower edge (m)
+      y_label: FDE (m)

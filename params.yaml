@@ -474,6 +474,25 @@ joint:
     stride: 1
   runs: [jbcvae_pp, jbcvae_pppv]   # keys of `runs`; trained on each train set of dvc.yaml combine
 
+# The report stage (pipeline/report.py): tables, figures and REPORT.md from the MLflow evaluate runs.
+report:
+  figure_dpi: 100
+  claims:
+    metric: fde_3s_n20           # the test/ metric every claim compares (lower is better)
+    flat_max_rel_range: 0.25     # nuScenes error vs distance is "flat" when (max - min) / mean over bins <= this
+    min_bin_targets: 5           # a closest-approach bin enters the claim / is "populated" with this many targets
+  curves:                        # training curves from the MLflow train runs' metric history
+    train_metric: train/loss
+    select_metrics: [val/fde_3s_n20, test/fde_3s_n20]   # the first one the run logged (test/: protocol paper)
+  kinematics:                    # Fig. 2: speed / acceleration norms of the closest-approach tracks
+    examples_per_dataset: 2
+    smooth_s: 0.5                # centred moving average of positions before differentiating
+    spike_accel_mps2: 1.0        # a spike: a local maximum of |a| above this
+    context_s: 4.0               # seconds shown before and after the closest approach
+  qualitative:                   # Trajectron++ (red) vs Joint-beta-cVAE (blue) on test windows
+    examples_per_dataset: 2
+    n_samples: 20
+
 # ETH/UCY leave-one-out (not a DVC stage: `python pipeline/ethucy.py --root <folder> --out <folder>`
 # on a user's copy of the files; README "Experiments").  Windows: extract.ethucy; reader: ingest.ethucy.
 ethucy_experiment:

@@ -1,10 +1,14 @@
-"""Stage report: result tables from the MLflow evaluate runs, and the dataset statistics table.
+"""Stage report: the paper's tables, figures and reports/REPORT.md from the MLflow evaluate runs.
 
-    python pipeline/report.py --metrics reports/metrics --stats reports/dataset_stats.json --out reports/tables
+    python pipeline/report.py --metrics reports/metrics --stats reports/dataset_stats.json \
+        --interim data/interim --processed data/processed --tables reports/tables \
+        --figures reports/figures/report --plots reports/plots --report reports/REPORT.md
 
-Params: runs, evaluate.  Writes <out>/results.{md,csv,tex} (rows = runs, columns = Best-of-N ADE/FDE
-per horizon and dataset, N = max(evaluate.n_samples)) and, when the stats file exists,
-<out>/dataset_stats.{md,csv} (the paper's Table 1).
+Params: datasets, seed, protocol, runs, evaluate, report.  Writes (README, "Report"):
+<tables>/results.{md,csv,tex} (every run), table1|table2|table3|table4|appendix_*.{md,tex,csv} (the
+paper's layout; markdown cells "ours (paper)"), <figures>/*.png (Fig. 2, Fig. 6, qualitative,
+training curves), <plots>/error_vs_distance.csv and <plots>/training/<dataset>_<run>.csv (dvc plots)
+and REPORT.md (data, protocol, the paper's claims checked, protocol gap).
 """
 from __future__ import annotations
 
@@ -14,39 +18,82 @@ import logging
 import sys
 from pathlib import Path
 
+import pandas as pd
+
 from pvi.params import load_params
-from pvi.report.results import collect_results
-from pvi.report.tables import dataset_stats_table, results_table, write_dataset_stats, write_results
+from pvi.report import figures as fig
+from pvi.report.claims import check_claims, claims_config
+from pvi.report.document import write_report
+from pvi.report.paper import paper_table, table1, table_keys, write_paper_table, write_table1
+from pvi.report.results import collect_experiments, collect_other_protocol, collect_results
+from pvi.report.tables import results_table, write_results
+from pvi.models.base import PROTOCOLS
 from pvi.train.runs import DATA_ERRORS
 
 log = logging.getLogger("report")
 
 
+def read_stats(path: Path) -> dict | None:
+    if not path.exists():
+        log.warning("%s not found: Table 1 not written", path)
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--metrics", required=True, help="folder of <dataset>/<run>.json (evaluate stages)")
-    ap.add_argument("--stats", required=True, help="dataset_stats.json (stats stage)")
-    ap.add_argument("--out", required=True, help="tables folder")
+    ap.add_argument("--metrics", required=True, type=Path, help="folder of <dataset>/<run>.json and transfer/, joint/")
+    ap.add_argument("--stats", required=True, type=Path, help="dataset_stats.json (stats stage)")
+    ap.add_argument("--interim", required=True, type=Path, help="folder of data/interim/<dataset> (Fig. 2)")
+    ap.add_argument("--processed", required=True, type=Path, help="folder of data/processed/<dataset> (qualitative)")
+    ap.add_argument("--tables", required=True, type=Path, help="tables folder")
+    ap.add_argument("--figures", required=True, type=Path, help="figures folder")
+    ap.add_argument("--plots", required=True, type=Path, help="dvc plots data folder")
+    ap.add_argument("--report", required=True, type=Path, help="REPORT.md")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         params = load_params()
+        datasets = list(params["datasets"])
         runs = list(params["runs"])
         horizons, n = params["evaluate"]["horizons_s"], max(params["evaluate"]["n_samples"])
-        wide = results_table(collect_results(args.metrics, runs), runs, horizons, n)
-        written = write_results(wide, args.out, horizons, n)
-        stats_path = Path(args.stats)
-        if stats_path.exists():
-            try:
-                stats = json.loads(stats_path.read_text())
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"{stats_path}: not valid JSON ({exc})") from exc
-            written += write_dataset_stats(dataset_stats_table(stats), args.out)
-        else:
-            log.warning("%s not found: no dataset_stats table", stats_path)
-        for path in written:
+        in_domain = collect_results(args.metrics, runs, datasets)
+        written = write_results(results_table(in_domain, runs, horizons, n), args.tables, horizons, n)
+        experiments = collect_experiments(args.metrics)
+        long = pd.concat([in_domain, experiments], ignore_index=True) if len(experiments) else in_domain
+        stats = read_stats(args.stats)
+        if stats is not None:
+            written += write_table1(table1(stats), args.tables)
+        for key in table_keys():
+            written += write_paper_table(paper_table(long, key), key, args.tables)
+
+        cfg = fig.figure_config(params)
+        evd = fig.error_vs_distance_data(long, cfg.metric, datasets)
+        args.plots.mkdir(parents=True, exist_ok=True)
+        evd.to_csv(args.plots / "error_vs_distance.csv", index=False, float_format="%.4f", lineterminator="\n")
+        written += [args.plots / "error_vs_distance.csv",
+                    fig.plot_error_vs_distance(evd, cfg.metric, args.figures / "error_vs_distance.png", cfg.dpi)]
+        curves = fig.training_curves(long, cfg)
+        (args.plots / "training").mkdir(parents=True, exist_ok=True)
+        for name, data in sorted(curves.items()):
+            data.to_csv(args.plots / "training" / f"{name}.csv", index=False, float_format="%.6f", lineterminator="\n")
+        written += [args.plots / "training", fig.plot_training_curves(curves, args.figures / "training_curves.png", cfg.dpi)]
+        kin = fig.kinematics_examples({ds: args.interim / ds for ds in datasets}, cfg)
+        written.append(fig.plot_kinematics(kin, args.figures / "kinematics.png", cfg))
+        qual = fig.qualitative_samples(long, {ds: args.processed / ds for ds in datasets}, params, cfg)
+        written.append(fig.plot_qualitative(qual, args.figures / "qualitative.png", cfg))
+
+        claims = check_claims(long, claims_config(params))
+        other = collect_other_protocol(in_domain, PROTOCOLS)
+        write_report(args.report, params, stats, claims, long, other, cfg.metric, written)
+        for path in [*written, args.report]:
             log.info("wrote %s", path)
-    except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback
+        for c in claims:
+            log.info("claim %s: %s", c.key, c.line())
+    except DATA_ERRORS as exc:  # a data / params / MLflow-state problem: one clear line, no traceback
         log.error("%s", exc)
         return 1
     return 0

@@ -1,9 +1,8 @@
-"""Report tables (Markdown / CSV / LaTeX) from a hand-made long results table, the dataset-stats
-table, and metrics-JSON checks.  Reading from MLflow is tested end to end in test_train.py."""
+"""Report tables (Markdown / CSV / LaTeX) from a hand-made long results table and metrics-JSON
+checks.  Reading from MLflow: test_train.py and test_report_paper.py (which also tests Table 1)."""
 from __future__ import annotations
 
 import json
-import logging
 import math
 
 import pandas as pd
@@ -11,10 +10,11 @@ import pytest
 
 from pvi.report.results import RESULT_COLUMNS, read_metrics_json
 from pvi.report.tables import (
-    column_label, dataset_stats_table, results_table, results_to_latex, to_markdown, write_dataset_stats, write_results,
+    column_label, results_table, results_to_latex, to_markdown, write_results,
 )
 
 HORIZONS = [1.0, 2.0, 3.0]
+META = ["in_domain", "", "leak_free", "unknown", "d"]  # experiment .. data_hash
 
 
 def _long() -> pd.DataFrame:
@@ -24,8 +24,8 @@ def _long() -> pd.DataFrame:
             for m, mult in (("ade", 0.1), ("fde", 0.2)):
                 for h in HORIZONS:
                     rows.append([ds, run, method, "false", "false", "none", f"test/{m}_{h:g}s_n20",
-                                 base + off + mult * h, f"id-{ds}-{run}"])
-            rows.append([ds, run, method, "false", "false", "none", "test/fde_3s_n3", 99.0, f"id-{ds}-{run}"])
+                                 base + off + mult * h, f"id-{ds}-{run}", *META])
+            rows.append([ds, run, method, "false", "false", "none", "test/fde_3s_n3", 99.0, f"id-{ds}-{run}", *META])
     long = pd.DataFrame(rows, columns=RESULT_COLUMNS)
     # nuscenes/cv_sampled lacks its 2 s ADE: shown as n/a
     return long[~((long["dataset"] == "nuscenes") & (long["run"] == "cv_sampled") & (long["metric"] == "test/ade_2s_n20"))]
@@ -66,27 +66,6 @@ def test_write_results_is_deterministic(tmp_path):
     csv = pd.read_csv(paths[1])
     assert csv.at[0, "europvi/fde_1s_n20"] == pytest.approx(1.2)
     assert "Best of N=20 ADE / FDE (m) on the test split at t+1, 2, 3 s" in paths[0].read_text()
-
-
-def test_dataset_stats_table(tmp_path, caplog):
-    stats = {
-        "europvi": {"table1": {"sequences": 1077, "hours": 2.2049, "ped_tracks": 6177, "bike_tracks": 1581,
-                               "sensors": {"camera": {"rows": True, "files": True}, "lidar": {"rows": True, "files": True}}},
-                    "data": "simulated"},
-        "nuscenes": {"table1": {"sequences": 850, "hours": 4.72, "ped_tracks": 9142, "bike_tracks": 550,
-                                "sensors": {"camera": {"rows": True, "files": False}}},
-                     "data": "real: /data/nuscenes"},
-    }
-    with caplog.at_level(logging.WARNING):
-        table = dataset_stats_table(stats)
-    assert table.columns.tolist() == ["Dataset", "Scenes", "Length (h)", "Pedestrians", "Bicyclists", "Camera", "Lidar", "Data"]
-    assert table["Scenes"].tolist() == [1077, 850]
-    assert "nuscenes lacks field table1.sensors.lidar.files" in caplog.text
-    md, csv = write_dataset_stats(table, tmp_path)
-    text = md.read_text().splitlines()
-    assert text[2] == "| europvi | 1077 | 2.20 | 6177 | 1581 | yes | yes | simulated |"
-    assert text[3] == "| nuscenes | 850 | 4.72 | 9142 | 550 | no | n/a | real: /data/nuscenes |"
-    assert pd.read_csv(csv)["Bicyclists"].tolist() == [1581, 550]
 
 
 def test_metrics_json_errors_name_the_file(tmp_path):

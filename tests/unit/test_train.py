@@ -240,7 +240,9 @@ def repo(tmp_path_factory):
             assert train.main([f"--dataset={ds}", f"--run={run}", *data, f"--out=models/{ds}/{run}"]) == 0
             assert evaluate.main([f"--dataset={ds}", f"--run={run}", f"--model=models/{ds}/{run}", *data,
                                   f"--out=reports/metrics/{ds}/{run}.json"]) == 0
-    assert report.main(["--metrics=reports/metrics", "--stats=reports/dataset_stats.json", "--out=reports/tables"]) == 0
+    assert report.main(["--metrics=reports/metrics", "--stats=reports/dataset_stats.json", "--interim=data/interim",
+                        "--processed=data/processed", "--tables=reports/tables", "--figures=reports/figures/report",
+                        "--plots=reports/plots", "--report=reports/REPORT.md"]) == 0
     import mlflow
 
     yield {"root": root, "params": params, "client": mlflow.MlflowClient(), "exp": tracking.setup_experiment(),
@@ -301,8 +303,10 @@ def test_metrics_json_and_evaluate_runs(repo):
 
 def test_report_tables_come_from_mlflow(repo):
     tables = repo["root"] / "reports/tables"
-    assert sorted(p.name for p in tables.iterdir()) == [
-        "dataset_stats.csv", "dataset_stats.md", "results.csv", "results.md", "results.tex"]
+    from pvi.report.paper import table_keys
+
+    assert sorted(p.name for p in tables.iterdir()) == sorted(
+        f"{t}.{ext}" for t in ["results", "table1", *table_keys()] for ext in ("md", "csv", "tex"))
     csv = pd.read_csv(tables / "results.csv")
     assert csv["run"].tolist() == list(RUNS)
     eval_runs = _runs(repo, "evaluate")
@@ -315,9 +319,12 @@ def test_report_tables_come_from_mlflow(repo):
     md = (tables / "results.md").read_text()
     assert "| cv_sampled | cv_sampled | false | false |" in md and "europvi FDE 3s" in md
     assert r"\multicolumn{6}{c}{europvi" in (tables / "results.tex").read_text()
-    stats = pd.read_csv(tables / "dataset_stats.csv")
+    stats = pd.read_csv(tables / "table1.csv")
     assert stats["Dataset"].tolist() == ["europvi", "nuscenes"] and stats["Pedestrians"].tolist() == [12, 12]
-    assert "| europvi | 3 | 0.01 | 12 | 6 | yes | no |" in (tables / "dataset_stats.md").read_text()
+    assert "| europvi | n/a (Europe) | 3 (1077) | 0.01 (2.20) | 12 (6177) | 6 (1581) | yes (yes) | no (yes) |" in (
+        tables / "table1.md").read_text()
+    assert "cv (not in paper)" in (tables / "table3.md").read_text()
+    assert "## Claims of the paper, checked" in (repo["root"] / "reports/REPORT.md").read_text()
 
 
 def test_report_uses_the_latest_matching_run_and_fails_without_one(repo, tmp_path):
@@ -397,5 +404,6 @@ def test_scripts_report_bad_input_as_one_error_line(repo, caplog):
     assert "runs.sgan not found" in caplog.text
     assert repo["evaluate"].main(["--dataset=nuscenes", "--run=cv", "--model=models/none", *data, "--out=m.json"]) == 1
     assert "config.json: missing (run the train stage)" in caplog.text
-    assert repo["report"].main(["--metrics=reports/none", "--stats=x.json", "--out=t"]) == 1
+    assert repo["report"].main(["--metrics=reports/none", "--stats=x.json", "--interim=i", "--processed=p", "--tables=t",
+                                "--figures=f", "--plots=pl", "--report=r.md"]) == 1
     assert "metrics folder not found" in caplog.text

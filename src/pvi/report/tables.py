@@ -3,9 +3,8 @@
 * ``results``: rows = runs (params order), columns = ADE and FDE at each horizon for Best-of-N
   (the largest N of ``evaluate.n_samples``) per dataset, as in the paper's Tables 2 and 3 (which
   report FDE; ADE is in its appendix).
-* ``dataset_stats``: the paper's Table 1 (scenes, hours, pedestrian and bicyclist tracks, sensors)
-  from ``reports/dataset_stats.json`` (keys in ``STATS_FIELDS``); a field not found is shown as
-  ``n/a`` and logged.
+* ``STATS_FIELDS``: where the paper's Table 1 columns are in ``reports/dataset_stats.json``
+  (the table itself: ``pvi.report.paper.table1``); a field not found is shown as ``n/a``.
 """
 from __future__ import annotations
 
@@ -124,26 +123,3 @@ def _lookup(entry: dict[str, Any], dotted: str) -> Any:
             return None
         node = node[key]
     return node
-
-
-def dataset_stats_table(stats: dict[str, Any]) -> pd.DataFrame:
-    """The paper's Table 1 rows, one per dataset of ``stats`` (the dataset_stats.json mapping)."""
-    rows = []
-    for ds in sorted(k for k, v in stats.items() if isinstance(v, dict)):
-        row: dict[str, Any] = {"Dataset": ds}
-        for column, key in STATS_FIELDS.items():
-            value = _lookup(stats[ds], key)
-            if value is None:
-                log.warning("dataset_stats.json: %s lacks field %s; shown as %s", ds, key, MISSING)
-            row[column] = value
-        rows.append(row)
-    return pd.DataFrame(rows, columns=["Dataset", *STATS_FIELDS])
-
-
-def write_dataset_stats(table: pd.DataFrame, out_dir: str | Path) -> list[Path]:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    md, csv = out_dir / "dataset_stats.md", out_dir / "dataset_stats.csv"
-    md.write_text(to_markdown(table))
-    table.to_csv(csv, index=False, lineterminator="\n")
-    return [md, csv]

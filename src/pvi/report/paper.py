@@ -1,0 +1,195 @@
+"""The paper's tables (2, 3, 4 and the appendix tables) in its row and column layout, our numbers
+beside the published ones.
+
+The layout and the published numbers are data: ``paper_numbers.json`` (transcribed by hand from
+the paper's LaTeX).  Each table names its ``source`` (the MLflow evaluate runs it reads: tag
+``experiment``; in-domain tables also the dataset) and its rows select runs by tags (``method``,
+``pp``, ``pv``, ``visual``, maybe ``train_dataset``), never by run key, so the tables work for
+whatever runs exist: a row without a run shows ``n/a``.  Runs of a source that no paper row
+selects are appended below the paper's rows of the tables with ``extra_runs`` (Tables 2 and 3;
+label = run key, paper numbers ``n/a``).
+
+Written per table: ``<key>.md`` (cells ``ours (paper)``), ``<key>.tex`` (booktabs, ours only,
+the paper's column groups) and ``<key>.csv`` (ours and ``paper:<column>``).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Mapping
+
+import pandas as pd
+
+from pvi.report.tables import MISSING, _fmt, _tex_escape, to_markdown
+
+log = logging.getLogger(__name__)
+
+PAPER_FILE = Path(__file__).with_name("paper_numbers.json")
+METRIC_PREFIX = "test/"
+CHECK = {"true": "yes", "false": "--"}  # the paper's check mark / dash of the P-P, P-V columns
+
+
+@lru_cache(maxsize=1)
+def paper_numbers() -> dict[str, Any]:
+    return json.loads(PAPER_FILE.read_text())
+
+
+def table_keys() -> list[str]:
+    return list(paper_numbers()["tables"])
+
+
+def source_runs(long: pd.DataFrame, source: Mapping[str, str]) -> pd.DataFrame:
+    """One row per MLflow run of ``long`` (the results long table) that matches ``source``
+    (``experiment`` and optionally ``dataset``), in the order of ``long``."""
+    runs = long.drop_duplicates("mlflow_run_id")
+    keep = runs["experiment"] == source["experiment"]
+    if "dataset" in source:
+        keep &= runs["dataset"] == source["dataset"]
+    return runs[keep]
+
+
+def select_run(runs: pd.DataFrame, select: Mapping[str, str], what: str = "") -> str | None:
+    """The MLflow run id of the first run whose tags match ``select`` (None: no such run)."""
+    keep = pd.Series(True, index=runs.index)
+    for tag, value in select.items():
+        keep &= runs[tag].astype(str) == str(value)
+    ids = runs.loc[keep, "mlflow_run_id"].tolist()
+    if len(ids) > 1:
+        log.warning("%s: %d runs match %s; using run %s", what, len(ids), dict(select), runs.loc[keep, "run"].iloc[0])
+    return ids[0] if ids else None
+
+
+def metric_values(long: pd.DataFrame, run_id: str | None, columns: list[str]) -> list[float]:
+    """``test/<column>`` of MLflow run ``run_id`` for each column (NaN where missing)."""
+    if run_id is None:
+        return [math.nan] * len(columns)
+    values = long[long["mlflow_run_id"] == run_id].set_index("metric")["value"]
+    return [float(values.get(METRIC_PREFIX + c, math.nan)) for c in columns]
+
+
+def columns_of(spec: Mapping[str, Any]) -> list[str]:
+    return [c for _, cols in spec["groups"] for c in cols]
+
+
+def paper_table(long: pd.DataFrame, key: str) -> pd.DataFrame:
+    """Table ``key`` of paper_numbers.json: columns label, run, the lead columns, then per metric
+    column ours (``<column>``) and the paper's (``paper:<column>``)."""
+    spec = paper_numbers()["tables"][key]
+    cols = columns_of(spec)
+    runs = source_runs(long, spec["source"])
+    used: set[str] = set()
+    rows = []
+    for row in spec["rows"]:
+        run_id = select_run(runs, row["select"], f"{key} row {row['label']}")
+        if run_id is not None:
+            used.add(run_id)
+        rows.append(_row(long, runs, spec, row["label"], row, run_id, cols, row["paper"]))
+    for r in runs.itertuples(index=False) if spec.get("extra_runs") else ():  # our runs that are not a paper row
+        if r.mlflow_run_id not in used:
+            sel = {"pp": r.pp, "pv": r.pv}
+            rows.append(_row(long, runs, spec, f"{r.run} (not in paper)", {"select": sel}, r.mlflow_run_id, cols,
+                             [math.nan] * len(cols)))
+    return pd.DataFrame(rows)
+
+
+def _row(long: pd.DataFrame, runs: pd.DataFrame, spec: Mapping[str, Any], label: str, row: Mapping[str, Any],
+         run_id: str | None, cols: list[str], paper: list[float]) -> dict[str, Any]:
+    out: dict[str, Any] = {"label": label}
+    out["run"] = runs.loc[runs["mlflow_run_id"] == run_id, "run"].iloc[0] if run_id is not None else MISSING
+    lead = row.get("lead") or [CHECK.get(str(row["select"].get(t, "")), MISSING) for t in ("pp", "pv")]
+    for name, value in zip(spec["lead"], lead):
+        out[name] = value
+    for c, ours, pub in zip(cols, metric_values(long, run_id, cols), paper):
+        out[c] = ours
+        out[f"paper:{c}"] = float(pub) if pub is not None else math.nan
+    return out
+
+
+def _pair(ours: float, paper: float) -> str:
+    return f"{_fmt(ours)} ({_fmt(paper)})"
+
+
+def to_markdown_pairs(table: pd.DataFrame, key: str) -> str:
+    spec = paper_numbers()["tables"][key]
+    cols = columns_of(spec)
+    header = ["Method", "Run", *spec["lead"]] + [f"{g} {c.split('_')[1]}" for g, cs in spec["groups"] for c in cs]
+    body = table[["label", "run", *spec["lead"]]].copy()
+    for c in cols:
+        body[c] = [_pair(o, p) for o, p in zip(table[c], table[f"paper:{c}"])]
+    return to_markdown(body, header)
+
+
+def to_latex(table: pd.DataFrame, key: str) -> str:
+    """booktabs tabular in the paper's layout (our numbers)."""
+    spec = paper_numbers()["tables"][key]
+    lead, groups = spec["lead"], spec["groups"]
+    n_lead = 1 + len(lead)
+    lines = [r"\begin{tabular}{l" + "c" * (len(lead) + len(columns_of(spec))) + "}", r"\toprule"]
+    spans = [rf"\multicolumn{{{len(cs)}}}{{c}}{{{_tex_escape(g)}}}" for g, cs in groups]
+    lines.append(" & " * (n_lead - 1) + " & " + " & ".join(spans) + r" \\")
+    sub = [f"$t+{c.split('_')[1].removesuffix('s')}$ s" for _, cs in groups for c in cs]
+    lines.append(" & ".join(["Method", *(_tex_escape(x) for x in lead), *sub]) + r" \\")
+    lines.append(r"\midrule")
+    for r in table.to_dict("records"):
+        cells = [r["label"], *(r[x] for x in lead), *(r[c] for c in columns_of(spec))]
+        lines.append(" & ".join(_tex_escape(_fmt(v)) for v in cells) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"
+
+
+def write_paper_table(table: pd.DataFrame, key: str, out_dir: str | Path) -> list[Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    spec = paper_numbers()["tables"][key]
+    md, tex, csv = (out_dir / f"{key}.{ext}" for ext in ("md", "tex", "csv"))
+    md.write_text(f"{spec['title']}. Cells: ours (paper); n/a = no such run.\n\n" + to_markdown_pairs(table, key))
+    tex.write_text(to_latex(table, key))
+    table.to_csv(csv, index=False, float_format="%.4f", lineterminator="\n")
+    return [md, tex, csv]
+
+
+def table1(stats: Mapping[str, Any]) -> pd.DataFrame:
+    """Table 1 in the paper's columns, one row per dataset: ours and ``paper:<column>`` beside.
+
+    Ours: from dataset_stats.json (scenes = sequences, hours, ped / bike tracks, camera and lidar
+    files); Location, Seg. Maps and IMU are not measured (``n/a``).
+    """
+    from pvi.report.tables import STATS_FIELDS, _lookup
+
+    spec = paper_numbers()["table1"]
+    rows = []
+    for ds in sorted(k for k, v in stats.items() if isinstance(v, dict)):
+        row: dict[str, Any] = {"Dataset": ds}
+        paper = dict(zip(spec["columns"], spec["rows"].get(ds, [None] * len(spec["columns"]))))
+        for col in spec["columns"]:
+            field = STATS_FIELDS.get({"Front Camera": "Camera"}.get(col, col))
+            row[col] = _lookup(stats[ds], field) if field else None
+            if field and row[col] is None:
+                log.warning("dataset_stats.json: %s lacks field %s; shown as %s", ds, field, MISSING)
+            row[f"paper:{col}"] = paper[col]
+        row["Data"] = stats[ds].get("data")
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def write_table1(table: pd.DataFrame, out_dir: str | Path) -> list[Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cols = paper_numbers()["table1"]["columns"]
+    body = table[["Dataset"]].copy()
+    for c in cols:
+        body[c] = [f"{_fmt(o)} ({_fmt(p)})" for o, p in zip(table[c], table[f"paper:{c}"])]
+    body["Data"] = table["Data"]
+    md, tex, csv = (out_dir / f"table1.{ext}" for ext in ("md", "tex", "csv"))
+    md.write_text("Table 1: dataset statistics. Cells: ours (paper); Location, Seg. Maps, IMU are not measured.\n\n"
+                  + to_markdown(body))
+    lines = [r"\begin{tabular}{l" + "c" * (len(cols) + 1) + "}", r"\toprule",
+             " & ".join(["Dataset", *cols, "Data"]) + r" \\", r"\midrule"]
+    for r in table.to_dict("records"):
+        lines.append(" & ".join(_tex_escape(_fmt(r[c])) for c in ["Dataset", *cols, "Data"]) + r" \\")
+    tex.write_text("\n".join([*lines, r"\bottomrule", r"\end{tabular}"]) + "\n")
+    table.to_csv(csv, index=False, lineterminator="\n")
+    return [md, tex, csv]
