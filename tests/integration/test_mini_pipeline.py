@@ -82,8 +82,13 @@ def test_one_model_param_reruns_only_its_stages(mini_repo):
         params_path.write_text(original)
     changed = set(status)
     assert changed, "changing a model param changed nothing"
+    # its in-domain stages, the experiment stages of that run (train_joint@<set>-cv_sampled,
+    # evaluate_transfer@cv_sampled, ... when the profile lists it there) and the report
     allowed = {f"{s}@{d}-cv_sampled" for s in ("train", "evaluate") for d in ("europvi", "nuscenes")} | {"report"}
-    assert changed <= allowed, f"unexpected stages changed: {sorted(changed - allowed)}"
+    experiment_stages = {c for c in changed if c.split("@")[0] in ("train_joint", "evaluate_joint", "evaluate_transfer")
+                         and (c.endswith("-cv_sampled") or c.endswith("@cv_sampled"))}
+    unexpected = changed - allowed - experiment_stages
+    assert not unexpected, f"unexpected stages changed: {sorted(unexpected)}"
     assert {"train@europvi-cv_sampled", "train@nuscenes-cv_sampled"} <= changed
 
 

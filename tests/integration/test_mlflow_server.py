@@ -1,0 +1,111 @@
+"""A real `mlflow server` on 127.0.0.1 (free port): the mini pipeline's training and evaluation log
+to it over HTTP, and the report reads the same numbers back as the metrics JSON.
+
+Reuses the session's mini run (tests/conftest.py) for the data: the train / evaluate stage
+commands of every (dataset, run) are run again against the server, writing their models and
+metrics JSON under a temporary folder (the session copy is not changed).  The server is a
+subprocess in its own process group, killed at the end.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+import yaml
+from mini_run import VENV_BIN, run
+
+pytestmark = pytest.mark.slow
+
+START_TIMEOUT_S = 120  # the server's first start creates its database
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def mlflow_server(tmp_path):
+    port = free_port()
+    log = open(tmp_path / "server.log", "w")
+    proc = subprocess.Popen(
+        [str(VENV_BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
+         "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
+         "--artifacts-destination", str(tmp_path / "server-artifacts")],
+        stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            try:
+                with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"mlflow server did not answer on {url}:\n{(tmp_path / 'server.log').read_text()[-3000:]}")
+            time.sleep(0.5)
+        yield url
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)  # the server and its workers (own process group)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+        log.close()
+
+
+def test_pipeline_over_http_and_report_reads_it_back(mini_run_session, mlflow_server, tmp_path, monkeypatch):
+    work = mini_run_session.work
+    env = {**mini_run_session.env, "MLFLOW_TRACKING_URI": mlflow_server}
+    params = yaml.safe_load((work / "params.yaml").read_text())
+    datasets, runs = list(params["datasets"]), list(params["runs"])
+    metrics_dir = tmp_path / "metrics"
+    for ds in datasets:
+        data = ["--windows", f"data/processed/{ds}/windows", "--splits", f"data/processed/{ds}/splits.parquet"]
+        for r in runs:
+            model = tmp_path / "models" / ds / r
+            run([sys.executable, "pipeline/train.py", "--dataset", ds, "--run", r, *data, "--out", str(model)], work, env)
+            run([sys.executable, "pipeline/evaluate.py", "--dataset", ds, "--run", r, "--model", str(model), *data,
+                 "--out", str(metrics_dir / ds / f"{r}.json")], work, env)
+
+    from pvi.report.results import collect_results
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_server)
+    monkeypatch.chdir(work)
+    table = collect_results(metrics_dir, runs)
+    assert set(table["dataset"]) == set(datasets) and set(table["run"]) == set(runs)
+    for ds in datasets:
+        for r in runs:
+            data = json.loads((metrics_dir / ds / f"{r}.json").read_text())
+            numbers = {k: v for k, v in data.items() if isinstance(v, (int, float))}
+            got = table[(table["dataset"] == ds) & (table["run"] == r)].set_index("metric")["value"]
+            assert set(got.index) == set(numbers), (ds, r)
+            bad = [k for k, v in numbers.items() if not math.isclose(got[k], v, abs_tol=1e-9)]
+            assert not bad, f"{ds}/{r}: the report read other numbers than the JSON for {bad[:5]}"
+            # the same numbers as the session's DVC run against the local SQLite store (deterministic)
+            dvc_run = json.loads((work / "reports/metrics" / ds / f"{r}.json").read_text())
+            assert {k: dvc_run[k] for k in numbers} == numbers, (ds, r)
+    # the runs are on the server (not in a local store) with the names and tags the UI filters on
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=mlflow_server)
+    exp = client.get_experiment_by_name("pvi")
+    found = client.search_runs([exp.experiment_id], "tags.stage = 'evaluate' and tags.experiment = 'in_domain'")
+    assert len(found) == len(datasets) * len(runs)
+    assert all(f.info.run_name.split("/")[0] == f.data.tags["dataset"] for f in found)
+    artifacts = {a.path for a in client.list_artifacts(found[0].info.run_id)}
+    assert any(p.endswith(".json") for p in artifacts), artifacts
+    assert not Path(work / "mlruns").exists()
