@@ -96,6 +96,16 @@ def store(tmp_path_factory):
     _eval_run(client, exp, t, experiment="transfer", dataset="europvi_2hz", eval_dataset="europvi_2hz",
               train_dataset="nuscenes", run="tpp_pppv", method="trajectron_pp", pp=True, pv=True, visual="none",
               protocol="leak_free", data_hash="dt", params_hash="pt")
+    # joint: two evaluations of one run trained on different sets share data and params hashes;
+    # the JSON's train_dataset / run fields tell them apart
+    (metrics_dir / "joint").mkdir()
+    for train_set, base in (("nuscenes", 0.31), ("nuscenes+europvi", 0.30)):
+        j = _metrics(base)
+        _eval_run(client, exp, j, experiment="joint", dataset="nuscenes", eval_dataset="nuscenes", train_dataset=train_set,
+                  run="jbcvae_pp", method="joint_beta_cvae", pp=True, pv=False, visual="none", protocol="leak_free",
+                  data_hash="dj", params_hash="pj")
+        (metrics_dir / "joint" / f"{train_set}-jbcvae_pp.json").write_text(json.dumps(
+            {**j, "data_hash": "dj", "params_hash": "pj", "train_dataset": train_set, "run": "jbcvae_pp"}))
     (metrics_dir / "transfer").mkdir()
     (metrics_dir / "transfer" / "tpp_pppv.json").write_text(json.dumps({**t, "data_hash": "dt", "params_hash": "pt"}))
     yield metrics_dir, client
@@ -111,7 +121,7 @@ def long(store):
 
 def test_collect_reads_in_domain_and_transfer(long):
     runs = long.drop_duplicates("mlflow_run_id")
-    assert len(runs) == 2 * len(RUNS) + 1
+    assert len(runs) == 2 * len(RUNS) + 3
     tr = runs[runs["experiment"] == "transfer"].iloc[0]
     assert (tr["dataset"], tr["train_dataset"], tr["method"]) == ("europvi_2hz", "nuscenes", "trajectron_pp")
     assert set(runs.loc[runs["experiment"] == "in_domain", "protocol"]) == {"leak_free"}
@@ -145,7 +155,8 @@ def test_transfer_and_joint_tables_show_na_for_missing_runs(long):
     assert t4["fde_3s_n20"].iloc[0] == pytest.approx(0.63)  # Trajectron++ transfer
     assert math.isnan(t4["fde_3s_n20"].iloc[1])  # no Joint-beta-cVAE transfer run
     joint = paper_table(long, "appendix_joint")
-    assert joint["fde_3s_n20"].isna().all() and joint["nuScenes"].tolist() == ["yes", "yes"]
+    assert joint["fde_3s_n20"].tolist() == pytest.approx([0.31, 0.30]) and joint["nuScenes"].tolist() == ["yes", "yes"]
+    assert joint["Euro-PVI"].tolist() == ["--", "yes"]
     n3 = paper_table(long, "appendix_n3")
     assert n3["fde_3s_n3"].tolist() == pytest.approx([1.08, 1.02])
 
@@ -233,9 +244,9 @@ def test_error_vs_distance_and_curves_figures(long, tmp_path):
 
 
 def test_spikes_are_local_maxima_above_threshold():
-    v = np.array([0.0, 2.0, 1.0, 0.4, 0.6, 0.2, np.nan, 3.0, 1.0])
-    assert fig.spikes(v, 0.5).tolist() == [1, 4, 7]
-    assert fig.spikes(v, 1.5).tolist() == [1, 7]
+    v = np.array([0.0, 2.0, 1.0, 0.4, 0.6, 0.2, np.nan, 3.0, 1.0, 1.2, 1.2, 0.1, 5.0])
+    assert fig.spikes(v, 0.5).tolist() == [1, 4, 9]  # 7: beside a gap; 12: the last value
+    assert fig.spikes(v, 1.5).tolist() == [1]
 
 
 def test_kinematics_figure_from_interim(tmp_path):

@@ -177,11 +177,13 @@ def plot_training_curves(curves: Mapping[str, pd.DataFrame], path: Path, dpi: in
 
 
 def spikes(values: np.ndarray, threshold: float) -> np.ndarray:
-    """Indices of the strict local maxima of ``values`` (NaN ignored) above ``threshold``."""
-    v = np.where(np.isfinite(values), values, -np.inf)
+    """Indices of the local maxima of ``values`` above ``threshold`` (greater than the previous
+    value, at least the next; both neighbours finite, so no spike at an edge or beside a gap)."""
+    v = np.asarray(values, dtype=np.float64)
     if len(v) < 3:
         return np.zeros(0, dtype=np.int64)
-    mid = (v[1:-1] > v[:-2]) & (v[1:-1] >= v[2:]) & (v[1:-1] > threshold)
+    with np.errstate(invalid="ignore"):
+        mid = (v[1:-1] > v[:-2]) & (v[1:-1] >= v[2:]) & (v[1:-1] > threshold)
     return np.flatnonzero(mid) + 1
 
 

@@ -7,7 +7,8 @@ For every dataset folder of ``reports/metrics`` and every run of params ``runs``
 (a difference is logged as a warning).  Folders of ``reports/metrics`` that are not a dataset of
 params ``datasets`` are not read here: ``transfer/`` and ``joint/`` hold the experiments of
 ``collect_experiments`` (any JSON file name; the MLflow run is the latest FINISHED evaluate run
-tagged ``experiment=<folder>`` with the JSON's hashes, see NOTES-REPORT.md).
+tagged ``experiment=<folder>`` with the JSON's hashes and, when the JSON has them, its
+``IDENTITY_FIELDS``, see NOTES-REPORT.md).
 """
 from __future__ import annotations
 
@@ -28,6 +29,9 @@ RESULT_COLUMNS = ["dataset", "run", "method", "pp", "pv", "visual", "metric", "v
                   "experiment", "train_dataset", "protocol", "train_run_id", "data_hash"]
 IN_DOMAIN = "in_domain"
 EXPERIMENTS = ("transfer", "joint")  # reports/metrics/<experiment>/*.json
+# string fields of an experiment's metrics JSON that, when present, also select its MLflow run by tag
+# (two joint evaluations of one run trained on different sets share data and params hashes)
+IDENTITY_FIELDS = ("train_dataset", "run")
 
 
 def read_metrics_json(path: Path) -> dict:
@@ -91,14 +95,21 @@ def collect_experiments(metrics_dir: str | Path) -> pd.DataFrame:
     metrics_dir = Path(metrics_dir)
     experiment_id = tracking.setup_experiment()
     rows: list[list[Any]] = []
+    seen: dict[str, Path] = {}
     for experiment in EXPERIMENTS:
         for path in sorted((metrics_dir / experiment).glob("*.json")):
             data = read_metrics_json(path)
             tags = {"stage": "evaluate", "experiment": experiment,
                     "data_hash": data["data_hash"], "params_hash": data["params_hash"]}
+            tags.update({k: data[k] for k in IDENTITY_FIELDS if isinstance(data.get(k), str)})
             found = tracking.find_latest_run(experiment_id, tags)
             if found is None:
                 raise LookupError(f"{path}: no finished MLflow evaluate run with tags {tags} in {tracking.tracking_uri()}")
+            if found.info.run_id in seen:
+                log.warning("%s and %s: the same MLflow run %s (their hashes agree; the JSON should name %s): "
+                            "the second is left out", seen[found.info.run_id], path, found.info.run_id, IDENTITY_FIELDS)
+                continue
+            seen[found.info.run_id] = path
             _cross_check(path, data, found.data.metrics)
             t = found.data.tags
             rows += _rows(found, t.get("eval_dataset", t.get("dataset", "")), t.get("run", path.stem), experiment)
