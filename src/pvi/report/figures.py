@@ -133,6 +133,7 @@ def plot_error_vs_distance(data: pd.DataFrame, metric: str, path: Path, dpi: int
 def training_curves(long: pd.DataFrame, cfg: FigureConfig) -> dict[str, pd.DataFrame]:
     """``<dataset>_<run>`` -> (epoch, train_loss, select_metric) from the MLflow train run history."""
     import mlflow
+    from mlflow.exceptions import MlflowException
 
     client = mlflow.MlflowClient()
     out: dict[str, pd.DataFrame] = {}
@@ -141,12 +142,15 @@ def training_curves(long: pd.DataFrame, cfg: FigureConfig) -> dict[str, pd.DataF
         if r.train_run_id in ("", "unknown"):
             log.warning("%s/%s: evaluate run has no train_run_id; no training curve", r.dataset, r.run)
             continue
-        loss = {m.step: m.value for m in client.get_metric_history(r.train_run_id, cfg.train_metric)}
-        select: dict[int, float] = {}
-        for key in cfg.select_metrics:
-            select = {m.step: m.value for m in client.get_metric_history(r.train_run_id, key)}
-            if select:
-                break
+        try:
+            loss = {m.step: m.value for m in client.get_metric_history(r.train_run_id, cfg.train_metric)}
+            select: dict[int, float] = {}
+            for key in cfg.select_metrics:
+                select = {m.step: m.value for m in client.get_metric_history(r.train_run_id, key)}
+                if select:
+                    break
+        except MlflowException as exc:
+            raise LookupError(f"{r.dataset}/{r.run}: train run {r.train_run_id} not readable in MLflow ({exc})") from exc
         steps = sorted(set(loss) | set(select))
         out[f"{r.dataset}_{r.run}"] = pd.DataFrame({
             "epoch": steps, "train_loss": [loss.get(s, math.nan) for s in steps],
@@ -250,11 +254,15 @@ def plot_kinematics(examples: list[dict[str, Any]], path: Path, cfg: FigureConfi
 
 def _load_from_mlflow(train_run_id: str, dst: Path) -> tuple[Any, dict[str, Any]]:
     import mlflow
+    from mlflow.exceptions import MlflowException
 
     from pvi.train.evaluation import load_model
 
     for name in ("config.json", "model.pt"):
-        mlflow.artifacts.download_artifacts(run_id=train_run_id, artifact_path=name, dst_path=str(dst))
+        try:
+            mlflow.artifacts.download_artifacts(run_id=train_run_id, artifact_path=name, dst_path=str(dst))
+        except (MlflowException, OSError) as exc:
+            raise LookupError(f"MLflow train run {train_run_id}: artifact {name} not found ({exc})") from exc
     return load_model(dst, "cpu")
 
 
