@@ -134,6 +134,7 @@ def test_torchrun_two_cpu_processes_run_the_train_stage(tmp_path):
     assert proc.stderr.count("pvi.train.runs: wrote") == 1  # rank 0 only
     client = mlflow.MlflowClient(tracking_uri=uri)  # not the global URI: other tests set theirs
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
-    assert [(r.data.tags["mlflow.runName"], r.info.status) for r in runs] == [("d/vae", "FINISHED")]
+    assert [(r.data.tags["mlflow.runName"], r.info.status) for r in runs] == [("d/cvae", "FINISHED")]  # <dataset>/<method>[+variant]
+    assert runs[0].data.tags["run"] == "vae"
     assert [m.step for m in client.get_metric_history(runs[0].info.run_id, "train/loss")] == [1]
     torch.load(tmp_path / "models/vae" / MODEL_FILE, weights_only=True)
