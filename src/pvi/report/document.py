@@ -15,7 +15,7 @@ from pvi.report.results import IN_DOMAIN
 PROTOCOL_HOWTO = ("`dvc exp run -S protocol=paper` re-runs train + evaluate of every run under the paper "
                   "protocol (the data stages do not depend on `protocol`, so they are not re-run); the MLflow "
                   "runs it logs are tagged `protocol=paper` and the next report (under either protocol) "
-                  "finds them by tags and fills this section. `dvc exp apply` / `git checkout params.yaml` "
+                  "finds them by tags and fills this section. `git checkout params.yaml dvc.lock && dvc checkout` "
                   "returns to leak_free.")
 
 
