@@ -82,6 +82,22 @@ def test_keyframe_sensors_and_calibration(keyframe):
     assert (front["width"], front["height"]) == (1600, 900) and len(front["intrinsic"]) == 9
 
 
+def test_keyframe_sensor_ego_pose_is_its_own(keyframe):
+    """Each sensors row carries the ego pose of ITS sample_data (the ego moves ~0.33 m between the
+    CAM_FRONT and LIDAR_TOP instants), read straight from ego_pose.json."""
+    t, e = keyframe
+    poses = {p["token"]: p for p in json.loads((KEYFRAME / e["version"] / "ego_pose.json").read_text())}
+    sd = {d["filename"]: d for d in json.loads((KEYFRAME / e["version"] / "sample_data.json").read_text())}
+    for _, r in t.sensors.iterrows():
+        p = poses[sd[r["path"]]["ego_pose_token"]]
+        np.testing.assert_allclose(r["ego_translation"], p["translation"], atol=1e-12)
+        np.testing.assert_allclose(r["ego_rotation"], p["rotation"], atol=1e-12)
+    s = t.sensors.set_index("sensor")
+    np.testing.assert_allclose(s.loc["LIDAR_TOP", "ego_translation"], e["ego_translation_at_lidar"], atol=1e-5)
+    gap = np.linalg.norm(np.subtract(s.loc["CAM_FRONT", "ego_translation"], s.loc["LIDAR_TOP", "ego_translation"]))
+    assert 0.2 < gap < 0.5
+
+
 # ---- a small hand-built scene --------------------------------------------------------------------
 def quat(yaw: float) -> list[float]:
     return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
@@ -196,6 +212,10 @@ def test_scene_known_answer(tmp_path, base):
     assert set(t.sensors["sensor"]) == {"LIDAR_TOP", "CAM_FRONT"}
     cam = t.calibrations.set_index("calibration_id").loc["cs_cam"]
     assert cam["intrinsic"][0] == pytest.approx(1266.4) and cam["modality"] == "camera"
+    cams = t.sensors[t.sensors["sensor"] == "CAM_FRONT"].sort_values("frame")
+    # the camera's own ego pose (30 ms before the lidar: x = 100 + 5k - 0.3), not the frame's
+    np.testing.assert_allclose([p[0] for p in cams["ego_translation"]], [99.7, 104.7, 109.7, 114.7])
+    np.testing.assert_allclose([p[3] for p in cams["ego_rotation"]], [math.sin(0.05 * k) for k in range(4)])
 
 
 def test_tiny_chunks_give_the_same_tables(tmp_path, base):
@@ -363,6 +383,15 @@ def test_missing_ego_pose_keeps_the_frame(tmp_path, base):
     assert quarantine_of(t, "kept") == [("sample_data.json", "sample_token", "s1")]
     assert t.frames["ego_x"].isna().tolist() == [False, True, False, False]
     assert t.agents.loc[t.agents["instance"] == "ego", "frame"].tolist() == [0, 2, 3]
+
+
+def test_dangling_camera_ego_pose_is_nan_and_reported(tmp_path, base):
+    base["ego_pose"] = [p for p in base["ego_pose"] if p["token"] != "sd_CAM_FRONT_2"]
+    t = reader().read(write_scene(tmp_path, base))
+    assert quarantine_of(t, "kept") == [("sample_data.json", "ego_pose_token", "sd_CAM_FRONT_2")]
+    cam = t.sensors[t.sensors["sensor"] == "CAM_FRONT"].set_index("frame")
+    assert np.isnan(cam.loc[2, "ego_translation"]).all() and np.isnan(cam.loc[2, "ego_rotation"]).all()
+    assert np.isfinite(cam.loc[1, "ego_translation"]).all()
 
 
 def test_duplicate_token(tmp_path, base):

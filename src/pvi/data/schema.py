@@ -70,6 +70,8 @@ SENSORS = {
     "path": "string",  # relative to the dataset root
     "calibration_id": "string",
     "exists": "bool",
+    "ego_translation": "object",  # [3] vehicle -> world at THIS record's timestamp
+    "ego_rotation": "object",  # [4] quaternion w, x, y, z, vehicle -> world at this timestamp
 }
 CALIBRATIONS = {
     "calibration_id": "string",

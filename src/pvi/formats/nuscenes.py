@@ -16,7 +16,8 @@ Normalisation:
 * sensors = key-frame ``sample_data`` rows (sweeps, ``is_key_frame`` false, are not listed: windows
   live on keyframes), sensor = channel of its calibrated_sensor's sensor, path = filename relative
   to the dataroot, ``exists`` checked with one directory listing per folder (no sensor file is
-  opened); calibrations = ``calibrated_sensor`` rows (+ sensor modality, image size from its
+  opened), ego pose (``ego_translation``, ``ego_rotation`` wxyz, vehicle -> world) from the
+  sample_data's own ``ego_pose`` record; calibrations = ``calibrated_sensor`` rows (+ sensor modality, image size from its
   sample_data).
 
 Speed and memory: each table is parsed in chunks (``iter_json_array``, ``json_chunk_mb``) and
@@ -216,7 +217,7 @@ class NuScenesReader(Reader):
         names, seq_info = self._scenes(root, q, tabs)
         smp, seq_rows = self._samples(root, q, tabs, names, seq_info)
         sensors, calibrations, pose_tok = self._sensor_data(root, q, tabs, smp)
-        frames = self._frames(root, q, smp, pose_tok)
+        frames, sensors = self._poses(root, q, smp, pose_tok, sensors)
         agents = pd.concat([self._annotations(root, q, tabs, smp), _ego_rows(frames)], ignore_index=True)
         quarantine_track_gaps(q, self._path(root, "sample_annotation"), agents)
         return finish(q, sequences=pd.DataFrame(seq_rows, columns=list(schema.SEQUENCES)),
@@ -370,7 +371,8 @@ class NuScenesReader(Reader):
         sensors = pd.DataFrame({
             "sequence": smp.seq[d_sample[di]], "frame": smp.frame[d_sample[di]],
             "timestamp": sd["timestamp"][di], "sensor": d_channel, "path": d_path,
-            "calibration_id": c_tok[d_calib[di]], "exists": exists})
+            "calibration_id": c_tok[d_calib[di]], "exists": exists,
+            "ego_pose_token": _strings(sd["ego_pose_token"])[di], "token": d_tok[di]})
 
         ci = np.flatnonzero(c_ok)
         size_of = pd.DataFrame({"c": d_calib[di], "w": sd["width"][di], "h": sd["height"][di]}
@@ -396,15 +398,21 @@ class NuScenesReader(Reader):
         pose_tok[d_sample[lid]] = _strings(sd["ego_pose_token"])[lid]
         return sensors, calibrations, pose_tok
 
-    def _frames(self, root: Path, q: Quarantine, smp: _Samples, pose_tok: np.ndarray) -> pd.DataFrame:
-        """Frames table: kept samples with the ego pose of their LIDAR_TOP key frame."""
+    def _poses(self, root: Path, q: Quarantine, smp: _Samples, pose_tok: np.ndarray,
+               sensors: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+        """Frames table (kept samples with the ego pose of their LIDAR_TOP key frame) and the
+        sensors table with ``ego_translation`` / ``ego_rotation`` from each sample_data's OWN
+        ego_pose (cameras fire at other instants than the lidar: the ego moves in between).
+        ego_pose.json is read once, keeping only the tokens either needs."""
         kept = smp.kept
         no_lidar = kept[pd.isna(pose_tok[kept])]
         q.add_many(self._path(root, "sample_data"), "sample_token", smp.token[no_lidar],
                    f"missing ego pose: no {EGO_CHANNEL} key-frame sample_data for this sample; "
                    f"ego pose NaN", "kept")
         has = kept[~pd.isna(pose_tok[kept])]
-        needed = set(pose_tok[has].tolist())
+        s_tok = sensors.pop("ego_pose_token").to_numpy(dtype=object)
+        d_tok = sensors.pop("token").to_numpy(dtype=object)
+        needed = set(pose_tok[has].tolist()) | set(s_tok.tolist())
 
         def wanted(recs: list[dict[str, Any]], p: Path, offset: int) -> list[bool]:
             return [t in needed for t in column(recs, "token", p, offset)]
@@ -421,16 +429,28 @@ class NuScenesReader(Reader):
         q.add_many(path, "translation", _strings(ego["token"])[bad],
                    "non-finite ego pose: malformed or NaN/inf translation or rotation; ego pose NaN",
                    "kept")
+        xyz = np.where(bad[:, None], np.nan, xyz)  # (E, 3)
+        rot = np.where(bad[:, None], np.nan, rot)  # (E, 4)
         has, ei = has[ei >= 0], ei[ei >= 0]
         ego_xyz = np.full((len(smp.token), 3), np.nan)  # (S, 3)
         ego_yaw = np.full(len(smp.token), np.nan)  # (S,)
-        ego_xyz[has] = np.where(bad[ei, None], np.nan, xyz[ei])
-        ego_yaw[has] = np.where(bad[ei], np.nan, yaw_from_quaternion(rot[ei]))
-        return pd.DataFrame({
+        ego_xyz[has] = xyz[ei]
+        ego_yaw[has] = yaw_from_quaternion(rot[ei])
+        frames = pd.DataFrame({
             "sequence": smp.seq[kept], "frame": smp.frame[kept], "timestamp": smp.ts[kept],
             "t": (smp.ts[kept] - _first_ts(smp.scene[kept], smp.ts[kept])) / US_PER_S,
             "ego_x": ego_xyz[kept, 0], "ego_y": ego_xyz[kept, 1], "ego_z": ego_xyz[kept, 2],
             "ego_yaw": ego_yaw[kept]})
+
+        si = lookup(pa.array(s_tok.tolist(), type=pa.string()), ego["token"])  # (D,)
+        lidar = (sensors["sensor"] == EGO_CHANNEL).to_numpy()  # already quarantined above
+        q.add_many(self._path(root, "sample_data"), "ego_pose_token", d_tok[(si < 0) & ~lidar],
+                   "dangling token: ego_pose_token not in ego_pose; sensor row kept with NaN ego "
+                   "pose", "kept")
+        s_xyz, s_rot = _at_rows(xyz, si), _at_rows(rot, si)
+        sensors["ego_translation"] = [r.tolist() for r in s_xyz]
+        sensors["ego_rotation"] = [r.tolist() for r in s_rot]
+        return frames, sensors
 
     # ------------------------------------------------------------------------------------------
     def _annotations(self, root: Path, q: Quarantine, tabs: dict[str, dict[str, Any]],
@@ -535,6 +555,14 @@ def _at(values: np.ndarray, idx: np.ndarray, fill: Any) -> np.ndarray:
     """``values[idx]`` where ``idx >= 0``, ``fill`` where ``idx`` is -1 (a failed lookup)."""
     values = np.asarray(values)
     out = np.full(len(idx), fill, dtype=values.dtype)
+    ok = idx >= 0
+    out[ok] = values[idx[ok]]
+    return out
+
+
+def _at_rows(values: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Rows ``values[idx]`` (N, K) where ``idx >= 0``, NaN rows where ``idx`` is -1."""
+    out = np.full((len(idx), values.shape[1]), np.nan)
     ok = idx >= 0
     out[ok] = values[idx[ok]]
     return out
