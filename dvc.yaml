@@ -77,6 +77,55 @@ stages:
     outs:
       - data/processed/${item.dataset}/splits.parquet
 
+  render:
+    foreach: ${datasets}
+    do:
+      cmd: >-
+        python pipeline/render.py --dataset ${key} --windows data/processed/${key}/windows
+        --interim data/interim/${key} --raw ${item.raw} --out data/features/${key}
+      deps:
+        - pipeline/render.py
+        - src/pvi/sensors
+        - src/pvi/data/schema.py
+        - data/processed/${key}/windows
+        - data/interim/${key}
+        - ${item.raw}                            # the sensor files (paths of the sensors table)
+      params:
+        - seed
+        - render.workers
+        - render.crop_px
+        - render.out_px
+        - render.bev_size_m
+        - render.bev_res_m
+        - render.bev_max_height_m
+        - render.sensors.${key}
+        - render.ground
+      outs:
+        - data/features/${key}
+
+  sensor_samples:                              # contact sheet (same script, --sheet)
+    cmd: >-
+      python pipeline/render.py --sheet --dataset europvi --windows data/processed/europvi/windows
+      --interim data/interim/europvi --raw ${datasets.europvi.raw} --features data/features/europvi
+      --splits data/processed/europvi/splits.parquet --out reports/figures/sensor_samples.png
+    deps:
+      - pipeline/render.py
+      - src/pvi/sensors
+      - src/pvi/formats                        # reads the real keyframe (render.contact_sheet)
+      - data/features/europvi
+      - data/processed/europvi/windows
+      - data/processed/europvi/splits.parquet
+      - data/interim/europvi
+      - ${datasets.europvi.raw}
+    params:
+      - seed
+      - render
+      - datasets.nuscenes
+      - ingest
+    outs:
+      - reports/figures/sensor_samples.png:
+          cache: false
+
   stats:
     cmd: >-
       python pipeline/stats.py --interim data/interim --processed data/processed

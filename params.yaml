@@ -335,6 +335,31 @@ stats:
   figure_dpi: 100
   json_digits: 4                # floats in dataset_stats.json are rounded to this many decimals
 
+render:                         # camera crops + lidar BEVs of every prediction target (pvi.sensors)
+  workers: 2                    # processes over sequences (the bytes written do not depend on it)
+  crop_px: 256                  # square crop of the full image centred at the target (paper: 256)
+  out_px: 64                    # the crop is area-resized to this side before storing (12 KB/target)
+  bev_size_m: 5.0               # BEV side, centred at the target (paper: 5 m x 5 m)
+  bev_res_m: 0.125              # BEV cell side (40 x 40 cells; 9.6 KB/target at 3 float16 channels)
+  bev_max_height_m: 3.0         # returns higher above ground are left out (canopies, facades above)
+  sensors:                      # names of the front camera / lidar in the normalised sensors table
+    europvi: {camera: camera, lidar: lidar}
+    nuscenes: {camera: CAM_FRONT, lidar: LIDAR_TOP}
+  ground:                       # ground removal (pvi.sensors.lidar): open3d RANSAC, seeded by `seed`
+    distance_threshold_m: 0.15  # RANSAC inlier distance to the plane
+    num_iterations: 200
+    fit_radius_m: 30.0          # fit on returns within this horizontal range of the lidar ...
+    candidate_max_z_m: 0.5      # ... and below this height in the vehicle frame (walls, cars out)
+    max_fit_points: 20000       # candidates thinned by a fixed stride to at most this many
+    min_fit_points: 200         # fewer candidates: height rule (plane z = 0 of the vehicle frame)
+    max_tilt_deg: 15.0          # a steeper fitted plane is rejected: height rule
+    ground_clearance_m: 0.25    # returns lower than this above the plane are ground (kerbs too)
+  contact_sheet:                # reports/figures/sensor_samples.png (render stage of europvi)
+    n_targets: 16               # simulated Euro-PVI test-split targets shown (in view, with lidar)
+    split: test
+    real_keyframe: ../shared/data/real/nuscenes-keyframe   # one real nuScenes panel; missing: said so
+    dpi: 100
+
 protocol: leak_free             # leak_free | paper (DESIGN.md, "Evaluation protocol")
 
 # Hyper-parameters per method. Runs refer to them by YAML alias, so a stage depends only on the

@@ -1,0 +1,67 @@
+"""Stage `render`: camera crops + lidar BEVs of every prediction target of one dataset
+(pvi.sensors.render); with --sheet, the contact sheet reports/figures/sensor_samples.png
+(pvi.sensors.sheet) from an existing render output."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from pvi.params import load_params
+from pvi.sensors.render import RenderConfig, render_dataset
+
+log = logging.getLogger("render")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--windows", required=True, type=Path, help="windows folder (extract stage)")
+    ap.add_argument("--interim", required=True, type=Path, help="interim tables (ingest stage)")
+    ap.add_argument("--raw", required=True, type=Path, help="dataset root the sensors table's paths are relative to")
+    ap.add_argument("--out", required=True, type=Path, help="features folder to write (or, with --sheet, the PNG)")
+    ap.add_argument("--sheet", action="store_true", help="write the contact sheet instead")
+    ap.add_argument("--features", type=Path, help="--sheet: the render output to show")
+    ap.add_argument("--splits", type=Path, help="--sheet: splits parquet (split stage)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    params = load_params()
+    try:
+        if args.sheet:
+            return _sheet(args, params)
+        cfg = RenderConfig.from_params(params, args.dataset)
+        if args.out.exists() and (args.out / "meta.json").exists():
+            shutil.rmtree(args.out)  # a previous render output: replace it whole
+        s = render_dataset(args.windows, args.interim, args.raw, args.out, cfg)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        log.error("%s", e)
+        return 1
+    log.info("%s: %d targets -> %s (crops %dx%d from %d px, BEV %d x %d cells of %.3f m, channels %s); "
+             "camera %d (in view %d), lidar %d; ground fits %s; %d quarantined sensor files (quarantine.csv)",
+             args.dataset, s["n_targets"], args.out, cfg.out_px, cfg.out_px, cfg.crop_px, s["grid"], s["grid"],
+             cfg.bev_res_m, s["bev_channels"], s["has_camera"], s["in_view_with_camera"], s["has_lidar"],
+             s["ground_fit"], s["quarantined_files"])
+    return 0
+
+
+def _sheet(args: argparse.Namespace, params: dict) -> int:
+    from pvi.sensors.sheet import contact_sheet
+
+    if args.features is None or args.splits is None:
+        log.error("--sheet needs --features and --splits")
+        return 2
+    shown = contact_sheet(args.features, args.interim, args.raw, args.windows, pd.read_parquet(args.splits),
+                          params, args.dataset, args.out)
+    log.info("wrote %s: %d %s targets + real keyframe panel (%s)", args.out, len(shown["targets"]),
+             params["render"]["contact_sheet"]["split"], shown["real"])
+    log.info("targets shown: %s", json.dumps(shown["targets"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,370 @@
+"""Stage ``render``: a camera crop and a lidar BEV for every prediction target of every window.
+
+For each target (``is_target`` row of the windows) the agent's 3D box centre at the window's last
+observed frame (interim ``agents``: x, y, z) is projected into the front camera through the real
+calibration chain (world -> ego at the camera record's own timestamp -> camera -> pixels); a
+``crop_px`` square centred there (zero padded) is cut and resized to ``out_px``.  The lidar sweep
+of that frame goes to the vehicle frame, loses its ground (``pvi.sensors.lidar``), goes to the
+world with the sweep's ego pose and is rasterised to a ``bev_size_m`` BEV centred at the agent,
+rows along the ego heading at the sweep (row 0 = forward edge, col 0 = left edge).
+
+Each image and sweep is decoded ONCE per frame and every target of that frame is cut from it;
+sequences are spread over a process pool (``render.workers``); the bytes written do not depend on
+the number of workers.  A file that fails to decode or has a wrong layout becomes a quarantine row
+(file, field, record, reason, action ``zeroed``: its targets get has_camera / has_lidar false and
+zero arrays); a calibration record that does not exist, likewise.  Frames without a sensor record
+or whose file is missing (``exists`` false: ingest already lists those as ``missing_file``) get
+zero arrays without a new row.
+
+Outputs (``out_dir``): ``index.parquet`` (one row per target, columns ``INDEX_COLUMNS``),
+``crops.npy`` uint8 (N, out_px, out_px, 3) RGB, ``bev.npy`` float16 (N, C, G, G), ``meta.json``,
+``quarantine.csv``.  Rows of the arrays that stay zero are never written, so the ``.npy`` files
+are sparse on disk where few targets have sensors (nuScenes).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from pvi.data import schema
+from pvi.sensors import camera, lidar
+from pvi.sensors.errors import SensorFileError
+from pvi.sensors.geometry import Pose, in_image, project, sensor_to_world, yaw_of
+
+log = logging.getLogger("render")
+
+INDEX_COLUMNS = ("row", "window", "sequence", "frame", "instance", "cls", "in_view", "u", "v",
+                 "depth_m", "has_camera", "has_lidar", "bev_points", "dist_to_ego")
+ZEROED = "zeroed"  # quarantine action: the frame's targets get zero arrays and has_* false
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Params ``render`` (see params.yaml) plus the dataset's sensor names."""
+
+    crop_px: int
+    out_px: int
+    bev_size_m: float
+    bev_res_m: float
+    bev_max_height_m: float
+    workers: int
+    camera_sensor: str
+    lidar_sensor: str
+    ground: lidar.GroundConfig
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any], dataset: str) -> "RenderConfig":
+        r = params["render"]
+        names = r["sensors"][dataset]
+        return cls(crop_px=int(r["crop_px"]), out_px=int(r["out_px"]), bev_size_m=float(r["bev_size_m"]),
+                   bev_res_m=float(r["bev_res_m"]), bev_max_height_m=float(r["bev_max_height_m"]),
+                   workers=int(r["workers"]), camera_sensor=names["camera"], lidar_sensor=names["lidar"],
+                   ground=lidar.GroundConfig(**r["ground"], seed=int(params["seed"])))
+
+    @property
+    def grid(self) -> int:
+        return lidar.bev_grid(self.bev_size_m, self.bev_res_m)
+
+
+# ---- inputs ----------------------------------------------------------------------------------------
+def targets_table(windows_dir: Path, agents: pd.DataFrame) -> pd.DataFrame:
+    """One row per prediction target: windows row index, window, sequence, frame, instance, cls,
+    dist_to_ego, and the agent's box centre x, y, z at that frame (interim ``agents``)."""
+    win = pd.read_parquet(windows_dir / "windows.parquet")
+    ag = pd.read_parquet(windows_dir / "agents.parquet")
+    is_target = np.load(windows_dir / "is_target.npy")
+    if len(is_target) != len(ag):
+        raise ValueError(f"{windows_dir}: is_target.npy has {len(is_target)} rows, agents.parquet {len(ag)}")
+    rows = np.flatnonzero(is_target)
+    t = ag.iloc[rows][["window", "instance", "cls", "dist_to_ego"]].reset_index(drop=True)
+    t.insert(0, "row", rows.astype(np.int64))
+    t = t.merge(win[["window", "sequence", "frame"]], on="window", how="left", validate="many_to_one")
+    centre = agents[["sequence", "frame", "instance", "x", "y", "z"]]
+    t = t.merge(centre, on=["sequence", "frame", "instance"], how="left", validate="many_to_one")
+    lost = t["x"].isna()
+    if lost.any():
+        r = t[lost].iloc[0]
+        raise ValueError(f"agents.parquet: no box of target {r['instance']} at {r['sequence']} frame "
+                         f"{r['frame']} ({int(lost.sum())} targets without a box)")
+    return t
+
+
+def _sensor_records(sensors: pd.DataFrame, calibrations: pd.DataFrame, name: str) -> pd.DataFrame:
+    """One record per (sequence, frame) of sensor ``name`` with its calibration columns joined
+    (NaN where the calibration record does not exist)."""
+    s = sensors[sensors["sensor"] == name].drop_duplicates(["sequence", "frame"])
+    c = calibrations.rename(columns={"translation": "cal_t", "rotation": "cal_q"})
+    return s.merge(c[["calibration_id", "cal_t", "cal_q", "intrinsic", "width", "height"]],
+                   on="calibration_id", how="left")
+
+
+# ---- per-sequence work (in worker processes) ---------------------------------------------------
+@dataclass
+class _Frame:
+    frame: int
+    targets: np.ndarray  # (T,) positions in the targets table
+    centres: np.ndarray  # (T, 3) world
+    cam: dict[str, Any] | None
+    lid: dict[str, Any] | None
+
+
+@dataclass
+class _Result:
+    idx: np.ndarray  # (n,) positions in the targets table
+    u: np.ndarray
+    v: np.ndarray
+    depth: np.ndarray
+    in_view: np.ndarray
+    has_camera: np.ndarray
+    has_lidar: np.ndarray
+    bev_points: np.ndarray
+    crops: np.ndarray  # (n, out, out, 3) uint8 (zeros where nothing)
+    bev: np.ndarray  # (n, C, G, G) float16
+    quarantine: list[dict[str, str]]
+    ground: dict[str, int]
+    n_frames: int
+
+
+def _quarantine_row(raw_root: Path, rec: dict[str, Any], field: str, reason: str) -> dict[str, str]:
+    return {"file": str(raw_root / rec["path"]), "field": field,
+            "record": f"{rec['sequence']}/{int(rec['frame'])}/{rec['sensor']}", "reason": reason,
+            "action": ZEROED}
+
+
+def _pose(rec: dict[str, Any], raw_root: Path, q: list[dict[str, str]]) -> tuple[Pose, Pose] | None:
+    """(ego vehicle -> world, sensor -> vehicle) of a record, or None (quarantined) when unusable."""
+    if not isinstance(rec.get("cal_t"), (list, np.ndarray)):
+        q.append(_quarantine_row(raw_root, rec, "calibration_id", f"calibration record "
+                                 f"{rec['calibration_id']!r} does not exist in calibrations"))
+        return None
+    try:
+        ego = Pose.from_tq(rec["ego_translation"], rec["ego_rotation"])
+    except (ValueError, TypeError) as e:
+        q.append(_quarantine_row(raw_root, rec, "ego_translation", f"no usable ego pose: {e}"))
+        return None
+    return ego, Pose.from_tq(rec["cal_t"], rec["cal_q"])
+
+
+def _render_frame(f: _Frame, raw_root: Path, cfg: RenderConfig, q: list[dict[str, str]],
+                  ground: dict[str, int]) -> dict[str, np.ndarray]:
+    n, g, out = len(f.targets), cfg.grid, cfg.out_px
+    res = {"u": np.full(n, np.nan), "v": np.full(n, np.nan), "depth": np.full(n, np.nan),
+           "in_view": np.zeros(n, bool), "has_camera": np.zeros(n, bool), "has_lidar": np.zeros(n, bool),
+           "bev_points": np.zeros(n, np.int64), "crops": np.zeros((n, out, out, 3), np.uint8),
+           "bev": np.zeros((n, len(lidar.BEV_CHANNELS), g, g), np.float16)}
+    if _has_file(f.cam):
+        poses = _pose(f.cam, raw_root, q)
+        if poses is not None:
+            w, h = int(f.cam["width"]), int(f.cam["height"])
+            u, v, depth = project(f.centres, sensor_to_world(*poses), np.asarray(f.cam["intrinsic"]))
+            res["u"], res["v"], res["depth"] = u, v, depth
+            res["in_view"] = (depth > 0) & in_image(u, v, w, h)
+            try:
+                img = camera.load_jpeg(raw_root / f.cam["path"], w, h)
+            except SensorFileError as e:
+                q.append(_quarantine_row(raw_root, f.cam, e.field, e.reason))
+            else:
+                res["has_camera"][:] = True
+                for i in np.flatnonzero(res["in_view"]):
+                    res["crops"][i] = camera.crop(img, u[i], v[i], cfg.crop_px, out)
+    if _has_file(f.lid):
+        poses = _pose(f.lid, raw_root, q)
+        if poses is not None:
+            ego, cal = poses
+            try:
+                pts = lidar.load_points(raw_root / f.lid["path"])
+            except SensorFileError as e:
+                q.append(_quarantine_row(raw_root, f.lid, e.field, e.reason))
+            else:
+                ng, height, how = lidar.remove_ground(pts, cal, cfg.ground)
+                ground[how] = ground.get(how, 0) + 1
+                world = np.concatenate([ego.apply(ng[:, :3]), ng[:, 3:4]], axis=1)
+                heading = yaw_of(f.lid["ego_rotation"])
+                res["has_lidar"][:] = True
+                for i in range(n):
+                    bev, k = lidar.rasterise(world, height, f.centres[i, :2], heading, cfg.bev_size_m,
+                                             cfg.bev_res_m, cfg.bev_max_height_m)
+                    res["bev"][i], res["bev_points"][i] = bev.astype(np.float16), k
+    return res
+
+
+def _render_sequence(args: tuple[list[_Frame], Path, RenderConfig]) -> _Result:
+    frames, raw_root, cfg = args
+    q: list[dict[str, str]] = []
+    ground: dict[str, int] = {}
+    parts = [_render_frame(f, raw_root, cfg, q, ground) for f in frames]
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return _Result(idx=np.concatenate([f.targets for f in frames]), u=cat["u"], v=cat["v"],
+                   depth=cat["depth"], in_view=cat["in_view"], has_camera=cat["has_camera"],
+                   has_lidar=cat["has_lidar"], bev_points=cat["bev_points"], crops=cat["crops"],
+                   bev=cat["bev"], quarantine=q, ground=ground, n_frames=len(frames))
+
+
+def _tasks(targets: pd.DataFrame, cams: pd.DataFrame, lids: pd.DataFrame
+           ) -> Iterator[list[_Frame]]:
+    """Per sequence (sorted), its frames with their targets and sensor records."""
+    key = ["sequence", "frame"]
+    cam_of = {k: r for k, r in zip(map(tuple, cams[key].to_numpy()), cams.to_dict("records"))}
+    lid_of = {k: r for k, r in zip(map(tuple, lids[key].to_numpy()), lids.to_dict("records"))}
+    order = targets.sort_values(key + ["row"], kind="stable")
+    xyz = targets[["x", "y", "z"]].to_numpy(np.float64)
+    for _, seq in order.groupby("sequence", sort=True):
+        frames = []
+        for fr, grp in seq.groupby("frame", sort=True):
+            idx = grp.index.to_numpy()
+            k = (grp["sequence"].iloc[0], int(fr))
+            frames.append(_Frame(int(fr), idx, xyz[idx], cam_of.get(k), lid_of.get(k)))
+        yield frames
+
+
+# ---- the stage ---------------------------------------------------------------------------------
+RESULT_FIELD = {"u": "u", "v": "v", "depth_m": "depth", "in_view": "in_view", "has_camera": "has_camera",
+                "has_lidar": "has_lidar", "bev_points": "bev_points"}
+
+
+def _render_all(targets: pd.DataFrame, sensors: pd.DataFrame, calibrations: pd.DataFrame,
+                raw_root: Path, cfg: RenderConfig, desc: str, progress: bool
+                ) -> Iterator[_Result]:
+    """Results per sequence (in sequence order) of every target with a sensor file at its frame."""
+    cams = _sensor_records(sensors, calibrations, cfg.camera_sensor)
+    lids = _sensor_records(sensors, calibrations, cfg.lidar_sensor)
+    tasks = [(frames, raw_root, cfg) for frames in _tasks(targets, cams, lids)
+             if any(_has_file(f.cam) or _has_file(f.lid) for f in frames)]
+    with tqdm(total=sum(len(t[0]) for t in tasks), desc=desc, unit="frame", disable=not progress) as bar:
+        for r in _map(_render_sequence, tasks, cfg.workers):
+            bar.update(r.n_frames)
+            yield r
+
+
+class _Collector:
+    """Index columns, quarantine rows and ground-fit counts gathered over results."""
+
+    def __init__(self, targets: pd.DataFrame):
+        self.targets = targets
+        n = len(targets)
+        self.cols = {"u": np.full(n, np.nan), "v": np.full(n, np.nan), "depth_m": np.full(n, np.nan),
+                     "in_view": np.zeros(n, bool), "has_camera": np.zeros(n, bool),
+                     "has_lidar": np.zeros(n, bool), "bev_points": np.zeros(n, np.int64)}
+        self.quarantine: list[dict[str, str]] = []
+        self.ground: dict[str, int] = {}
+        self.n_frames = 0
+
+    def add(self, r: _Result) -> tuple[np.ndarray, np.ndarray]:
+        """Store ``r``; returns the target rows whose crop / BEV hold data."""
+        for name, field in RESULT_FIELD.items():
+            self.cols[name][r.idx] = getattr(r, field)
+        self.quarantine += r.quarantine
+        for k, v in r.ground.items():
+            self.ground[k] = self.ground.get(k, 0) + v
+        self.n_frames += r.n_frames
+        return np.flatnonzero(r.has_camera & r.in_view), np.flatnonzero(r.has_lidar)
+
+    def index(self) -> pd.DataFrame:
+        index = self.targets[["row", "window", "sequence", "frame", "instance", "cls", "dist_to_ego"]].copy()
+        for name, val in self.cols.items():
+            index[name] = val
+        return index[list(INDEX_COLUMNS)]
+
+    def quarantine_frame(self) -> pd.DataFrame:
+        q = pd.DataFrame(self.quarantine, columns=list(schema.QUARANTINE))
+        return q.sort_values(["file", "field"], kind="stable").reset_index(drop=True)
+
+
+def render_targets(targets: pd.DataFrame, sensors: pd.DataFrame, calibrations: pd.DataFrame,
+                   raw_root: str | Path, cfg: RenderConfig
+                   ) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, pd.DataFrame]:
+    """In memory (small inputs: tests, the contact sheet): index, crops, BEVs and quarantine of
+    ``targets`` (columns of ``targets_table``, any ``row`` / ``window`` values)."""
+    targets = targets.reset_index(drop=True)
+    n, g = len(targets), cfg.grid
+    crops = np.zeros((n, cfg.out_px, cfg.out_px, 3), np.uint8)
+    bev = np.zeros((n, len(lidar.BEV_CHANNELS), g, g), np.float16)
+    col = _Collector(targets)
+    for r in _render_all(targets, sensors, calibrations, Path(raw_root), cfg, "render", False):
+        cam_rows, lid_rows = col.add(r)
+        crops[r.idx[cam_rows]] = r.crops[cam_rows]
+        bev[r.idx[lid_rows]] = r.bev[lid_rows]
+    return col.index(), crops, bev, col.quarantine_frame()
+
+
+def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: str | Path,
+                   out_dir: str | Path, cfg: RenderConfig, progress: bool = True) -> dict[str, Any]:
+    """Write the render outputs of one dataset into ``out_dir`` (module docstring); returns the
+    summary also stored in ``meta.json``."""
+    windows_dir, interim_dir, raw_root, out_dir = map(Path, (windows_dir, interim_dir, raw_root, out_dir))
+    tabs = {t: pd.read_parquet(interim_dir / f"{t}.parquet") for t in ("agents", "sensors", "calibrations")}
+    for t in ("sensors", "calibrations"):
+        missing = [c for c in getattr(schema, t.upper()) if c not in tabs[t].columns]
+        if missing:
+            raise KeyError(f"{interim_dir / (t + '.parquet')}: lacks columns {missing} (re-run ingest)")
+    targets = targets_table(windows_dir, tabs["agents"])
+    n, g, c = len(targets), cfg.grid, len(lidar.BEV_CHANNELS)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    crops = np.lib.format.open_memmap(out_dir / "crops.npy", "w+", np.uint8, (n, cfg.out_px, cfg.out_px, 3))
+    bev = np.lib.format.open_memmap(out_dir / "bev.npy", "w+", np.float16, (n, c, g, g))
+    col = _Collector(targets)
+    for r in _render_all(targets, tabs["sensors"], tabs["calibrations"], raw_root, cfg,
+                         f"render {windows_dir.parent.name}", progress):
+        cam_rows, lid_rows = col.add(r)
+        crops[r.idx[cam_rows]] = r.crops[cam_rows]  # only rows with data: the rest stays sparse zeros
+        bev[r.idx[lid_rows]] = r.bev[lid_rows]
+    crops.flush()
+    bev.flush()
+    del crops, bev
+    index, q = col.index(), col.quarantine_frame()
+    index.to_parquet(out_dir / "index.parquet", index=False)
+    q.to_csv(out_dir / "quarantine.csv", index=False)
+    sizes = _sensor_records(tabs["sensors"], tabs["calibrations"], cfg.camera_sensor)
+    summary = _summary(index, q, col.ground, cfg, sizes, col.n_frames)
+    (out_dir / "meta.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    return summary
+
+
+def _has_file(rec: dict[str, Any] | None) -> bool:
+    return rec is not None and bool(rec["exists"])
+
+
+def _map(fn: Any, tasks: list[Any], workers: int) -> Iterator[Any]:
+    """``map(fn, tasks)`` in order, over a fork process pool when ``workers > 1``."""
+    if workers <= 1 or len(tasks) <= 1:
+        yield from map(fn, tasks)
+        return
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as ex:
+        yield from ex.map(fn, tasks, chunksize=1)
+
+
+def _summary(index: pd.DataFrame, q: pd.DataFrame, ground: dict[str, int], cfg: RenderConfig,
+             cams: pd.DataFrame, n_frames: int) -> dict[str, Any]:
+    sizes = cams[["width", "height"]].dropna().drop_duplicates().astype(int).to_numpy().tolist()
+    return {
+        "format_version": FORMAT_VERSION,
+        # every param that shapes the output (workers does not: same bytes for any count)
+        "params": {k: v for k, v in asdict(cfg).items() if k not in ("ground", "workers")}
+        | {"ground": asdict(cfg.ground)},
+        "grid": cfg.grid,
+        "bev_channels": list(lidar.BEV_CHANNELS),
+        "bev_axes": "bev[n, c, row, col]: cell side bev_res_m; rows along the ego heading at the "
+                    "sweep, row 0 = forward edge (+bev_size_m/2 ahead of the agent), col 0 = left edge; "
+                    "the agent centre is the grid centre",
+        "crop": "crops[n] = RGB crop_px square centred at (u, v) (pixel i has its centre at i), zero "
+                "padded outside the image, area-resized to out_px; zeros where not in_view or no camera",
+        "image_sizes": sizes,
+        "n_targets": int(len(index)),
+        "n_frames_with_sensor_records": int(n_frames),
+        "has_camera": int(index["has_camera"].sum()),
+        "has_lidar": int(index["has_lidar"].sum()),
+        "in_view": int(index["in_view"].sum()),
+        "in_view_with_camera": int((index["in_view"] & index["has_camera"]).sum()),
+        "quarantined_files": int(q["file"].nunique()) if len(q) else 0,
+        "ground_fit": dict(sorted(ground.items())),
+    }
