@@ -9,6 +9,7 @@ stages:
     deps:
       - pipeline/simulate.py
       - src/pvi/sim
+      - src/pvi/sensors/geometry.py            # quat_to_matrix (the simulated rig)
       - src/pvi/data/splits.py                 # load_val_ids
       - src/pvi/formats/nuscenes_splits.json   # official scene names of the nuScenes profile
       - src/pvi/formats/nuscenes.py            # official_scene_lists

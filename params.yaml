@@ -149,6 +149,34 @@ simulate:
       dropout_prob: 0.03                 # per track: one occlusion gap
       dropout_frames: [2, 6]
       moving_speed_mps: 0.3
+    sensors:                     # simulated camera + lidar files (pvi.sim.sensors; disk: README)
+      enabled: true
+      frame_offset: 4            # sensor frames 4, 9, 14, ...: the last observed frames of extract's
+      frame_stride: 5            #   Euro-PVI windows (extract.europvi min_obs - 1, stride)
+      skip_last_frames: 30       # no window ends in the last pred_len frames (extract.europvi.pred_len)
+      scenes_per_split: null     # (nuScenes only)
+      camera:
+        jpeg_quality: 85
+        noise_sigma: 2.0         # Gaussian pixel noise, grey levels
+        near_m: 0.1              # near clipping plane
+        tile_m: 3.0              # faces cut into tiles of at most this (painter's order)
+        max_range_m: 150.0       # solids beyond this are not drawn
+        width: 1280              # Euro-PVI front camera, 10 Hz
+        height: 806
+        hfov_deg: 70.0           # ideal pinhole
+        translation_m: [1.6, 0.0, 1.45]   # behind the windscreen, from the rear axle on the ground
+        pitch_deg: 3.0           # optical axis tilted down
+      lidar:                     # Velodyne HDL-64E-like, on the roof
+        beams: 64
+        elevation_deg: [-24.9, 2.0]   # lowest, highest beam (evenly spaced here)
+        azimuth_step_deg: 0.8    # 450 columns (real HDL-64E: 0.08-0.35; coarser to fit the disk budget)
+        min_range_m: 2.5         # the own vehicle
+        max_range_m: 70.0
+        range_noise_m: 0.02
+        dropout_prob: 0.05
+        intensity_noise: 5.0
+        translation_m: [1.2, 0.0, 1.85]
+        yaw_deg: 0.0
   nuscenes:
     n_train: 700                 # the first n_train official v1.0-trainval train scenes
     n_val: 150
@@ -277,6 +305,34 @@ simulate:
       dropout_prob: 0.02
       dropout_frames: [1, 2]
       moving_speed_mps: 0.3
+    sensors:                     # simulated CAM_FRONT + LIDAR_TOP files (pvi.sim.sensors)
+      enabled: true
+      frame_offset: 0            # every key frame of the scenes that get files
+      frame_stride: 1
+      skip_last_frames: 0
+      scenes_per_split: 10       # the first 10 train and 10 val scenes; the others stay missing_file
+      camera:                    # the rig is the real n015 calibration (pvi.sim.nuscenes.CALIBRATION)
+        jpeg_quality: 85
+        noise_sigma: 2.0
+        near_m: 0.1
+        tile_m: 3.0
+        max_range_m: 150.0
+        width: null
+        height: null
+        hfov_deg: null
+        translation_m: null
+        pitch_deg: null
+      lidar:                     # Velodyne HDL-32E-like
+        beams: 32
+        elevation_deg: [-30.67, 10.67]
+        azimuth_step_deg: 0.4    # 900 columns (real HDL-32E: ~0.33 at 20 Hz)
+        min_range_m: 2.5
+        max_range_m: 70.0
+        range_noise_m: 0.02
+        dropout_prob: 0.05
+        intensity_noise: 5.0
+        translation_m: null
+        yaw_deg: null
     nuscenes:                    # format details
       scenes_per_log: 12
       scene_gap_s: [5.0, 120.0]

@@ -239,3 +239,105 @@ def test_empty_and_single_frame_sequences(tmp_path):
     assert rows(t, "kept") == [("seq_ts_dict", "train/8")]
     s = t.sequences.set_index("sequence")
     assert "train/7" not in s.index and s.loc["train/8", "dt"] == 0.1 and s.loc["train/8", "n_frames"] == 1
+
+
+# ---- sensors (calibration.json, camera/<ts>.jpg, lidar/<ts>.pcd next to pose.json) ---------------
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory):
+    """A tiny simulated Euro-PVI release with sensor files (2 sequences, small images)."""
+    import copy
+
+    from pvi.sim.generate import simulate_dataset
+
+    p = copy.deepcopy(PARAMS)
+    eu = p["simulate"]["europvi"]
+    eu["n_train"], eu["n_valtest"] = 1, 1
+    eu["sensors"]["camera"].update(width=96, height=61)
+    eu["sensors"]["lidar"].update(azimuth_step_deg=6.0)
+    root = tmp_path_factory.mktemp("eu") / "raw"
+    simulate_dataset("europvi", p, root, workers=1)
+    return root
+
+
+@pytest.fixture
+def sim_copy(sim_root, tmp_path):
+    import shutil
+
+    return Path(shutil.copytree(sim_root, tmp_path / "raw"))
+
+
+def _seq_dir(root: Path) -> Path:
+    return root / "sensors" / "train" / "0"
+
+
+def test_sensors_and_calibrations_known_answer(sim_root):
+    t = reader().read(sim_root)
+    assert len(t.quarantine[t.quarantine["field"] != "frame"]) == 0, t.quarantine.to_string()  # track gaps only
+    s = t.sensors
+    seq = _seq_dir(sim_root)
+    jpgs = sorted(p.stem for p in (seq / "camera").glob("*.jpg"))
+    mine = s[(s["sequence"] == "train/0") & (s["sensor"] == "camera")]
+    assert [str(v) for v in mine["path"]] == [f"sensors/train/0/camera/{ts}.jpg" for ts in jpgs]
+    assert mine["exists"].all() and (mine["calibration_id"] == "train/0/camera").all()
+    assert set(s["sensor"]) == {"camera", "lidar"} and len(s[s["sensor"] == "lidar"]) == len(s[s["sensor"] == "camera"])
+    frames = t.frames[t.frames["sequence"] == "train/0"].set_index("timestamp")["frame"]
+    assert mine["frame"].tolist() == frames.loc[mine["timestamp"]].tolist() and mine["frame"].iloc[0] == 4
+    pose = json.loads((seq / "pose.json").read_text())["poses"]
+    for _, r in mine.iterrows():
+        key = jpgs[list(mine["timestamp"]).index(r["timestamp"])]
+        assert r["ego_translation"] == pose[key]["translation"] and r["ego_rotation"] == pose[key]["rotation"]
+    cal = json.loads((seq / "calibration.json").read_text())
+    c = t.calibrations.set_index("calibration_id")
+    assert c.loc["train/0/camera", "intrinsic"] == np.asarray(cal["camera"]["intrinsic"]).ravel().tolist()
+    assert (c.loc["train/0/camera", "width"], c.loc["train/0/camera", "height"]) == (96, 61)
+    assert c.loc["train/0/lidar", "modality"] == "lidar" and c.loc["train/0/lidar", "intrinsic"] == []
+    assert c.loc["train/0/lidar", "translation"] == cal["lidar"]["translation"]
+
+
+@pytest.mark.parametrize("damage, field, reason", [
+    ("missing", "-", "missing calibration"),
+    ("corrupt", "-", "corrupt calibration JSON"),
+])
+def test_missing_or_corrupt_calibration_drops_that_sequences_records(sim_copy, damage, field, reason):
+    cal = _seq_dir(sim_copy) / "calibration.json"
+    if damage == "missing":
+        cal.unlink()
+    else:
+        cal.write_text('{"camera": {"modality": ')
+    t = reader().read(sim_copy)
+    assert not (t.sensors["sequence"] == "train/0").any() and (t.sensors["sequence"] == "valtest/0").any()
+    assert "train/0/camera" not in set(t.calibrations["calibration_id"])
+    q = t.quarantine[t.quarantine["file"] == str(cal)]
+    assert sorted(q["record"]) == ["train/0 camera", "train/0 lidar"]
+    assert (q["action"] == "dropped_row").all() and q["reason"].str.contains(reason).all()
+
+
+def test_malformed_and_unknown_calibration_entries(sim_copy):
+    cal_path = _seq_dir(sim_copy) / "calibration.json"
+    cal = json.loads(cal_path.read_text())
+    cal["camera"]["intrinsic"] = [[1.0, 0.0], [0.0, 1.0]]
+    cal["radar"] = {"modality": "radar"}
+    cal_path.write_text(json.dumps(cal))
+    t = reader().read(sim_copy)
+    mine = t.sensors[t.sensors["sequence"] == "train/0"]
+    assert set(mine["sensor"]) == {"lidar"}  # the lidar is still usable
+    q = t.quarantine[t.quarantine["file"] == str(cal_path)]
+    assert sorted(zip(q["field"], q["action"])) == [("camera/intrinsic", "dropped_row"), ("radar", "kept")]
+
+
+def test_missing_and_empty_sensor_files(sim_copy):
+    seq = _seq_dir(sim_copy)
+    jpgs = sorted((seq / "camera").glob("*.jpg"))
+    pcds = sorted((seq / "lidar").glob("*.pcd"))
+    jpgs[0].unlink()
+    pcds[1].write_bytes(b"")
+    (seq / "lidar" / "not-a-timestamp.pcd").write_bytes(b"x")
+    t = reader().read(sim_copy)
+    s = t.sensors[t.sensors["sequence"] == "train/0"].set_index(["sensor", "path"])["exists"]
+    rel = lambda p: str(p.relative_to(sim_copy))  # noqa: E731
+    assert not s[("camera", rel(jpgs[0]))] and s[("lidar", rel(pcds[0]))]  # row kept, exists false
+    assert not s[("lidar", rel(pcds[1]))] and s[("camera", rel(jpgs[1]))]
+    q = t.quarantine.set_index("file")
+    assert q.loc[str(jpgs[0]), "action"] == "missing_file"
+    assert q.loc[str(pcds[1]), "action"] == "kept" and "empty file" in q.loc[str(pcds[1]), "reason"]
+    assert q.loc[str(seq / "lidar" / "not-a-timestamp.pcd"), "action"] == "dropped_row"

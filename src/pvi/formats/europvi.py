@@ -18,8 +18,18 @@ Normalisation:
 Ego pose (a layout we define, the release's sensor layout is not public):
 ``<root>/<sensors_dir>/<file stem>/<seq_idx>/pose.json`` =
 ``{"frame": "world", "poses": {"<ts>": {"translation": [x, y, z], "rotation": [w, x, y, z]}}}``
-(vehicle-to-world).  Only the heading is taken from it; the ego position stays the annotated
-``inst_id`` 0 position.  Camera/lidar files are not read yet (empty sensors/calibrations tables).
+(vehicle-to-world).  The heading is taken from it for the ego's agent rows (the ego position stays
+the annotated ``inst_id`` 0 position); the full pose fills the sensors table.
+
+Sensors (our layout, README "Euro-PVI sensor layout"), next to pose.json:
+``calibration.json`` = ``{"camera": {"modality": "camera", "translation": [3], "rotation": [4]
+w,x,y,z sensor->vehicle, "intrinsic": [[3x3]], "width", "height"}, "lidar": {"modality": "lidar",
+"translation", "rotation"}}``, ``camera/<ts>.jpg``, ``lidar/<ts>.pcd``.  Sensor names ``camera``
+and ``lidar``; calibration ids ``"<file>/<seq_idx>/<sensor>"``; one sensors row per (sensor,
+timestamp) of the union of both folders' timestamps, with the ego pose of pose.json at that
+timestamp (``ego_translation`` / ``ego_rotation``, NaN when pose.json has none) and ``exists``
+(the file is there and not empty).  Decoding (corrupt JPEG / PCD, wrong point layout, wrong image
+size) is checked by the render stage, which lists such files in its own quarantine.csv.
 
 Bad input:
 * unreadable file / missing ``seq_ts_dict`` / non-integer timestamp: ``IngestError``;
@@ -30,7 +40,12 @@ Bad input:
 * a frame without the ego (``inst_id`` 0): the frame is KEPT for the other agents with the ego pose
   NaN in ``frames`` and no ego row in ``agents`` (``kept`` row); extraction masks the ego there;
 * ``ts_anno_dict`` entries no sequence lists: dropped (one ``dropped_row`` per timestamp);
-* frame gaps and track gaps: kept, one ``kept`` row each noting the number of missing frames.
+* frame gaps and track gaps: kept, one ``kept`` row each noting the number of missing frames;
+* sensors: a missing / corrupt ``calibration.json`` or a malformed sensor entry: that sequence's
+  records of the sensor(s) are dropped (``dropped_row``); an unknown sensor key in it is ignored
+  (``kept``); a file listed for one sensor whose counterpart is missing: ``missing_file`` (row
+  kept, ``exists`` false); an empty file: ``kept`` with ``exists`` false; a file whose name is
+  not a timestamp of the sequence: ``dropped_row``.
 """
 from __future__ import annotations
 
@@ -117,8 +132,11 @@ class EuroPVIReader(Reader):
                            f"single frame: dt cannot be measured, set to the dataset median "
                            f"{fallback:.6g} s", "kept")
             seq_rows.loc[one, "dt"] = fallback
+        sensors = [p[3] for p in parts]
+        cals = [p[4] for p in parts]
         return finish(q, sequences=seq_rows, frames=frames, agents=agents,
-                      sensors=schema.empty("sensors"), calibrations=schema.empty("calibrations"))
+                      sensors=pd.concat(sensors, ignore_index=True) if sensors else schema.empty("sensors"),
+                      calibrations=pd.concat(cals, ignore_index=True) if cals else schema.empty("calibrations"))
 
     # ------------------------------------------------------------------------------------------
     def _unit(self, docs: list[tuple[str, Path, dict, dict]]) -> str:
@@ -150,7 +168,7 @@ class EuroPVIReader(Reader):
     # ------------------------------------------------------------------------------------------
     def _read_file(self, root: Path, stem: str, path: Path, seq_ts: dict[str, Any],
                    ts_anno: dict[str, Any], unit: str, q: Quarantine
-                   ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+                   ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame]:
         seq_rows: list[dict[str, Any]] = []
         frame_parts: list[pd.DataFrame] = []
         rows: list[tuple[Any, ...]] = []  # one per annotation, columns ANN_COLUMNS
@@ -216,21 +234,27 @@ class EuroPVIReader(Reader):
                   schema.empty("frames").assign(raw_ts=pd.Series(dtype="int64")))
         agents = _clean_annotations(pd.DataFrame.from_records(rows, columns=ANN_COLUMNS), path, q)
         frames = _attach_ego(frames, agents, path, q)
-        self._attach_pose(root, stem, path, frames, agents, q)
+        poses = self._attach_pose(root, stem, path, frames, agents, q)
         quarantine_track_gaps(q, path, agents)
-        return pd.DataFrame(seq_rows, columns=list(schema.SEQUENCES)), frames, agents
+        sensors, cals = self._read_sensors(root, stem, frames, poses, q)
+        return pd.DataFrame(seq_rows, columns=list(schema.SEQUENCES)), frames, agents, sensors, cals
 
     # ------------------------------------------------------------------------------------------
+    def _sensor_base(self, root: Path) -> Path:
+        return Path(self.sensors_dir) if Path(self.sensors_dir).is_absolute() else root / self.sensors_dir
+
     def _attach_pose(self, root: Path, stem: str, path: Path, frames: pd.DataFrame,
-                     agents: pd.DataFrame, q: Quarantine) -> None:
-        """Ego yaw from ``<sensors_dir>/<stem>/<seq_idx>/pose.json`` where that file exists (in place)."""
-        base = Path(self.sensors_dir) if Path(self.sensors_dir).is_absolute() else root / self.sensors_dir
+                     agents: pd.DataFrame, q: Quarantine) -> dict[str, dict[int, tuple[list, list]]]:
+        """Ego yaw from ``<sensors_dir>/<stem>/<seq_idx>/pose.json`` where that file exists (in
+        place); returns ``{sequence: {raw ts: (translation, rotation)}}`` of the pose files read."""
+        base = self._sensor_base(root)
         yaw = np.full(len(frames), np.nan)  # (F,)
+        poses: dict[str, dict[int, tuple[list, list]]] = {}
         for seq, idx in frames.groupby("sequence", sort=True).indices.items():
             pose_path = base / stem / seq.split("/", 1)[1] / POSE_FILE
             if not pose_path.exists():
                 continue
-            by_ts = _read_pose(pose_path)
+            by_ts, poses[seq] = _read_pose(pose_path)
             raw = frames["raw_ts"].to_numpy()[idx]
             got = np.array([by_ts.get(int(t), np.nan) for t in raw])
             missing = np.isnan(got)
@@ -242,6 +266,59 @@ class EuroPVIReader(Reader):
         key = frames.set_index(["sequence", "frame"])["ego_yaw"]
         agents.loc[ego, "yaw"] = key.reindex(pd.MultiIndex.from_arrays(
             [agents.loc[ego, "sequence"], agents.loc[ego, "frame"]])).to_numpy()
+        return poses
+
+    # ------------------------------------------------------------------------------------------
+    def _read_sensors(self, root: Path, stem: str, frames: pd.DataFrame,
+                      poses: dict[str, dict[int, tuple[list, list]]], q: Quarantine
+                      ) -> tuple[pd.DataFrame, pd.DataFrame]:
+        """SENSORS and CALIBRATIONS rows of the sequences of one file (see the module docstring)."""
+        base = self._sensor_base(root)
+        rows: list[dict[str, Any]] = []
+        cal_rows: list[dict[str, Any]] = []
+        groups = frames.groupby("sequence", sort=True).indices
+        for seq, idx in tqdm(groups.items(), desc=f"{stem} sensors", leave=False,
+                             disable=len(groups) < PROGRESS_MIN):
+            seq_dir = base / stem / seq.split("/", 1)[1]
+            files = {s: _sensor_files(seq_dir / s, SENSOR_EXT[s]) for s in SENSOR_NAMES}
+            if not any(files.values()) and not (seq_dir / CALIBRATION_FILE).exists():
+                continue  # no sensors recorded for this sequence
+            cals = _read_calibration(seq_dir / CALIBRATION_FILE, seq, {s: len(f) for s, f in files.items()}, q)
+            frame_of = dict(zip(frames["raw_ts"].to_numpy()[idx].tolist(), frames["frame"].to_numpy()[idx].tolist()))
+            us_of = dict(zip(frames["raw_ts"].to_numpy()[idx].tolist(), frames["timestamp"].to_numpy()[idx].tolist()))
+            stamps: set[int] = set()
+            for s in SENSOR_NAMES:
+                for name, p in files[s].items():
+                    if not name.isdigit() or int(name) not in frame_of:
+                        q.add(p, "filename", f"{seq} {s} {name}",
+                              f"unknown timestamp: {p.name} is not a timestamp of {seq}; file ignored", "dropped_row")
+                        continue
+                    stamps.add(int(name))
+            pose = poses.get(seq, {})
+            for s in SENSOR_NAMES:
+                if s not in cals:
+                    continue
+                cal_rows.append(cals[s])
+                for t in sorted(stamps):
+                    p = files[s].get(str(t))
+                    rel = (seq_dir / s / f"{t}{SENSOR_EXT[s]}")
+                    rel = rel.relative_to(root) if rel.is_relative_to(root) else rel
+                    ok = p is not None
+                    if not ok:
+                        q.add(seq_dir / s / f"{t}{SENSOR_EXT[s]}", "-", f"{seq} {s} {t}",
+                              f"missing file: the other sensor has a file at {t}, this one has none", "missing_file")
+                    else:
+                        problem = _check_file(p)
+                        if problem:
+                            q.add(p, "-", f"{seq} {s} {t}", f"{problem}; record kept with exists = false", "kept")
+                            ok = False
+                    tr, rot = pose.get(t, ([np.nan] * 3, [np.nan] * 4))
+                    rows.append({"sequence": seq, "frame": frame_of[t], "timestamp": us_of[t], "sensor": s,
+                                 "path": str(rel), "calibration_id": cals[s]["calibration_id"], "exists": ok,
+                                 "ego_translation": list(tr), "ego_rotation": list(rot)})
+        sensors = pd.DataFrame(rows, columns=list(schema.SENSORS)) if rows else schema.empty("sensors")
+        cal = pd.DataFrame(cal_rows, columns=list(schema.CALIBRATIONS)) if cal_rows else schema.empty("calibrations")
+        return sensors, cal
 
 
 # ----------------------------------------------------------------------------------------------
@@ -360,23 +437,119 @@ def _attach_ego(frames: pd.DataFrame, agents: pd.DataFrame, path: Path, q: Quara
     return frames
 
 
-def _read_pose(path: Path) -> dict[int, float]:
-    """``{raw timestamp: ego yaw}`` of one pose file."""
+def _read_pose(path: Path) -> tuple[dict[int, float], dict[int, tuple[list, list]]]:
+    """(``{raw timestamp: ego yaw}``, ``{raw timestamp: (translation, rotation)}``) of one pose file."""
     doc = load_json(path)
     if not isinstance(doc, dict) or not isinstance(doc.get("poses"), dict):
         raise IngestError(path, "poses", "missing or not a JSON object")
     if doc.get("frame") != POSE_FRAME:
         raise IngestError(path, "frame", f"expected {POSE_FRAME!r}, got {doc.get('frame')!r}")
     keys = list(doc["poses"])
-    rot = []
+    rot, trans = [], []
     for k in keys:
-        r = doc["poses"][k].get("rotation") if isinstance(doc["poses"][k], dict) else None
+        entry = doc["poses"][k] if isinstance(doc["poses"][k], dict) else {}
+        r, t = entry.get("rotation"), entry.get("translation")
         if not (isinstance(r, list) and len(r) == 4):
             raise IngestError(path, f"poses/{k}/rotation", "expected a quaternion [w, x, y, z]")
+        if not (isinstance(t, list) and len(t) == 3):
+            raise IngestError(path, f"poses/{k}/translation", "expected [x, y, z]")
         rot.append(r)
+        trans.append(t)
     try:
         ts = [int(k) for k in keys]
         quat = np.asarray(rot, dtype=np.float64).reshape(-1, 4)  # (P, 4)
+        xyz = np.asarray(trans, dtype=np.float64).reshape(-1, 3)  # (P, 3)
     except (TypeError, ValueError):
-        raise IngestError(path, "poses", "timestamps must be integer strings and rotations numbers") from None
-    return dict(zip(ts, yaw_from_quaternion(quat).tolist()))
+        raise IngestError(path, "poses", "timestamps must be integer strings, rotations and translations "
+                                         "numbers") from None
+    full = {t: (x.tolist(), r.tolist()) for t, x, r in zip(ts, xyz, quat)}
+    return dict(zip(ts, yaw_from_quaternion(quat).tolist())), full
+
+
+# ------------------------------------------------------------------------------------ sensors
+def _sensor_files(folder: Path, ext: str) -> dict[str, Path]:
+    """``{file stem: path}`` of the ``*ext`` files of a sensor folder (empty when it is absent)."""
+    if not folder.is_dir():
+        return {}
+    return {p.name[: -len(ext)]: p for p in sorted(folder.iterdir()) if p.name.endswith(ext)}
+
+
+def _read_calibration(path: Path, seq: str, n_files: dict[str, int], q: Quarantine) -> dict[str, dict[str, Any]]:
+    """CALIBRATIONS rows by sensor name of one ``calibration.json``; problems go to ``q``."""
+    def drop(sensors: list[str], field: str, reason: str) -> None:
+        for s in sensors:
+            if n_files.get(s):
+                q.add(path, field, f"{seq} {s}", f"{reason}; the sequence's {n_files[s]} {s} records are dropped",
+                      "dropped_row")
+
+    if not path.exists():
+        drop(list(SENSOR_NAMES), "-", "missing calibration: no calibration.json next to the sensor files")
+        return {}
+    try:
+        doc = load_json(path)
+    except IngestError as e:
+        drop(list(SENSOR_NAMES), "-", f"corrupt calibration JSON: {e}")
+        return {}
+    if not isinstance(doc, dict):
+        drop(list(SENSOR_NAMES), "-", "corrupt calibration JSON: expected an object keyed by sensor")
+        return {}
+    for key in sorted(set(doc) - set(SENSOR_NAMES)):
+        q.add(path, key, seq, f"unknown sensor key {key!r} (expected {'|'.join(SENSOR_NAMES)}); ignored", "kept")
+    out = {}
+    for s in SENSOR_NAMES:
+        if s not in doc:
+            drop([s], s, f"missing calibration record: calibration.json has no {s!r} entry")
+            continue
+        row = _calibration_row(doc[s], s)
+        if isinstance(row, str):
+            drop([s], f"{s}/{row}", f"malformed calibration: {row!r} missing or of the wrong type")
+            continue
+        row["calibration_id"] = f"{seq}/{s}"
+        out[s] = row
+    return out
+
+
+def _calibration_row(entry: Any, sensor: str) -> dict[str, Any] | str:
+    """A CALIBRATIONS row (without id) of one calibration.json entry, or the first bad field."""
+    if not isinstance(entry, dict):
+        return "-"
+    modality = SENSOR_MODALITY[sensor]
+    if entry.get("modality") != modality:
+        return "modality"
+    vals = {}
+    for name, n in (("translation", 3), ("rotation", 4)):
+        v = entry.get(name)
+        try:
+            arr = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            return name
+        if arr.shape != (n,) or not np.isfinite(arr).all() or (name == "rotation" and np.linalg.norm(arr) == 0):
+            return name
+        vals[name] = arr.tolist()
+    intrinsic, width, height = [], 0, 0
+    if modality == "camera":
+        try:
+            k = np.asarray(entry.get("intrinsic"), dtype=np.float64)
+        except (TypeError, ValueError):
+            return "intrinsic"
+        if k.shape != (3, 3) or not np.isfinite(k).all() or k[2, 2] == 0:
+            return "intrinsic"
+        intrinsic = k.ravel().tolist()
+        width, height = entry.get("width"), entry.get("height")
+        for name, v in (("width", width), ("height", height)):
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                return name
+    return {"sensor": sensor, "modality": modality, "translation": vals["translation"],
+            "rotation": vals["rotation"], "intrinsic": intrinsic, "width": width, "height": height}
+
+
+def _check_file(path: Path) -> str:
+    """'' or why ``path`` cannot be a sensor file (ingest checks presence and size only: decoding,
+    image size and point layout are the render stage's checks, in its quarantine.csv)."""
+    return "" if path.stat().st_size > 0 else "empty file: 0 bytes"
+
+
+SENSOR_NAMES = ("camera", "lidar")
+SENSOR_MODALITY = {"camera": "camera", "lidar": "lidar"}
+SENSOR_EXT = {"camera": ".jpg", "lidar": ".pcd"}
+CALIBRATION_FILE = "calibration.json"

@@ -9,6 +9,8 @@
   correlated from frame to frame); static objects get the same noise.
 * Occlusion: with probability ``dropout_prob`` a track loses ``dropout_frames`` consecutive
   interior frames (kept at least one frame on either side).
+* ``meta["truth"]``: the noise-free boxes of every moving agent and vehicle at every frame (also
+  outside the annotation range), for the simulated sensors.
 * nuScenes-only fields are approximations from distance alone (no ray casting in this issue):
   visibility level, ``num_lidar_pts`` / ``num_radar_pts`` (Poisson, mean ~ density * box face
   area / distance^2; radar only for vehicles and bicycles).
@@ -220,8 +222,12 @@ def annotate(scn: Scenario, roll: Rollout, cfg: SimConfig, rng: np.random.Genera
     is_agent = np.array([k == "agent" for k in kinds], dtype=bool)
     vis_agents = _dropouts(rng, visible[:, is_agent], cfg)
     visible[:, is_agent] = vis_agents
-    xy = xy + _noise(rng, (nf, ni), dist, cfg)
     z = base + size_arr[None, :, 2] / 2
+    moving = np.array([k in ("agent", "vehicle") for k in kinds], dtype=bool)
+    truth = {"cls": [cls[j] for j in np.flatnonzero(moving)],  # true boxes the sensors see
+             "center": np.concatenate([xy[:, moving], z[:, moving, None]], axis=-1),  # (F, N, 3)
+             "size": size_arr[moving], "yaw": yaw[:, moving]}
+    xy = xy + _noise(rng, (nf, ni), dist, cfg)
     level = _visibility(rng, dist, an.range_m)
     nus = cfg.nuscenes
     if nus is not None:
@@ -247,5 +253,5 @@ def annotate(scn: Scenario, roll: Rollout, cfg: SimConfig, rng: np.random.Genera
         ann_frame=fi.astype(np.int64), ann_inst=remap[ii],
         ann_xyz=np.column_stack([xy[fi, ii], z[fi, ii]]), ann_yaw=yaw[fi, ii], ann_speed=speed[fi, ii],
         ann_vis=level[fi, ii], ann_lidar=lidar[fi, ii].astype(np.int64), ann_radar=radar[fi, ii].astype(np.int64),
-        world=world_json,
+        world=world_json, meta={"truth": truth},
     )

@@ -180,6 +180,52 @@ class NuscenesExtraConfig:
 
 
 @dataclass(frozen=True)
+class CameraConfig:
+    """The simulated front camera (``pvi.sim.camera``)."""
+
+    jpeg_quality: int  # cv2 JPEG quality 0..100
+    noise_sigma: float  # Gaussian pixel noise (grey levels)
+    near_m: float  # near clipping plane
+    tile_m: float  # faces are cut into tiles of at most this size (painter's order)
+    max_range_m: float  # solids farther than this are not drawn
+    # the rig (Euro-PVI; null in the nuScenes profile, which uses the real n015 calibration)
+    width: int | None
+    height: int | None
+    hfov_deg: float | None  # horizontal field of view of the ideal pinhole
+    translation_m: tuple[float, float, float] | None  # camera centre in the vehicle frame
+    pitch_deg: float | None  # downward tilt of the optical axis
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """The simulated roof lidar (``pvi.sim.lidar``)."""
+
+    beams: int
+    elevation_deg: Range  # [lowest, highest] beam elevation
+    azimuth_step_deg: float
+    min_range_m: float  # returns closer than this (the own vehicle) are discarded
+    max_range_m: float
+    range_noise_m: float  # Gaussian range noise
+    dropout_prob: float  # per return
+    intensity_noise: float  # Gaussian, on the 0..255 intensity scale
+    translation_m: tuple[float, float, float] | None  # Euro-PVI rig (null: nuScenes n015 calibration)
+    yaw_deg: float | None
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    """Which frames get camera / lidar files and how they are rendered (``pvi.sim.sensors``)."""
+
+    enabled: bool
+    frame_offset: int  # first frame with sensor files (local frame index)
+    frame_stride: int  # then every frame_stride-th frame
+    skip_last_frames: int  # no sensor files in the last frames of a sequence (no window ends there)
+    scenes_per_split: int | None  # nuScenes: the first N scenes of each split get files (null: all)
+    camera: CameraConfig
+    lidar: LidarConfig
+
+
+@dataclass(frozen=True)
 class LocationConfig:
     weight: float  # share of sequences (nuScenes: of logs) recorded there
     drive_side: str  # right | left (Boston right, Singapore left)
@@ -207,6 +253,7 @@ class SimConfig:
     bikes: BikesConfig
     social_force: SocialForceConfig
     annotation: AnnotationConfig
+    sensors: SensorsConfig
     nuscenes: NuscenesExtraConfig | None
 
     @property
@@ -291,6 +338,18 @@ def _check(cfg: SimConfig, path: str) -> None:
                 raise ValueError(f"{path}.{sub}.{key}: must be >= 0")
     if not cfg.locations or sum(loc.weight for loc in cfg.locations.values()) <= 0:
         raise ValueError(f"{path}.locations: need at least one location with a positive weight")
+    sen = cfg.sensors
+    if sen.frame_offset < 0 or sen.frame_stride < 1 or sen.skip_last_frames < 0:
+        raise ValueError(f"{path}.sensors: need frame_offset >= 0, frame_stride >= 1, skip_last_frames >= 0")
+    if sen.lidar.beams < 1 or sen.lidar.azimuth_step_deg <= 0 or not 0 <= sen.lidar.dropout_prob < 1:
+        raise ValueError(f"{path}.sensors.lidar: need beams >= 1, azimuth_step_deg > 0, 0 <= dropout_prob < 1")
+    if not 0 <= sen.camera.jpeg_quality <= 100:
+        raise ValueError(f"{path}.sensors.camera.jpeg_quality: 0..100, got {sen.camera.jpeg_quality}")
+    rig = (sen.camera.width, sen.camera.height, sen.camera.hfov_deg, sen.camera.translation_m,
+           sen.camera.pitch_deg, sen.lidar.translation_m, sen.lidar.yaw_deg)
+    if cfg.nuscenes is None and any(v is None for v in rig):
+        raise ValueError(f"{path}.sensors: the Euro-PVI rig needs camera width, height, hfov_deg, "
+                         f"translation_m, pitch_deg and lidar translation_m, yaw_deg")
     for name, loc in cfg.locations.items():
         if loc.drive_side not in ("right", "left"):
             raise ValueError(f"{path}.locations.{name}.drive_side: right | left, got {loc.drive_side!r}")

@@ -8,6 +8,8 @@ Layout under ``<out>/``::
     sensors/<file>/<seq_idx>/pose.json
                                  {"frame": "world", "poses": {"<ts>": {"translation": [x, y, z],
                                                                        "rotation": [w, x, y, z]}}}
+    sensors/<file>/<seq_idx>/calibration.json, camera/<ts>.jpg, lidar/<ts>.pcd
+                                 the simulated sensors (layout and fields: ``pvi.sim.sensors``)
     sim/world/<file>/<seq_idx>.json   the world description (``pvi.sim.world``)
 
 * timestamps: integer strings, microseconds since the epoch, exact 100000 us steps; sequences of a
@@ -18,7 +20,6 @@ Layout under ``<out>/``::
 * the pose is vehicle-to-world (vehicle frame x forward, y left, z up), yaw-only.
 
 Sequence ids: train.json uses 0..n_train-1; valtest.json uses ``valtest_ids`` (below).
-Camera and lidar files are not written (a later issue renders them).
 """
 from __future__ import annotations
 
@@ -28,6 +29,8 @@ import numpy as np
 import orjson
 
 from pvi.sim.annotate import POS_DECIMALS, SeqLog, yaw_quaternions
+from pvi.sim.config import SensorsConfig
+from pvi.sim.sensors import write_europvi_sensors
 from pvi.sim.world import dump_world
 
 FILES = ("train", "valtest")
@@ -85,14 +88,23 @@ def pose_json(log: SeqLog) -> bytes:
     return orjson.dumps({"frame": "world", "poses": poses})
 
 
-def write_sequence_files(out: Path, log: SeqLog) -> list[Path]:
-    """Per-sequence files: the pose and the world JSON."""
-    pose = out / "sensors" / log.split / log.seq_id / "pose.json"
+def write_sequence_files(out: Path, log: SeqLog, sensors: SensorsConfig | None = None,
+                         rng: np.random.Generator | None = None) -> list[Path]:
+    """Per-sequence files: the pose, the world JSON and (with ``sensors`` enabled) the camera /
+    lidar files and calibration (``pvi.sim.sensors``, drawing its noise from ``rng``)."""
+    seq_dir = out / "sensors" / log.split / log.seq_id
+    pose = seq_dir / "pose.json"
     world = out / "sim" / "world" / log.split / f"{log.seq_id}.json"
-    for path, blob in ((pose, pose_json(log)), (world, dump_world(log.world))):
+    pose_blob = pose_json(log)
+    for path, blob in ((pose, pose_blob), (world, dump_world(log.world))):
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(blob)
-    return [pose, world]
+    written = [pose, world]
+    if sensors is not None and sensors.enabled:
+        if rng is None:
+            raise ValueError("write_sequence_files: sensors need an rng")
+        written += write_europvi_sensors(seq_dir, log, orjson.loads(pose_blob), sensors, rng)
+    return written
 
 
 def write_trajectory_file(path: Path, parts: list[tuple[bytes, bytes]]) -> None:

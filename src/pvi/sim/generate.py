@@ -36,18 +36,19 @@ from pvi.sim.annotate import POS_DECIMALS, SeqLog, annotate
 from pvi.sim.config import SimConfig, load_config
 from pvi.sim.engine import simulate
 from pvi.sim.scenario import Scenario, draw_stop, make_ego, spawn_scenario
+from pvi.sim.sensors import write_nuscenes_sensors
 from pvi.sim.world import StreetFrame, draw, dump_world, generate_world, world_to_json
 
 log = logging.getLogger(__name__)
 
 DATASET_CODE = {"europvi": 1, "nuscenes": 2}
 FILE_CODE = {"train": 0, "valtest": 1, "val": 2, "log": 9}
-STREAMS = ("meta", "world", "agents", "annotation")
+STREAMS = ("meta", "world", "agents", "annotation", "sensors")  # append only: earlier streams keep their bytes
 NOT_SIMULATED = "NOT_SIMULATED.txt"
 SUMMARY = "sim/summary.json"
 # what simulate_dataset owns under --out (removed before writing so no stale file survives)
 OWNED = {"europvi": ("train.json", "valtest.json", "sensors", "sim", NOT_SIMULATED),
-         "nuscenes": (nu.VERSION, "maps", "sim", NOT_SIMULATED)}
+         "nuscenes": (nu.VERSION, "maps", "samples", "sim", NOT_SIMULATED)}
 MAP_MARGIN_M = 50.0  # a scene keeps this clearance to the map border
 MAX_CHUNK, CHUNKS_PER_WORKER = 16, 8  # sequences per pool task (does not change any result)
 
@@ -64,6 +65,7 @@ class SeqJob:
     seed: int
     cfg: SimConfig
     log: dict[str, Any] | None = None  # nuScenes: logfile, vehicle, date_captured, location, utc_offset_h
+    sensors: bool = True  # write this sequence's camera / lidar files (when sensors are enabled)
 
 
 def rngs(seed: int, dataset: str, split: str, index: int) -> dict[str, np.random.Generator]:
@@ -129,7 +131,9 @@ def plan_jobs(dataset: str, cfg: SimConfig, seed: int, val_ids: list[int] | None
             number = int(name.split("-")[1])
             m = rngs(seed, dataset, split_of[name], number)["meta"]
             duration = _duration(cfg, m)
-            jobs.append(SeqJob(dataset, split_of[name], name, number, loc, duration, t, seed, cfg, logd))
+            k = cfg.sensors.scenes_per_split
+            with_files = k is None or names[split_of[name]].index(name) < k
+            jobs.append(SeqJob(dataset, split_of[name], name, number, loc, duration, t, seed, cfg, logd, with_files))
             t += int(round((duration + draw(m, nus.scene_gap_s)) * 1e6))
         t += int(round(draw(meta, nus.log_gap_s) * 1e6))
     return jobs
@@ -324,14 +328,18 @@ def _write_job(args: tuple[SeqJob, str]) -> _Written:
     job, out = args
     lg = simulate_job(job)
     root = Path(out)
+    sensors = job.cfg.sensors if job.sensors else None
+    sensor_rng = rngs(job.seed, job.dataset, job.split, job.index)["sensors"]
     if job.dataset == "europvi":
-        eu.write_sequence_files(root, lg)
+        eu.write_sequence_files(root, lg, sensors, sensor_rng)
         seq, anno = eu.fragments(lg)
         return _Written(job.split, job.seq_id, {"seq": seq, "anno": anno}, counts=_counts(lg))
     path = root / "sim" / "world" / f"{job.seq_id}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(dump_world(lg.world))
     recs = nu.scene_records(lg, job.log["logfile"], lg.meta["cam_offset_us"], job.cfg.annotation.moving_speed_mps)
+    if sensors is not None:
+        write_nuscenes_sensors(root, lg, recs, sensors, sensor_rng)
     return _Written(job.split, job.seq_id, nu.scene_fragments(recs), nu.drivable_polygons(lg.world),
                     _counts(lg), job.location, job.log)
 

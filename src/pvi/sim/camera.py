@@ -1,0 +1,172 @@
+"""Pinhole camera rendering of a ``Scene`` with OpenCV polygon fills (a SYNTHETIC, flat-shaded image).
+
+Pipeline per image: sky colour; a far ground plane; the ground layers in their fixed order
+(``pvi.sim.scene.GROUND_ORDER``); then every visible face of the solids and the kerb faces,
+painter's order (far to near by the distance of the face centre).  Large faces are cut into tiles
+of at most ``tile_m`` so that the painter's order holds between long facades and what stands in
+front of them (tiles are up to 4x taller than wide).  Polygons are clipped in the camera frame against the near plane ``z >= near_m``
+and four side planes a little outside the field of view (Sutherland-Hodgman), so a polygon partly
+behind the camera is cut, never dropped or mirrored, and the projected coordinates stay bounded.
+Faces: back faces culled, colour = material colour x (``AMBIENT`` + (1 - ``AMBIENT``) x max(0, n.l))
+for a fixed light direction.  Optional Gaussian pixel noise.
+
+Known departures from a real camera: no lens distortion, blur, exposure, shadows or textures;
+the painter's order can be wrong for faces that interpenetrate (none do in the simulated worlds).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from pvi.sim.rig import Camera, transform
+from pvi.sim.scene import FAR_GROUND, GROUND_COLOURS, KERB_COLOUR, SKY, Prism, Scene
+
+AMBIENT = 0.55
+LIGHT = np.array([0.35, 0.25, 0.90]) / np.linalg.norm([0.35, 0.25, 0.90])  # towards the sun, world frame
+FAR_GROUND_HALF_M = 400.0  # half size of the far ground square around the camera
+SIDE_MARGIN = 1.5  # side clipping planes at this factor of the half field of view (tangent)
+SUBPIXEL_BITS = 4
+TILE_HEIGHT_FACTOR = 4.0  # cv2.fillPoly fixed-point shift
+
+
+def _clip(poly: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman clip of a camera-frame polygon (N, 3) by planes (P, 4): keep a.p + b >= 0."""
+    out = poly
+    for pl in planes:
+        if len(out) == 0:
+            break
+        d = out @ pl[:3] + pl[3]
+        inside = d >= 0
+        if inside.all():
+            continue
+        nxt = np.roll(np.arange(len(out)), -1)
+        pts = []
+        for i, j in zip(range(len(out)), nxt):
+            if inside[i]:
+                pts.append(out[i])
+            if inside[i] != inside[j]:
+                t = d[i] / (d[i] - d[j])
+                pts.append(out[i] + t * (out[j] - out[i]))
+        out = np.array(pts).reshape(-1, 3)
+    return out
+
+
+def _planes(cam: Camera, near_m: float) -> np.ndarray:
+    """(5, 4) clipping planes in the camera frame: near, left, right, top, bottom (widened)."""
+    k = cam.intrinsic
+    tx = SIDE_MARGIN * max(k[0, 2], cam.width - 1 - k[0, 2]) / k[0, 0]  # |x / z| limit
+    ty = SIDE_MARGIN * max(k[1, 2], cam.height - 1 - k[1, 2]) / k[1, 1]
+    return np.array([[0, 0, 1, -near_m], [1, 0, tx, 0], [-1, 0, tx, 0], [0, 1, ty, 0], [0, -1, ty, 0]], float)
+
+
+def _tiles(a: np.ndarray, b: np.ndarray, z0: float, z1: float, tile_m: float) -> np.ndarray:
+    """(T, 4, 3) vertical wall quads from a to b (xy), z0..z1, cut into tiles of at most ``tile_m``
+    wide and ``TILE_HEIGHT_FACTOR * tile_m`` high (a tall tile only looks farther than it is)."""
+    n_s = max(1, int(np.ceil(np.linalg.norm(b - a) / tile_m)))
+    n_z = max(1, int(np.ceil((z1 - z0) / (TILE_HEIGHT_FACTOR * tile_m))))
+    s = np.linspace(0.0, 1.0, n_s + 1)
+    xy = a[None, :] + s[:, None] * (b - a)[None, :]  # (n_s + 1, 2)
+    z = np.linspace(z0, z1, n_z + 1)
+    i, j = np.meshgrid(np.arange(n_s), np.arange(n_z), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    corners = [(i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)]
+    return np.stack([np.column_stack([xy[ci], z[cj]]) for ci, cj in corners], axis=1)
+
+
+def _shade(colour: tuple[int, int, int], normal: np.ndarray) -> np.ndarray:
+    f = AMBIENT + (1.0 - AMBIENT) * max(0.0, float(normal @ LIGHT))
+    return np.round(np.asarray(colour, dtype=np.float64) * f)
+
+
+def _fan_quads(poly: np.ndarray) -> np.ndarray:
+    """(Q, 4, 3) quads covering a convex polygon (N, 3) (a fan from vertex 0; N even or padded)."""
+    n = len(poly)
+    idx = [[0, k, min(k + 1, n - 1), min(k + 2, n - 1)] for k in range(1, n - 1, 2)]
+    return poly[np.array(idx)]
+
+
+def _prism_faces(p: Prism, eye: np.ndarray, tile_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Front-facing faces of a prism seen from ``eye``: (quads (T, 4, 3) world, colour (3,)) pairs."""
+    fp = p.footprint
+    faces = []
+    if eye[2] > p.z1:
+        top = np.column_stack([fp, np.full(len(fp), p.z1)])
+        faces.append((_fan_quads(top), _shade(p.colour, np.array([0.0, 0.0, 1.0]))))
+    for a, b in zip(fp, np.roll(fp, -1, axis=0)):
+        e = b - a
+        n = np.array([e[1], -e[0], 0.0]) / max(np.hypot(*e), 1e-12)  # outward for a CCW footprint
+        if n[:2] @ (eye[:2] - a) <= 0:
+            continue
+        faces.append((_tiles(a, b, p.z0, p.z1, tile_m), _shade(p.colour, n)))
+    return faces
+
+
+def render_camera(scene: Scene, ego_pose: np.ndarray, cam: Camera, *, near_m: float = 0.1, tile_m: float = 3.0,
+                  max_range_m: float = 150.0, noise_sigma: float = 0.0,
+                  rng: np.random.Generator | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB image of ``scene`` from ``cam`` on a vehicle at ``ego_pose`` (4, 4,
+    vehicle -> world).  Solids farther than ``max_range_m`` are not drawn; ground layers always are."""
+    cam_to_world = ego_pose @ cam.extrinsic
+    world_to_cam = np.linalg.inv(cam_to_world)
+    eye = cam_to_world[:3, 3]
+    planes = _planes(cam, near_m)
+    img = np.empty((cam.height, cam.width, 3), np.uint8)
+    img[:] = SKY
+    scale = float(1 << SUBPIXEL_BITS)
+
+    def fill(poly_world: np.ndarray, colour: tuple[int, int, int]) -> None:
+        pc = _clip(transform(world_to_cam, poly_world), planes)
+        if len(pc) < 3:
+            return
+        uv = cam.project(pc)
+        cv2.fillPoly(img, [np.round(uv * scale).astype(np.int32)], colour, lineType=cv2.LINE_8,
+                     shift=SUBPIXEL_BITS)
+
+    h = FAR_GROUND_HALF_M
+    fill(np.array([[eye[0] - h, eye[1] - h, 0], [eye[0] + h, eye[1] - h, 0], [eye[0] + h, eye[1] + h, 0],
+                   [eye[0] - h, eye[1] + h, 0]], float), FAR_GROUND)
+    for material, poly in scene.ground:
+        fill(poly, GROUND_COLOURS[material])
+    faces: list[tuple[np.ndarray, np.ndarray]] = []
+    for p in scene.prisms:
+        if np.min(np.hypot(*(p.footprint - eye[:2]).T)) > max_range_m:
+            continue
+        faces.extend(_prism_faces(p, eye, tile_m))
+    kerb_colour = _shade(KERB_COLOUR, np.zeros(3))  # vertical, ambient light only
+    for q in scene.kerbs:
+        if np.min(np.hypot(*(q[:, :2] - eye[:2]).T)) <= max_range_m:
+            faces.append((_tiles(q[0, :2], q[1, :2], q[0, 2], q[2, 2], tile_m), kerb_colour))
+    if faces:
+        quads = np.concatenate([f for f, _ in faces])  # (F, 4, 3) world
+        colours = np.concatenate([np.broadcast_to(c, (len(f), 3)) for f, c in faces]).astype(int)
+        qc = transform(world_to_cam, quads)
+        side = qc @ planes[:, :3].T + planes[:, 3]  # (F, 4, P)
+        culled = (side < 0).all(axis=1).any(axis=1)  # wholly outside one plane
+        inside = (side >= 0).all(axis=(1, 2))
+        dist = np.linalg.norm(quads.mean(axis=1) - eye, axis=1)
+        for k in np.argsort(-dist, kind="stable"):
+            if culled[k]:
+                continue
+            pc = qc[k] if inside[k] else _clip(qc[k], planes)
+            if len(pc) >= 3:
+                cv2.fillPoly(img, [np.round(cam.project(pc) * scale).astype(np.int32)],
+                             tuple(int(v) for v in colours[k]), lineType=cv2.LINE_8, shift=SUBPIXEL_BITS)
+    if noise_sigma > 0:
+        if rng is None:
+            raise ValueError("render_camera: noise_sigma > 0 needs an rng")
+        # cv2's generator (fast), seeded from ``rng``: the same rng state gives the same pixels
+        cv2.setRNGSeed(int(rng.integers(0, 2 ** 31 - 1)))
+        noise = np.empty(img.shape, np.int16)
+        cv2.randn(noise, 0.0, float(noise_sigma))
+        out = img.astype(np.int16)
+        out += noise
+        img = np.clip(out, 0, 255).astype(np.uint8)
+    return img
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    """JPEG bytes of an RGB image (cv2, deterministic for given pixels and quality)."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("cv2.imencode failed")
+    return buf.tobytes()

@@ -1,0 +1,195 @@
+"""Simulated camera / lidar (pvi.sim.camera, pvi.sim.lidar, pvi.sim.sensors) and their files."""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pvi.data.extract import ExtractConfig, _window_frames
+from pvi.params import load_params
+from pvi.sensors.lidar import load_points
+from pvi.sim import nuscenes as nu
+from pvi.sim.camera import _clip, _planes, encode_jpeg, render_camera
+from pvi.sim.generate import jobs_from_params, rngs, simulate_dataset, simulate_job
+from pvi.sim.lidar import LidarSpec, cast_lidar, write_pcd
+from pvi.sim.rig import Camera, Lidar, forward_camera_rotation, matrix_to_quat, pinhole, pose_matrix, quat_to_matrix, transform
+from pvi.sim.scene import CLASS_COLOURS, GROUND_COLOURS, SKY, Scene, with_agents
+from pvi.sim.sensors import sensor_frames, write_nuscenes_sensors
+
+REPO = Path(__file__).resolve().parents[2]
+PARAMS = load_params(REPO / "params.yaml")
+EMPTY = Scene(ground=[], kerbs=[], prisms=[])
+SPEC = LidarSpec(beams=16, elevation_deg=(-15.0, 5.0), azimuth_step_deg=1.0, min_range_m=1.0,
+                 max_range_m=60.0, range_noise_m=0.0, dropout_prob=0.0, intensity_noise=0.0)
+
+
+def small_cam(pitch: float = 2.0) -> Camera:
+    return Camera(320, 200, pinhole(320, 200, 60.0), (1.5, 0.2, 1.4), tuple(forward_camera_rotation(pitch)))
+
+
+def ego_pose(x: float = 3.0, y: float = -2.0, yaw: float = 0.7) -> np.ndarray:
+    return pose_matrix([x, y, 0.0], [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def tiny_params(**sensor_over) -> dict:
+    p = copy.deepcopy(PARAMS)
+    eu = p["simulate"]["europvi"]
+    eu["n_train"], eu["n_valtest"] = 1, 1
+    eu["sensors"]["camera"].update(width=160, height=101)
+    eu["sensors"]["lidar"].update(azimuth_step_deg=4.0)
+    eu["sensors"].update(sensor_over)
+    return p
+
+
+# ---- rig -----------------------------------------------------------------------------------
+def test_quaternion_round_trip_and_camera_axes():
+    rng = np.random.default_rng(0)
+    for q in rng.normal(size=(5, 4)):
+        q = q / np.linalg.norm(q) * (1 if q[0] >= 0 else -1)
+        np.testing.assert_allclose(matrix_to_quat(quat_to_matrix(q)), q, atol=1e-12)
+    r = quat_to_matrix(forward_camera_rotation(0.0))  # camera -> vehicle
+    np.testing.assert_allclose(r @ [0, 0, 1], [1, 0, 0], atol=1e-12)  # optical axis = forward
+    np.testing.assert_allclose(r @ [1, 0, 0], [0, -1, 0], atol=1e-12)  # image right = vehicle right
+    np.testing.assert_allclose(r @ [0, 1, 0], [0, 0, -1], atol=1e-12)  # image down = down
+    down = quat_to_matrix(forward_camera_rotation(10.0)) @ [0, 0, 1]
+    assert down[2] == pytest.approx(-np.sin(np.radians(10.0)))
+
+
+# ---- camera --------------------------------------------------------------------------------
+def test_agent_lands_where_the_calibration_projects_it():
+    """Independent chain (calibration JSON numbers, plain matrices): world -> ego -> camera -> pixel."""
+    cam, pose = small_cam(), ego_pose()
+    centre_vehicle = np.array([12.0, 1.5, 0.9])
+    centre = transform(pose, centre_vehicle)
+    scene = with_agents(EMPTY, ["ped"], centre[None], np.array([[0.6, 0.6, 1.8]]), np.zeros(1))
+    img = render_camera(scene, pose, cam)
+    cal = cam.to_json()
+    k = np.asarray(cal["intrinsic"])
+    r = quat_to_matrix(cal["rotation"])
+    p_cam = r.T @ (centre_vehicle - np.asarray(cal["translation"]))
+    u, v = (k @ p_cam)[:2] / (k @ p_cam)[2]
+    assert 0 < u < cam.width and 0 < v < cam.height
+    px = img[int(round(v)), int(round(u))].astype(int)
+    assert np.abs(px - CLASS_COLOURS["ped"]).max() < 120 and px[0] > 100 and px[2] > 100 and px[1] < 60
+    im = img.astype(int)
+    mask = (im[..., 0] > 100) & (im[..., 2] > 100) & (im[..., 1] < 60)  # magenta: the pedestrian
+    rows, cols = np.nonzero(mask)
+    assert abs(cols.mean() - u) < 2.0 and rows.min() < v < rows.max()
+
+
+def test_polygon_partly_behind_the_camera_is_clipped_not_dropped_or_mirrored():
+    cam, pose = small_cam(), ego_pose()
+    road = transform(pose, np.array([[-40.0, -6, 0], [40.0, -6, 0], [40.0, 6, 0], [-40.0, 6, 0]]))
+    img = render_camera(Scene(ground=[("carriageway", road)], kerbs=[], prisms=[]), pose, cam)
+    assert (img[-1] == GROUND_COLOURS["carriageway"]).all()  # bottom row: the road under the car
+    assert (img[0] == SKY).all()  # nothing mirrored into the sky
+    # and the clipper keeps exactly the part in front of the near plane
+    planes = _planes(cam, 0.5)
+    tri = np.array([[0.0, 0.0, -5.0], [0.0, 0.0, 5.0], [0.1, 0.1, 5.0]])
+    out = _clip(tri, planes[:1])
+    assert (out[:, 2] >= 0.5 - 1e-12).all() and len(out) == 4
+
+
+def test_jpeg_bytes_are_deterministic(tmp_path):
+    cam, pose = small_cam(), ego_pose()
+    scene = with_agents(EMPTY, ["bike"], transform(pose, np.array([[9.0, 0.0, 0.8]])), np.array([[0.6, 1.8, 1.6]]),
+                        np.zeros(1))
+    a = encode_jpeg(render_camera(scene, pose, cam, noise_sigma=3.0, rng=np.random.default_rng(5)), 85)
+    b = encode_jpeg(render_camera(scene, pose, cam, noise_sigma=3.0, rng=np.random.default_rng(5)), 85)
+    c = encode_jpeg(render_camera(scene, pose, cam, noise_sigma=3.0, rng=np.random.default_rng(6)), 85)
+    assert a == b and a != c
+    dec = cv2.imdecode(np.frombuffer(a, np.uint8), cv2.IMREAD_COLOR)
+    assert dec.shape == (cam.height, cam.width, 3)
+
+
+# ---- lidar ---------------------------------------------------------------------------------
+def test_lidar_box_returns_lie_on_its_faces():
+    pose = ego_pose()
+    lidar = Lidar((1.0, 0.0, 1.8), (1.0, 0.0, 0.0, 0.0))
+    # a box 2 m long (x), 4 m wide (y), 1.5 m high, 10 m ahead (size is [w, l, h])
+    centre_v = np.array([11.0, 0.0, 0.75])
+    yaw = 0.7  # the ego's yaw: the box is aligned with the vehicle
+    scene = with_agents(EMPTY, ["vehicle"], transform(pose, centre_v[None]), np.array([[4.0, 2.0, 1.5]]),
+                        np.array([yaw]))
+    pts = cast_lidar(scene, pose, lidar, SPEC, np.random.default_rng(0))
+    assert pts.shape[1] == 5 and pts.dtype == np.float32
+    v = transform(lidar.extrinsic, pts[:, :3].astype(np.float64))  # vehicle frame
+    x, y, z = v.T
+    inside = (np.abs(y) <= 2.0 + 1e-4) & (x >= 10.0 - 1e-4) & (x <= 12.0 + 1e-4)
+    near = np.isclose(x, 10.0, atol=1e-4) & inside & (z >= -1e-4) & (z <= 1.5 + 1e-4)  # the face seen from behind
+    top = np.isclose(z, 1.5, atol=1e-4) & inside  # the roof, seen from the higher sensor
+    ground = np.isclose(z, 0.0, atol=1e-4) & ~inside  # flat ground at z = 0, not under the box
+    assert (near | top | ground).all()
+    assert near.sum() > 50 and ground.sum() > 1000
+    assert set(np.unique(pts[:, 4]).astype(int)) <= set(range(SPEC.beams))
+    assert np.isclose(pts[near | top, 3], 60.0).all()  # the vehicle material's intensity
+
+
+def test_pcd_round_trip_keeps_intensity(tmp_path):
+    pts = cast_lidar(with_agents(EMPTY, ["ped"], np.array([[8.0, 1.0, 0.9]]), np.array([[0.6, 0.6, 1.8]]), np.zeros(1)),
+                     ego_pose(0, 0, 0), Lidar((0.0, 0.0, 1.8), (1.0, 0, 0, 0)),
+                     LidarSpec(16, (-15.0, 5.0), 1.0, 1.0, 60.0, 0.02, 0.1, 5.0), np.random.default_rng(3))
+    write_pcd(tmp_path / "a.pcd", pts)
+    back = load_points(tmp_path / "a.pcd")
+    np.testing.assert_array_equal(back, pts[:, :4])
+    assert len(np.unique(back[:, 3])) > 10  # noisy intensities survived, not a constant
+
+
+# ---- sequence files --------------------------------------------------------------------------
+def test_sensor_frames_are_the_window_frames():
+    cfg = jobs_from_params("europvi", tiny_params())[0].cfg.sensors
+    ex = ExtractConfig.from_params(PARAMS, "europvi")
+    for n in (10, 34, 35, 36, 80, 111):
+        np.testing.assert_array_equal(sensor_frames(n, cfg), _window_frames(n, ex))
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name != "summary.json"}
+
+
+def test_europvi_sensor_files_deterministic_and_consistent(tmp_path):
+    p = tiny_params()
+    simulate_dataset("europvi", p, tmp_path / "a", workers=1)
+    simulate_dataset("europvi", p, tmp_path / "b", workers=1)
+    da, db = _digest(tmp_path / "a"), _digest(tmp_path / "b")
+    assert da == db
+    seq = tmp_path / "a" / "sensors" / "train" / "0"
+    cal = json.loads((seq / "calibration.json").read_text())
+    assert set(cal) == {"camera", "lidar"} and cal["camera"]["width"] == 160 and cal["camera"]["height"] == 101
+    pose = json.loads((seq / "pose.json").read_text())["poses"]
+    jpgs = sorted(x.stem for x in (seq / "camera").glob("*.jpg"))
+    pcds = sorted(x.stem for x in (seq / "lidar").glob("*.pcd"))
+    ts = sorted(pose, key=int)
+    assert jpgs == pcds == [ts[f] for f in sensor_frames(len(ts), jobs_from_params("europvi", p)[0].cfg.sensors)]
+    img = cv2.imread(str(seq / "camera" / f"{jpgs[0]}.jpg"))
+    assert img.shape == (101, 160, 3)
+    assert load_points(seq / "lidar" / f"{pcds[0]}.pcd").shape[1] == 4
+    off = tiny_params(enabled=False)
+    simulate_dataset("europvi", off, tmp_path / "c", workers=1)
+    assert not list((tmp_path / "c").rglob("*.jpg"))
+    # the trajectories do not depend on the sensors
+    assert (tmp_path / "c" / "train.json").read_bytes() == (tmp_path / "a" / "train.json").read_bytes()
+
+
+def test_nuscenes_files_at_their_sample_data_filenames(tmp_path):
+    p = copy.deepcopy(PARAMS)
+    p["simulate"]["nuscenes"]["n_train"], p["simulate"]["nuscenes"]["n_val"] = 1, 1
+    p["simulate"]["nuscenes"]["sensors"]["lidar"]["azimuth_step_deg"] = 4.0
+    job = jobs_from_params("nuscenes", p)[0]
+    lg = simulate_job(job)
+    recs = nu.scene_records(lg, job.log["logfile"], lg.meta["cam_offset_us"], 0.3)
+    recs["sample_data"] = recs["sample_data"][:1] + recs["sample_data"][-1:]  # one lidar, one camera
+    out = write_nuscenes_sensors(tmp_path, lg, recs, job.cfg.sensors, rngs(1, "nuscenes", "train", 1)["sensors"])
+    assert [str(x.relative_to(tmp_path)) for x in out] == [r["filename"] for r in recs["sample_data"]]
+    for path in out:
+        if path.suffix == ".bin":
+            pts = np.fromfile(path, np.float32).reshape(-1, 5)
+            assert len(pts) > 100 and set(np.unique(pts[:, 4]).astype(int)) <= set(range(32))
+        else:
+            assert cv2.imread(str(path)).shape == (900, 1600, 3)
