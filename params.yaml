@@ -414,6 +414,7 @@ render:                         # camera crops + lidar BEVs of every prediction 
     n_targets: 16               # simulated Euro-PVI test-split targets shown (in view, with lidar)
     split: test
     real_keyframe: ../shared/data/real/nuscenes-keyframe   # one real nuScenes panel; missing: said so
+    real_max_base_m: 0.5        # the real panel shows a pedestrian whose box bottom is this near z = 0
     dpi: 100
 
 protocol: leak_free             # leak_free | paper (DESIGN.md, "Evaluation protocol")

@@ -276,3 +276,24 @@ def test_missing_columns_and_targets_are_clear_errors(tmp_path):
     lost = dataclasses.replace(tables, agents=tables.agents[tables.agents["instance"] != "p1"])
     with pytest.raises(ValueError, match="no box of target p1 at train/0 frame 0"):
         run(tmp_path, lost, rows, tmp_path / "raw", cfg_for())
+
+
+# ---- the contact sheet ---------------------------------------------------------------------------
+@pytest.mark.parametrize("real_path", ["keyframe", "missing"])
+def test_contact_sheet(tmp_path, real_path):
+    from pvi.sensors.sheet import contact_sheet
+
+    tables, rows = synthetic(tmp_path / "raw")
+    run(tmp_path, tables, rows, tmp_path / "raw", cfg_for())
+    splits = pd.DataFrame({"sequence": ["train/0", "train/1", "train/2"], "split": ["test", "train", "test"]})
+    params = json.loads(json.dumps(PARAMS))
+    params["render"]["contact_sheet"]["real_keyframe"] = str(KEYFRAME if real_path == "keyframe" else tmp_path / "nope")
+    out = tmp_path / "fig" / "sheet.png"
+    shown = contact_sheet(tmp_path / "out", tmp_path / "interim", tmp_path / "raw", tmp_path / "windows", splits,
+                          params, "europvi", out)
+    assert [t["sequence"] for t in shown["targets"]] == ["train/0", "train/0", "train/2", "train/2"]
+    assert out.stat().st_size > 10_000
+    if real_path == "missing":
+        assert shown["real"].startswith("real keyframe not found at")
+    elif KEYFRAME.exists():
+        assert shown["real"].startswith("scene-0061 pedestrian")

@@ -38,8 +38,10 @@ def pick_targets(index: pd.DataFrame, sequences: set[str], n: int) -> pd.DataFra
 
 
 def real_keyframe_panel(root: Path, params: dict[str, Any]) -> tuple[pd.DataFrame, np.ndarray, np.ndarray] | str:
-    """(index row, crop, BEV) of the nearest in-view pedestrian with lidar returns of the real
-    nuScenes keyframe at ``root``, or a message saying why there is none."""
+    """(index row, crop, BEV) of the nearest in-view pedestrian with lidar returns standing on the
+    ground (box bottom within ``render.contact_sheet.real_max_base_m`` of the ego's ground, z = 0:
+    the keyframe's nearest one stands on the bed of a truck, hidden from the camera by its side)
+    of the real nuScenes keyframe at ``root``, or a message saying why there is none."""
     from pvi.formats import build_reader
     from pvi.formats.common import IngestError
     from pvi.formats.ingest import reader_options
@@ -59,9 +61,11 @@ def real_keyframe_panel(root: Path, params: dict[str, Any]) -> tuple[pd.DataFram
     cfg = dataclasses.replace(RenderConfig.from_params(params, "nuscenes"), workers=1,
                               out_px=int(params["render"]["crop_px"]))
     idx, crops, bev, _ = render_targets(peds, t.sensors, t.calibrations, root, cfg)
-    ok = np.flatnonzero(idx["in_view"] & idx["has_camera"] & (idx["bev_points"] > 0))
+    base = (peds["z"] - peds["height"] / 2).abs().to_numpy()
+    on_ground = base <= float(params["render"]["contact_sheet"]["real_max_base_m"])
+    ok = np.flatnonzero(idx["in_view"] & idx["has_camera"] & (idx["bev_points"] > 0) & on_ground)
     if not len(ok):
-        return f"real keyframe {root}: no pedestrian in view with lidar returns"
+        return f"real keyframe {root}: no pedestrian on the ground in view with lidar returns"
     i = ok[np.argmin(idx["dist_to_ego"].to_numpy()[ok])]
     return idx.iloc[[i]], crops[i], bev[i]
 
