@@ -5,6 +5,9 @@ profiles must show (closest approach, acceleration vs distance, ego braking), me
     .venv/bin/python bench/simulate.py                       # both datasets, default sizes
     .venv/bin/python bench/simulate.py --dataset europvi --n 150 --set simulate.europvi.peds.hurry_factor=1.8
     .venv/bin/python bench/simulate.py --write /tmp/sim      # also time the file writers (and du)
+    # simulated sensors: ms per camera image / lidar sweep, bytes per file, and the default
+    # profile's sensor frames and disk extrapolated from the first N sequences:
+    .venv/bin/python bench/simulate.py --dataset europvi --sensors 20
     # nuScenes at the v1.0-trainval annotation count (~1.2 M sample_annotation rows), for readers:
     .venv/bin/python bench/simulate.py --dataset nuscenes --set "simulate.nuscenes.world.static_objects_per_seq=[75,95]" --write /tmp/sim
 
@@ -26,7 +29,13 @@ import yaml
 
 from pvi.data import interaction
 from pvi.params import load_params
-from pvi.sim.generate import simulate_dataset, simulate_tables
+from pvi.sim import nuscenes as nu
+from pvi.sim.camera import encode_jpeg, render_camera
+from pvi.sim.generate import jobs_from_params, rngs, simulate_dataset, simulate_job, simulate_tables
+from pvi.sim.lidar import LidarSpec, cast_lidar, nuscenes_bin, write_pcd
+from pvi.sim.rig import Camera, Lidar, pose_matrix
+from pvi.sim.scene import scene_from_world
+from pvi.sim.sensors import europvi_rig, scene_at, sensor_frames
 
 
 def _set(params: dict, dotted: str) -> None:
@@ -69,6 +78,72 @@ def measure(dataset: str, params: dict, n: int | None, workers: int | None) -> d
     }
 
 
+def _rig(dataset: str, cfg) -> tuple[Camera, Lidar]:
+    if dataset == "europvi":
+        return europvi_rig(cfg.sensors)
+    cc, lc = nu.CALIBRATION["CAM_FRONT"], nu.CALIBRATION["LIDAR_TOP"]
+    return (Camera(cc["width"], cc["height"], np.asarray(cc["camera_intrinsic"]), tuple(cc["translation"]),
+                   tuple(cc["rotation"])), Lidar(tuple(lc["translation"]), tuple(lc["rotation"])))
+
+
+def measure_sensors(dataset: str, params: dict, n: int, out: Path) -> dict:
+    """Time and size of the sensor files of the first ``n`` sequences that get them, and the
+    default plan's frame count and disk extrapolated from them (one camera image and one lidar
+    sweep per frame; the nuScenes camera is rendered here at the lidar's pose)."""
+    jobs = jobs_from_params(dataset, params)
+    cfg = jobs[0].cfg
+
+    def n_sensor_frames(job) -> int:
+        frames = int(round(job.duration_s / cfg.frame_step_s))
+        return len(sensor_frames(frames, cfg.sensors)) if job.sensors else 0
+
+    total = sum(n_sensor_frames(j) for j in jobs)
+    cam, lidar = _rig(dataset, cfg)
+    spec = LidarSpec.from_config(cfg.sensors.lidar)
+    c = cfg.sensors.camera
+    t = {"render_ms": [], "jpeg_ms": [], "lidar_ms": [], "write_lidar_ms": []}
+    size = {"jpg": [], "lidar": [], "points": []}
+    out.mkdir(parents=True, exist_ok=True)
+    for job in [j for j in jobs if j.sensors][:n]:
+        lg = simulate_job(job)
+        rng = rngs(job.seed, job.dataset, job.split, job.index)["sensors"]
+        static = scene_from_world(lg.world)
+        for f in sensor_frames(lg.n_frames, cfg.sensors):
+            yaw = float(lg.ego_yaw[f])
+            pose = pose_matrix(lg.ego_xyz[f], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+            scene = scene_at(static, lg, int(f))
+            t0 = time.perf_counter()
+            img = render_camera(scene, pose, cam, near_m=c.near_m, tile_m=c.tile_m, max_range_m=c.max_range_m,
+                                noise_sigma=c.noise_sigma, rng=rng)
+            t1 = time.perf_counter()
+            jpg = encode_jpeg(img, c.jpeg_quality)
+            t2 = time.perf_counter()
+            pts = cast_lidar(scene, pose, lidar, spec, rng)
+            t3 = time.perf_counter()
+            path = out / f"{job.split}_{job.seq_id}_{f}.{'pcd' if dataset == 'europvi' else 'pcd.bin'}"
+            if dataset == "europvi":
+                write_pcd(path, pts)
+            else:
+                path.write_bytes(nuscenes_bin(pts))
+            t4 = time.perf_counter()
+            for k, v in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+                t[k].append(v * 1e3)
+            size["jpg"].append(len(jpg))
+            size["lidar"].append(path.stat().st_size)
+            size["points"].append(len(pts))
+    frames = len(size["jpg"])
+    per_frame = (np.mean(size["jpg"]) + np.mean(size["lidar"])) if frames else 0.0
+    ms = sum(np.mean(v) for v in t.values()) if frames else 0.0
+    return {"dataset": dataset, "frames_measured": frames, "image": [cam.width, cam.height],
+            "lidar_rays": spec.beams * len(np.arange(0.0, 360.0, spec.azimuth_step_deg)),
+            **{k: round(float(np.mean(v)), 1) for k, v in t.items()},
+            "jpg_kb": round(float(np.mean(size["jpg"])) / 1e3, 1), "lidar_kb": round(float(np.mean(size["lidar"])) / 1e3, 1),
+            "points_per_sweep": int(np.mean(size["points"])),
+            "plan_sensor_frames": total, "plan_files": 2 * total,
+            "plan_sensor_gb": round(total * per_frame / 1e9, 2),
+            "plan_cpu_min": round(total * ms / 1e3 / 60, 1)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", choices=["europvi", "nuscenes", "both"], default="both")
@@ -77,11 +152,18 @@ def main() -> None:
     ap.add_argument("--params", default="params.yaml")
     ap.add_argument("--set", action="append", default=[], help="override, e.g. simulate.europvi.peds.per_seq=[2,8]")
     ap.add_argument("--write", default=None, help="also write the files under this folder, time it and report du")
+    ap.add_argument("--sensors", type=int, default=None,
+                    help="benchmark the sensor files of the first N sequences (written under --write or /tmp)")
     args = ap.parse_args()
     params = load_params(args.params)
     for s in args.set:
         _set(params, s)
     datasets = ["europvi", "nuscenes"] if args.dataset == "both" else [args.dataset]
+    if args.sensors is not None:
+        for d in datasets:
+            res = measure_sensors(d, params, args.sensors, Path(args.write or "/tmp/pvi-bench-sensors") / d)
+            print(json.dumps(res, indent=1), flush=True)
+        return
     for d in datasets:
         res = measure(d, params, args.n, args.workers)
         if args.write:

@@ -8,12 +8,17 @@ front of them (tiles are up to 4x taller than wide).  Polygons are clipped in th
 and four side planes a little outside the field of view (Sutherland-Hodgman), so a polygon partly
 behind the camera is cut, never dropped or mirrored, and the projected coordinates stay bounded.
 Faces: back faces culled, colour = material colour x (``AMBIENT`` + (1 - ``AMBIENT``) x max(0, n.l))
-for a fixed light direction.  Optional Gaussian pixel noise.
+for a fixed light direction.  Optional pixel noise: uniform, the same for the three channels, of
+standard deviation about ``noise_sigma``.  The faces of the static solids are built once per scene
+(``_static_faces``) and culled per frame (back faces, range); only the agents' are rebuilt.
 
 Known departures from a real camera: no lens distortion, blur, exposure, shadows or textures;
 the painter's order can be wrong for faces that interpenetrate (none do in the simulated worlds).
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -85,20 +90,51 @@ def _fan_quads(poly: np.ndarray) -> np.ndarray:
     return poly[np.array(idx)]
 
 
-def _prism_faces(p: Prism, eye: np.ndarray, tile_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Front-facing faces of a prism seen from ``eye``: (quads (T, 4, 3) world, colour (3,)) pairs."""
-    fp = p.footprint
-    faces = []
-    if eye[2] > p.z1:
-        top = np.column_stack([fp, np.full(len(fp), p.z1)])
-        faces.append((_fan_quads(top), _shade(p.colour, np.array([0.0, 0.0, 1.0]))))
-    for a, b in zip(fp, np.roll(fp, -1, axis=0)):
-        e = b - a
-        n = np.array([e[1], -e[0], 0.0]) / max(np.hypot(*e), 1e-12)  # outward for a CCW footprint
-        if n[:2] @ (eye[:2] - a) <= 0:
-            continue
-        faces.append((_tiles(a, b, p.z0, p.z1, tile_m), _shade(p.colour, n)))
-    return faces
+@dataclass(frozen=True)
+class _Faces:
+    """Every candidate face of a set of prisms and kerbs: quads (F, 4, 3) world, colours (F, 3),
+    outward normals (F, 3) (0 for double-sided kerb faces) and a point of each face's plane."""
+
+    quads: np.ndarray
+    colours: np.ndarray
+    normals: np.ndarray
+    anchor: np.ndarray
+
+
+def _faces(prisms: list[Prism], kerbs: list[np.ndarray], tile_m: float) -> _Faces:
+    quads, colours, normals = [], [], []
+
+    def add(q: np.ndarray, colour: np.ndarray, normal: np.ndarray) -> None:
+        quads.append(q)
+        colours.append(np.broadcast_to(colour, (len(q), 3)))
+        normals.append(np.broadcast_to(normal, (len(q), 3)))
+
+    up = np.array([0.0, 0.0, 1.0])
+    for p in prisms:
+        fp = p.footprint
+        add(_fan_quads(np.column_stack([fp, np.full(len(fp), p.z1)])), _shade(p.colour, up), up)
+        for a, b in zip(fp, np.roll(fp, -1, axis=0)):
+            e = b - a
+            n = np.array([e[1], -e[0], 0.0]) / max(np.hypot(*e), 1e-12)  # outward for a CCW footprint
+            add(_tiles(a, b, p.z0, p.z1, tile_m), _shade(p.colour, n), n)
+    for q in kerbs:
+        add(_tiles(q[0, :2], q[1, :2], q[0, 2], q[2, 2], tile_m), _shade(KERB_COLOUR, np.zeros(3)), np.zeros(3))
+    if not quads:
+        z = np.zeros((0, 3))
+        return _Faces(np.zeros((0, 4, 3)), z, z, z)
+    qs = np.concatenate(quads)
+    return _Faces(qs, np.concatenate(colours).astype(int), np.concatenate(normals), qs[:, 0])
+
+
+_STATIC_CACHE: dict[str, Any] = {}  # the static faces of the last scene (one sequence renders many frames)
+
+
+def _static_faces(scene: Scene, tile_m: float) -> _Faces:
+    key = (id(scene.prisms), id(scene.kerbs), len(scene.prisms), len(scene.kerbs), tile_m)
+    if _STATIC_CACHE.get("key") != key:
+        _STATIC_CACHE.update(key=key, refs=(scene.prisms, scene.kerbs),  # refs keep the ids alive
+                             faces=_faces(scene.prisms, scene.kerbs, tile_m))
+    return _STATIC_CACHE["faces"]
 
 
 def render_camera(scene: Scene, ego_pose: np.ndarray, cam: Camera, *, near_m: float = 0.1, tile_m: float = 3.0,
@@ -127,23 +163,21 @@ def render_camera(scene: Scene, ego_pose: np.ndarray, cam: Camera, *, near_m: fl
                    [eye[0] - h, eye[1] + h, 0]], float), FAR_GROUND)
     for material, poly in scene.ground:
         fill(poly, GROUND_COLOURS[material])
-    faces: list[tuple[np.ndarray, np.ndarray]] = []
-    for p in scene.prisms:
-        if np.min(np.hypot(*(p.footprint - eye[:2]).T)) > max_range_m:
-            continue
-        faces.extend(_prism_faces(p, eye, tile_m))
-    kerb_colour = _shade(KERB_COLOUR, np.zeros(3))  # vertical, ambient light only
-    for q in scene.kerbs:
-        if np.min(np.hypot(*(q[:, :2] - eye[:2]).T)) <= max_range_m:
-            faces.append((_tiles(q[0, :2], q[1, :2], q[0, 2], q[2, 2], tile_m), kerb_colour))
-    if faces:
-        quads = np.concatenate([f for f, _ in faces])  # (F, 4, 3) world
-        colours = np.concatenate([np.broadcast_to(c, (len(f), 3)) for f, c in faces]).astype(int)
+    static, moving = _static_faces(scene, tile_m), _faces(scene.agents, [], tile_m)
+    quads = np.concatenate([static.quads, moving.quads])  # (F, 4, 3) world
+    colours = np.concatenate([static.colours, moving.colours])
+    normals = np.concatenate([static.normals, moving.normals])
+    anchor = np.concatenate([static.anchor, moving.anchor])
+    centre = quads.mean(axis=1)
+    dist = np.linalg.norm(centre - eye, axis=1)
+    facing = np.einsum("ij,ij->i", normals, eye - anchor) > 0
+    keep = (facing | ~normals.any(axis=1)) & (dist <= max_range_m)
+    quads, colours, dist = quads[keep], colours[keep], dist[keep]
+    if len(quads):
         qc = transform(world_to_cam, quads)
         side = qc @ planes[:, :3].T + planes[:, 3]  # (F, 4, P)
         culled = (side < 0).all(axis=1).any(axis=1)  # wholly outside one plane
         inside = (side >= 0).all(axis=(1, 2))
-        dist = np.linalg.norm(quads.mean(axis=1) - eye, axis=1)
         for k in np.argsort(-dist, kind="stable"):
             if culled[k]:
                 continue
@@ -154,13 +188,13 @@ def render_camera(scene: Scene, ego_pose: np.ndarray, cam: Camera, *, near_m: fl
     if noise_sigma > 0:
         if rng is None:
             raise ValueError("render_camera: noise_sigma > 0 needs an rng")
-        # cv2's generator (fast), seeded from ``rng``: the same rng state gives the same pixels
-        cv2.setRNGSeed(int(rng.integers(0, 2 ** 31 - 1)))
-        noise = np.empty(img.shape, np.int16)
-        cv2.randn(noise, 0.0, float(noise_sigma))
-        out = img.astype(np.int16)
-        out += noise
-        img = np.clip(out, 0, 255).astype(np.uint8)
+        # uniform luminance noise of std ~ noise_sigma (one draw per pixel, all channels: cheap)
+        a = max(1, int(round(noise_sigma * np.sqrt(3.0))))
+        u = rng.integers(0, 2 * a + 1, size=(cam.height, cam.width), dtype=np.uint8)
+        level = np.full_like(u, a)
+        plus = cv2.cvtColor(cv2.subtract(u, level), cv2.COLOR_GRAY2RGB)  # saturating uint8 arithmetic
+        minus = cv2.cvtColor(cv2.subtract(level, u), cv2.COLOR_GRAY2RGB)
+        img = cv2.subtract(cv2.add(img, plus), minus)
     return img
 
 

@@ -137,7 +137,7 @@ def cast_lidar(scene: Scene, ego_pose: np.ndarray, lidar: Lidar, spec: LidarSpec
     az_cols = np.arange(n_a)
     step = np.radians(spec.azimuth_step_deg)
     inv = np.linalg.inv(to_world)
-    for p in scene.prisms:
+    for p in scene.solids:
         loc = (np.column_stack([p.footprint, np.zeros(len(p.footprint))]) @ inv[:3, :3].T + inv[:3, 3])[:, :2]
         if np.min(np.hypot(loc[:, 0], loc[:, 1])) > spec.max_range_m:
             continue

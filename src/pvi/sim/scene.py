@@ -62,9 +62,14 @@ class Prism:
 class Scene:
     ground: list[tuple[str, np.ndarray]]  # (material, (N, 3) polygon), in drawing order
     kerbs: list[np.ndarray]  # (4, 3) vertical quads
-    prisms: list[Prism]
+    prisms: list[Prism]  # static solids (the renderers cache per-list work on them)
     raised: list[np.ndarray] = field(default_factory=list)  # (N, 2) raised surface polygons
     raised_z: float = 0.0
+    agents: list[Prism] = field(default_factory=list)  # moving solids of this instant
+
+    @property
+    def solids(self) -> list[Prism]:
+        return self.prisms + self.agents
 
 
 def _ccw(poly: np.ndarray) -> np.ndarray:
@@ -168,4 +173,4 @@ def with_agents(scene: Scene, cls: list[str], center: np.ndarray, size: np.ndarr
     """``scene`` plus agents of classes ``cls`` (ped | bike | vehicle) at box centres ``center``
     (N, 3), sizes (N, 3) [w, l, h] and headings ``yaw`` (N,) in the world frame."""
     extra = [agent_prism(c, np.asarray(p), np.asarray(s), float(y)) for c, p, s, y in zip(cls, center, size, yaw)]
-    return replace(scene, prisms=scene.prisms + extra)
+    return replace(scene, agents=scene.agents + extra)
