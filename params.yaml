@@ -401,12 +401,12 @@ render:                         # camera crops + lidar BEVs of every prediction 
   sensors:                      # names of the front camera / lidar in the normalised sensors table
     europvi: {camera: camera, lidar: lidar}
     nuscenes: {camera: CAM_FRONT, lidar: LIDAR_TOP}
-  ground:                       # ground removal (pvi.sensors.lidar): open3d RANSAC, seeded by `seed`
+  ground:                       # ground removal (pvi.sensors.lidar): numpy RANSAC seeded by `seed`
     distance_threshold_m: 0.15  # RANSAC inlier distance to the plane
-    num_iterations: 200
+    num_iterations: 100         # random triples (ground ~50% of candidates: miss prob ~1e-6)
     fit_radius_m: 30.0          # fit on returns within this horizontal range of the lidar ...
     candidate_max_z_m: 0.5      # ... and below this height in the vehicle frame (walls, cars out)
-    max_fit_points: 20000       # candidates thinned by a fixed stride to at most this many
+    max_fit_points: 4000        # candidates thinned by a fixed stride to at most this many
     min_fit_points: 200         # fewer candidates: height rule (plane z = 0 of the vehicle frame)
     max_tilt_deg: 15.0          # a steeper fitted plane is rejected: height rule
     ground_clearance_m: 0.25    # returns lower than this above the plane are ground (kerbs too)

@@ -297,3 +297,17 @@ def test_contact_sheet(tmp_path, real_path):
         assert shown["real"].startswith("real keyframe not found at")
     elif KEYFRAME.exists():
         assert shown["real"].startswith("scene-0061 pedestrian")
+
+
+def test_real_ground_fit_is_deterministic(real):
+    """The same sweep and seed give the same plane, call after call (open3d's segment_plane did
+    not: see pvi.sensors.lidar), and the plane is the road: nearly level, about at z = 0."""
+    e, t, _, cfg = real
+    lid = t.sensors.set_index("sensor").loc["LIDAR_TOP"]
+    cal = t.calibrations.set_index("calibration_id").loc[lid["calibration_id"]]
+    pose = Pose.from_tq(cal["translation"], cal["rotation"])
+    veh = pose.apply(lidar.load_points(KEYFRAME / lid["path"])[:, :3].astype(np.float64))
+    planes = {lidar.fit_ground(veh, pose.trans[:2], cfg.ground)[0].tobytes() for _ in range(10)}
+    assert len(planes) == 1
+    plane = np.frombuffer(planes.pop())
+    assert plane[2] > math.cos(math.radians(3)) and abs(plane[3]) < 0.2

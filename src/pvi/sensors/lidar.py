@@ -1,12 +1,14 @@
 """Lidar sweeps: loading (``.pcd.bin``, ``.pcd``), ground removal, BEV rasterisation.
 
 Ground removal (``remove_ground``): the sweep is brought into the vehicle frame (z up, rear axle
-at ground level); the ground plane is fitted with open3d's RANSAC (``segment_plane``) on the
-candidate points -- within ``fit_radius_m`` of the sensor and below ``candidate_max_z_m`` in the
-vehicle frame (so walls and cars do not win), thinned to at most ``max_fit_points`` by a fixed
-stride.  open3d's random generator is seeded first (``o3d.utility.random.seed``); with the same
-input and seed the plane is the same (``tests/unit/test_sensors_lidar.py`` checks repeat calls).
-If too few candidates exist or the plane tilts more than ``max_tilt_deg`` from horizontal, the
+at ground level); the ground plane is fitted by RANSAC on the candidate points -- within
+``fit_radius_m`` of the sensor and below ``candidate_max_z_m`` in the vehicle frame (so walls and
+cars do not win), thinned to at most ``max_fit_points`` by a fixed stride -- then refined by a
+least-squares fit to its inliers.  The RANSAC is our own vectorised numpy one (``ransac_plane``,
+random triples from ``numpy.random.default_rng(seed)``), not open3d's ``segment_plane``: that one
+was checked and is NOT deterministic even after ``o3d.utility.random.seed`` (its parallel loop gave
+2 different planes in 30 identical calls on the real keyframe, also with OMP_NUM_THREADS=1), and the
+stage must give the same bytes for the same params.  If too few candidates exist or the plane tilts more than ``max_tilt_deg`` from horizontal, the
 documented height rule is used instead: the plane ``z = 0`` of the vehicle frame (the ego frame
 origin is on the ground in both formats).  A point's height above ground is its signed distance
 to the plane; points below ``ground_clearance_m`` are ground (kerbs of ~0.12 m count as ground).
@@ -174,7 +176,7 @@ class GroundConfig:
     min_fit_points: int  # fewer candidates: height rule
     max_tilt_deg: float  # a steeper plane is rejected: height rule
     ground_clearance_m: float  # points lower than this above the plane are ground
-    seed: int
+    seed: int  # of the RANSAC triples (the same for every sweep)
 
 
 def fit_ground(points_vehicle: np.ndarray, sensor_xy: np.ndarray, cfg: GroundConfig
@@ -189,18 +191,39 @@ def fit_ground(points_vehicle: np.ndarray, sensor_xy: np.ndarray, cfg: GroundCon
     flat = np.array([0.0, 0.0, 1.0, 0.0])
     if len(cand) < cfg.min_fit_points:
         return flat, "height_rule"
-    import open3d as o3d
-
-    o3d.utility.random.seed(cfg.seed)
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cand.astype(np.float64)))
-    plane, _ = pc.segment_plane(cfg.distance_threshold_m, 3, cfg.num_iterations)
-    plane = np.asarray(plane, dtype=np.float64)
-    plane /= np.linalg.norm(plane[:3])
-    if plane[2] < 0:
-        plane = -plane
-    if plane[2] < np.cos(np.radians(cfg.max_tilt_deg)):
+    plane = ransac_plane(cand, cfg.distance_threshold_m, cfg.num_iterations, np.random.default_rng(cfg.seed))
+    if plane is None or plane[2] < np.cos(np.radians(cfg.max_tilt_deg)):
         return flat, "height_rule"
     return plane, "ransac"
+
+
+RANSAC_CHUNK = 64  # hypotheses scored at once (bounds the (chunk, N) distance matrix)
+
+
+def ransac_plane(p: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator
+                 ) -> np.ndarray | None:
+    """Plane (a, b, c, d), unit normal with c >= 0, of points (N, 3): the random triple with the
+    most points within ``threshold`` (first one on ties), refined by least squares (SVD) on its
+    inliers; None when every triple is degenerate.  Deterministic for a given ``rng`` state."""
+    tri = p[rng.integers(0, len(p), size=(iterations, 3))]  # (I, 3, 3)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (I, 3)
+    norm = np.linalg.norm(normal, axis=1)
+    ok = norm > 1e-9
+    if not ok.any():
+        return None
+    normal, tri = normal[ok] / norm[ok, None], tri[ok]
+    offset = -(normal * tri[:, 0]).sum(axis=1)  # (I,)
+    pt = np.ascontiguousarray(p.T)  # (3, N): each hypothesis' distances are one contiguous row
+    counts = np.concatenate([np.count_nonzero(
+        np.abs(normal[i:i + RANSAC_CHUNK] @ pt + offset[i:i + RANSAC_CHUNK, None]) <= threshold, axis=1)
+        for i in range(0, len(normal), RANSAC_CHUNK)])
+    best = int(np.argmax(counts))
+    inl = p[np.abs(p @ normal[best] + offset[best]) <= threshold]
+    centre = inl.mean(axis=0)
+    n = np.linalg.svd(inl - centre, full_matrices=False)[2][-1]  # direction of least variance
+    if n[2] < 0:
+        n = -n
+    return np.r_[n, -n @ centre]
 
 
 def remove_ground(points_sensor: np.ndarray, lidar_to_vehicle: Pose, cfg: GroundConfig
