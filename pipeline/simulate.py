@@ -4,7 +4,8 @@
 
 Reads params.yaml (`seed`, `simulate.<dataset>`, `datasets.<dataset>.source`, and for Euro-PVI
 `datasets.europvi.val_ids`).  When the dataset's source is not `simulated`, only
-`<out>/NOT_SIMULATED.txt` is written.  See `pvi.sim` for what is simulated and the formats.
+`<out>/NOT_SIMULATED.txt` is written.  See `pvi.sim` for what is simulated and the formats; the
+camera / lidar files (`simulate.<dataset>.sensors`) are written by the same per-sequence workers.
 """
 from __future__ import annotations
 

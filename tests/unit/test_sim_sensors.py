@@ -193,3 +193,22 @@ def test_nuscenes_files_at_their_sample_data_filenames(tmp_path):
             assert len(pts) > 100 and set(np.unique(pts[:, 4]).astype(int)) <= set(range(32))
         else:
             assert cv2.imread(str(path)).shape == (900, 1600, 3)
+
+
+@pytest.mark.parametrize("dataset, key, value, match", [
+    ("europvi", ("frame_stride",), 0, "frame_stride"),
+    ("europvi", ("camera", "width"), None, "rig needs"),
+    ("europvi", ("camera", "jpeg_quality"), 101, "jpeg_quality"),
+    ("nuscenes", ("lidar", "yaw_deg"), 0.0, "must be null"),
+    ("nuscenes", ("lidar", "colour"), 1, "unknown keys"),
+])
+def test_sensor_params_are_checked(dataset, key, value, match):
+    from pvi.sim.config import load_config
+
+    p = copy.deepcopy(PARAMS)
+    node = p["simulate"][dataset]["sensors"]
+    for k in key[:-1]:
+        node = node[k]
+    node[key[-1]] = value
+    with pytest.raises(ValueError, match=match):
+        load_config(dataset, p)

@@ -12,6 +12,9 @@ Modules, in data-flow order:
 * ``annotate``  world frame, annotation range, noise and occlusion gaps -> ``SeqLog``;
 * ``europvi``   writer of train.json / valtest.json, ego pose files (and the valtest id rule);
 * ``nuscenes``  writer of the 13 v1.0 tables and the map masks;
+* ``rig``, ``scene``, ``camera``, ``lidar``, ``sensors``: the simulated sensors -- calibrations,
+                what they see, a flat-shaded pinhole camera (OpenCV), a ray-cast spinning lidar,
+                and the per-sequence camera / lidar files of both formats;
 * ``generate``  planning (ids, seeds, timestamps), running (process pool) and writing a dataset,
                 and ``simulate_tables`` (the same sequences in memory as the normalised tables).
 
@@ -19,8 +22,8 @@ The profiles ``europvi`` (narrow streets, close encounters, strong reactions, sc
 around interactions) and ``nuscenes`` (wide multi-lane roads, plazas, traffic, red lights, weak
 reactions) differ in their params only.  What is approximated is said in each module; in short:
 the street is one segment (plus at most one side street), vehicles keep their lanes, annotation
-attributes (visibility, lidar/radar point counts) depend on distance only, and no sensor data
-(camera images, lidar sweeps) is written yet.
+attributes (visibility, lidar/radar point counts) depend on distance only (not on the simulated
+lidar), and the camera images are synthetic flat-shaded renderings (``pvi.sim.camera``).
 """
 from pvi.sim.generate import simulate_dataset, simulate_tables
 

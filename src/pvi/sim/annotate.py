@@ -11,7 +11,7 @@
   interior frames (kept at least one frame on either side).
 * ``meta["truth"]``: the noise-free boxes of every moving agent and vehicle at every frame (also
   outside the annotation range), for the simulated sensors.
-* nuScenes-only fields are approximations from distance alone (no ray casting in this issue):
+* nuScenes-only fields are approximations from distance alone (not counted from the simulated lidar):
   visibility level, ``num_lidar_pts`` / ``num_radar_pts`` (Poisson, mean ~ density * box face
   area / distance^2; radar only for vehicles and bicycles).
 """

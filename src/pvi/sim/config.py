@@ -350,6 +350,9 @@ def _check(cfg: SimConfig, path: str) -> None:
     if cfg.nuscenes is None and any(v is None for v in rig):
         raise ValueError(f"{path}.sensors: the Euro-PVI rig needs camera width, height, hfov_deg, "
                          f"translation_m, pitch_deg and lidar translation_m, yaw_deg")
+    if cfg.nuscenes is not None and any(v is not None for v in rig):
+        raise ValueError(f"{path}.sensors: the nuScenes rig is the real n015 calibration; camera width, "
+                         f"height, hfov_deg, translation_m, pitch_deg and lidar translation_m, yaw_deg must be null")
     for name, loc in cfg.locations.items():
         if loc.drive_side not in ("right", "left"):
             raise ValueError(f"{path}.locations.{name}.drive_side: right | left, got {loc.drive_side!r}")
