@@ -311,3 +311,27 @@ def test_real_ground_fit_is_deterministic(real):
     assert len(planes) == 1
     plane = np.frombuffer(planes.pop())
     assert plane[2] > math.cos(math.radians(3)) and abs(plane[3]) < 0.2
+
+
+def test_real_keyframe_with_broken_files_is_quarantined(tmp_path, real):
+    """A copy of the keyframe whose CAM_FRONT JPEG is cut short and whose LIDAR_TOP .pcd.bin lost
+    its ring column (float32 x 4): render quarantines both, the targets get zeros, no crash."""
+    import shutil
+
+    e, t, _, cfg = real
+    root = tmp_path / "kf"
+    shutil.copytree(KEYFRAME, root)
+    cam = root / e["cameras"]["CAM_FRONT"]["filename"]
+    cam.write_bytes(cam.read_bytes()[:20000])
+    lid = root / e["lidar"]["filename"]
+    np.fromfile(lid, np.float32).reshape(-1, 5)[:, :4].tofile(lid)
+    ped = e["pedestrian_checks"][0]["instance_token"]
+    rows = pd.DataFrame({"window": 0, "sequence": "scene-0061", "frame": 0, "instance": ["ego", ped],
+                         "cls": ["ego", "ped"], "dist_to_ego": 0.0, "is_target": [False, True]})
+    s, idx, crops, bev, q = run(tmp_path, t, rows, root, cfg)
+    assert sorted(zip(q["field"], [Path(f).name for f in q["file"]])) == [
+        ("jpeg", cam.name), ("points", lid.name)]  # 34688 * 16 bytes is not whole 20-byte points
+    assert "truncated JPEG" in q.set_index("field").loc["jpeg", "reason"]
+    r = idx.iloc[0]
+    assert not r["has_camera"] and not r["has_lidar"] and r["in_view"]  # geometry still known
+    assert not np.asarray(crops).any() and not np.asarray(bev).any()
