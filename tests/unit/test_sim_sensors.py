@@ -212,3 +212,20 @@ def test_sensor_params_are_checked(dataset, key, value, match):
     node[key[-1]] = value
     with pytest.raises(ValueError, match=match):
         load_config(dataset, p)
+
+
+def test_scene_at_interpolates_agents_to_the_camera_time():
+    from pvi.sim.sensors import scene_at
+
+    job = jobs_from_params("europvi", tiny_params())[0]
+    lg = simulate_job(job)
+    static = EMPTY
+    tr = lg.meta["truth"]
+    k = 3
+    mid = int((lg.timestamps[k] + lg.timestamps[k + 1]) // 2)
+    at = scene_at(static, lg, k, mid)
+    want = (tr["center"][k] + tr["center"][k + 1]) / 2
+    got = np.array([p.footprint.mean(axis=0) for p in at.agents])
+    np.testing.assert_allclose(got, want[:, :2], atol=1e-6)
+    same = scene_at(static, lg, k)
+    np.testing.assert_allclose([p.footprint.mean(axis=0) for p in same.agents], tr["center"][k][:, :2], atol=1e-9)

@@ -18,8 +18,8 @@ observed frames are 4, 9, 14, ... and no window ends in the last ``pred_len`` fr
 
 nuScenes: the CAM_FRONT ``.jpg`` and LIDAR_TOP ``.pcd.bin`` of every key frame of the first
 ``scenes_per_split`` scenes of each split, at the ``filename`` of their sample_data records,
-rendered from the ego pose of that record (the camera's is its own, a few ms before the lidar's);
-the agents are at their key-frame (lidar-time) positions in both.  The other scenes' records point
+rendered from the ego pose of that record (the camera's is its own, a few ms before the lidar's)
+with the agents interpolated to the record's timestamp.  The other scenes' records point
 at files that do not exist (ingest lists them as ``missing_file``).
 
 What the sensors see: the world JSON plus the true (noise-free) boxes of the moving agents and
@@ -59,10 +59,19 @@ def europvi_rig(cfg: SensorsConfig) -> tuple[Camera, Lidar]:
     return cam, Lidar(tuple(li.translation_m), tuple(yaw_rotation(float(li.yaw_deg))))
 
 
-def scene_at(static: Scene, log: SeqLog, frame: int) -> Scene:
-    """The static scene plus the true moving boxes of ``log`` at local ``frame``."""
+def scene_at(static: Scene, log: SeqLog, frame: int, t_us: int | None = None) -> Scene:
+    """The static scene plus the true moving boxes of ``log`` at local ``frame``, or, with
+    ``t_us``, linearly interpolated (extrapolated at the ends) to that timestamp."""
     tr = log.meta["truth"]
-    return with_agents(static, tr["cls"], tr["center"][frame], tr["size"], tr["yaw"][frame])
+    centre, yaw = tr["center"][frame], tr["yaw"][frame]
+    ts = log.timestamps
+    if t_us is not None and t_us != ts[frame] and len(ts) > 1:
+        a = int(np.clip(np.searchsorted(ts, t_us) - 1, 0, len(ts) - 2))
+        w = (t_us - ts[a]) / (ts[a + 1] - ts[a])
+        centre = tr["center"][a] + w * (tr["center"][a + 1] - tr["center"][a])
+        dyaw = (tr["yaw"][a + 1] - tr["yaw"][a] + np.pi) % (2 * np.pi) - np.pi
+        yaw = tr["yaw"][a] + w * dyaw
+    return with_agents(static, tr["cls"], centre, tr["size"], yaw)
 
 
 def camera_jpeg(scene: Scene, pose: np.ndarray, cam: Camera, cfg: SensorsConfig, rng: np.random.Generator) -> bytes:
@@ -120,7 +129,7 @@ def write_nuscenes_sensors(root: Path, log: SeqLog, recs: dict[str, list[dict]],
     written = []
     for sd in recs["sample_data"]:
         ch = cs_channel[sd["calibrated_sensor_token"]]
-        scene = scene_at(static, log, sample_frame[sd["sample_token"]])
+        scene = scene_at(static, log, sample_frame[sd["sample_token"]], int(sd["timestamp"]))
         pose = poses[sd["ego_pose_token"]]
         path = root / sd["filename"]
         path.parent.mkdir(parents=True, exist_ok=True)
