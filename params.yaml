@@ -157,7 +157,7 @@ simulate:
       scenes_per_split: null     # (nuScenes only)
       camera:
         jpeg_quality: 85
-        noise_sigma: 2.0         # Gaussian pixel noise, grey levels
+        noise_sigma: 2.0         # pixel noise std, grey levels (uniform luminance noise)
         near_m: 0.1              # near clipping plane
         tile_m: 3.0              # faces cut into tiles of at most this (painter's order)
         max_range_m: 150.0       # solids beyond this are not drawn

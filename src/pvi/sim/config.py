@@ -184,7 +184,7 @@ class CameraConfig:
     """The simulated front camera (``pvi.sim.camera``)."""
 
     jpeg_quality: int  # cv2 JPEG quality 0..100
-    noise_sigma: float  # Gaussian pixel noise (grey levels)
+    noise_sigma: float  # pixel noise std, grey levels (uniform, the same in the three channels)
     near_m: float  # near clipping plane
     tile_m: float  # faces are cut into tiles of at most this size (painter's order)
     max_range_m: float  # solids farther than this are not drawn
