@@ -46,7 +46,8 @@ def scene_tables(dataset: str, seqs: list[str], ped_offset_y: float, brake: bool
         for sensor, exists in (("CAM_FRONT", sensors_exist), ("LIDAR_TOP", False)):
             se_rows.append(pd.DataFrame({"sequence": s, "frame": f, "timestamp": ts, "sensor": sensor,
                                          "path": [f"{sensor}/{s}_{i}" for i in f], "calibration_id": sensor,
-                                         "exists": exists}))  # fmt: skip
+                                         "exists": exists, "ego_translation": [[0.0, 0.0, 0.0]] * len(f),
+                                         "ego_rotation": [[1.0, 0.0, 0.0, 0.0]] * len(f)}))  # fmt: skip
     cal = pd.DataFrame({"calibration_id": ["CAM_FRONT", "LIDAR_TOP"], "sensor": ["CAM_FRONT", "LIDAR_TOP"],
                         "modality": ["camera", "lidar"], "translation": [[0.0] * 3] * 2,
                         "rotation": [[1.0, 0, 0, 0]] * 2, "intrinsic": [[1.0] * 9, []], "width": [1, 0], "height": [1, 0]})  # fmt: skip
