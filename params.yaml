@@ -149,6 +149,34 @@ simulate:
       dropout_prob: 0.03                 # per track: one occlusion gap
       dropout_frames: [2, 6]
       moving_speed_mps: 0.3
+    sensors:                     # simulated camera + lidar files (pvi.sim.sensors; disk: README)
+      enabled: true
+      frame_offset: 4            # sensor frames 4, 9, 14, ...: the last observed frames of extract's
+      frame_stride: 5            #   Euro-PVI windows (extract.europvi min_obs - 1, stride)
+      skip_last_frames: 30       # no window ends in the last pred_len frames (extract.europvi.pred_len)
+      scenes_per_split: null     # (nuScenes only)
+      camera:
+        jpeg_quality: 85
+        noise_sigma: 2.0         # pixel noise std, grey levels (uniform luminance noise)
+        near_m: 0.1              # near clipping plane
+        tile_m: 3.0              # faces cut into tiles of at most this (painter's order)
+        max_range_m: 150.0       # solids beyond this are not drawn
+        width: 1280              # Euro-PVI front camera, 10 Hz
+        height: 806
+        hfov_deg: 70.0           # ideal pinhole
+        translation_m: [1.6, 0.0, 1.45]   # behind the windscreen, from the rear axle on the ground
+        pitch_deg: 3.0           # optical axis tilted down
+      lidar:                     # Velodyne HDL-64E-like, on the roof
+        beams: 64
+        elevation_deg: [-24.9, 2.0]   # lowest, highest beam (evenly spaced here)
+        azimuth_step_deg: 0.8    # 450 columns (real HDL-64E: 0.08-0.35; coarser to fit the disk budget)
+        min_range_m: 2.5         # the own vehicle
+        max_range_m: 70.0
+        range_noise_m: 0.02
+        dropout_prob: 0.05
+        intensity_noise: 5.0
+        translation_m: [1.2, 0.0, 1.85]
+        yaw_deg: 0.0
   nuscenes:
     n_train: 700                 # the first n_train official v1.0-trainval train scenes
     n_val: 150
@@ -277,6 +305,34 @@ simulate:
       dropout_prob: 0.02
       dropout_frames: [1, 2]
       moving_speed_mps: 0.3
+    sensors:                     # simulated CAM_FRONT + LIDAR_TOP files (pvi.sim.sensors)
+      enabled: true
+      frame_offset: 0            # every key frame of the scenes that get files
+      frame_stride: 1
+      skip_last_frames: 0
+      scenes_per_split: 10       # the first 10 train and 10 val scenes; the others stay missing_file
+      camera:                    # the rig is the real n015 calibration (pvi.sim.nuscenes.CALIBRATION)
+        jpeg_quality: 85
+        noise_sigma: 2.0
+        near_m: 0.1
+        tile_m: 3.0
+        max_range_m: 150.0
+        width: null
+        height: null
+        hfov_deg: null
+        translation_m: null
+        pitch_deg: null
+      lidar:                     # Velodyne HDL-32E-like
+        beams: 32
+        elevation_deg: [-30.67, 10.67]
+        azimuth_step_deg: 0.4    # 900 columns (real HDL-32E: ~0.33 at 20 Hz)
+        min_range_m: 2.5
+        max_range_m: 70.0
+        range_noise_m: 0.02
+        dropout_prob: 0.05
+        intensity_noise: 5.0
+        translation_m: null
+        yaw_deg: null
     nuscenes:                    # format details
       scenes_per_log: 12
       scene_gap_s: [5.0, 120.0]
@@ -334,6 +390,32 @@ stats:
   closest_within_m: [8.0, 20.0]   # report the fraction of tracks whose closest approach is within each
   figure_dpi: 100
   json_digits: 4                # floats in dataset_stats.json are rounded to this many decimals
+
+render:                         # camera crops + lidar BEVs of every prediction target (pvi.sensors)
+  workers: 2                    # processes over sequences (the bytes written do not depend on it)
+  crop_px: 256                  # square crop of the full image centred at the target (paper: 256)
+  out_px: 64                    # the crop is area-resized to this side before storing (12 KB/target)
+  bev_size_m: 5.0               # BEV side, centred at the target (paper: 5 m x 5 m)
+  bev_res_m: 0.125              # BEV cell side (40 x 40 cells; 9.6 KB/target at 3 float16 channels)
+  bev_max_height_m: 3.0         # returns higher above ground are left out (canopies, facades above)
+  sensors:                      # names of the front camera / lidar in the normalised sensors table
+    europvi: {camera: camera, lidar: lidar}
+    nuscenes: {camera: CAM_FRONT, lidar: LIDAR_TOP}
+  ground:                       # ground removal (pvi.sensors.lidar): numpy RANSAC seeded by `seed`
+    distance_threshold_m: 0.15  # RANSAC inlier distance to the plane
+    num_iterations: 100         # random triples (ground ~50% of candidates: miss prob ~1e-6)
+    fit_radius_m: 30.0          # fit on returns within this horizontal range of the lidar ...
+    candidate_max_z_m: 0.5      # ... and below this height in the vehicle frame (walls, cars out)
+    max_fit_points: 4000        # candidates thinned by a fixed stride to at most this many
+    min_fit_points: 200         # fewer candidates: height rule (plane z = 0 of the vehicle frame)
+    max_tilt_deg: 15.0          # a steeper fitted plane is rejected: height rule
+    ground_clearance_m: 0.25    # returns lower than this above the plane are ground (kerbs too)
+  contact_sheet:                # reports/figures/sensor_samples.png (render stage of europvi)
+    n_targets: 16               # simulated Euro-PVI test-split targets shown (in view, with lidar)
+    split: test
+    real_keyframe: ../shared/data/real/nuscenes-keyframe   # one real nuScenes panel; missing: said so
+    real_max_base_m: 0.5        # the real panel shows a pedestrian whose box bottom is this near z = 0
+    dpi: 100
 
 protocol: leak_free             # leak_free | paper (DESIGN.md, "Evaluation protocol")
 
