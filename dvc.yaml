@@ -106,7 +106,7 @@ stages:
       python pipeline/train.py --dataset ${item.dataset} --run ${item.run}
       --windows data/processed/${item.dataset}/windows
       --splits data/processed/${item.dataset}/splits.parquet
-      --out models/${item.dataset}/${item.run}
+      --out models/${item.dataset}/${item.run} --checkpoints checkpoints/${item.dataset}/${item.run}
     deps:
       - pipeline/train.py
       - src/pvi/models
@@ -145,6 +145,66 @@ stages:
       - protocol
       - evaluate
       - runs.${item.run}
+    metrics:
+      - reports/metrics/${item.dataset}/${item.run}.json:
+          cache: false
+
+  # Runs with camera / lidar input (params visual_runs) on visual_datasets only: the same scripts
+  # with --features, the render stage's output.  visual_datasets is [] until the render stage
+  # exists (no stage is generated then); see README "Training budget".
+  train_visual:
+    matrix:
+      dataset: ${visual_datasets}
+      run: ${visual_runs}
+    cmd: >-
+      python pipeline/train.py --dataset ${item.dataset} --run ${item.run}
+      --windows data/processed/${item.dataset}/windows
+      --splits data/processed/${item.dataset}/splits.parquet
+      --features data/features/${item.dataset}
+      --out models/${item.dataset}/${item.run} --checkpoints checkpoints/${item.dataset}/${item.run}
+    deps:
+      - pipeline/train.py
+      - src/pvi/models
+      - src/pvi/train
+      - src/pvi/metrics
+      - src/pvi/data/features.py
+      - data/processed/${item.dataset}/windows
+      - data/processed/${item.dataset}/splits.parquet
+      - data/features/${item.dataset}
+    params:
+      - seed
+      - protocol
+      - train
+      - visual_runs.${item.run}
+    outs:
+      - models/${item.dataset}/${item.run}
+
+  evaluate_visual:
+    matrix:
+      dataset: ${visual_datasets}
+      run: ${visual_runs}
+    cmd: >-
+      python pipeline/evaluate.py --dataset ${item.dataset} --run ${item.run}
+      --model models/${item.dataset}/${item.run}
+      --windows data/processed/${item.dataset}/windows
+      --splits data/processed/${item.dataset}/splits.parquet
+      --features data/features/${item.dataset}
+      --out reports/metrics/${item.dataset}/${item.run}.json
+    deps:
+      - pipeline/evaluate.py
+      - src/pvi/metrics
+      - src/pvi/models
+      - src/pvi/train
+      - src/pvi/data/features.py
+      - models/${item.dataset}/${item.run}
+      - data/processed/${item.dataset}/windows
+      - data/processed/${item.dataset}/splits.parquet
+      - data/features/${item.dataset}
+    params:
+      - seed
+      - protocol
+      - evaluate
+      - visual_runs.${item.run}
     metrics:
       - reports/metrics/${item.dataset}/${item.run}.json:
           cache: false

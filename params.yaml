@@ -422,6 +422,14 @@ models:
     decoder_h_dim: 64
     disc_h_dim: 64
     n_slots: 64                # distance-ordered neighbour slots incl. self (public code MAX_PEDS)
+  joint_beta_cvae_visual: &joint_beta_cvae_visual   # Joint-beta-cVAE + {Camera, Lidar} (pvi.models.joint_cvae)
+    <<: *joint_beta_cvae
+    visual_dim: 32             # embedding per modality, concatenated to the prior / posterior inputs
+    camera_px: 32              # camera crops are resized to this input size (CPU-sized; VGG-16: 224)
+    bev_px: 32                 # lidar BEV rasters are resized to this input size
+    bev_channels: null         # C of the render stage's bev.npy; null: taken from the data (recorded in config.json)
+    cnn_channels: [16, 32, 32] # one VGG-like block (3x3 conv + ReLU, 2x2 max-pool) per entry
+    cnn_convs_per_block: 1     # convs per block (VGG-16: 2-3)
 
 # The train/evaluate matrix: every run below is trained and evaluated on every dataset.
 # Stage names are train@<dataset>-<run>; MLflow run names <dataset>/<run>.
@@ -431,15 +439,38 @@ models:
 runs:
   cv:         {method: cv, pp: false, pv: false, visual: none, model: *cv, train: {epochs: 0}}
   cv_sampled: {method: cv_sampled, pp: false, pv: false, visual: none, model: *cv_sampled, train: {epochs: 0}}
+  # pp = P-P only, pppv = P-P + P-V (paper Table 2); train: the paper's / released optimiser settings
+  sgan_pp:     {method: social_gan, pp: true, pv: false, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
+  sgan_pppv:   {method: social_gan, pp: true, pv: true, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
+  sophie_pp:   {method: sophie, pp: true, pv: false, visual: none, model: *sophie, train: {lr: 1.0e-3}}
+  sophie_pppv: {method: sophie, pp: true, pv: true, visual: none, model: *sophie, train: {lr: 1.0e-3}}
+  tpp_pp:      {method: trajectron_pp, pp: true, pv: false, visual: none, model: *trajectron_pp, train: {lr: 1.0e-3}}
+  tpp_pppv:    {method: trajectron_pp, pp: true, pv: true, visual: none, model: *trajectron_pp, train: {lr: 1.0e-3}}
+  cvae:        {method: cvae, pp: false, pv: false, visual: none, model: *cvae, train: {lr: 1.0e-3}}
+  beta_cvae:   {method: beta_cvae, pp: false, pv: false, visual: none, model: *beta_cvae, train: {lr: 1.0e-3}}
+  jbcvae_pp:   {method: joint_beta_cvae, pp: true, pv: false, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
+  jbcvae_pppv: {method: joint_beta_cvae, pp: true, pv: true, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
+
+# Runs with camera / lidar input: the train_visual / evaluate_visual stages, over visual_datasets
+# only (the sensors exist in full only for Euro-PVI).  They also read data/features/<dataset> (the
+# render stage's output); visual_datasets stays [] until the render stage is in dvc.yaml, then
+# [europvi].  Same fields as runs.
+visual_datasets: []
+visual_runs:
+  jbcvae_pppv_camlidar: {method: joint_beta_cvae, pp: true, pv: true, visual: camera+lidar, model: *joint_beta_cvae_visual, train: {lr: 3.0e-3}}
 
 train:
-  device: cpu                  # cpu | cuda
-  epochs: 100                  # 0: no optimisation, the initial weights are validated once
+  device: cpu                  # cpu | cuda (an error when CUDA is asked and not available)
+  epochs: 10                   # 0: no optimisation, the initial weights are validated once
   batch_size: 64               # windows per batch
   lr: 1.0e-3                   # Adam
   grad_clip_norm: null         # max gradient L2 norm; null = no clipping
   val_n_samples: 20            # model selection: Best-of-N FDE at the last of val_horizons_s
   val_horizons_s: [1.0, 2.0, 3.0]   # selection metrics logged per epoch (val/ade_1s_n20, ...)
+  # Budget (README "Training budget"; bench/train_throughput.py predicts the total from these):
+  windows_per_epoch: 1280      # an epoch = this many windows drawn from (seed, epoch); null: the whole split
+  val_max_windows: 256         # model selection on a fixed seeded subset of this many windows; null: all
+  patience: null               # stop after this many epochs without a better selection metric; null: never
 
 evaluate:
   n_samples: [20, 3]           # Best-of-N; max(n_samples) are drawn, smaller N use the first ones

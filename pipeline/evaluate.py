@@ -3,7 +3,7 @@
     python pipeline/evaluate.py --dataset D --run R --model models/D/R --windows DIR --splits FILE \
         --out reports/metrics/D/R.json
 
-Params: seed, protocol, evaluate, runs.R.  Writes the metrics JSON (DVC metrics) and logs an MLflow
+Params: seed, protocol, evaluate, runs.R (or visual_runs.R, with --features DIR: the render stage's folder).  Writes the metrics JSON (DVC metrics) and logs an MLflow
 run <D>/<R> (stage evaluate) with the metrics and the JSON as an artifact.
 """
 from __future__ import annotations
@@ -27,10 +27,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--windows", required=True)
     ap.add_argument("--splits", required=True)
     ap.add_argument("--out", required=True, help="metrics JSON")
+    ap.add_argument("--features", help="the render stage's features folder (runs with visual input only)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out, load_params())
+        evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out, load_params(),
+                     features_dir=args.features)
     except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback
         log.error("%s", exc)
         return 1

@@ -5,3 +5,7 @@ simulate.europvi.n_valtest: 6
 simulate.nuscenes.n_train: 4
 simulate.nuscenes.n_val: 2
 split.europvi_require_all_val_ids: false
+train.epochs: 2                # every run trains, on a tiny budget
+train.windows_per_epoch: 32
+train.val_max_windows: 16
+train.val_n_samples: 5

@@ -45,8 +45,10 @@ def test_registry_params_and_visual():
     assert MODELS[M] is JointCVAE
     cfg = build_model(M, load_params()["models"][M], True, True).cfg
     assert cfg.beta == pytest.approx(0.1) and "ego" in cfg.loss_classes
-    with pytest.raises(ValueError, match="visual 'camera' not supported"):
-        build_model(M, {}, True, True, visual="camera")
+    with pytest.raises(ValueError, match="needs bev_channels"):  # lidar: the raster's channels must be known
+        build_model(M, {}, True, True, visual="lidar")
+    with pytest.raises(ValueError, match="visual 'camera' not supported"):  # only the joint model takes images
+        build_model("cvae", {}, False, False, visual="camera")
 
 
 @pytest.mark.parametrize("pv", [True, False])
@@ -120,7 +122,7 @@ def test_ego_future_is_a_training_target_only_with_pv():
 def test_ego_takes_the_first_slot():
     b = batch_of(2, 3)
     perm = torch.tensor([2, 0, 1, 3, 5, 7, 4, 6])  # the ego is row 1 of window 0 and row 2 of window 1
-    fields = {f.name: getattr(b, f.name)[perm] for f in dataclasses.fields(b) if f.name not in ("window_start", "dt")}
+    fields = {f.name: getattr(b, f.name)[perm] for f in dataclasses.fields(b) if f.name not in ("window_start", "dt") and getattr(b, f.name) is not None}
     shuffled = dataclasses.replace(b, **fields)
     model = seeded(M, JTINY, True, True)
     sc = model.scene(shuffled, model.encode(shuffled))
@@ -174,7 +176,7 @@ def test_same_seed_same_weights_after_ten_steps_and_state_dict_round_trip():
 def test_uneven_windows_and_masked_history():
     w_big, w_small = batch_of(1, 5, seed=1), batch_of(1, 1, seed=2)
     fields = {f.name: torch.cat([getattr(w_big, f.name), getattr(w_small, f.name)])
-              for f in dataclasses.fields(w_big) if f.name not in ("window_start", "dt")}
+              for f in dataclasses.fields(w_big) if f.name not in ("window_start", "dt") and getattr(w_big, f.name) is not None}
     b = dataclasses.replace(w_big, window_start=torch.tensor([0, 6, 8]), **fields)
     mask = b.hist_mask.clone()
     mask[2, :3] = False

@@ -222,6 +222,7 @@ def repo(tmp_path_factory):
     shutil.copy(REPO / "dvc.yaml", root / "dvc.yaml")
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["evaluate"]["batch_size"] = params["train"]["batch_size"] = 4
+    params["runs"] = {r: params["runs"][r] for r in RUNS}  # the report reads every run of params
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     for ds, kw in DATASETS.items():
         w = straight_windows(n_windows=9, **kw)
@@ -394,7 +395,7 @@ def test_scripts_report_bad_input_as_one_error_line(repo, caplog):
     assert repo["train"].main(["--dataset=nuscenes", "--run=cv", *data, "--out=models/x"]) == 1
     assert "nothing: no meta.json" in caplog.text
     assert repo["train"].main(["--dataset=nuscenes", "--run=sgan", *data, "--out=models/x"]) == 1
-    assert "runs.sgan not found" in caplog.text
+    assert "run 'sgan' not found in runs or visual_runs" in caplog.text
     assert repo["evaluate"].main(["--dataset=nuscenes", "--run=cv", "--model=models/none", *data, "--out=m.json"]) == 1
     assert "config.json: missing (run the train stage)" in caplog.text
     assert repo["report"].main(["--metrics=reports/none", "--stats=x.json", "--out=t"]) == 1

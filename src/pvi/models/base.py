@@ -71,10 +71,18 @@ class Batch:
     window_start: Tensor  # (W+1,) int64
     rows: Tensor  # (A,) int64 row of each agent in the source Windows
     dt: float  # seconds between steps
+    # Visual inputs (``pvi.data.features``; only for runs whose ``visual`` is not none, else None):
+    camera: Tensor | None = None  # (A, 3, P, P) float32 RGB in [0, 1] of the target's camera crop, 0 where none
+    camera_mask: Tensor | None = None  # (A,) bool: the row has a camera crop
+    lidar: Tensor | None = None  # (A, C, G, G) float32 lidar BEV raster, 0 where none
+    lidar_mask: Tensor | None = None  # (A,) bool: the row has a lidar BEV
 
     @classmethod
-    def from_windows(cls, w: Windows, protocol: str, window_ids: np.ndarray | None = None) -> "Batch":
-        """The windows ``window_ids`` of ``w`` (all when None), with the velocity/acceleration of ``protocol``."""
+    def from_windows(cls, w: Windows, protocol: str, window_ids: np.ndarray | None = None,
+                     visual: Any = None) -> "Batch":
+        """The windows ``window_ids`` of ``w`` (all when None), with the velocity/acceleration of
+        ``protocol``; ``visual`` (a ``pvi.data.features.VisualFeatures`` view) adds the visual inputs
+        of the batch's agent rows."""
         vel_name, acc_name = feature_names(protocol)
         missing = [n for n in (vel_name, acc_name) if n not in w.feats]
         if missing:
@@ -91,7 +99,9 @@ class Batch:
         def take(arr: np.ndarray, dtype: torch.dtype) -> Tensor:
             return torch.as_tensor(np.ascontiguousarray(arr[rows]), dtype=dtype)
 
+        vis = {} if visual is None else visual.take(w, rows)
         return cls(
+            **vis,
             hist=take(w.hist, torch.float32),
             hist_mask=take(w.hist_mask, torch.bool),
             fut=take(w.fut, torch.float32),
@@ -106,9 +116,10 @@ class Batch:
         )
 
     def to(self, device: torch.device | str) -> "Batch":
-        return dataclasses.replace(
-            self, **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self) if f.name != "dt"}
-        )
+        return dataclasses.replace(self, **{
+            f.name: getattr(self, f.name).to(device)
+            for f in dataclasses.fields(self) if f.name != "dt" and getattr(self, f.name) is not None
+        })
 
     @property
     def n_agents(self) -> int:
@@ -143,7 +154,7 @@ class Batch:
         per_agent = {
             f.name: getattr(self, f.name)[keep]
             for f in dataclasses.fields(self)
-            if f.name not in ("window_start", "dt")
+            if f.name not in ("window_start", "dt") and getattr(self, f.name) is not None
         }
         return dataclasses.replace(self, window_start=start, **per_agent)
 
@@ -157,8 +168,13 @@ def iter_batches(
     seed: int | Sequence[int] | None = None,
     desc: str | None = None,
     shard: tuple[int, int] | None = None,
+    max_windows: int | None = None,
+    visual: Any = None,
 ) -> Iterator[Batch]:
     """Batches of ``batch_size`` windows (the last one smaller).
+
+    ``max_windows`` keeps only the first ``max_windows`` windows of the (shuffled) order: with
+    ``shuffle`` a seeded subsample (``train.windows_per_epoch``).  ``visual``: see ``Batch.from_windows``.
 
     ``shard=(rank, world_size)`` yields only rank's part of each batch (``numpy.array_split`` of
     the batch's windows into ``world_size`` contiguous parts), so the ranks of a distributed run
@@ -175,12 +191,14 @@ def iter_batches(
         if seed is None:
             raise ValueError("iter_batches(shuffle=True) needs a seed")
         order = np.random.default_rng(seed).permutation(order)
+    if max_windows is not None:
+        order = order[:max_windows]
     chunks = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
     if shard is not None:
         rank, world_size = shard
         chunks = [np.array_split(ids, world_size)[rank] for ids in chunks]
     for ids in tqdm(chunks, desc=desc, disable=desc is None, leave=False):
-        yield Batch.from_windows(w, protocol, ids)
+        yield Batch.from_windows(w, protocol, ids, visual=visual)
 
 
 def config_from_dict(config_cls: type, values: dict[str, Any] | None, owner: str) -> Any:
@@ -319,10 +337,12 @@ def sample_targets(
     seed: int,
     device: torch.device | str = "cpu",
     desc: str | None = None,
+    visual: Any = None,
 ) -> np.ndarray:
     """(n, T, pred_len, 2) float64 samples for the T target rows of ``w`` (in row order), drawn
     with a ``torch.Generator`` seeded with ``seed`` and the global torch RNG forked and seeded the
-    same way (for models that draw from it), so training RNG streams are untouched."""
+    same way (for models that draw from it), so training RNG streams are untouched.  ``visual``:
+    see ``Batch.from_windows``."""
     device = torch.device(device)
     was_training = model.training
     model.eval()
@@ -334,7 +354,7 @@ def sample_targets(
     with torch.random.fork_rng(devices=fork_devices):
         torch.manual_seed(seed)
         gen = torch.Generator(device=device).manual_seed(seed)
-        for batch in iter_batches(w, protocol, batch_size, desc=desc):
+        for batch in iter_batches(w, protocol, batch_size, desc=desc, visual=visual):
             samples = model.sample(batch.to(device), n, generator=gen)  # (n, A, pred_len, 2)
             tgt = batch.is_target
             out[:, where[batch.rows[tgt].numpy()]] = samples[:, tgt.to(device)].double().cpu().numpy()

@@ -33,10 +33,15 @@ model reduces to a cVAE with zero contexts.
 Departures: as in ``cvae`` (joint optimisation instead of the paper's alternating one, decoder
 mean per sample unless ``sample_noise``; lr decay per step through the training loop's hook).
 
-Visual conditioning (camera crop / lidar BEV of the target through a small VGG-like CNN) is not
-implemented yet (depends on the sensors issue): only ``visual: none`` is accepted.  The place to add
-it is ``visual_features`` (a (A, visual_dim) tensor per agent, ``visual_dim`` set in
-``_build_latents``): it is already concatenated to the prior and posterior MLP inputs.
+Visual conditioning (Joint-beta-cVAE + {Camera, Lidar}; ``visual: camera | lidar | camera+lidar``):
+the target's camera crop (``Batch.camera``) and lidar BEV raster (``Batch.lidar``) each go
+through a small VGG-16-like CNN (``layers.SmallVGG``: ``cnn_channels`` blocks of
+``cnn_convs_per_block`` 3x3 convs + ReLU and a 2x2 max-pool, one FC to ``visual_dim``; input
+resized to ``camera_px`` / ``bev_px``; far smaller than VGG-16 and trained from scratch so that
+CPU training is feasible).  The embeddings are concatenated to s_i, so both the prior and the
+posterior MLPs are conditioned on them.  Agents that are not targets or have no crop / BEV (mask
+false) get a learned "missing" embedding per modality (``layers.VisualEncoder``).  The decoder is
+not conditioned on them directly (the paper conditions the latent distributions).
 """
 from __future__ import annotations
 
@@ -46,10 +51,13 @@ from typing import ClassVar
 import torch
 from torch import Tensor, nn
 
-from pvi.models.base import EGO_CLASS, Batch
+from pvi.data.features import MODALITIES
+from pvi.models.base import EGO_CLASS, VISUAL_KINDS, Batch
 from pvi.models.cvae import CVAE, CVAEConfig
 from pvi.models.layers import (
     AdditiveAttention,
+    SmallVGG,
+    VisualEncoder,
     WindowPadding,
     kl_diag_gaussian,
     mlp,
@@ -58,6 +66,7 @@ from pvi.models.layers import (
 )
 
 REL_DIM = 2  # relative position (x, y) in the attention keys
+RGB = 3  # camera crop channels
 
 
 @dataclass
@@ -66,6 +75,13 @@ class JointCVAEConfig(CVAEConfig):
     attn_hidden: int = 64  # hidden units of the social and latent attentions (paper appendix)
     pos_scale_m: float = 10.0  # relative positions are divided by this before the attention keys
     loss_classes: list[str] = field(default_factory=lambda: ["ego", "ped", "bike"])  # the ego's future is trained too
+    # visual conditioning (only read when the run's visual is not none)
+    visual_dim: int = 32  # embedding per modality (camera, lidar)
+    camera_px: int = 32  # camera crops are resized to this input size
+    bev_px: int = 32  # lidar BEV rasters are resized to this input size
+    bev_channels: int | None = None  # channels C of the BEV raster; None: the features' C (pvi.train.runs fills it in)
+    cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 32])  # one conv block per entry
+    cnn_convs_per_block: int = 1  # 3x3 conv + ReLU layers per block (VGG-16: 2-3)
 
 
 @dataclass
@@ -84,12 +100,21 @@ class JointCVAE(CVAE):
 
     Config = JointCVAEConfig
     interacts: ClassVar[bool] = True
-    visual_kinds = ("none",)  # camera / lidar: later (sensors issue)
+    visual_kinds = VISUAL_KINDS
 
     def _build_latents(self) -> None:
         cfg: JointCVAEConfig = self.cfg
         h, lat = cfg.hidden, cfg.latent_dim
-        self.visual_dim = 0  # width of visual_features (0 while only visual "none" exists)
+        self.modalities = MODALITIES[self.visual]
+        self.visual_dim = cfg.visual_dim * len(self.modalities)  # width of visual_features
+        if "lidar" in self.modalities and (cfg.bev_channels is None or cfg.bev_channels < 1):
+            raise ValueError(f"models.joint_beta_cvae: visual {self.visual!r} needs bev_channels >= 1 (the BEV raster's C)")
+        sizes = {"camera": (RGB, cfg.camera_px), "lidar": (cfg.bev_channels, cfg.bev_px)}
+        self.visual_encoders = nn.ModuleDict({
+            m: VisualEncoder(SmallVGG(sizes[m][0], sizes[m][1], cfg.cnn_channels, cfg.cnn_convs_per_block, cfg.visual_dim),
+                             cfg.visual_dim)
+            for m in self.modalities
+        })
         self.social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
         self.prior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
         self.posterior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
@@ -99,7 +124,16 @@ class JointCVAE(CVAE):
 
     def visual_features(self, batch: Batch) -> Tensor | None:
         """(A, visual_dim) visual conditioning of each agent; None without a visual input."""
-        return None
+        if not self.modalities:
+            return None
+        parts = []
+        for m in self.modalities:
+            x, mask = getattr(batch, m), getattr(batch, f"{m}_mask")
+            if x is None or mask is None:
+                raise ValueError(f"JointCVAE(visual={self.visual!r}): the batch has no {m} input "
+                                 "(train/evaluate need --features, the render stage's folder)")
+            parts.append(self.visual_encoders[m](x, mask))  # (A, visual_dim)
+        return torch.cat(parts, dim=-1)
 
     # -- the scene -----------------------------------------------------------------------------
     def scene(self, batch: Batch, x_enc: Tensor) -> Scene:

@@ -223,3 +223,54 @@ class AdditiveAttention(nn.Module):
     def forward(self, query: Tensor, key: Tensor, rel: Tensor, mask: Tensor, value: Tensor) -> Tensor:
         """(..., Nq, Dv) the weighted sum of ``value`` (..., Nk, Dv)."""
         return self.weights(query, key, rel, mask) @ value
+
+
+# -- visual encoders (Joint-beta-cVAE + {Camera, Lidar}) -------------------------------------------
+class SmallVGG(nn.Module):
+    """A small VGG-16-like CNN: ``len(channels)`` blocks of ``convs_per_block`` x (3x3 conv,
+    padding 1, + ReLU) followed by a 2x2 max-pool, then one Linear + ReLU to ``out_dim``.
+
+    Departure from VGG-16 (13 convolutions in 5 blocks of 64..512 channels, 224 px input, two
+    4096-unit FC layers, ImageNet weights): far fewer and narrower blocks, a small input (resized
+    to ``in_px`` bilinearly when the data's size differs), one FC layer, trained from scratch, so
+    that CPU training stays feasible."""
+
+    def __init__(self, in_channels: int, in_px: int, channels: list[int], convs_per_block: int, out_dim: int) -> None:
+        super().__init__()
+        if in_px % (2 ** len(channels)):
+            raise ValueError(f"SmallVGG: input size {in_px} px is not divisible by 2^{len(channels)} (one max-pool per block)")
+        layers: list[nn.Module] = []
+        c_in = in_channels
+        for c_out in channels:
+            for _ in range(convs_per_block):
+                layers += [nn.Conv2d(c_in, c_out, kernel_size=3, padding=1), nn.ReLU()]
+                c_in = c_out
+            layers.append(nn.MaxPool2d(2))
+        self.features = nn.Sequential(*layers)
+        side = in_px // 2 ** len(channels)
+        self.fc = nn.Linear(c_in * side * side, out_dim)
+        self.in_px = in_px
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``x`` (B, C, S, S) -> (B, out_dim)."""
+        if x.shape[-1] != self.in_px:
+            x = F.interpolate(x, size=(self.in_px, self.in_px), mode="bilinear", align_corners=False)
+        return F.relu(self.fc(self.features(x).flatten(1)))
+
+
+class VisualEncoder(nn.Module):
+    """One modality: ``SmallVGG`` on the rows that have an image, a learned "missing" embedding
+    (one ``out_dim`` vector) on the others (non-targets, no crop / BEV)."""
+
+    def __init__(self, cnn: SmallVGG, out_dim: int) -> None:
+        super().__init__()
+        self.cnn = cnn
+        self.missing = nn.Parameter(torch.zeros(out_dim))
+
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        """``x`` (A, C, S, S), ``mask`` (A,) bool -> (A, out_dim)."""
+        out = self.missing.expand(x.shape[0], -1)  # (A, D)
+        idx = torch.nonzero(mask, as_tuple=True)[0]  # (k,)
+        if idx.numel() == 0:
+            return out
+        return out.index_put((idx,), self.cnn(x[idx]))

@@ -25,7 +25,7 @@ from pvi.metrics import summarize
 from pvi.params import params_hash
 from pvi.train import tracking
 from pvi.train.loop import MODEL_FILE, resolve_device
-from pvi.train.runs import CONFIG_FILE, check_protocol, load_split, run_spec, stage_params, write_json
+from pvi.train.runs import CONFIG_FILE, check_protocol, load_split, load_visual, run_spec, stage_params, write_json
 from pvi.train.seeding import PURPOSE_EVALUATE, derive_seed
 
 log = logging.getLogger(__name__)
@@ -77,12 +77,14 @@ def evaluate_run(
     splits_path: str | Path,
     out_json: str | Path,
     params: dict[str, Any],
+    features_dir: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Evaluate run ``run`` on ``dataset``'s test split; returns what was written to ``out_json``."""
+    """Evaluate run ``run`` on ``dataset``'s test split; returns what was written to ``out_json``.
+    ``features_dir``: the render stage's folder, for runs whose ``visual`` is not none."""
     import mlflow
 
     out_json = Path(out_json)
-    run_spec(params, run)  # checks the run exists in params
+    spec = run_spec(params, run)  # checks the run exists in params
     protocol = check_protocol(params["protocol"])
     seed = int(params["seed"])
     ecfg = config_from_dict(EvaluateConfig, params["evaluate"], owner="evaluate")
@@ -93,7 +95,8 @@ def evaluate_run(
             f"{Path(model_dir) / CONFIG_FILE}: model of {config['dataset']}/{config['run']} ({config['protocol']}), "
             f"asked to evaluate {dataset}/{run} ({protocol})"
         )
-    data_hash = tracking.data_hash(windows_dir, splits_path)
+    visual = load_visual(spec, run, features_dir)
+    data_hash = tracking.data_hash(windows_dir, splits_path, features_dir)
     if data_hash != config["data_hash"]:
         raise ValueError(f"{Path(model_dir) / CONFIG_FILE}: trained on data {config['data_hash']}, "
                          f"windows/splits now hash to {data_hash} (re-run the train stage)")
@@ -106,7 +109,7 @@ def evaluate_run(
 
     samples = sample_targets(
         model, test_w, protocol, max(ecfg.n_samples), ecfg.batch_size,
-        derive_seed(seed, PURPOSE_EVALUATE), device, desc=f"evaluate {dataset}/{run}",
+        derive_seed(seed, PURPOSE_EVALUATE), device, desc=f"evaluate {dataset}/{run}", visual=visual,
     )  # (N, T, pred_len, 2)
     metrics = rounded(summarize(
         samples, test_w.fut[tgt], test_w.cls[tgt], test_w.agents["window"].to_numpy()[tgt],

@@ -10,12 +10,20 @@
   official code did).  With 0 epochs the initial weights are validated once (step 0) and kept.
   If the selection split has no target, the last epoch is kept (with a warning).
 * After every epoch a checkpoint (weights, optimizer, RNG states, epoch, best state, history,
-  the caller's ``extra``) is written atomically to ``<out>/checkpoint.pt``; a later call with the
+  the caller's ``extra``) is written atomically to ``<checkpoint_dir>/checkpoint.pt`` (default the
+  output folder; ``pipeline/train.py`` puts it outside the DVC output); a later call with the
   same ``fingerprint`` resumes from it and ends with the same weights as an uninterrupted run
   (the data order depends only on (seed, epoch); validation forks the RNG).  A checkpoint with
   another fingerprint is ignored (started afresh, with a warning).  When training finishes the
   selected weights are written to ``<out>/model.pt`` (a plain state_dict) and the checkpoint is
   removed, so the output folder holds only deterministic files.
+* Budget (``train.windows_per_epoch``, ``train.val_max_windows``, ``train.patience``): an epoch
+  may visit only the first ``windows_per_epoch`` windows of its (seed, epoch) permutation (a
+  different seeded subsample each epoch, so a resumed run sees the same ones); model selection
+  may validate on a fixed seeded subset of ``val_max_windows`` selection windows (drawn once from
+  ``seed``); training stops early when the selection metric has not improved for ``patience``
+  epochs (decided from the checkpointed best epoch, so a resumed run stops at the same epoch).
+  None for any of them: the whole split / every epoch.
 * Training hook (for methods whose step is not "one loss, one optimiser", e.g. the GANs' separate
   discriminator updates): a model that defines ``training_step(batch, optimizers, step) -> dict of
   terms`` also defines ``configure_optimizers(cfg: TrainConfig) -> dict[str, Optimizer]``; the loop
@@ -45,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 import torch
 from torch.nn.parallel import DistributedDataParallel
 
@@ -54,7 +63,7 @@ from pvi.models.base import Predictor, config_from_dict, iter_batches, sample_ta
 from pvi.train.distributed import (
     GradSync, LossModule, World, all_reduce_sums, barrier, broadcast_from_main, check_shardable, shard_weight, world,
 )
-from pvi.train.seeding import PURPOSE_VALIDATE, derive_seed, get_rng_state, set_rng_state
+from pvi.train.seeding import PURPOSE_VALIDATE, PURPOSE_VAL_SUBSET, derive_seed, get_rng_state, set_rng_state
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +87,9 @@ class TrainConfig:
     grad_clip_norm: float | None  # max L2 norm of the gradients, None: no clipping
     val_n_samples: int  # Best-of-N used for model selection
     val_horizons_s: list[float]  # horizons of the logged selection metrics; selection uses the last
+    windows_per_epoch: int | None = None  # an epoch visits this many windows drawn from (seed, epoch); None: all
+    val_max_windows: int | None = None  # selection on a fixed seeded subset of this many windows; None: all
+    patience: int | None = None  # stop after this many epochs without a better selection metric; None: never
 
 
 def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
@@ -105,12 +117,13 @@ def selection_metric(split: str, cfg: TrainConfig) -> str:
     return f"{split}/fde_{cfg.val_horizons_s[-1]:g}s_n{cfg.val_n_samples}"
 
 
-def validate(model: Predictor, w: Windows, cfg: TrainConfig, *, protocol: str, split: str, seed: int, step: int) -> dict[str, float]:
+def validate(model: Predictor, w: Windows, cfg: TrainConfig, *, protocol: str, split: str, seed: int, step: int,
+             visual: Any = None) -> dict[str, float]:
     """Best-of-N ADE/FDE (and counts) of ``w``'s targets, sampled with a seed of (seed, step)."""
     device = resolve_device(cfg.device, "train.device")
     samples = sample_targets(
         model, w, protocol, cfg.val_n_samples, cfg.batch_size, derive_seed(seed, PURPOSE_VALIDATE, step), device,
-        desc=f"validate ({split})",
+        desc=f"validate ({split})", visual=visual,
     )  # (N, T, pred_len, 2)
     tgt = w.is_target
     return summarize(
@@ -169,8 +182,22 @@ def _load_optimizer_state(opt: Optimizers | None, state: Any) -> None:
         opt.load_state_dict(state)
 
 
+def windows_per_epoch(w: Windows, cfg: TrainConfig) -> int:
+    """How many training windows one epoch visits (``train.windows_per_epoch`` capped by the split)."""
+    return w.n_windows if cfg.windows_per_epoch is None else min(w.n_windows, cfg.windows_per_epoch)
+
+
 def batches_per_epoch(w: Windows, cfg: TrainConfig) -> int:
-    return math.ceil(w.n_windows / cfg.batch_size)
+    return math.ceil(windows_per_epoch(w, cfg) / cfg.batch_size)
+
+
+def selection_subset(w: Windows, cfg: TrainConfig, seed: int) -> np.ndarray | None:
+    """The sorted window ids model selection validates on (``train.val_max_windows`` drawn once
+    from ``seed``: the same every epoch and after a resume), None for all windows."""
+    if cfg.val_max_windows is None or cfg.val_max_windows >= w.n_windows:
+        return None
+    rng = np.random.default_rng(derive_seed(seed, PURPOSE_VAL_SUBSET))
+    return np.sort(rng.choice(w.n_windows, size=cfg.val_max_windows, replace=False))
 
 
 @dataclass
@@ -183,7 +210,7 @@ class _Distributed:
 
 
 def train_epoch(model: Predictor, opt: Optimizers | None, w: Windows, cfg: TrainConfig, *,
-                protocol: str, seed: int, epoch: int, ddp: _Distributed | None = None) -> dict[str, float]:
+                protocol: str, seed: int, epoch: int, ddp: _Distributed | None = None, visual: Any = None) -> dict[str, float]:
     """One pass over ``w``; returns the mean over batches of each loss term as ``train/<term>``
     (under ``ddp``: this rank's shard of every batch, terms combined over the ranks)."""
     device = resolve_device(cfg.device, "train.device")
@@ -192,7 +219,8 @@ def train_epoch(model: Predictor, opt: Optimizers | None, w: Windows, cfg: Train
     n_batches = 0
     shard = None if ddp is None else (ddp.world.rank, ddp.world.world_size)
     batches = iter_batches(w, protocol, cfg.batch_size, shuffle=True, seed=(seed, epoch),
-                           desc=f"epoch {epoch + 1}/{cfg.epochs}", shard=shard)
+                           desc=f"epoch {epoch + 1}/{cfg.epochs}", shard=shard,
+                           max_windows=windows_per_epoch(w, cfg), visual=visual)
     hook = getattr(model, "training_step", None)
     step0 = epoch * batches_per_epoch(w, cfg)
     for i, batch in enumerate(batches):
@@ -253,21 +281,32 @@ def fit(
     log_fn: LogFn | None = None,
     extra: dict[str, Any] | None = None,
     stop_after: int | None = None,
+    checkpoint_dir: str | Path | None = None,
+    visual: Any = None,
 ) -> FitResult:
     """Train ``model`` (seeded and built by the caller), select, write ``<out_dir>/model.pt``.
 
     ``stop_after=k`` stops after epoch k without finishing (as if killed): the checkpoint stays and
     a later call resumes.  ``extra`` (JSON-able) is stored in the checkpoint (e.g. the MLflow run id).
+    ``checkpoint_dir`` (default ``out_dir``) holds ``checkpoint.pt``; under ``dvc repro`` it must
+    be a folder DVC does not delete before the stage runs (``pipeline/train.py --checkpoints``).
+    ``visual``: the run's ``pvi.data.features.VisualFeatures`` (None for visual none).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else out_dir
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.device, "train.device")
     model.to(device)
     opt = make_optimizers(model, cfg)
     metric = selection_metric(select_split, cfg)
     log_fn = log_fn or (lambda metrics, step: None)
 
-    ckpt_path = out_dir / CHECKPOINT
+    ckpt_path = ckpt_dir / CHECKPOINT
+    subset = selection_subset(select_w, cfg, seed)
+    if subset is not None:
+        log.info("model selection on %d of %d %s windows (train.val_max_windows)", len(subset), select_w.n_windows, select_split)
+        select_w = select_w.select(subset)
     ckpt = _load_checkpoint(ckpt_path, fingerprint)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
@@ -281,7 +320,8 @@ def fit(
     main = ddp is None or ddp.world.is_main
 
     def validate_all(step: int) -> dict[str, float]:  # under DDP: rank 0's metrics on every rank
-        metrics = validate(model, select_w, cfg, protocol=protocol, split=select_split, seed=seed, step=step) if main else None
+        metrics = (validate(model, select_w, cfg, protocol=protocol, split=select_split, seed=seed, step=step, visual=visual)
+                   if main else None)
         return metrics if ddp is None else broadcast_from_main(metrics)
 
     def save(obj: Any, path: Path) -> None:
@@ -303,7 +343,10 @@ def fit(
     for epoch in range(start, cfg.epochs):
         if stop_after is not None and epoch >= stop_after:
             return FitResult(False, epoch, best["epoch"] if best else -1, best["value"] if best else math.nan, metric, history)
-        metrics = train_epoch(model, opt, train_w, cfg, protocol=protocol, seed=seed, epoch=epoch, ddp=ddp)
+        if cfg.patience is not None and best is not None and epoch - int(best["epoch"]) >= cfg.patience:
+            log.info("early stop before epoch %d: no better %s for %d epochs (train.patience)", epoch + 1, metric, cfg.patience)
+            break
+        metrics = train_epoch(model, opt, train_w, cfg, protocol=protocol, seed=seed, epoch=epoch, ddp=ddp, visual=visual)
         metrics.update(validate_all(epoch + 1))
         record(epoch + 1, metrics)
         consider(epoch + 1, metrics)
@@ -328,4 +371,4 @@ def fit(
         barrier()  # no rank returns before rank 0 wrote model.pt
     if main:
         log.info("selected epoch %d (%s = %.4f); wrote %s", best["epoch"], metric, best["value"], out_dir / MODEL_FILE)
-    return FitResult(True, cfg.epochs, int(best["epoch"]), float(best["value"]), metric, history)
+    return FitResult(True, len([h for h in history if h["step"] > 0]), int(best["epoch"]), float(best["value"]), metric, history)

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from pvi.data.features import SOURCE_ROW, VisualFeatures
 from pvi.data.windows import Windows
 from pvi.models import build_model
 from pvi.models.base import PROTOCOLS, config_from_dict, feature_names
@@ -51,18 +52,49 @@ class RunSpec:
     train: dict[str, Any] = field(default_factory=dict)  # overrides of params ``train``
 
 
+RUN_SECTIONS = ("runs", "visual_runs")  # params sections holding runs (visual_runs: the features stages)
+
+
+def run_section(params: dict[str, Any], run: str) -> str:
+    """``runs`` or ``visual_runs``: the params section that defines run ``run``."""
+    for section in RUN_SECTIONS:
+        if run in (params.get(section) or {}):
+            return section
+    known = sorted(r for section in RUN_SECTIONS for r in (params.get(section) or {}))
+    raise ValueError(f"params.yaml: run {run!r} not found in runs or visual_runs (known: {', '.join(known)})")
+
+
 def run_spec(params: dict[str, Any], run: str) -> RunSpec:
-    runs = params.get("runs") or {}
-    if run not in runs:
-        raise ValueError(f"params.yaml: runs.{run} not found (runs: {', '.join(sorted(runs))})")
-    return config_from_dict(RunSpec, runs[run], owner=f"runs.{run}")
+    section = run_section(params, run)
+    return config_from_dict(RunSpec, params[section][run], owner=f"{section}.{run}")
 
 
 def stage_params(params: dict[str, Any], stage: str, run: str) -> dict[str, Any]:
     """The params subtree stage ``stage`` of run ``run`` depends on (its ``params_hash``)."""
     out = {k: params[k] for k in STAGE_PARAMS[stage]}
-    out[f"runs.{run}"] = params["runs"][run]
+    section = run_section(params, run)
+    out[f"{section}.{run}"] = params[section][run]
     return out
+
+
+def load_visual(spec: RunSpec, run: str, features_dir: str | Path | None) -> VisualFeatures | None:
+    """The run's visual features (None for ``visual: none``); an error when they are needed and
+    not given, or given to a run without visual input."""
+    if spec.visual == "none":
+        if features_dir is not None:
+            raise ValueError(f"runs.{run}: visual none, but a features folder was given ({features_dir})")
+        return None
+    if features_dir is None:
+        raise ValueError(f"runs.{run}: visual {spec.visual!r} needs the render stage's features (--features DIR)")
+    feats = VisualFeatures.load(features_dir, spec.visual)
+    if "lidar" in feats.modalities:
+        want = spec.model.get("bev_channels")
+        if want is None:  # taken from the data (and recorded in config.json's cfg)
+            spec.model = {**spec.model, "bev_channels": feats.bev_channels}
+        elif want != feats.bev_channels:
+            raise ValueError(f"{Path(features_dir) / 'bev.npy'}: {feats.bev_channels} BEV channels, "
+                             f"runs.{run}.model.bev_channels is {want}")
+    return feats
 
 
 def check_protocol(protocol: str) -> str:
@@ -90,8 +122,11 @@ def read_splits(path: str | Path) -> pd.DataFrame:
 
 
 def load_split(windows_dir: str | Path, splits_path: str | Path, split: str, protocol: str) -> Windows:
-    """The windows of ``split``, checked for the protocol's features and finite targets."""
+    """The windows of ``split``, checked for the protocol's features and finite targets; its
+    ``agents`` table gains ``source_row`` (the row in the full windows arrays, which the visual
+    features are keyed on)."""
     w = Windows.load(windows_dir, mmap=True)
+    w.agents[SOURCE_ROW] = np.arange(w.n_agents, dtype=np.int64)
     missing = [f for f in feature_names(protocol) if f not in w.feats]
     if missing:
         raise ValueError(f"{windows_dir}: features {missing} missing for protocol {protocol!r} (extract.protocols)")
@@ -117,8 +152,12 @@ def train_run(
     out_dir: str | Path,
     params: dict[str, Any],
     stop_after: int | None = None,
+    checkpoint_dir: str | Path | None = None,
+    features_dir: str | Path | None = None,
 ) -> FitResult:
-    """Train run ``run`` on ``dataset``; ``stop_after`` simulates a kill after that many epochs."""
+    """Train run ``run`` on ``dataset``; ``stop_after`` simulates a kill after that many epochs.
+    ``checkpoint_dir`` (default ``out_dir``) holds the resumable checkpoint; ``features_dir``: the
+    render stage's folder, for runs whose ``visual`` is not none."""
     out_dir = Path(out_dir)
     spec = run_spec(params, run)
     protocol = check_protocol(params["protocol"])
@@ -127,12 +166,13 @@ def train_run(
     select_split = SELECTION_SPLIT[protocol]
     train_w = load_split(windows_dir, splits_path, "train", protocol)
     select_w = load_split(windows_dir, splits_path, select_split, protocol)
+    visual = load_visual(spec, run, features_dir)
 
     config = {
         "dataset": dataset, "run": run, "method": spec.method, "cfg": spec.model, "pp": spec.pp, "pv": spec.pv,
         "visual": spec.visual, "protocol": protocol, "seed": seed, "dt": train_w.dt,
         "obs_len": train_w.obs_len, "pred_len": train_w.pred_len, "train": asdict(cfg),
-        "data_hash": tracking.data_hash(windows_dir, splits_path),
+        "data_hash": tracking.data_hash(windows_dir, splits_path, features_dir),
         "params_hash": params_hash(stage_params(params, "train", run)),
     }
     fingerprint = params_hash(config)
@@ -142,19 +182,22 @@ def train_run(
     with process_group(cfg.device) as wd:
         if not wd.is_main:  # torchrun rank > 0: trains its shard; rank 0 logs and writes (pvi.train.distributed)
             return fit(model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
-                       out_dir=out_dir, fingerprint=fingerprint, stop_after=stop_after)
-        return _fit_logged(model, train_w, select_w, cfg, config, out_dir, fingerprint, stop_after)
+                       out_dir=out_dir, fingerprint=fingerprint, stop_after=stop_after,
+                       checkpoint_dir=checkpoint_dir, visual=visual)
+        return _fit_logged(model, train_w, select_w, cfg, config, out_dir, fingerprint, stop_after,
+                           Path(checkpoint_dir) if checkpoint_dir is not None else out_dir, visual)
 
 
 def _fit_logged(model: Any, train_w: Windows, select_w: Windows, cfg: Any, config: dict[str, Any],
-                out_dir: Path, fingerprint: str, stop_after: int | None) -> FitResult:
+                out_dir: Path, fingerprint: str, stop_after: int | None, checkpoint_dir: Path,
+                visual: VisualFeatures | None) -> FitResult:
     """``fit`` inside the run's MLflow run (started, or continued after a resume); writes config.json."""
     import mlflow
 
     dataset, run, protocol, seed = config["dataset"], config["run"], config["protocol"], config["seed"]
     select_split = SELECTION_SPLIT[protocol]
     experiment_id = tracking.setup_experiment()
-    resume = peek_checkpoint(out_dir, fingerprint) or {}
+    resume = peek_checkpoint(checkpoint_dir, fingerprint) or {}
     run_id = resume.get("mlflow_run_id")
     if run_id and not tracking.run_exists(run_id):
         log.warning("checkpoint's MLflow run %s is not in %s; logging to a new run", run_id, tracking.tracking_uri())
@@ -168,10 +211,12 @@ def _fit_logged(model: Any, train_w: Windows, select_w: Windows, cfg: Any, confi
             model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
             out_dir=out_dir, fingerprint=fingerprint, extra={"mlflow_run_id": active.info.run_id},
             log_fn=lambda metrics, step: mlflow.log_metrics(metrics, step=step), stop_after=stop_after,
+            checkpoint_dir=checkpoint_dir, visual=visual,
         )
         if result.finished:
             config["selection"] = {"metric": result.select_metric, "epoch": result.best_epoch,
                                    "value": round(result.best_value, 6) if math.isfinite(result.best_value) else None}
+            config["epochs_done"] = result.epochs_done  # < train.epochs after an early stop (train.patience)
             write_json(out_dir / CONFIG_FILE, config)
             mlflow.log_metric("selected_epoch", result.best_epoch)
             mlflow.log_artifact(str(out_dir / CONFIG_FILE))

@@ -15,6 +15,7 @@ import torch
 PURPOSE_INIT = 0  # model initialisation and the training RNG
 PURPOSE_VALIDATE = 1  # sampling during model selection
 PURPOSE_EVALUATE = 2  # sampling of the test split in the evaluate stage
+PURPOSE_VAL_SUBSET = 3  # the fixed subset of selection windows (train.val_max_windows)
 
 
 def derive_seed(seed: int, *keys: int) -> int:

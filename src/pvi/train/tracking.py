@@ -87,9 +87,10 @@ def git_commit(root: Path | None = None) -> str:
     return proc.stdout.strip() if proc.returncode == 0 and proc.stdout.strip() else "unknown"
 
 
-def data_hash(windows_dir: str | Path, splits_path: str | Path) -> str:
-    """A short sha256 of every file of the windows folder (sorted relative names and bytes) and of
-    the splits parquet: the identity of the data a run saw.
+def data_hash(windows_dir: str | Path, splits_path: str | Path, features_dir: str | Path | None = None) -> str:
+    """A short sha256 of every file of the windows folder (sorted relative names and bytes), of
+    the splits parquet and, for visual runs, of every file of the features folder: the identity of
+    the data a run saw (without ``features_dir`` the value is the same as before it existed).
 
     Departs from hashing only ``meta.json``: that file holds the format version, dt and feature
     names, which would not change when the data does.
@@ -99,8 +100,14 @@ def data_hash(windows_dir: str | Path, splits_path: str | Path) -> str:
     files = sorted(p for p in windows_dir.rglob("*") if p.is_file())
     if not files:
         raise FileNotFoundError(f"{windows_dir}: empty or missing windows folder")
-    for path in [*files, splits_path]:
-        name = path.relative_to(windows_dir).as_posix() if path != splits_path else "splits"
+    named = [(p.relative_to(windows_dir).as_posix(), p) for p in files] + [("splits", splits_path)]
+    if features_dir is not None:
+        features_dir = Path(features_dir)
+        feats = sorted(p for p in features_dir.rglob("*") if p.is_file())
+        if not feats:
+            raise FileNotFoundError(f"{features_dir}: empty or missing features folder")
+        named += [("features/" + p.relative_to(features_dir).as_posix(), p) for p in feats]
+    for name, path in named:
         h.update(name.encode() + b"\0")
         with open(path, "rb") as f:
             while chunk := f.read(_CHUNK):

@@ -1,0 +1,132 @@
+"""Visual features of the prediction targets (the render stage's ``data/features/<dataset>/``),
+memory-mapped and looked up by agent row.
+
+The contract (written by the render stage; read here):
+
+* ``index.parquet``: one row per prediction target; columns used here: ``row`` (int64, the agent
+  row in the FULL windows arrays of ``data/processed/<dataset>/windows``, unique), ``has_camera``,
+  ``has_lidar`` (bool).  Other columns (window, sequence, frame, instance, cls, in_view,
+  bev_points, dist_to_ego, ...) are carried but not read.
+* ``crops.npy``: uint8 (N, P, P, 3) RGB camera crops aligned with the index rows (zeros where none);
+* ``bev.npy``: float16 (N, C, G, G) lidar bird's-eye-view rasters aligned with the index rows;
+* ``meta.json``: channel names and sizes; when it lists ``bev_channels`` (names) their number must
+  be C.  Sizes are otherwise taken from the arrays themselves.
+
+Windows rows are the full arrays' rows: ``pvi.train.runs.load_split`` adds the column
+``source_row`` to a split's ``agents`` table so a split's rows can be mapped back.  Agent rows that
+are not in the index (non-targets, the ego), or whose ``has_camera`` / ``has_lidar`` is false, get
+a false mask and zeros; the model replaces them with a learned "missing" embedding.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from pvi.data.windows import Windows
+
+INDEX_FILE, CROPS_FILE, BEV_FILE, META_FILE = "index.parquet", "crops.npy", "bev.npy", "meta.json"
+INDEX_COLUMNS = ("row", "has_camera", "has_lidar")
+SOURCE_ROW = "source_row"  # agents column: row of the full windows arrays (pvi.train.runs.load_split)
+MODALITIES = {"none": (), "camera": ("camera",), "lidar": ("lidar",), "camera+lidar": ("camera", "lidar")}
+RGB_MAX = 255.0
+
+
+@dataclass
+class VisualFeatures:
+    """One features folder: the index and the memory-mapped crops / BEV arrays."""
+
+    folder: Path
+    rows: np.ndarray  # (N,) int64 sorted full-windows agent rows of the index
+    order: np.ndarray  # (N,) int64 index-row position of each entry of ``rows``
+    has_camera: np.ndarray  # (N,) bool, in index order
+    has_lidar: np.ndarray  # (N,) bool
+    crops: np.ndarray  # (N, P, P, 3) uint8 (memory map)
+    bev: np.ndarray  # (N, C, G, G) float16 (memory map)
+    meta: dict[str, Any]
+    modalities: tuple[str, ...] = ("camera", "lidar")  # what ``take`` returns
+
+    @classmethod
+    def load(cls, folder: str | Path, visual: str = "camera+lidar") -> "VisualFeatures":
+        """Open ``folder`` for the run's ``visual`` kind; a clear error naming the file and field
+        for anything missing or inconsistent."""
+        folder = Path(folder)
+        if visual not in MODALITIES or visual == "none":
+            raise ValueError(f"{folder}: visual {visual!r} has no features (known: camera, lidar, camera+lidar)")
+        for name in (INDEX_FILE, CROPS_FILE, BEV_FILE, META_FILE):
+            if not (folder / name).is_file():
+                raise FileNotFoundError(f"{folder / name}: missing (run the render stage)")
+        try:
+            meta = json.loads((folder / META_FILE).read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{folder / META_FILE}: not valid JSON ({exc})") from exc
+        index = pd.read_parquet(folder / INDEX_FILE)
+        for col in INDEX_COLUMNS:
+            if col not in index.columns:
+                raise ValueError(f"{folder / INDEX_FILE}: column {col!r} missing (have: {list(index.columns)})")
+        rows = index["row"].to_numpy()
+        if not np.issubdtype(rows.dtype, np.integer) or (rows < 0).any():
+            raise ValueError(f"{folder / INDEX_FILE}: field 'row' must be non-negative integers")
+        if len(np.unique(rows)) != len(rows):
+            raise ValueError(f"{folder / INDEX_FILE}: field 'row' repeats agent rows")
+        crops = np.load(folder / CROPS_FILE, mmap_mode="r")
+        bev = np.load(folder / BEV_FILE, mmap_mode="r")
+        n = len(index)
+        if crops.dtype != np.uint8 or crops.ndim != 4 or crops.shape[0] != n or crops.shape[3] != 3 or crops.shape[1] != crops.shape[2]:
+            raise ValueError(f"{folder / CROPS_FILE}: expected uint8 ({n}, P, P, 3), got {crops.dtype} {crops.shape}")
+        if bev.ndim != 4 or bev.shape[0] != n or bev.shape[2] != bev.shape[3] or not np.issubdtype(bev.dtype, np.floating):
+            raise ValueError(f"{folder / BEV_FILE}: expected float (N={n}, C, G, G), got {bev.dtype} {bev.shape}")
+        names = meta.get("bev_channels")
+        if isinstance(names, list) and len(names) != bev.shape[1]:
+            raise ValueError(f"{folder / META_FILE}: field 'bev_channels' names {len(names)} channels, bev.npy has {bev.shape[1]}")
+        order = np.argsort(rows, kind="stable")
+        return cls(folder, rows[order].astype(np.int64), order.astype(np.int64),
+                   index["has_camera"].to_numpy(dtype=bool), index["has_lidar"].to_numpy(dtype=bool),
+                   crops, bev, meta, MODALITIES[visual])
+
+    @property
+    def crop_px(self) -> int:
+        return int(self.crops.shape[1])
+
+    @property
+    def bev_channels(self) -> int:
+        return int(self.bev.shape[1])
+
+    @property
+    def bev_px(self) -> int:
+        return int(self.bev.shape[2])
+
+    def lookup(self, source_rows: np.ndarray) -> np.ndarray:
+        """(k,) int64 index row of each full-windows agent row, -1 where the index has none."""
+        source_rows = np.asarray(source_rows, dtype=np.int64)
+        if len(self.rows) == 0:
+            return np.full(len(source_rows), -1, dtype=np.int64)
+        pos = np.minimum(np.searchsorted(self.rows, source_rows), len(self.rows) - 1)  # (k,)
+        return np.where(self.rows[pos] == source_rows, self.order[pos], -1)
+
+    def take(self, w: Windows, rows: np.ndarray) -> dict[str, torch.Tensor]:
+        """The ``Batch`` visual fields for agent rows ``rows`` of ``w`` (a split of the full windows)."""
+        if SOURCE_ROW not in w.agents.columns:
+            raise ValueError(f"{self.folder}: windows agents lack column {SOURCE_ROW!r} "
+                             "(load splits with pvi.train.runs.load_split)")
+        idx = self.lookup(w.agents[SOURCE_ROW].to_numpy()[rows])  # (A,)
+        have = idx >= 0
+        out: dict[str, torch.Tensor] = {}
+        if "camera" in self.modalities:
+            mask = have & self.has_camera[np.maximum(idx, 0)]  # (A,)
+            img = np.zeros((len(idx), 3, self.crop_px, self.crop_px), dtype=np.float32)  # (A, 3, P, P)
+            if mask.any():
+                img[mask] = np.asarray(self.crops[idx[mask]]).transpose(0, 3, 1, 2) / RGB_MAX
+            out["camera"], out["camera_mask"] = torch.from_numpy(img), torch.from_numpy(mask)
+        if "lidar" in self.modalities:
+            mask = have & self.has_lidar[np.maximum(idx, 0)]
+            grid = np.zeros((len(idx), self.bev_channels, self.bev_px, self.bev_px), dtype=np.float32)
+            if mask.any():
+                grid[mask] = np.asarray(self.bev[idx[mask]], dtype=np.float32)
+            out["lidar"], out["lidar_mask"] = torch.from_numpy(grid), torch.from_numpy(mask)
+        return out
