@@ -63,12 +63,18 @@ def mini_repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str,
 
 
 def test_every_declared_output_exists(mini_repo):
-    work, _ = mini_repo
+    work, env = mini_repo
     lock = yaml.safe_load((work / "dvc.lock").read_text())
     stages = yaml.safe_load((work / "dvc.yaml").read_text())["stages"]
-    # every stage of dvc.yaml (matrix / foreach expanded) has run
+    expanded = run(["dvc", "stage", "list", "--name-only"], work, env).split()
+    # every stage of dvc.yaml (matrix / foreach expanded) has run; a matrix over an empty list
+    # (the visual stages while params visual_datasets is []) expands to no stage
     for name in stages:
+        if not any(k == name or k.startswith(name + "@") for k in expanded):
+            assert name.endswith("_visual"), f"stage {name} expands to nothing"
+            continue
         assert any(k == name or k.startswith(name + "@") for k in lock["stages"]), f"stage {name} never ran"
+    assert set(expanded) <= set(lock["stages"]), sorted(set(expanded) - set(lock["stages"]))
     for st_name, st in lock["stages"].items():
         for out in st.get("outs", []):
             assert (work / out["path"]).exists(), f"{st_name}: declared output {out['path']} is missing"
@@ -92,6 +98,33 @@ def test_outputs_are_sane(mini_repo):
     stats = json.loads((work / "reports/dataset_stats.json").read_text())
     assert {"europvi", "nuscenes"} <= set(stats)
     assert any((work / "reports/tables").glob("*.md"))
+
+
+def test_every_run_is_in_mlflow_with_its_tags(mini_repo):
+    work, env = mini_repo
+    import mlflow
+
+    params = yaml.safe_load((work / "params.yaml").read_text())
+    client = mlflow.MlflowClient(tracking_uri=env["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name("pvi")
+    runs = client.search_runs([exp.experiment_id], max_results=5000)
+    by_key = {(r.data.tags["stage"], r.data.tags["mlflow.runName"]): r for r in runs}
+    tag_keys = {"dataset", "method", "run", "pp", "pv", "visual", "protocol", "seed", "git_commit", "data_hash", "params_hash"}
+    for ds in params["datasets"]:
+        for name, spec in params["runs"].items():
+            for stage in ("train", "evaluate"):
+                r = by_key.get((stage, f"{ds}/{name}"))
+                assert r is not None and r.info.status == "FINISHED", (stage, ds, name)
+                tags = r.data.tags
+                assert tag_keys <= set(tags), (stage, ds, name, sorted(tag_keys - set(tags)))
+                assert (tags["dataset"], tags["run"], tags["method"], tags["visual"]) == (ds, name, spec["method"], spec["visual"])
+                assert (tags["pp"], tags["pv"]) == (str(spec["pp"]).lower(), str(spec["pv"]).lower())
+                assert tags["seed"] == str(params["seed"]) and tags["protocol"] == params["protocol"]
+                assert len(tags["git_commit"]) == 40 and tags["data_hash"] != "unknown"
+            if spec["train"].get("epochs", params["train"]["epochs"]) > 0:  # trained runs log per-epoch terms
+                train = by_key[("train", f"{ds}/{name}")]
+                assert "train/loss" in train.data.metrics, (ds, name)
+                assert len(client.get_metric_history(train.info.run_id, "train/loss")) == params["train"]["epochs"]
 
 
 def test_second_repro_is_a_noop(mini_repo):
