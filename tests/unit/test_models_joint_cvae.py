@@ -156,15 +156,22 @@ def test_chain_is_causal_over_slots():
     torch.testing.assert_close(logvar_tf[valid], logvar_c[valid])
 
 
-def test_same_seed_same_weights_after_ten_steps_and_state_dict_round_trip():
-    b = batch_of()
-    a, c, other = (seeded(M, JTINY, True, True, seed=s) for s in (1, 1, 2))
+def check_same_seed_same_weights(build, b: Batch):
+    """``build(seed)`` models trained 10 steps on ``b``: the same seed gives the same weights,
+    another seed others.  Returns one of the trained models."""
+    a, c, other = (build(s) for s in (1, 1, 2))
     for m in (a, c, other):
         torch.manual_seed(7)
         train_steps(m, b, 10)
     for k, v in a.state_dict().items():
         torch.testing.assert_close(v, c.state_dict()[k], rtol=0, atol=0)
     assert any(not torch.equal(v, other.state_dict()[k]) for k, v in a.state_dict().items())
+    return a
+
+
+def test_same_seed_same_weights_after_ten_steps_and_state_dict_round_trip():
+    b = batch_of()
+    a = check_same_seed_same_weights(lambda s: seeded(M, JTINY, True, True, seed=s), b)
     buf = io.BytesIO()
     torch.save(a.state_dict(), buf)
     buf.seek(0)

@@ -17,8 +17,8 @@ from pvi.data.features import VisualFeatures
 from pvi.models import Batch, build_model
 from pvi.train.runs import load_split
 from synth_windows import splits_for, straight_windows
-from test_models_cvae import TINY, one_thread, overfit, samples, train_steps  # noqa: F401
-from test_models_joint_cvae import OTHER, PED, assert_moves, changed, moved
+from test_models_cvae import EGO, TINY, one_thread, overfit, samples  # noqa: F401
+from test_models_joint_cvae import OTHER, PED, assert_moves, changed, check_same_seed_same_weights, moved
 
 REPO = Path(__file__).resolve().parents[2]
 M = "joint_beta_cvae"
@@ -155,13 +155,13 @@ def test_the_targets_crop_and_bev_condition_its_prediction_missing_rows_do_not(d
 def test_pp_pv_flags_hold_with_visual_input(data):
     root, _, _ = data
     b = visual_batch(root)
-    b = dataclasses.replace(b, window_start=b.window_start)  # rows 0 (ego), PED, OTHER are window 0
+    assert int(b.cls[0]) == EGO and int(b.window_start[1]) > OTHER  # rows 0 (ego), PED, OTHER: window 0
     ego_moved, other_moved = moved(b, 0, (3.0, -4.0)), moved(b, OTHER, (3.0, -4.0))
     assert_moves(vmodel(True, True), b, ego_moved, expect=True)
     assert_moves(vmodel(True, False), b, ego_moved, expect=False)
     assert_moves(vmodel(False, True), b, other_moved, expect=False)
     assert_moves(vmodel(True, True), b, other_moved, expect=True)
-    assert PED == 1
+    assert PED < OTHER
 
 
 def test_overfits_eight_windows_and_same_seed_same_weights(tmp_path):
@@ -173,13 +173,7 @@ def test_overfits_eight_windows_and_same_seed_same_weights(tmp_path):
     assert b.n_windows == 8
     first, last = overfit(vmodel(), b, steps=150, lr=1e-2)
     assert last["loss"] < 0.5 * first["loss"] and last["ade"] < 0.5 * first["ade"]
-    a, c, other = vmodel(seed=1), vmodel(seed=1), vmodel(seed=2)
-    for m in (a, c, other):
-        torch.manual_seed(7)
-        train_steps(m, b, 10)
-    for k, v in a.state_dict().items():
-        torch.testing.assert_close(v, c.state_dict()[k], rtol=0, atol=0)
-    assert any(not torch.equal(v, other.state_dict()[k]) for k, v in a.state_dict().items())
+    check_same_seed_same_weights(lambda s: vmodel(seed=s), b)
 
 
 # -- the stage scripts with --features ----------------------------------------------------------

@@ -256,7 +256,7 @@ def _setup_distributed(model: Predictor, opt: Optimizers | None, train_w: Window
     wd = world()
     if wd.world_size == 1:
         return None
-    check_shardable(train_w.n_windows, cfg.batch_size, wd.world_size)
+    check_shardable(windows_per_epoch(train_w, cfg), cfg.batch_size, wd.world_size)
     if opt is None:  # nothing to synchronise (e.g. the CV baselines)
         return _Distributed(wd, None, None)
     if hasattr(model, "training_step"):
