@@ -156,7 +156,7 @@ stages:
       python pipeline/train.py --dataset ${item.dataset} --run ${item.run}
       --windows data/processed/${item.dataset}/windows
       --splits data/processed/${item.dataset}/splits.parquet
-      --out models/${item.dataset}/${item.run}
+      --out models/${item.dataset}/${item.run} --checkpoints checkpoints/${item.dataset}/${item.run}
     deps:
       - pipeline/train.py
       - src/pvi/models
@@ -199,6 +199,66 @@ stages:
       - reports/metrics/${item.dataset}/${item.run}.json:
           cache: false
 
+
+  # Runs with camera / lidar input (params visual_runs) on visual_datasets only: the same scripts
+  # with --features, the render stage's output.  visual_datasets is [] until the render stage
+  # exists (no stage is generated then); see README "Training budget".
+  train_visual:
+    matrix:
+      dataset: ${visual_datasets}
+      run: ${visual_runs}
+    cmd: >-
+      python pipeline/train.py --dataset ${item.dataset} --run ${item.run}
+      --windows data/processed/${item.dataset}/windows
+      --splits data/processed/${item.dataset}/splits.parquet
+      --features data/features/${item.dataset}
+      --out models/${item.dataset}/${item.run} --checkpoints checkpoints/${item.dataset}/${item.run}
+    deps:
+      - pipeline/train.py
+      - src/pvi/models
+      - src/pvi/train
+      - src/pvi/metrics
+      - src/pvi/data/features.py
+      - data/processed/${item.dataset}/windows
+      - data/processed/${item.dataset}/splits.parquet
+      - data/features/${item.dataset}
+    params:
+      - seed
+      - protocol
+      - train
+      - visual_runs.${item.run}
+    outs:
+      - models/${item.dataset}/${item.run}
+
+  evaluate_visual:
+    matrix:
+      dataset: ${visual_datasets}
+      run: ${visual_runs}
+    cmd: >-
+      python pipeline/evaluate.py --dataset ${item.dataset} --run ${item.run}
+      --model models/${item.dataset}/${item.run}
+      --windows data/processed/${item.dataset}/windows
+      --splits data/processed/${item.dataset}/splits.parquet
+      --features data/features/${item.dataset}
+      --out reports/metrics/${item.dataset}/${item.run}.json
+    deps:
+      - pipeline/evaluate.py
+      - src/pvi/metrics
+      - src/pvi/models
+      - src/pvi/train
+      - src/pvi/data/features.py
+      - models/${item.dataset}/${item.run}
+      - data/processed/${item.dataset}/windows
+      - data/processed/${item.dataset}/splits.parquet
+      - data/features/${item.dataset}
+    params:
+      - seed
+      - protocol
+      - evaluate
+      - visual_runs.${item.run}
+    metrics:
+      - reports/metrics/${item.dataset}/${item.run}.json:
+          cache: false
 
   # ---- experiments (issue 5, section 2; README "Experiments") ----
   resample:            # Euro-PVI at the nuScenes frame rate (2 Hz)
@@ -265,7 +325,7 @@ stages:
       python pipeline/train.py --dataset ${item.train_set} --run ${item.run}
       --windows data/processed/experiments/train-${item.train_set}/windows
       --splits data/processed/experiments/train-${item.train_set}/splits.parquet
-      --out models/joint/${item.train_set}/${item.run}
+      --out models/joint/${item.train_set}/${item.run} --checkpoints checkpoints/joint/${item.train_set}/${item.run}
     deps:
       - pipeline/train.py
       - src/pvi/models
@@ -359,6 +419,8 @@ stages:
       - seed
       - protocol
       - runs
+      - visual_runs
+      - visual_datasets
       - evaluate
       - report
     outs:

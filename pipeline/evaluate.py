@@ -3,7 +3,8 @@
     python pipeline/evaluate.py --dataset D --run R --model models/D/R --windows DIR --splits FILE \
         --out reports/metrics/D/R.json
 
-Params: seed, protocol, evaluate, runs.R.  Writes the metrics JSON (DVC metrics) and logs an MLflow
+Params: seed, protocol, evaluate, runs.R (or visual_runs.R, with --features DIR: the render stage's
+folder).  Writes the metrics JSON (DVC metrics) and logs an MLflow
 run <D>/<method>[+variant] (stage evaluate) with the metrics and the JSON as an artifact.
 
 Transfer / joint experiments (README "Experiments"): the model trained on D evaluated on another
@@ -38,11 +39,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="metrics JSON")
     ap.add_argument("--experiment", default="in_domain", help="MLflow tag experiment: in_domain | transfer | joint")
     ap.add_argument("--eval-dataset", help="dataset of --windows when it is not --dataset (tag eval_dataset)")
+    ap.add_argument("--features", help="the render stage's features folder (runs with visual input only)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out, load_params(),
-                     experiment=args.experiment, eval_dataset=args.eval_dataset)
+                     experiment=args.experiment, eval_dataset=args.eval_dataset,
+                     features_dir=args.features)
     except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback
         log.error("%s", exc)
         return 1

@@ -4,7 +4,7 @@
         --interim data/interim --processed data/processed --tables reports/tables \
         --figures reports/figures/report --plots reports/plots --report reports/REPORT.md
 
-Params: datasets, seed, protocol, runs, evaluate, report.  Writes (README, "Report"):
+Params: datasets, seed, protocol, runs, visual_runs, visual_datasets, evaluate, report.  Writes (README, "Report"):
 <tables>/results.{md,csv,tex} (every run), table1|table2|table3|table4|appendix_*.{md,tex,csv} (the
 paper's layout; markdown cells "ours (paper)"), <figures>/*.png (Fig. 2, Fig. 6, qualitative,
 training curves), <plots>/error_vs_distance.csv and <plots>/training/<dataset>_<run>.csv (dvc plots)
@@ -58,9 +58,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         params = load_params()
         datasets = list(params["datasets"])
-        runs = list(params["runs"])
+        visual_runs, visual_datasets = list(params.get("visual_runs") or {}), list(params.get("visual_datasets") or [])
+        runs = list(params["runs"]) + visual_runs
         horizons, n = params["evaluate"]["horizons_s"], max(params["evaluate"]["n_samples"])
-        in_domain = collect_results(args.metrics, runs, datasets)
+        in_domain = collect_results(args.metrics, list(params["runs"]), datasets)
+        if visual_runs and visual_datasets:  # camera / lidar runs exist on visual_datasets only
+            in_domain = pd.concat([in_domain, collect_results(args.metrics, visual_runs, visual_datasets)],
+                                  ignore_index=True)
         written = write_results(results_table(in_domain, runs, horizons, n), args.tables, horizons, n)
         experiments = collect_experiments(args.metrics)
         long = pd.concat([in_domain, experiments], ignore_index=True) if len(experiments) else in_domain

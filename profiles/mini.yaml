@@ -10,7 +10,11 @@ simulate.europvi.sensors.camera.height: 403
 simulate.europvi.sensors.lidar.azimuth_step_deg: 2.0
 simulate.nuscenes.sensors.scenes_per_split: 1
 simulate.nuscenes.sensors.lidar.azimuth_step_deg: 2.0
-# Transfer / joint experiments on the runs this branch has (the models branch adds tpp_*/jbcvae_*;
-# after it lands these may name them: their mini training is then part of the regression check).
+# Transfer / joint experiments on the cheap sampled constant-velocity run only (the mini check
+# exercises every code path of those stages; the learned runs are covered in-domain).
 transfer.runs: [cv_sampled]
 joint.runs: [cv_sampled]
+train.epochs: 2                # every run trains, on a tiny budget
+train.windows_per_epoch: 32
+train.val_max_windows: 16
+train.val_n_samples: 5
