@@ -59,10 +59,14 @@ def main(argv: list[str] | None = None) -> int:
         params = load_params()
         datasets = list(params["datasets"])
         visual_runs, visual_datasets = list(params.get("visual_runs") or {}), list(params.get("visual_datasets") or [])
-        runs = list(params["runs"]) + visual_runs
         horizons, n = params["evaluate"]["horizons_s"], max(params["evaluate"]["n_samples"])
         in_domain = collect_results(args.metrics, list(params["runs"]), datasets)
-        if visual_runs and visual_datasets:  # camera / lidar runs exist on visual_datasets only
+        visual_present = [f"{d}/{r}" for d in visual_datasets for r in visual_runs
+                          if (Path(args.metrics) / d / f"{r}.json").exists()]
+        if visual_runs and visual_datasets and not visual_present:
+            log.warning("no metrics of visual_runs %s on %s: camera/lidar rows are n/a", visual_runs, visual_datasets)
+        runs = list(params["runs"]) + [r for r in visual_runs if any(p.endswith(f"/{r}") for p in visual_present)]
+        if visual_present:  # camera / lidar runs exist on visual_datasets only
             in_domain = pd.concat([in_domain, collect_results(args.metrics, visual_runs, visual_datasets)],
                                   ignore_index=True)
         written = write_results(results_table(in_domain, runs, horizons, n), args.tables, horizons, n)
