@@ -15,7 +15,7 @@ from pvi.report import figures as fig
 from pvi.report.claims import FAILS, HOLDS, NOT_EVALUATED, ClaimConfig, check_claims
 from pvi.report.document import write_report
 from pvi.report.paper import paper_numbers, paper_table, table1, to_markdown_pairs, write_paper_table, write_table1
-from pvi.report.results import collect_experiments, collect_other_protocol, collect_results
+from pvi.report.results import collect_experiments, collect_other_protocol, collect_results, identity_from_name
 from pvi.train import tracking
 
 CFG = ClaimConfig(metric="fde_3s_n20", flat_max_rel_range=0.25, min_bin_targets=5)
@@ -97,7 +97,8 @@ def store(tmp_path_factory):
               train_dataset="nuscenes", run="tpp_pppv", method="trajectron_pp", pp=True, pv=True, visual="none",
               protocol="leak_free", data_hash="dt", params_hash="pt")
     # joint: two evaluations of one run trained on different sets share data and params hashes;
-    # the JSON's train_dataset / run fields tell them apart
+    # the file names (as dvc.yaml writes them) tell them apart: the evaluate stage's JSON has no
+    # train_dataset / run fields
     (metrics_dir / "joint").mkdir()
     for train_set, base in (("nuscenes", 0.31), ("nuscenes+europvi", 0.30)):
         j = _metrics(base)
@@ -105,7 +106,7 @@ def store(tmp_path_factory):
                   run="jbcvae_pp", method="joint_beta_cvae", pp=True, pv=False, visual="none", protocol="leak_free",
                   data_hash="dj", params_hash="pj")
         (metrics_dir / "joint" / f"{train_set}-jbcvae_pp.json").write_text(json.dumps(
-            {**j, "data_hash": "dj", "params_hash": "pj", "train_dataset": train_set, "run": "jbcvae_pp"}))
+            {**j, "data_hash": "dj", "params_hash": "pj"}))
     (metrics_dir / "transfer").mkdir()
     (metrics_dir / "transfer" / "tpp_pppv.json").write_text(json.dumps({**t, "data_hash": "dt", "params_hash": "pt"}))
     yield metrics_dir, client
@@ -117,6 +118,20 @@ def long(store):
     metrics_dir, _ = store
     in_domain = collect_results(metrics_dir, list(RUNS), ["europvi", "nuscenes"])
     return pd.concat([in_domain, collect_experiments(metrics_dir)], ignore_index=True)
+
+
+def test_experiment_identity_from_file_names():
+    assert identity_from_name("joint", "nuscenes+europvi-jbcvae_pp") == {"train_dataset": "nuscenes+europvi", "run": "jbcvae_pp"}
+    assert identity_from_name("joint", "nuscenes-jbcvae_pppv") == {"train_dataset": "nuscenes", "run": "jbcvae_pppv"}
+    assert identity_from_name("joint", "nodash") == {}
+    assert identity_from_name("transfer", "tpp_pppv") == {"run": "tpp_pppv"}
+
+
+def test_joint_evaluations_with_equal_hashes_are_told_apart(long):
+    joint = long[long["metric"] == "test/fde_3s_n20"]
+    joint = joint[joint["run"] == "jbcvae_pp"]
+    values = sorted(joint[joint["dataset"] == "nuscenes"]["value"].round(6).tolist())
+    assert values == [0.14, 0.30, 0.31]  # in-domain, trained on nuScenes + Euro-PVI, on nuScenes
 
 
 def test_collect_reads_in_domain_and_transfer(long):

@@ -34,6 +34,19 @@ EXPERIMENTS = ("transfer", "joint")  # reports/metrics/<experiment>/*.json
 IDENTITY_FIELDS = ("train_dataset", "run")
 
 
+def identity_from_name(experiment: str, stem: str) -> dict[str, str]:
+    """Tags ``train_dataset`` / ``run`` of an experiment metrics file from its name, as dvc.yaml names
+    them: ``joint/<train set>-<run>.json`` (set names hold no ``-``), ``transfer/<run>.json`` (trained
+    on nuScenes).  The evaluate stage does not write these fields into the JSON yet; fields the JSON
+    does hold take precedence."""
+    if experiment == "joint":
+        train_set, sep, run = stem.rpartition("-")
+        return {"train_dataset": train_set, "run": run} if sep and train_set and run else {}
+    if experiment == "transfer":
+        return {"run": stem}
+    return {}
+
+
 def read_metrics_json(path: Path) -> dict:
     try:
         data = json.loads(path.read_text())
@@ -101,6 +114,7 @@ def collect_experiments(metrics_dir: str | Path) -> pd.DataFrame:
             data = read_metrics_json(path)
             tags = {"stage": "evaluate", "experiment": experiment,
                     "data_hash": data["data_hash"], "params_hash": data["params_hash"]}
+            tags.update(identity_from_name(experiment, path.stem))
             tags.update({k: data[k] for k in IDENTITY_FIELDS if isinstance(data.get(k), str)})
             found = tracking.find_latest_run(experiment_id, tags)
             if found is None:
