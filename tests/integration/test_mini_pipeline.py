@@ -44,8 +44,10 @@ def test_every_declared_output_exists(mini_repo):
             continue
         assert any(k == name or k.startswith(name + "@") for k in lock["stages"]), f"stage {name} never ran"
     assert set(expanded) <= set(lock["stages"]), sorted(set(expanded) - set(lock["stages"]))
-    for st_name, st in lock["stages"].items():
-        for out in st.get("outs", []):
+    # dvc.lock may also keep entries of stages this profile does not expand to (the committed lock is
+    # the default profile's, e.g. evaluate_transfer@tpp_pp): only the profile's stages must have outputs
+    for st_name in expanded:
+        for out in lock["stages"][st_name].get("outs", []):
             assert (work / out["path"]).exists(), f"{st_name}: declared output {out['path']} is missing"
 
 
@@ -77,7 +79,12 @@ def test_every_run_is_in_mlflow_with_its_tags(mini_repo):
     client = mlflow.MlflowClient(tracking_uri=env["MLFLOW_TRACKING_URI"])
     exp = client.get_experiment_by_name("pvi")
     runs = client.search_runs([exp.experiment_id], max_results=5000)
-    by_key = {(r.data.tags["stage"], r.data.tags["mlflow.runName"]): r for r in runs}
+    # in-domain evaluate runs by (dataset, run key) (names are <dataset>/<method>[+variant], README);
+    # the train run is the one the evaluate run names (a joint train run may share dataset and run tags)
+    evals = {f"{r.data.tags['dataset']}/{r.data.tags['run']}": r for r in runs
+             if r.data.tags["stage"] == "evaluate" and r.data.tags.get("experiment") == "in_domain"}
+    by_key = {("evaluate", k): r for k, r in evals.items()}
+    by_key |= {("train", k): client.get_run(r.data.tags["train_run_id"]) for k, r in evals.items()}
     tag_keys = {"dataset", "method", "run", "pp", "pv", "visual", "protocol", "seed", "git_commit", "data_hash", "params_hash"}
     for ds in params["datasets"]:
         for name, spec in params["runs"].items():
