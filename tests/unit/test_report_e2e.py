@@ -61,7 +61,9 @@ def test_figures_and_dvc_plots(mini_run_session):
 
     mini_run.run(["dvc", "plots", "show", "-o", str(work / "dvc_plots")], work, mini_run_session.env)
     html = (work / "dvc_plots/index.html").read_text()
-    assert html.count("Training curves (train loss, selection val FDE) per run") == len(curves)
+    # dvc draws one plot per curve file with data (runs without training, cv / cv_sampled, have none)
+    with_data = [c for c in curves if len(pd.read_csv(c))]
+    assert html.count("Training curves (train loss, selection val FDE) per run") == len(with_data)
     assert "vegaEmbed('#error_vs_distance'" in html
     if len(evd):  # runs of Joint-beta-cVAE / beta-cVAE exist (not in the plain mini profile): a drawn plot
         assert "Fig. 6 -- Best-of-20 FDE at 3 s vs closest approach to the ego" in html
