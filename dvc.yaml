@@ -1,6 +1,7 @@
 # The pipeline: raw logs -> normalised tables -> windows + splits -> models -> metrics -> report.
 # One stage = one script in pipeline/ (itself a dep); every path is named once, here, and passed on
-# the command line.  `dvc dag` draws it.
+# the command line (paths a user sets, datasets.<ds>.raw, in double quotes: they may hold spaces).
+# `dvc dag` draws it.
 stages:
   simulate:
     matrix:
@@ -26,7 +27,7 @@ stages:
     foreach: ${datasets}
     do:
       cmd: >-
-        python pipeline/ingest.py --dataset ${key} --raw ${item.raw} --out data/interim/${key}
+        python pipeline/ingest.py --dataset ${key} --raw "${item.raw}" --out data/interim/${key}
       deps:
         - pipeline/ingest.py
         - src/pvi/formats
@@ -57,6 +58,8 @@ stages:
       - extract.protocols
       - extract.keep_classes
       - extract.dt_rel_tolerance
+      - extract.clock_tolerance_steps
+      - extract.position_resolution_m
     outs:
       - data/processed/${item.dataset}/windows
 
@@ -83,7 +86,7 @@ stages:
     do:
       cmd: >-
         python pipeline/render.py --dataset ${key} --windows data/processed/${key}/windows
-        --interim data/interim/${key} --raw ${item.raw} --out data/features/${key}
+        --interim data/interim/${key} --raw "${item.raw}" --out data/features/${key}
       deps:
         - pipeline/render.py
         - src/pvi/sensors
@@ -107,7 +110,7 @@ stages:
   sensor_samples:                              # contact sheet (same script, --sheet)
     cmd: >-
       python pipeline/render.py --sheet --dataset europvi --windows data/processed/europvi/windows
-      --interim data/interim/europvi --raw ${datasets.europvi.raw} --features data/features/europvi
+      --interim data/interim/europvi --raw "${datasets.europvi.raw}" --features data/features/europvi
       --splits data/processed/europvi/splits.parquet --out reports/figures/sensor_samples.png
     deps:
       - pipeline/render.py
@@ -295,6 +298,8 @@ stages:
         - extract.protocols
         - extract.keep_classes
         - extract.dt_rel_tolerance
+        - extract.clock_tolerance_steps
+        - extract.position_resolution_m
       outs:
         - data/processed/experiments/${key}/windows
 

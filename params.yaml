@@ -18,6 +18,8 @@ datasets:
     raw: data/raw/nuscenes  # the dataroot (holds v1.0-*/, samples/, maps/)
     version: v1.0-trainval  # v1.0-mini | v1.0-trainval
     json_chunk_mb: 16       # JSON parsed at once per table (bounds ingest's peak memory)
+    category_map: {}        # your category name -> official nuScenes name, for renamed categories
+                            # (e.g. {pedestrian.adult: human.pedestrian.adult}); unknown ones are reported
 
 seed: 20210619
 
@@ -345,8 +347,22 @@ simulate:
       keyframe_jitter_us: 0
 
 ingest:
-  strict: false          # true: any quarantine row fails the stage
+  strict: false          # true: any quarantine row of severity `defect` fails the stage (`info` rows:
+                         # frame / track gaps, jittered steps, absent sensor files, never fail it)
   frame_step_tolerance: 0.3   # a frame step further than this (x dt) from a whole number is reported
+  sequence_dt_tolerance: 0.02 # a sequence whose measured frame step differs from the dataset's median
+                              # step by more than this (relative) is on another clock (time unit, frame
+                              # rate): dropped and named (keep it <= extract.dt_rel_tolerance)
+  position_resolution_m: 0.001  # coordinates must be representable to this in float64 (|x| < 2^43 m
+                                # at 1 mm); larger ones (1e39 and the like) are dropped rows
+  max_range_m: 1000.0    # a row further than this from its frame's ego (no ego: from its sequence's
+                         # median position) is dropped: lidar sees ~100 m, real tracks stay far inside
+  max_speed_mps:         # a step faster than this is an implausible jump: a lone outlier row is dropped,
+    ped: 15.0            # otherwise the track is cut there (rows after it: instance <id>#1, ...);
+    bike: 30.0           # ego jumps are only reported.  Generous: a sprint is ~10 m/s, annotation
+    vehicle: 80.0        # noise at 2 Hz a few m/s
+    other: 80.0
+    ego: 80.0
   max_rows_printed: 50   # quarantine rows listed on the terminal (all are in quarantine.csv)
   # Reader options of formats that are not (yet) in `datasets` (adding datasets.ethucy with raw:
   # would add its DVC stages; keys given there override these).
@@ -376,11 +392,21 @@ extract:
   protocols: [leak_free, paper]
   keep_classes: [ego, ped, bike]   # classes that enter windows (vehicles / other are left out)
   dt_rel_tolerance: 0.02           # sequences' measured dt may differ this much (relative) from their median
+  clock_tolerance_steps: 0.05      # real clocks: a duration (horizon, transfer / joint frame step over the
+                                   # predicted horizon) within this fraction of a step of a whole number of
+                                   # the windows' measured steps is that number (3 s at 10 Hz with 0.04 %
+                                   # drift is 0.012 steps off); < 0.5 keeps the rounding unambiguous
+  position_resolution_m: 0.001     # windows hold float32 offsets from a per-window float64 origin; an
+                                   # offset float32 cannot hold to this is an error naming the agent
 
 split:
   nuscenes_val_fraction: 0.15   # of the official train scenes, held out for model selection
   europvi_require_all_val_ids: true   # error if an official val id is not a valtest sequence
   ethucy_test_scene: eth        # held-out scene of the leave-one-out protocol (eth|hotel|univ|zara1|zara2)
+  split_file: null              # your own split file: CSV `sequence,split` (or JSON {sequence: split});
+                                # assigns the sequences it lists (e.g. scenes outside nuScenes' official
+                                # lists), the dataset's rule splits the rest.  DVC tracks this path, not
+                                # the file's content: after editing the file, `dvc repro -f split@<ds>`
 
 stats:
   accel_smooth_s: 0.5           # centred moving average before differentiating (Fig. 3 right)

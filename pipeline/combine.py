@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
 import sys
 from pathlib import Path
 
+from pvi.data.schema import atomic_output, check_output
 from pvi.data.windows import Windows
 from pvi.experiments.combine import combine_splits, combine_windows
 from pvi.train.runs import read_splits
@@ -29,15 +29,15 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     try:
+        check_output(args.out, "folder")
         windows = combine_windows({name: Windows.load(w) for name, w, _ in args.part})
         splits = combine_splits({name: read_splits(s) for name, _, s in args.part})
     except (FileNotFoundError, KeyError, ValueError) as e:
         log.error("%s", e)
         return 1
-    if args.out.exists():
-        shutil.rmtree(args.out)
-    windows.save(args.out / "windows")
-    splits.to_parquet(args.out / "splits.parquet", index=False)
+    with atomic_output(args.out) as tmp:  # whole or not at all
+        windows.save(tmp / "windows")
+        splits.to_parquet(tmp / "splits.parquet", index=False)
     log.info("wrote %s: %d windows, %d targets from %s", args.out, windows.n_windows, int(windows.is_target.sum()),
              ", ".join(name for name, _, _ in args.part))
     return 0

@@ -4,11 +4,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import shutil
 import sys
 from pathlib import Path
 
 from pvi.data.extract import ExtractConfig, extract_windows
+from pvi.data.schema import atomic_output, check_output
 from pvi.data.tracks import read_interim
 from pvi.params import load_params
 
@@ -26,24 +26,27 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
 
     params = load_params()
-    if args.params_section:
-        section = params
-        for key in args.params_section.split("."):
-            section = section[key]
-        params["extract"] = {**params["extract"], args.dataset: section}
-    cfg = ExtractConfig.from_params(params, args.dataset)
     try:
+        if args.params_section:
+            section = params
+            for key in args.params_section.split("."):
+                section = section[key]
+            params["extract"] = {**params["extract"], args.dataset: section}
+        cfg = ExtractConfig.from_params(params, args.dataset)
+        check_output(args.out, "folder")
         tables = read_interim(args.interim)
         windows, summary = extract_windows(
             tables["sequences"], tables["frames"], tables["agents"], cfg, source=str(args.interim / "agents.parquet")
         )
-    except (FileNotFoundError, KeyError, ValueError) as e:
+    except KeyError as e:
+        log.error("params.yaml or interim tables: missing key %s", e)
+        return 1
+    except (FileNotFoundError, ValueError) as e:
         log.error("%s", e)
         return 1
-    if args.out.exists() and (args.out / "meta.json").exists():
-        shutil.rmtree(args.out)  # a previous windows folder: replace it whole (no stale feature files)
-    windows.save(args.out)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    with atomic_output(args.out) as tmp:  # replaces a previous windows folder whole, or leaves it as it was
+        windows.save(tmp)
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     log.info(
         "%s: wrote %d windows, %d agent rows, %d targets (%s) to %s; dropped %d of %d candidate windows without a target",
         args.dataset, summary["n_windows"], summary["n_agent_rows"], summary["n_targets"],

@@ -15,6 +15,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from pvi.data.schema import atomic_output, check_output
 from pvi.data.tracks import INTERIM_TABLES, read_interim
 from pvi.experiments.resample import resample_interim
 from pvi.params import load_params
@@ -31,21 +32,21 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     cfg = load_params()["transfer"]["resample"]
     try:
+        check_output(args.out, "folder")
         tables = read_interim(args.interim)
         out, summary = resample_interim(tables, float(cfg["target_dt_s"]), float(cfg["rel_tolerance"]),
                                         source=str(args.interim))
     except (FileNotFoundError, KeyError, ValueError) as e:
         log.error("%s", e)
         return 1
-    if args.out.exists():
-        shutil.rmtree(args.out)
-    args.out.mkdir(parents=True)
-    for path in sorted(args.interim.iterdir()):
-        if path.is_file() and path.stem not in INTERIM_TABLES:
-            shutil.copy2(path, args.out / path.name)
-    for name in INTERIM_TABLES:
-        out[name].to_parquet(args.out / f"{name}.parquet", index=False)
-    (args.out / SUMMARY_FILE).write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    with atomic_output(args.out) as tmp:  # whole or not at all
+        tmp.mkdir()
+        for path in sorted(args.interim.iterdir()):
+            if path.is_file() and path.stem not in INTERIM_TABLES:
+                shutil.copy2(path, tmp / path.name)
+        for name in INTERIM_TABLES:
+            out[name].to_parquet(tmp / f"{name}.parquet", index=False)
+        (tmp / SUMMARY_FILE).write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     log.info("wrote %s: dt %s s (x%s), kept %d of %d frames and %d of %d agent rows", args.out,
              summary["target_dt"], summary["factors"], summary["frames_kept"], summary["frames_in"],
              summary["agent_rows_kept"], summary["agent_rows_in"])

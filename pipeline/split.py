@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from pvi.data.schema import atomic_output, check_output
 from pvi.data.splits import make_splits
 from pvi.params import load_params
 
@@ -23,14 +24,15 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     src = args.interim / "sequences.parquet"
     try:
+        check_output(args.out, "file")
         if not src.exists():
             raise FileNotFoundError(f"{src}: interim table missing (run the ingest stage)")
         table, info = make_splits(args.dataset, pd.read_parquet(src), load_params(), source=str(src))
     except (FileNotFoundError, KeyError, ValueError) as e:
         log.error("%s", e)
         return 1
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    table.to_parquet(args.out, index=False)
+    with atomic_output(args.out) as tmp:
+        table.to_parquet(tmp, index=False)
     log.info("%s: wrote %s (%d sequences): %s", args.dataset, args.out, len(table), info)
     return 0
 

@@ -71,8 +71,12 @@ def test_window_layout_and_order():
     assert summary["agent_rows_excluded_by_class"] == {"vehicle": 20}
     # hist of ped "3" in window at t=7: frames 5, 6, 7
     r = w.window_start[3] + 2
-    np.testing.assert_allclose(w.hist[r], line([5, 6, 7], (1.0, 0.5), (2.0, 3.0)), rtol=1e-6)
-    np.testing.assert_allclose(w.fut[r], line([8, 9, 10, 11], (1.0, 0.5), (2.0, 3.0)), rtol=1e-6)
+    np.testing.assert_allclose(w.world_hist()[r], line([5, 6, 7], (1.0, 0.5), (2.0, 3.0)), rtol=1e-6)
+    np.testing.assert_allclose(w.world_fut()[r], line([8, 9, 10, 11], (1.0, 0.5), (2.0, 3.0)), rtol=1e-6)
+    # stored relative to the window's origin: the ego's position at t (the window's first row)
+    np.testing.assert_array_equal(w.origin[3], w.world_hist()[w.window_start[3], -1])
+    np.testing.assert_allclose(w.hist[r], line([5, 6, 7], (1.0, 0.5), (2.0, 3.0)) - w.origin[3], atol=1e-6)
+    np.testing.assert_array_equal(w.hist[w.window_start[3], -1], [0.0, 0.0])
     assert w.hist.dtype == np.float32 and w.hist.shape == (w.n_agents, 3, 2) and w.fut.shape == (w.n_agents, 4, 2)
     assert w.windows["timestamp"].iloc[0] == 1_000_000 + 100_000
     assert w.dt == pytest.approx(DT)
@@ -214,7 +218,8 @@ def test_pipeline_script(tmp_path: Path, monkeypatch):
     for name, df in (("sequences", s), ("frames", f), ("agents", a)):
         df.to_parquet(interim / f"{name}.parquet", index=False)
     params = tmp_path / "params.yaml"
-    params.write_text("extract:\n  test: {obs_len: 3, pred_len: 4, min_obs: 2, stride: 2}\n  protocols: [leak_free]\n")
+    params.write_text("extract:\n  test: {obs_len: 3, pred_len: 4, min_obs: 2, stride: 2}\n  protocols: [leak_free]\n"
+                      "  clock_tolerance_steps: 0.05\n  position_resolution_m: 0.001\n")
     monkeypatch.chdir(tmp_path)
     assert stage.main(["--dataset", "test", "--interim", str(interim), "--out", str(tmp_path / "w")]) == 0
     w = Windows.load(tmp_path / "w")

@@ -14,6 +14,7 @@ import pytest
 
 from pvi.formats import READERS, build_reader, read_tables, write_tables
 from pvi.formats.common import (
+    SHARED_OPTIONS,
     IngestError,
     Quarantine,
     Tables,
@@ -133,11 +134,12 @@ def test_registry():
     assert sorted(READERS) == ["ethucy", "europvi", "nuscenes"]
     with pytest.raises(ValueError, match="unknown dataset format 'nusc'"):
         build_reader("nusc")
+    shared = {k: v for k, v in reader_options(PARAMS, "nuscenes").items() if k in SHARED_OPTIONS}
     with pytest.raises(ValueError, match=r"unknown option\(s\) \['verison'\]"):
-        build_reader("nuscenes", verison="v1.0-mini", version="v1.0-mini", json_chunk_mb=1,
-                     frame_step_tolerance=0.3)
+        build_reader("nuscenes", verison="v1.0-mini", version="v1.0-mini", json_chunk_mb=1, category_map={},
+                     **shared)
     with pytest.raises(ValueError, match=r"missing option\(s\) \['json_chunk_mb'\]"):
-        build_reader("nuscenes", version="v1.0-mini", frame_step_tolerance=0.3)
+        build_reader("nuscenes", version="v1.0-mini", category_map={}, **shared)
 
 
 def test_reader_options_from_params():
@@ -168,16 +170,24 @@ def test_summary_counts():
     t = build_reader("ethucy", **reader_options(PARAMS, "ethucy")).read(FIX / "ethucy")
     s = summarise(t)
     assert s["tracks_per_class"] == {"ped": 3} and s["sequences"] == 2
-    assert s["quarantine_by_reason"] == {"kept / frame gap": 1, "kept / track gap": 1}
+    assert s["quarantine_by_reason"] == {"info / kept / frame gap": 1, "info / kept / track gap": 1}
+    assert s["quarantine_defects"] == 0 and s["quarantine_rows"] == 2
 
 
 # ---- the stage ----------------------------------------------------------------------------------
 def test_main_strict_and_errors(tmp_path, capsys):
     assert main("ethucy", str(FIX / "ethucy"), str(tmp_path / "o1"), PARAMS, strict=False) == 0
     assert "tracks per class" in capsys.readouterr().out
-    assert main("ethucy", str(FIX / "ethucy"), str(tmp_path / "o2"), PARAMS, strict=True) == 1
+    # strict fails on defects only: the fixture's frame gap and track gap are info rows
+    assert main("ethucy", str(FIX / "ethucy"), str(tmp_path / "o2"), PARAMS, strict=True) == 0
+    bad = tmp_path / "bad_eth"
+    shutil.copytree(FIX / "ethucy", bad)
+    with open(bad / "zara1" / "test" / "crowds_zara01.txt", "a") as f:
+        f.write("90\t1\tnan\t2.0\n")  # a NaN position: a defect (dropped row)
+    assert main("ethucy", str(bad), str(tmp_path / "o2b"), PARAMS, strict=True) == 1
     err = capsys.readouterr().err
-    assert "strict mode: 2 quarantine row(s)" in err and "track gap" in err
+    assert "strict mode: 1 quarantine row(s) of severity defect (2 info rows do not count)" in err
+    assert "non-finite position" in err and "track gap" not in err
     assert main("europvi", str(FIX / "europvi" / "basic"), str(tmp_path / "o3"), PARAMS, strict=True) == 0
     (tmp_path / "sim").mkdir()
     (tmp_path / "sim" / "NOT_SIMULATED.txt").write_text("source is real\n")

@@ -55,7 +55,23 @@ def test_frame_period_override(tmp_path):
     (tmp_path / "biwi_hotel.txt").write_text("0 1 0 0\n10 1 0.5 0\n")
     t = reader(frame_period_overrides={"biwi_eth": 1 / 15}).read(tmp_path)
     np.testing.assert_allclose(t.sequences["dt"], [0.4, 0.4])  # 6 x 1/15 s and 10 x 0.04 s
-    assert reader().read(tmp_path).sequences["dt"].round(6).tolist() == [0.24, 0.4]
+    assert reader().read(tmp_path / "biwi_eth.txt").sequences["dt"].round(6).tolist() == [0.24]  # measured
+
+
+def test_file_on_another_frame_clock_is_dropped_and_named(tmp_path):
+    """The original ETH obsmat (ids step 6 at 15 fps) beside 0.4 s files, without its override: it
+    used to pass ingest and then block extraction of every file with an unnamed dt error."""
+    (tmp_path / "biwi_eth.txt").write_text("780 1 0 0\n786 1 0.5 0\n792 1 1.0 0\n")
+    (tmp_path / "biwi_hotel.txt").write_text("0 1 0 0\n10 1 0.5 0\n")
+    (tmp_path / "crowds_zara01.txt").write_text("0 1 0 0\n10 1 0.5 0\n20 1 1.0 0\n")
+    t = reader().read(tmp_path)
+    q = t.quarantine
+    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [
+        (str(tmp_path / "biwi_eth.txt"), "frame", "biwi_eth", "dropped_sequence")]
+    assert "0.24 s" in q["reason"].iloc[0] and "frame_period_overrides" in q["reason"].iloc[0]
+    assert t.sequences["sequence"].tolist() == ["biwi_hotel", "crowds_zara01"]  # the good files intact
+    assert len(t.frames) == 5 and len(t.agents) == 5 and t.agents["sequence"].nunique() == 2
+    np.testing.assert_allclose(t.sequences["dt"], 0.4)
 
 
 def test_not_numbers_is_an_error(tmp_path):

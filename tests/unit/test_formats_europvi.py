@@ -226,14 +226,22 @@ def test_corrupt_pose_file(tmp_path):
     pose = tmp_path / "sensors" / "train" / "0" / "pose.json"
     pose.parent.mkdir(parents=True)
     pose.write_text('{"frame": "vehicle", "poses": {}}')
-    with pytest.raises(IngestError, match=r"pose\.json: field 'frame'.*'world'"):
-        reader().read(tmp_path)
+    t = reader().read(tmp_path)  # one unusable pose file no longer stops the dataset
+    q = t.quarantine
+    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [(str(pose), "frame", "train/0", "kept")]
+    assert "unreadable pose file" in q["reason"].iloc[0] and "field 'frame'" in q["reason"].iloc[0] \
+        and "'world'" in q["reason"].iloc[0]
+    assert t.frames.loc[t.frames["sequence"] == "train/0", "ego_yaw"].isna().all()
+    clean = reader().read(FIX / "basic")
+    assert t.sequences["sequence"].tolist() == clean.sequences["sequence"].tolist()
+    assert len(t.agents) == len(clean.agents) and len(t.frames) == len(clean.frames)
 
 
 def test_empty_and_single_frame_sequences(tmp_path):
     train = doc("train")
     train["seq_ts_dict"]["7"] = []
-    train["seq_ts_dict"]["8"] = [str(T0)]  # one frame: dt from the rest of the dataset
+    train["seq_ts_dict"]["8"] = [str(T0 + 10**9)]  # one frame (its own): dt from the rest of the dataset
+    train["ts_anno_dict"][str(T0 + 10**9)] = {"annotations": [{"inst_id": 0, "pos": [0.0, 0.0], "class": "ego"}]}
     t = reader().read(write(tmp_path, train))
     assert rows(t, "dropped_sequence") == [("seq_ts_dict/7", "train/7")]
     assert rows(t, "kept") == [("seq_ts_dict", "train/8")]

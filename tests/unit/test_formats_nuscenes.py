@@ -231,7 +231,10 @@ def test_tiny_chunks_give_the_same_tables(tmp_path, base):
 def test_unknown_scene_name_is_unknown_split(tmp_path, base):
     base["scene"][0]["name"] = "my-own-scene"
     t = reader().read(write_scene(tmp_path, base))
-    assert t.sequences["source_split"].tolist() == ["unknown"] and len(t.quarantine) == 0
+    assert t.sequences["source_split"].tolist() == ["unknown"]
+    q = t.quarantine  # one info row naming the scene and how to assign it; nothing dropped
+    assert list(zip(q["field"], q["record"], q["action"], q["severity"])) == [("name", "my-own-scene", "kept", "info")]
+    assert "split.split_file" in q["reason"].iloc[0]
 
 
 def test_official_splits_and_classes():

@@ -9,6 +9,17 @@ masked where absent (never interpolated).  Targets are pedestrians / bicyclists 
 future and at least ``min_obs`` contiguous observed steps ending at ``t``.  Windows without a
 target are dropped and counted.
 
+Positions are stored as float32 offsets from a per-window origin (float64: the position at ``t``
+of the window's first agent row, the ego when present; see ``pvi.data.windows``), computed in
+float64 from the interim tables; an offset float32 cannot hold to ``position_resolution_m`` is an
+error naming the agent (ingest's ``max_range_m`` keeps real data far inside that bound).
+
+Clocks: one dataset has one frame step.  ``dt`` is the median of the sequences' measured steps;
+a sequence further than ``dt_rel_tolerance`` from it is an error naming the sequences (ingest
+already drops them, ``ingest.sequence_dt_tolerance``).  ``clock_tolerance_steps`` is recorded in
+the windows: a duration within that fraction of a step of a whole number of steps is that number
+(real keyframe periods are 0.499896 s, not 0.5 s).
+
 Derivative features per protocol (``Windows.feats``, float32 ``(A, obs_len, 2)``, 0 where masked),
 see ``pvi.data.tracks``:
   ``vel_leak_free`` / ``acc_leak_free``: backward differences of the observed steps only.
@@ -40,6 +51,8 @@ class ExtractConfig:
     keep_classes: tuple[str, ...] = ("ego", "ped", "bike")
     protocols: tuple[str, ...] = PROTOCOLS
     dt_rel_tolerance: float = 0.0  # allowed relative spread of the sequences' dt around their median
+    clock_tolerance_steps: float | None = None  # recorded in the windows (None: float noise only)
+    position_resolution_m: float = float("inf")  # float32 offsets must hold to this (inf: unchecked)
 
     def __post_init__(self) -> None:
         for name in ("obs_len", "pred_len", "min_obs", "stride"):
@@ -68,6 +81,8 @@ class ExtractConfig:
             keep_classes=tuple(ex.get("keep_classes", ("ego", "ped", "bike"))),
             protocols=tuple(ex.get("protocols", PROTOCOLS)),
             dt_rel_tolerance=float(ex.get("dt_rel_tolerance", 0.0)),
+            clock_tolerance_steps=float(ex["clock_tolerance_steps"]),
+            position_resolution_m=float(ex["position_resolution_m"]),
         )
 
 
@@ -141,10 +156,15 @@ def extract_windows(
     if len(dts) == 0:
         raise ValueError("sequences: table is empty, nothing to extract")
     dt = float(np.median(dts))  # the dataset's frame step; each sequence is differentiated at its own dt
-    if np.abs(dts / dt - 1).max() > cfg.dt_rel_tolerance:
+    off = np.abs(dts / dt - 1) > cfg.dt_rel_tolerance
+    if off.any():
+        names = sequences["sequence"].astype(str).to_numpy()[off]
         raise ValueError(
-            f"sequences: field 'dt' differs between sequences ({dts.min()} .. {dts.max()} s) by more than "
-            f"extract.dt_rel_tolerance={cfg.dt_rel_tolerance} of the median; one dataset needs one frame step"
+            f"sequences: field 'dt' of {int(off.sum())} sequence(s) differs from the median {dt:.6g} s by more "
+            f"than extract.dt_rel_tolerance={cfg.dt_rel_tolerance}: "
+            + ", ".join(f"{s!r} ({d:.6g} s)" for s, d in zip(names[:5], dts[off][:5]))
+            + ("" if off.sum() <= 5 else ", ...")
+            + "; one dataset needs one frame step (ingest.sequence_dt_tolerance drops such sequences)"
         )
     ca = interaction.closest_approach(agents)[["sequence", "instance", "closest_approach_m"]]
 
@@ -199,11 +219,14 @@ def extract_windows(
     ag = ag.rename(columns={"closest_approach_m": "closest_approach"}).drop(columns="sequence")
     ag["closest_approach"] = ag["closest_approach"].astype(np.float64)
 
+    origin = cat["hist"][window_start[:-1], -1].astype(np.float64)  # (W, 2): every agent is present at t
+    hist, fut = _offsets(cat["hist"], cat["hist_mask"], cat["fut"], cat["fut_mask"], origin, window_start,
+                         windows, ag, cfg)
     w = Windows(
         dt=dt,
-        hist=cat["hist"].astype(np.float32),
+        hist=hist,
         hist_mask=cat["hist_mask"].astype(bool),
-        fut=cat["fut"].astype(np.float32),
+        fut=fut,
         fut_mask=cat["fut_mask"].astype(bool),
         cls=np.array([CLASS_ID[c] for c in cat["cls_name"]], dtype=np.int8),
         is_target=cat["is_target"].astype(bool),
@@ -211,8 +234,10 @@ def extract_windows(
         windows=windows[["window", "sequence", "frame", "timestamp"]],
         agents=ag[["window", "instance", "cls", "dist_to_ego", "closest_approach"]],
         feats={k.split(":", 1)[1]: cat[k].astype(np.float32) for k in sorted(cat) if k.startswith("feat:")},
+        origin=origin,
+        clock_tolerance_steps=cfg.clock_tolerance_steps,
     )
-    max_abs = float(np.abs(cat["hist"]).max()) if len(cat["hist"]) else 0.0
+    max_abs = max(float(np.abs(hist).max(initial=0.0)), float(np.abs(fut).max(initial=0.0)))
     excluded = agents.loc[~agents["cls"].isin(cfg.keep_classes), "cls"].value_counts().sort_index()
     summary = {
         "n_sequences": int(n_seq),
@@ -225,6 +250,30 @@ def extract_windows(
         "agent_rows_excluded_by_class": {str(k): int(v) for k, v in excluded.items()},
         "dt": w.dt,
         "dt_range": [float(dts.min()), float(dts.max())],
-        "float32_resolution_m": float(np.spacing(np.float32(max_abs))),
+        "float32_resolution_m": float(np.spacing(np.float32(max_abs))),  # at the largest offset from an origin
+        "clock_tolerance_steps": cfg.clock_tolerance_steps,
     }
     return w, summary
+
+
+def _offsets(hist: np.ndarray, hist_m: np.ndarray, fut: np.ndarray, fut_m: np.ndarray, origin: np.ndarray,
+             window_start: np.ndarray, windows: pd.DataFrame, agents: pd.DataFrame, cfg: ExtractConfig
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """float32 ``hist`` / ``fut`` relative to their window's ``origin`` (0 where masked); a
+    ``ValueError`` naming the agent when float32 cannot hold an offset to ``position_resolution_m``."""
+    win_of = np.repeat(np.arange(len(origin)), np.diff(window_start))  # (A,)
+    out = []
+    for name, pos, m in (("hist", hist, hist_m), ("fut", fut, fut_m)):
+        rel = np.where(m[..., None], pos - origin[win_of][:, None], 0.0)  # (A, L, 2) float64
+        rel32 = rel.astype(np.float32)
+        err = np.abs(rel32.astype(np.float64) - rel).max(axis=(1, 2), initial=0.0)  # (A,)
+        if len(err) and err.max() > cfg.position_resolution_m:
+            a = int(np.argmax(err))
+            w = windows.iloc[int(win_of[a])]
+            raise ValueError(
+                f"windows: field {name!r}: agent {agents['instance'].iat[a]!r} of sequence {w['sequence']!r} frame "
+                f"{w['frame']} is {np.abs(rel[a]).max():.4g} m from its window's origin; float32 would round it by "
+                f"{err[a]:.3g} m > extract.position_resolution_m={cfg.position_resolution_m} (an implausible track: "
+                f"see ingest.max_range_m)")
+        out.append(rel32)
+    return out[0], out[1]

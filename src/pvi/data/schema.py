@@ -19,6 +19,13 @@ Conventions
 """
 from __future__ import annotations
 
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
@@ -89,6 +96,7 @@ QUARANTINE = {
     "record": "string",  # which record (token, timestamp, instance ...)
     "reason": "string",
     "action": "string",  # dropped_row | dropped_track | dropped_sequence | kept | missing_file
+    "severity": "string",  # defect (the input is wrong) | info (a property of the recording, handled)
 }
 
 TABLES = {
@@ -122,3 +130,67 @@ def conform(df: pd.DataFrame, table: str) -> pd.DataFrame:
 
 def class_ids(cls: pd.Series | np.ndarray) -> np.ndarray:
     return np.array([CLASS_ID[c] for c in cls], dtype=np.int8)
+
+
+# ----------------------------------------------------------------------------------------------
+# Output paths of the data stages (ingest, extract, split, resample, combine)
+# ----------------------------------------------------------------------------------------------
+class OutputError(ValueError):
+    """An output path a stage cannot write; the message names the path and what is wrong."""
+
+
+def check_output(path: str | Path, kind: str = "folder") -> Path:
+    """``path`` as a ``Path`` if a stage can write it (``kind`` folder or file), else ``OutputError``.
+
+    Checked before any input is read: ``path`` must not be an existing entry of the other kind,
+    every existing ancestor must be a folder, and the nearest existing ancestor must be writable
+    (missing parents are created by the stage, as a fresh clone has no ``data/interim/``).
+    """
+    path = Path(path)
+    if kind not in ("folder", "file"):
+        raise ValueError(f"check_output: kind {kind!r} is not folder|file")
+    if path.exists() and (path.is_dir() != (kind == "folder")):
+        raise OutputError(f"{path}: output {kind} expected, but a {'folder' if path.is_dir() else 'file'} "
+                          f"is there (choose another --out)")
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputError(f"{path}: cannot create the output {kind}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"{path}: cannot create the output {kind}: {parent} is not writable")
+    return path
+
+
+@contextmanager
+def atomic_output(path: str | Path) -> Iterator[Path]:
+    """Write an output (folder or file) under a temporary name beside ``path``; on success it
+    replaces ``path`` in one rename, on any error the temporary is removed and ``path`` (an older
+    output, if any) is left as it was -- never half-written, never stale-but-looking-new.
+
+    Yields the temporary path to write to (it does not exist yet).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        yield tmp
+        old = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+        if path.exists():
+            os.replace(path, old)
+        try:
+            os.replace(tmp, path)
+        except OSError:
+            if old.exists():
+                os.replace(old, path)
+            raise
+        _remove(old)
+    finally:
+        _remove(tmp)
+
+
+def _remove(p: Path) -> None:
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p)
+    elif p.exists() or p.is_symlink():
+        p.unlink()

@@ -9,12 +9,20 @@ sorted by sequence.  Splits are by sequence, so no (sequence, instance) track ca
 * ``nuscenes``: official train (and ``mini_train``) scenes -> train, except a seeded random subset
   of ``nuscenes_val_fraction`` of them (exact count ``round(fraction * n)``; a permutation of the
   sorted scene names by ``numpy.random.default_rng(seed)``) -> val; official val (``mini_val``)
-  -> test, as Trajectron++ did.  "unknown" or anything else -> error.
+  -> test, as Trajectron++ did.  "unknown" (a scene outside the official lists) or anything else ->
+  an error naming the scenes, unless a split file assigns them (below).
 * ``ethucy``: the Social-GAN leave-one-out layout: the folder of the held-out scene ``<test>``
   holds ``<test>/train`` and ``<test>/val`` (the other scenes' files) and ``<test>/test`` (the
   held-out scene).  Those three map to train / val / test; sequences from other scenes' folders
   (which contain the held-out scene's own data) are left out of the table and counted in the
   returned summary, so they never leak into training.
+
+A user's own split file (``split.split_file``: a CSV with columns ``sequence,split`` or a JSON
+object ``{sequence: split}``) assigns the sequences it lists, for any dataset; the dataset's rule
+splits the others.  Listed sequences that are not in the data are counted in the summary.
+
+Every split must end up non-empty (training selects on val, evaluation uses test): an empty one is
+an error naming the setting that emptied it.
 
 This module imports nothing else from ``pvi`` (the split stage depends on this file only).
 """
@@ -67,9 +75,14 @@ def _check(sequences: pd.DataFrame, source: str) -> None:
 
 
 def _unknown(sequences: pd.DataFrame, known: set[str], source: str) -> None:
-    bad = sorted(set(sequences["source_split"].astype(str)) - known)
+    src = sequences["source_split"].astype(str)
+    bad = sorted(set(src) - known)
     if bad:
-        raise ValueError(f"{source}: field 'source_split' has values {bad} this dataset's splitter does not know (known: {sorted(known)})")
+        names = sorted(sequences.loc[~src.isin(known), "sequence"].astype(str))
+        raise ValueError(
+            f"{source}: field 'source_split' has values {bad} this dataset's splitter does not know (known: "
+            f"{sorted(known)}) for {len(names)} sequence(s): {names[:10]}{' ...' if len(names) > 10 else ''}; "
+            f"assign them in your own split file (params split.split_file: a CSV with columns sequence,split)")
 
 
 def split_europvi(sequences: pd.DataFrame, val_ids: list[int], require_all_val_ids: bool, source: str = "sequences") -> tuple[pd.DataFrame, dict]:
@@ -111,10 +124,14 @@ def split_nuscenes(sequences: pd.DataFrame, val_fraction: float, seed: int, sour
 def split_ethucy(sequences: pd.DataFrame, test_scene: str, source: str = "sequences") -> tuple[pd.DataFrame, dict]:
     """ETH/UCY leave-one-out split for the held-out scene ``test_scene`` (see module docstring)."""
     _check(sequences, source)
-    parts = sequences["source_split"].astype(str).str.split("/", n=1, expand=True)
-    if parts.shape[1] != 2 or parts[1].isna().any() or not parts[1].isin(SPLITS).all():
-        raise ValueError(f"{source}: field 'source_split' must be '<scene>/<train|val|test>' for ethucy")
-    scene, sub = parts[0].to_numpy(), parts[1].to_numpy()
+    src = sequences["source_split"].astype(str)
+    scene, sub = src.str.split("/", n=1).str[0].to_numpy(), src.str.split("/", n=1).str[1].to_numpy()
+    bad = ~pd.Series(sub).isin(SPLITS).to_numpy()
+    if bad.any():
+        files = [f"{source}/{s}.txt" for s in sequences["sequence"].astype(str).to_numpy()[bad]]
+        raise ValueError(f"{source}: field 'source_split' must be '<scene>/<train|val|test>' for ethucy; "
+                         f"{int(bad.sum())} file(s) are not in such a folder: {files[:5]}"
+                         f"{' ...' if bad.sum() > 5 else ''}")
     if test_scene not in set(scene):
         raise ValueError(f"{source}: no sequences of held-out scene {test_scene!r} (params split.ethucy_test_scene); scenes: {sorted(set(scene))}")
     keep = scene == test_scene
@@ -141,11 +158,74 @@ def _ethucy(sequences: pd.DataFrame, params: dict, source: str) -> tuple[pd.Data
 SPLITTERS: dict[str, Splitter] = {"europvi": _europvi, "nuscenes": _nuscenes, "ethucy": _ethucy}
 
 
+EMPTY_HINT = {  # the settings that decide each dataset's val / test split
+    "europvi": {"val": "no valtest sequence has an official validation id of datasets.europvi.val_ids",
+                "test": "every valtest sequence is an official validation id (datasets.europvi.val_ids)"},
+    "nuscenes": {"val": "split.nuscenes_val_fraction of the official train scenes rounds to 0 scenes",
+                 "test": "no scene of the official val list (a test set needs official val scenes)"},
+    "ethucy": {"val": "the held-out scene has no <scene>/val files", "test": "the held-out scene has no <scene>/test files"},
+}
+
+
+def load_split_file(path: str | Path) -> pd.DataFrame:
+    """A user's split file: CSV ``sequence,split`` or JSON ``{sequence: split}`` -> table."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: split file not found (params split.split_file)")
+    if path.suffix.lower() == ".json":
+        try:
+            obj = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from None
+        if not isinstance(obj, dict):
+            raise ValueError(f"{path}: expected a JSON object {{sequence: split}}")
+        df = pd.DataFrame({"sequence": list(obj), "split": list(obj.values())})
+    else:
+        try:
+            df = pd.read_csv(path, dtype=str, keep_default_na=False)
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: not a CSV with columns sequence,split ({e})") from None
+        missing = [c for c in ("sequence", "split") if c not in df.columns]
+        if missing:
+            raise ValueError(f"{path}: lacks column(s) {missing} (expected sequence,split)")
+    bad = df[~df["split"].isin(SPLITS)]
+    if len(bad):
+        raise ValueError(f"{path}: field 'split' must be one of {list(SPLITS)}; sequence {bad['sequence'].iloc[0]!r} "
+                         f"has {bad['split'].iloc[0]!r}")
+    dup = df["sequence"].duplicated()
+    if dup.any():
+        raise ValueError(f"{path}: field 'sequence' lists {df.loc[dup, 'sequence'].iloc[0]!r} twice")
+    return df[["sequence", "split"]].astype(str)
+
+
 def make_splits(dataset: str, sequences: pd.DataFrame, params: dict, source: str = "sequences") -> tuple[pd.DataFrame, dict]:
     """The split table of ``dataset`` from its sequences table and the params dict; plus a summary."""
     if dataset not in SPLITTERS:
         raise KeyError(f"no splitter for dataset {dataset!r} (known: {sorted(SPLITTERS)})")
-    table, info = SPLITTERS[dataset](sequences, params, source)
+    info: dict = {}
+    parts = []
+    split_file = (params.get("split") or {}).get("split_file")
+    rest = sequences
+    if split_file:
+        own = load_split_file(split_file)
+        listed = sequences["sequence"].astype(str).isin(set(own["sequence"]))
+        mine = own[own["sequence"].isin(set(sequences["sequence"].astype(str)))]
+        parts.append(_table(mine["sequence"], mine["split"].to_numpy()))
+        info["split_file"] = {"path": str(split_file), "assigned": int(len(mine)),
+                              "listed_not_in_data": int(len(own) - len(mine))}
+        rest = sequences[~listed.to_numpy()]
+    if len(rest):
+        table, more = SPLITTERS[dataset](rest, params, source)
+        parts.append(table)
+        info.update(more)
+    table = pd.concat(parts, ignore_index=True).sort_values("sequence", kind="stable").reset_index(drop=True)
     counts = table["split"].value_counts()
-    info = {**info, "counts": {s: int(counts.get(s, 0)) for s in SPLITS}}
+    info["counts"] = {s: int(counts.get(s, 0)) for s in SPLITS}
+    empty = [s for s in SPLITS if info["counts"][s] == 0]
+    if empty:
+        hints = EMPTY_HINT.get(dataset, {})
+        raise ValueError(f"{source}: split(s) {empty} would be empty ({info['counts']}): "
+                         + "; ".join(f"{s}: {hints.get(s, 'no sequence maps to it')}" for s in empty)
+                         + (f"; or assign sequences in split.split_file ({split_file})" if split_file else
+                            "; or assign sequences in your own split file (split.split_file)"))
     return table, info

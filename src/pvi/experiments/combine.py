@@ -1,17 +1,20 @@
 """Several datasets' windows (same ``dt``, ``obs_len``, ``pred_len``, features) as one ``Windows``,
 and their splits tables as one, for joint training.
 
+"Same ``dt``": the measured frame steps agree within the first part's clock tolerance over the
+predicted horizon (``pvi.data.windows.same_frame_step``; real nuScenes keyframes are 0.499896 s,
+Euro-PVI resampled to 2 Hz 0.5 s); the combination keeps the first part's ``dt`` and tolerance.
+Each window keeps its own origin (positions are relative to it).
+
 Sequence ids are prefixed ``<name>:`` in both (two datasets may both have a sequence ``0``), so
 ``Windows.split`` keeps working on the combination.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pandas as pd
 
-from pvi.data.windows import Windows
+from pvi.data.windows import Windows, same_frame_step
 
 SEP = ":"
 
@@ -26,8 +29,10 @@ def combine_windows(parts: dict[str, Windows]) -> Windows:
         for attr in ("obs_len", "pred_len"):
             if getattr(w, attr) != getattr(w0, attr):
                 raise ValueError(f"windows {name!r}: {attr} {getattr(w, attr)} differs from {name0!r} ({getattr(w0, attr)})")
-        if not math.isclose(w.dt, w0.dt, rel_tol=1e-9):
-            raise ValueError(f"windows {name!r}: dt {w.dt} s differs from {name0!r} ({w0.dt} s); resample first")
+        if not same_frame_step(w.dt, w0.dt, w0.pred_len, w0.clock_tolerance_steps):
+            raise ValueError(f"windows {name!r}: dt {w.dt} s differs from {name0!r} ({w0.dt} s) by more than the "
+                             f"clock tolerance of {w0.clock_tolerance_steps} of a step over {w0.pred_len} steps; "
+                             f"resample first")
         if sorted(w.feats) != sorted(w0.feats):
             raise ValueError(f"windows {name!r}: features {sorted(w.feats)} differ from {name0!r} ({sorted(w0.feats)})")
     win_tables, agent_tables, starts = [], [], [np.zeros(1, np.int64)]
@@ -49,6 +54,7 @@ def combine_windows(parts: dict[str, Windows]) -> Windows:
         cls=cat("cls"), is_target=cat("is_target"), window_start=np.concatenate(starts),
         windows=pd.concat(win_tables, ignore_index=True), agents=pd.concat(agent_tables, ignore_index=True),
         feats={k: np.concatenate([np.asarray(w.feats[k]) for _, w in items]) for k in sorted(w0.feats)},
+        origin=cat("origin"), clock_tolerance_steps=w0.clock_tolerance_steps,
     )
 
 

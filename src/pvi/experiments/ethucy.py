@@ -24,6 +24,7 @@ import pandas as pd
 from pvi.data.extract import ExtractConfig, extract_windows
 from pvi.data.splits import split_ethucy
 from pvi.formats import build_reader
+from pvi.formats.ingest import reader_options
 from pvi.train.evaluation import evaluate_run
 from pvi.train.runs import run_spec, train_run
 
@@ -57,8 +58,7 @@ def run_leave_one_out(root: str | Path, out_dir: str | Path, params: dict[str, A
     (scene, run, method, ade, fde, n_targets) and writes ``<out>/ethucy.{csv,md}``."""
     root, out_dir = Path(root), Path(out_dir)
     cfg, p = experiment_params(params)
-    options = {**params["ingest"]["ethucy"], "frame_step_tolerance": params["ingest"]["frame_step_tolerance"]}
-    tables = build_reader(DATASET, **options).read(root)
+    tables = build_reader(DATASET, **reader_options(params, DATASET)).read(root, scenes=cfg["scenes"])
     if len(tables.quarantine):
         log.warning("%s: %d quarantine rows (e.g. %s)", root, len(tables.quarantine),
                     tables.quarantine.iloc[0].to_dict())

@@ -8,7 +8,22 @@ boundary (``Tables``).  Data problems never end in a bare traceback and never va
   and the field;
 * a problem confined to some records (NaN position, duplicate, unknown class, dangling token,
   missing sensor file, track gap, ...) is handled and recorded as one ``Quarantine`` row saying
-  which file, field and record, what was wrong and what was done (``ACTIONS``).
+  which file, field and record, what was wrong and what was done (``ACTIONS``), with a
+  ``severity``: ``defect`` (the input is wrong: something was dropped, cut, converted or guessed)
+  or ``info`` (a property of the recording the pipeline handles by design: frame and track gaps,
+  jittered frame steps, sensor files that are not there).  ``ingest.strict`` fails on defects only.
+
+Checks every reader shares (``Reader`` fields, from ``params.yaml`` ``ingest``):
+
+* ``check_clocks``: a sequence whose measured frame step is further than
+  ``sequence_dt_tolerance`` (relative) from the dataset's median step is on another clock (another
+  time unit, another frame rate): it is dropped and named, instead of blocking extraction of the
+  whole dataset later;
+* ``check_positions``: a coordinate too large to hold to ``position_resolution_m`` in float64 is
+  dropped; a row further than ``max_range_m`` from its frame's ego (from its sequence's median
+  position without an ego) is dropped; a step faster than ``max_speed_mps[cls]`` is either a lone
+  outlier (the next step comes back: the row is dropped) or a lost track (the track is cut: the
+  rows from there on become instance ``<instance>#<k>``); an ego jump is only reported.
 
 Quarantine ``reason`` strings are written ``"<kind>: <detail>"``; the part before the first colon
 is the kind that ``summarise`` counts (e.g. ``"track gap: 3 missing frames (12 -> 16)"``).
@@ -36,20 +51,31 @@ from pvi.data import schema
 
 US_PER_S = 1_000_000
 ACTIONS = ("dropped_row", "dropped_track", "dropped_sequence", "kept", "missing_file")
+DEFECT, INFO = "defect", "info"
+SEVERITIES = (DEFECT, INFO)
 QUARANTINE_CSV = "quarantine.csv"
+TRACK_CUT = "#"  # instance "<id>#<k>": the k-th piece of a track cut at an implausible jump
 
 
 @dataclass(frozen=True)
 class Reader(ABC):
     """One raw on-disk format.  Subclasses are dataclasses whose fields are the reader's options
-    (from ``params.yaml``: ``datasets.<name>`` plus the shared ``ingest.frame_step_tolerance``)."""
+    (from ``params.yaml``: ``datasets.<name>`` plus the shared ``ingest`` keys ``SHARED_OPTIONS``)."""
 
     name: ClassVar[str]
     frame_step_tolerance: float  # |step/dt - round(step/dt)| above this is an irregular step
+    sequence_dt_tolerance: float  # |dt / dataset median dt - 1| above this: another clock, dropped
+    position_resolution_m: float  # coordinates must be representable to this in float64
+    max_range_m: float  # a row further than this from its frame's ego is dropped
+    max_speed_mps: dict[str, float]  # per class: a faster step is an implausible jump
 
     @abstractmethod
     def read(self, root: str | Path) -> "Tables":
         """All tables of the dataset under ``root``."""
+
+
+SHARED_OPTIONS = ("frame_step_tolerance", "sequence_dt_tolerance", "position_resolution_m",
+                  "max_range_m", "max_speed_mps")  # reader options every format takes from ``ingest``
 
 
 class IngestError(Exception):
@@ -91,14 +117,17 @@ class Quarantine:
         self._parts: list[pd.DataFrame] = []
         self._n = 0
 
-    def add(self, file: str | Path, field: str, record: str, reason: str, action: str) -> None:
-        self.add_many(file, field, [record], reason, action)
+    def add(self, file: str | Path, field: str, record: str, reason: str, action: str,
+            severity: str = DEFECT) -> None:
+        self.add_many(file, field, [record], reason, action, severity)
 
     def add_many(self, file: str | Path, field: str, records: Sequence[str] | np.ndarray,
-                 reason: str | Sequence[str] | np.ndarray, action: str) -> None:
+                 reason: str | Sequence[str] | np.ndarray, action: str, severity: str = DEFECT) -> None:
         """One row per record; ``reason`` is one string for all or one per record."""
         if action not in ACTIONS:
             raise ValueError(f"quarantine action {action!r} is not one of {ACTIONS}")
+        if severity not in SEVERITIES:
+            raise ValueError(f"quarantine severity {severity!r} is not one of {SEVERITIES}")
         n = len(records)
         if n == 0:
             return
@@ -108,6 +137,7 @@ class Quarantine:
         self._parts.append(pd.DataFrame({
             "file": [str(file)] * n, "field": [field] * n,
             "record": [str(r) for r in records], "reason": reasons, "action": [action] * n,
+            "severity": [severity] * n,
         }))
         self._n += n
 
@@ -142,8 +172,9 @@ def summarise(tables: Tables) -> dict[str, Any]:
         "sensor_files_existing": int(tables.sensors["exists"].sum()),
         "calibrations": int(len(tables.calibrations)),
         "quarantine_rows": int(len(q)),
-        "quarantine_by_reason": {f"{act} / {kind}": int(n) for (act, kind), n in
-                                 qk.groupby(["action", "kind"]).size().sort_index().items()},
+        "quarantine_defects": int((q["severity"] == DEFECT).sum()),
+        "quarantine_by_reason": {f"{sev} / {act} / {kind}": int(n) for (sev, act, kind), n in
+                                 qk.groupby(["severity", "action", "kind"]).size().sort_index().items()},
     }
 
 
@@ -151,20 +182,20 @@ def summarise(tables: Tables) -> dict[str, Any]:
 # Writing and reading the interim folder
 # ----------------------------------------------------------------------------------------------
 def write_tables(tables: Tables, out_dir: str | Path) -> list[Path]:
-    """Write one parquet file per table (same data -> same bytes) plus ``quarantine.csv``."""
+    """Write one parquet file per table (same data -> same bytes) plus ``quarantine.csv``.
+
+    The folder is written under a temporary name and renamed over ``out_dir`` when complete
+    (``schema.atomic_output``): a failure leaves an older ``out_dir`` as it was, never a mix.
+    """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name in Tables.names():
-        df = getattr(tables, name)
-        path = out / f"{name}.parquet"
-        table = pa.Table.from_pandas(df, preserve_index=False)
-        pq.write_table(table, path, compression="zstd", write_statistics=True)
-        written.append(path)
-    csv = out / QUARANTINE_CSV
-    tables.quarantine.to_csv(csv, index=False, lineterminator="\n")
-    written.append(csv)
-    return written
+    names = [f"{name}.parquet" for name in Tables.names()] + [QUARANTINE_CSV]
+    with schema.atomic_output(out) as tmp:
+        tmp.mkdir()
+        for name in Tables.names():
+            table = pa.Table.from_pandas(getattr(tables, name), preserve_index=False)
+            pq.write_table(table, tmp / f"{name}.parquet", compression="zstd", write_statistics=True)
+        tables.quarantine.to_csv(tmp / QUARANTINE_CSV, index=False, lineterminator="\n")
+    return [out / n for n in names]
 
 
 def read_tables(in_dir: str | Path) -> Tables:
@@ -227,12 +258,12 @@ def check_frame_steps(q: Quarantine, file: str | Path, field: str, sequence: str
         q.add(file, field, f"{sequence} @ {labels[i + 1]}",
               f"frame gap: {jumps[i] - 1} missing frame(s) between frames {frames[i]} and "
               f"{frames[i + 1]} (step {(timestamps_us[i + 1] - timestamps_us[i]) / US_PER_S:.6g} s, "
-              f"dt {dt_s:.6g} s)", "kept")
+              f"dt {dt_s:.6g} s)", "kept", INFO)
     off = np.abs(steps - np.maximum(1, np.rint(steps))) > tolerance
     for i in np.flatnonzero(off):
         q.add(file, field, f"{sequence} @ {labels[i + 1]}",
               f"irregular frame step: {steps[i]:.3f} x dt (tolerance {tolerance}); "
-              f"numbered as frame {frames[i + 1]}", "kept")
+              f"numbered as frame {frames[i + 1]}", "kept", INFO)
 
 
 def track_gaps(agents: pd.DataFrame) -> pd.DataFrame:
@@ -259,7 +290,163 @@ def quarantine_track_gaps(q: Quarantine, file: str | Path, agents: pd.DataFrame)
     q.add_many(file, "frame", [f"{s}/{i}" for s, i in zip(gaps["sequence"], gaps["instance"])],
                [f"track gap: {m} missing frame(s) ({b} -> {e}); kept, extraction masks it"
                 for m, b, e in zip(gaps["missing"], gaps["frame_before"], gaps["frame_after"])],
-               "kept")
+               "kept", INFO)
+
+
+# ----------------------------------------------------------------------------------------------
+# Checks every reader shares: clocks and positions
+# ----------------------------------------------------------------------------------------------
+def check_clocks(q: Quarantine, sequences: pd.DataFrame, files: Sequence[str | Path], field: str,
+                 tolerance: float, hint: str = "") -> list[str]:
+    """Sequences on another clock: quarantined (``dropped_sequence``) and returned.
+
+    ``sequences`` has columns sequence, dt (one row per sequence, ``files`` the file of each row).
+    The dataset's clock is the median step of the largest group of sequences within ``tolerance``
+    (relative) of each other (ties: the shorter step); a sequence further than ``tolerance`` from
+    it is on another time unit (ratio ~1000) or another frame rate.  One dataset has one frame
+    step, so such a sequence cannot stay; the rest of the dataset is unaffected.
+    """
+    dt = sequences["dt"].to_numpy(dtype=np.float64)
+    ok = np.isfinite(dt) & (dt > 0)
+    if not ok.any():
+        return []
+    d = np.sort(dt[ok])
+    counts = np.searchsorted(d, d * (1 + tolerance), "right") - np.searchsorted(d, d, "left")
+    i0 = int(np.argmax(counts))  # the group [d[i0], d[i0] (1 + tol)] holding the most sequences
+    clock = float(np.median(d[i0:i0 + counts[i0]]))
+    off = ok & (np.abs(dt / clock - 1) > tolerance)
+    dropped = []
+    for i in np.flatnonzero(off):
+        seq = str(sequences["sequence"].iloc[i])
+        q.add(files[i], field, seq,
+              f"other clock: measured frame step {dt[i]:.6g} s is {dt[i] / clock:.4g} x the dataset's "
+              f"{clock:.6g} s ({int((~off & ok).sum())} of {int(ok.sum())} sequences; allowed: "
+              f"ingest.sequence_dt_tolerance = {tolerance}); another time unit or frame rate?{hint} "
+              f"Sequence dropped", "dropped_sequence")
+        dropped.append(seq)
+    return dropped
+
+
+def representable_bound(resolution_m: float) -> float:
+    """The magnitude from which float64 cannot hold a coordinate to ``resolution_m`` (its spacing
+    there exceeds the resolution): 2^43 m (8.8e12 m) for 1 mm."""
+    return float(2.0 ** (np.floor(np.log2(resolution_m)) + np.finfo(np.float64).nmant + 1))
+
+
+def check_positions(q: Quarantine, file: str | Path, field: str, agents: pd.DataFrame,
+                    dt_of: dict[str, float], resolution_m: float, max_range_m: float,
+                    max_speed_mps: dict[str, float]) -> pd.DataFrame:
+    """Plausibility of the AGENTS rows (columns sequence, frame, instance, cls, x, y, z) of one
+    file: returns the rows kept, with tracks cut at implausible jumps (module docstring).
+
+    ``dt_of``: the frame step of each sequence (s).  Vectorised; a Python loop runs only over
+    the rows it reports.
+    """
+    if len(agents) == 0:
+        return agents
+    a = agents.reset_index(drop=True)
+    rec = lambda r: [f"{s}/{i} @ frame {f}" for s, i, f in  # noqa: E731
+                     zip(a["sequence"].to_numpy()[r], a["instance"].to_numpy()[r], a["frame"].to_numpy()[r])]
+    keep = np.ones(len(a), bool)
+
+    # 1. coordinates float64 cannot hold to the resolution (1e39 and the like)
+    bound = representable_bound(resolution_m)
+    xyz = a[["x", "y", "z"]].to_numpy(dtype=np.float64)  # (N, 3)
+    huge = (np.abs(xyz) >= bound).any(axis=1)
+    q.add_many(file, field, rec(huge), f"unrepresentable position: |coordinate| >= {bound:.3g} m cannot "
+               f"be held to ingest.position_resolution_m = {resolution_m} m; row dropped", "dropped_row")
+    keep &= ~huge
+
+    # 2. range: rows far from their frame's ego (without an ego: the sequence's median position)
+    is_ego = (a["instance"] == schema.EGO_INSTANCE).to_numpy()
+    key = pd.MultiIndex.from_arrays([a["sequence"], a["frame"]])
+    ego = a[is_ego & keep].set_index(["sequence", "frame"])[["x", "y"]]
+    ego = ego[~ego.index.duplicated()]
+    centre = np.array(ego.reindex(key).to_numpy(dtype=np.float64))  # (N, 2), NaN without an ego row
+    med = a[~is_ego & keep].groupby("sequence")[["x", "y"]].median()
+    no_ego = np.isnan(centre).any(axis=1)
+    centre[no_ego] = med.reindex(a["sequence"][no_ego]).to_numpy(dtype=np.float64)
+    dist = np.hypot(xyz[:, 0] - centre[:, 0], xyz[:, 1] - centre[:, 1])  # (N,)
+    far = keep & ~is_ego & (dist > max_range_m)
+    q.add_many(file, field, rec(far), [
+        f"out of range: {d:.4g} m from the {'ego' if not e else 'median position of its sequence'} "
+        f"(ingest.max_range_m = {max_range_m}); row dropped" for d, e in zip(dist[far], no_ego[far])],
+        "dropped_row")
+    keep &= ~far
+
+    # 3. implausible jumps along each track
+    a = a[keep].reset_index(drop=True)
+    a["instance"] = _cut_jumps(q, file, field, a, dt_of, max_speed_mps)
+    return a[a["instance"].notna()].reset_index(drop=True)
+
+
+def _cut_jumps(q: Quarantine, file: str | Path, field: str, a: pd.DataFrame, dt_of: dict[str, float],
+               max_speed_mps: dict[str, float]) -> pd.Series:
+    """New instance ids (NA: a lone outlier row, dropped) of the rows of ``a``; see module docstring."""
+    inst = a["instance"].astype(object).to_numpy().copy()
+    cls = a["cls"].astype(str).to_numpy()
+    unknown = sorted(set(cls) - set(max_speed_mps))
+    if unknown:
+        raise ValueError(f"ingest.max_speed_mps: no bound for class(es) {unknown}")
+    seq_code = pd.factorize(a["sequence"])[0]
+    inst_code = pd.factorize(a["instance"])[0]
+    fr = a["frame"].to_numpy(dtype=np.int64)
+    order = np.lexsort((fr, inst_code, seq_code))  # by track, then frame
+    xy = a[["x", "y"]].to_numpy(dtype=np.float64)[order]  # (N, 2)
+    dt = a["sequence"].astype(str).map(dt_of).to_numpy(dtype=np.float64)[order]
+    bound = np.array([max_speed_mps[c] for c in cls[order]], dtype=np.float64)
+    track = seq_code[order].astype(np.int64) * (inst_code.max() + 1) + inst_code[order]
+    ego = inst[order] == schema.EGO_INSTANCE
+    f = fr[order]
+
+    def speeds(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per step rows[k] -> rows[k+1]: same track, distance, duration, too fast."""
+        same = track[rows[1:]] == track[rows[:-1]]
+        d = np.hypot(*(xy[rows[1:]] - xy[rows[:-1]]).T)
+        dur = (f[rows[1:]] - f[rows[:-1]]) * dt[rows[1:]]
+        fast = same & (d > bound[rows[1:]] * dur)
+        return same, d, dur, fast
+
+    rows = np.arange(len(order))
+    same, d, dur, fast = speeds(rows)
+    # a lone outlier: too fast into it and out of it, while skipping it is plausible
+    spike = np.zeros(len(rows), bool)
+    if len(rows) > 2:
+        skip_d = np.hypot(*(xy[rows[2:]] - xy[rows[:-2]]).T)
+        skip_dur = (f[rows[2:]] - f[rows[:-2]]) * dt[rows[2:]]
+        spike[1:-1] = fast[:-1] & fast[1:] & (skip_d <= bound[rows[2:]] * skip_dur) & ~ego[1:-1]
+    for i in np.flatnonzero(spike):
+        r = order[i]
+        q.add(file, field, f"{a['sequence'].iat[r]}/{inst[r]} @ frame {f[i]}",
+              f"implausible jump: {d[i - 1]:.4g} m in {dur[i - 1]:.3g} s and back "
+              f"({d[i - 1] / dur[i - 1]:.4g} m/s > ingest.max_speed_mps.{cls[r]} = {bound[i]:g}); "
+              f"this row dropped", "dropped_row")
+    rows = rows[~spike]
+    same, d, dur, fast = speeds(rows)
+    cut_piece = np.zeros(len(rows), np.int64)
+    for k in np.flatnonzero(fast):
+        i, r = rows[k + 1], order[rows[k + 1]]
+        if ego[i]:
+            q.add(file, field, f"{a['sequence'].iat[r]}/{inst[r]} @ frame {f[i]}",
+                  f"implausible ego jump: {d[k]:.4g} m in {dur[k]:.3g} s ({d[k] / dur[k]:.4g} m/s > "
+                  f"ingest.max_speed_mps.ego = {bound[i]:g}); kept", "kept")
+            continue
+        cut_piece[k + 1] = 1
+    pieces = cut_piece.copy()  # pieces so far within each track (cumulative, reset per track)
+    start = np.r_[True, ~same]
+    csum = np.cumsum(pieces)
+    pieces = csum - np.maximum.accumulate(np.where(start, csum - pieces, 0))
+    for k in np.flatnonzero(cut_piece):
+        i, r = rows[k], order[rows[k]]
+        new = f"{inst[r]}{TRACK_CUT}{pieces[k]}"
+        q.add(file, field, f"{a['sequence'].iat[r]}/{inst[r]} @ frame {f[i]}",
+              f"implausible jump: {d[k - 1]:.4g} m in {dur[k - 1]:.3g} s ({d[k - 1] / dur[k - 1]:.4g} m/s > "
+              f"ingest.max_speed_mps.{cls[r]} = {bound[i]:g}); the track is cut: rows from here on are "
+              f"instance {new!r}", "kept")
+    out = np.full(len(inst), None, dtype=object)
+    kept_rows = order[rows]
+    out[kept_rows] = [f"{inst[r]}{TRACK_CUT}{p}" if p else inst[r] for r, p in zip(kept_rows, pieces)]
+    return pd.Series(pd.array(out, dtype="string"))
 
 
 def later_duplicates(*keys: np.ndarray | pd.Series) -> np.ndarray:
@@ -281,13 +468,14 @@ def nonfinite_rows(arr: np.ndarray) -> np.ndarray:
 def float_matrix(values: list[Any], width: int) -> tuple[np.ndarray, np.ndarray]:
     """Lists of numbers -> ``(N, width) float64`` plus a ``(N,)`` mask of malformed rows.
 
-    A row is malformed when it is not a list of at least ``width`` numbers; its values are NaN.
-    ``null`` becomes NaN (caught by the caller's finiteness check).  Extra entries are ignored.
+    A row is malformed when it is not a list of at least ``width`` numbers (``true`` / ``false``
+    are not numbers, although numpy would read them as 1 / 0); its values are NaN.  ``null``
+    becomes NaN (caught by the caller's finiteness check).  Extra entries are ignored.
     """
     n = len(values)
     try:
         arr = np.asarray(values, dtype=np.float64)
-        if arr.ndim == 2 and arr.shape[1] >= width:
+        if arr.ndim == 2 and arr.shape[1] >= width and not _has_bool(values):
             return np.ascontiguousarray(arr[:, :width]), np.zeros(n, bool)
         if n == 0:
             return np.zeros((0, width)), np.zeros(0, bool)
@@ -297,6 +485,8 @@ def float_matrix(values: list[Any], width: int) -> tuple[np.ndarray, np.ndarray]
     bad = np.zeros(n, bool)
     for i, v in enumerate(values):
         try:
+            if any(isinstance(x, bool) for x in v):
+                raise TypeError
             row = [float(x) if x is not None else np.nan for x in v]
         except (TypeError, ValueError):
             bad[i] = True
@@ -306,6 +496,11 @@ def float_matrix(values: list[Any], width: int) -> tuple[np.ndarray, np.ndarray]
         else:
             out[i] = row[:width]
     return out, bad
+
+
+def _has_bool(values: list[Any]) -> bool:
+    """Whether any entry of the lists ``values`` is a JSON ``true`` / ``false``."""
+    return any(x is True or x is False for v in values for x in v)
 
 
 def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
@@ -326,7 +521,7 @@ def files_exist(root: str | Path, rel_paths: Iterable[str]) -> np.ndarray:
             d = root / folder
             try:
                 listing[folder] = {e.name for e in os.scandir(d) if e.is_file()}
-            except (FileNotFoundError, NotADirectoryError):
+            except OSError:  # missing, not a folder, or a name the file system cannot hold
                 listing[folder] = set()
         out[i] = name in listing[folder]
     return out

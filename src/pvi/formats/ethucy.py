@@ -3,7 +3,10 @@
 Layout: the leave-one-out folders ``{eth,hotel,univ,zara1,zara2}/{train,val,test}/*.txt`` (as
 distributed with Social-GAN / Trajectron++), or any folder of ``.txt`` files (searched
 recursively), or a single ``.txt`` file.  Columns are tab- or whitespace-separated; extra columns
-are ignored.
+are ignored.  ``read(root, scenes=[...])`` reads only ``<root>/<scene>/{train,val,test}/*.txt`` of
+the given scenes and ignores everything else under ``root`` with one log line: Trajectron++'s
+``experiments/pedestrians/raw/`` holds the five scene folders AND a ``raw/`` folder
+(``all_data``, ``train``, ``val``) with the same data, which must not be read as more scenes.
 
 Normalisation:
 * sequence = the file's path relative to the root without ``.txt`` (``"eth/test/biwi_eth"``),
@@ -18,12 +21,17 @@ Normalisation:
   ``has_ego`` is False and the frames' ego pose is NaN.
 
 Bad input: a line that is not numbers, or a missing file: ``IngestError`` (file and line).
+An empty file (0 bytes or only blank lines): ``dropped_sequence`` (the other files are read).
 NaN/inf positions, non-integer frame ids and a pedestrian listed twice in one frame: the row is
 dropped (``dropped_row``); unsorted frames: sorted (one ``kept`` row per file); frame and track
-gaps: ``kept`` rows.
+gaps: ``kept`` rows (info).  A file on another frame clock than the others (``check_clocks``, e.g.
+the original ETH ``obsmat`` at 15 fps without its ``frame_period_overrides`` entry): dropped,
+named.  Implausible positions: ``check_positions``.
 """
 from __future__ import annotations
 
+import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -33,12 +41,15 @@ import pandas as pd
 
 from pvi.data import schema
 from pvi.formats.common import (
+    INFO,
     US_PER_S,
     IngestError,
     Quarantine,
     Reader,
     Tables,
+    check_clocks,
     check_frame_steps,
+    check_positions,
     finish,
     first_unsorted,
     frame_numbers,
@@ -52,6 +63,9 @@ SUFFIX = ".txt"
 N_COLUMNS = 4  # frame, ped_id, x, y
 CATEGORY = "pedestrian"
 UNKNOWN = "unknown"
+SCENE_SPLITS = ("train", "val", "test")  # the leave-one-out sub-folders of a scene folder
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -63,27 +77,39 @@ class EthUcyReader(Reader):
 
     name: ClassVar[str] = "ethucy"
 
-    def read(self, root: str | Path) -> Tables:
+    def read(self, root: str | Path, scenes: Sequence[str] | None = None) -> Tables:
+        """Every ``*.txt`` under ``root`` (or the file ``root``); with ``scenes``, only the
+        leave-one-out folders ``<root>/<scene>/{train,val,test}/*.txt`` of those scenes."""
         root = Path(root)
-        if root.is_file():
+        if root.is_file() and scenes is None:
             files, base = [root], root.parent
         elif root.is_dir():
-            files, base = sorted(root.rglob(f"*{SUFFIX}"), key=lambda p: p.relative_to(root).as_posix()), root
+            files, base = (_all_files(root) if scenes is None else _scene_files(root, scenes)), root
         else:
-            raise IngestError(root, "raw", "ETH/UCY file or folder not found")
+            raise IngestError(root, "raw", "ETH/UCY file or folder not found" if not root.exists() else
+                              "expected the folder holding the scene folders, got a file")
         if not files:
             raise IngestError(root, "raw", f"no {SUFFIX} files found")
         q = Quarantine()
-        seqs, frames, agents = [], [], []
+        seqs, frames, agents, paths = [], [], [], []
         for path in files:
             rel = path.relative_to(base).with_suffix("")
-            s, f, a = self._read_file(path, rel.as_posix(), q)
-            seqs.append(s)
-            frames.append(f)
-            agents.append(a)
-        return finish(q, sequences=pd.DataFrame(seqs, columns=list(schema.SEQUENCES)),
-                      frames=pd.concat(frames, ignore_index=True),
-                      agents=pd.concat(agents, ignore_index=True),
+            part = self._read_file(path, rel.as_posix(), q)
+            if part is None:
+                continue
+            seqs.append(part[0])
+            frames.append(part[1])
+            agents.append(part[2])
+            paths.append(path)
+        if not seqs:
+            raise IngestError(root, "raw", f"every {SUFFIX} file is empty (see the quarantine rows)")
+        seq_table = pd.DataFrame(seqs, columns=list(schema.SEQUENCES))
+        dropped = check_clocks(q, seq_table, paths, "frame", self.sequence_dt_tolerance,
+                               " Give its frame period in ingest.ethucy.frame_period_overrides.")
+        keep = lambda df: df[~df["sequence"].isin(dropped)]  # noqa: E731
+        return finish(q, sequences=keep(seq_table),
+                      frames=keep(pd.concat(frames, ignore_index=True)),
+                      agents=keep(pd.concat(agents, ignore_index=True)),
                       sensors=schema.empty("sensors"), calibrations=schema.empty("calibrations"))
 
     def period(self, stem: str) -> float:
@@ -92,8 +118,13 @@ class EthUcyReader(Reader):
         return float(self.frame_period_overrides[max(hits, key=len)]) if hits else float(self.frame_period_s)
 
     def _read_file(self, path: Path, seq: str, q: Quarantine
-                   ) -> tuple[dict[str, Any], pd.DataFrame, pd.DataFrame]:
+                   ) -> tuple[dict[str, Any], pd.DataFrame, pd.DataFrame] | None:
+        """(sequence row, frames, agents) of one file; None for an empty file (quarantined)."""
         data = _parse(path)  # (N, 5) frame, ped, x, y, line
+        if len(data) == 0:
+            q.add(path, "-", seq, f"empty file: {path.stat().st_size} bytes and no data line; no sequence",
+                  "dropped_sequence")
+            return None
         rec = np.array([f"{seq} line {n}" for n in data[:, 4].astype(np.int64)], dtype=object)
         keep = np.ones(len(data), bool)
 
@@ -130,7 +161,7 @@ class EthUcyReader(Reader):
                               labels=uniq)
         except ValueError:
             dt, fr = np.nan, np.zeros(len(ts), np.int64)
-            q.add(path, "frame", seq, "single frame: dt cannot be measured; NaN", "kept")
+            q.add(path, "frame", seq, "single frame: dt cannot be measured; NaN", "kept", INFO)
         pos = np.searchsorted(uniq, frame_id[k])
         parts = Path(seq).parts
         seq_row = {"dataset": self.name, "sequence": seq,
@@ -144,8 +175,35 @@ class EthUcyReader(Reader):
                                "instance": ped[k].astype(str), "cls": "ped", "category": CATEGORY,
                                "x": data[k, 2], "y": data[k, 3], "z": 0.0, "yaw": np.nan,
                                "width": np.nan, "length": np.nan, "height": np.nan})
+        agents = check_positions(q, path, "x,y", agents, {seq: dt}, self.position_resolution_m,
+                                 self.max_range_m, self.max_speed_mps)
         quarantine_track_gaps(q, path, agents)
         return seq_row, frames, agents
+
+
+def _all_files(root: Path) -> list[Path]:
+    return sorted(root.rglob(f"*{SUFFIX}"), key=lambda p: p.relative_to(root).as_posix())
+
+
+def _scene_files(root: Path, scenes: Sequence[str]) -> list[Path]:
+    """The ``.txt`` files of ``<root>/<scene>/{train,val,test}/`` for each scene; a missing scene
+    folder is an ``IngestError``; whatever else is under ``root`` is listed in one log line."""
+    found = sorted(p.name for p in root.iterdir() if p.is_dir())
+    files, ignored = [], sorted(set(p.name for p in root.iterdir()) - set(scenes))
+    for scene in scenes:
+        d = root / scene
+        if not d.is_dir():
+            raise IngestError(d, "scene", f"scene folder not found (ethucy_experiment.scenes lists {scene!r}; "
+                                          f"folders under {root}: {found or 'none'})")
+        for p in sorted(d.iterdir()):
+            if p.is_dir() and p.name in SCENE_SPLITS:
+                files += sorted(p.rglob(f"*{SUFFIX}"), key=lambda f: f.relative_to(root).as_posix())
+            else:
+                ignored.append(f"{scene}/{p.name}")
+    if ignored:
+        log.info("%s: read the scene folders %s; ignored (not <scene>/{%s}): %s", root, list(scenes),
+                 ",".join(SCENE_SPLITS), ", ".join(ignored))
+    return files
 
 
 def _parse(path: Path) -> np.ndarray:

@@ -11,9 +11,10 @@ Normalisation:
   unit or several do); converted to int64 microseconds (``ns`` is floored to whole microseconds);
 * ``dt`` per sequence from its own timestamps (``frame_step``), so 5 Hz or 15 Hz data read as well
   as the official 10 Hz; a one-frame sequence gets the median dt of the dataset (quarantine "kept");
-* instance ``"ego"`` for ``inst_id`` 0 (class ego), ``str(inst_id)`` otherwise; ``category`` is
-  the raw class; ``z`` is ``pos[2]`` or 0; yaw and box size are not in the format (NaN), except the
-  ego yaw, taken from the optional pose file (below).
+* instance ``"ego"`` for ``inst_id`` 0 (class ego), ``str(inst_id)`` otherwise (exact for any
+  integer, also beyond 64 bits); ``category`` is the raw class; ``z`` is ``pos[2]`` or 0 (also when
+  ``pos[2]`` is null / NaN: a ``kept`` row says so); yaw and box size are not in the format (NaN),
+  except the ego yaw, taken from the optional pose file (below).
 
 Ego pose (a layout we define, the release's sensor layout is not public):
 ``<root>/<sensors_dir>/<file stem>/<seq_idx>/pose.json`` =
@@ -34,13 +35,23 @@ size) is checked by the render stage, which lists such files in its own quaranti
 Bad input:
 * unreadable file / missing ``seq_ts_dict`` / non-integer timestamp: ``IngestError``;
 * duplicate timestamp in a sequence: the repeat is dropped (quarantine ``dropped_row``);
+* a timestamp listed by two sequences of one file (the same frame would sit in both, maybe in val
+  and test): it stays in the first sequence (by id) and is dropped from the later one
+  (``dropped_row``, one row per pair of sequences; ``dropped_sequence`` when nothing is left);
+* a sequence on another clock (``check_clocks``): dropped (``dropped_sequence``);
 * unsorted timestamps: sorted, one ``kept`` row per sequence saying so;
-* malformed annotation, NaN/inf position, unknown class, ``class: ego`` with ``inst_id`` != 0,
-  an instance annotated twice in one frame: that annotation dropped (``dropped_row``);
+* malformed annotation (also a boolean coordinate: ``true`` is not a number), NaN/inf x or y,
+  unknown class, ``class: ego`` with ``inst_id`` != 0, an instance annotated twice in one frame:
+  that annotation dropped (``dropped_row``); implausible positions (``check_positions``);
+* ``"annotations"`` not a list (e.g. null): the frame is kept without agents (``kept``);
 * a frame without the ego (``inst_id`` 0): the frame is KEPT for the other agents with the ego pose
   NaN in ``frames`` and no ego row in ``agents`` (``kept`` row); extraction masks the ego there;
 * ``ts_anno_dict`` entries no sequence lists: dropped (one ``dropped_row`` per timestamp);
 * frame gaps and track gaps: kept, one ``kept`` row each noting the number of missing frames;
+* ``pose.json`` missing: no ego yaw (no row); corrupt or truncated: the sequence's ego yaw and
+  sensor ego poses are NaN (one ``kept`` row); a malformed entry: NaN at that timestamp (``kept``);
+* a sequence id that cannot be a folder name (longer than the file system allows): its sensor
+  folder cannot exist, the sequence is read without sensors (``kept``);
 * sensors: a missing / corrupt ``calibration.json`` or a malformed sensor entry: that sequence's
   records of the sensor(s) are dropped (``dropped_row``); an unknown sensor key in it is ignored
   (``kept``); a file listed for one sensor whose counterpart is missing: ``missing_file`` (row
@@ -59,12 +70,15 @@ from tqdm import tqdm
 
 from pvi.data import schema
 from pvi.formats.common import (
+    INFO,
     US_PER_S,
     IngestError,
     Quarantine,
     Reader,
     Tables,
+    check_clocks,
     check_frame_steps,
+    check_positions,
     finish,
     first_unsorted,
     frame_numbers,
@@ -120,23 +134,25 @@ class EuroPVIReader(Reader):
         unit = self._unit(docs)
         parts = [self._read_file(root, stem, path, seq_ts, ts_anno, unit, q)
                  for stem, path, seq_ts, ts_anno in docs]
-        seq_rows, frames, agents = (pd.concat([p[i] for p in parts], ignore_index=True)
-                                    for i in range(3))
+        seq_rows, frames, agents, sensors, cals = (pd.concat([p[i] for p in parts], ignore_index=True)
+                                                   for i in range(5))
+        file_of = {stem: path for stem, path, _, _ in docs}
         # one-frame sequences: dt cannot be measured, use the dataset's median
         one = seq_rows["dt"].isna()
         if one.any():
             fallback = float(seq_rows.loc[~one, "dt"].median()) if (~one).any() else np.nan
-            file_of = {stem: path for stem, path, _, _ in docs}
             for stem, seqs in seq_rows[one].groupby("source_split", sort=True)["sequence"]:
                 q.add_many(file_of[stem], "seq_ts_dict", seqs.tolist(),
                            f"single frame: dt cannot be measured, set to the dataset median "
-                           f"{fallback:.6g} s", "kept")
+                           f"{fallback:.6g} s", "kept", INFO)
             seq_rows.loc[one, "dt"] = fallback
-        sensors = [p[3] for p in parts]
-        cals = [p[4] for p in parts]
-        return finish(q, sequences=seq_rows, frames=frames, agents=agents,
-                      sensors=pd.concat(sensors, ignore_index=True) if sensors else schema.empty("sensors"),
-                      calibrations=pd.concat(cals, ignore_index=True) if cals else schema.empty("calibrations"))
+        dropped = check_clocks(q, seq_rows, [file_of[s] for s in seq_rows["source_split"]], "seq_ts_dict",
+                               self.sequence_dt_tolerance, " (datasets.europvi.timestamp_unit is one unit "
+                               "for both files.)")
+        keep = lambda df: df[~df["sequence"].isin(dropped)]  # noqa: E731
+        return finish(q, sequences=keep(seq_rows), frames=keep(frames), agents=keep(agents),
+                      sensors=keep(sensors), calibrations=cals[~cals["calibration_id"].str.rsplit(
+                          "/", n=1).str[0].isin(dropped)] if len(cals) else cals)
 
     # ------------------------------------------------------------------------------------------
     def _unit(self, docs: list[tuple[str, Path, dict, dict]]) -> str:
@@ -173,6 +189,7 @@ class EuroPVIReader(Reader):
         frame_parts: list[pd.DataFrame] = []
         rows: list[tuple[Any, ...]] = []  # one per annotation, columns ANN_COLUMNS
         used: set[str] = set()
+        owner: dict[str, str] = {}  # timestamp string -> the first sequence listing it
         for seq_idx in tqdm(sorted(seq_ts, key=_seq_sort_key), desc=f"{path.name} sequences",
                             leave=False, disable=len(seq_ts) < PROGRESS_MIN):
             seq = f"{stem}/{seq_idx}"
@@ -188,6 +205,20 @@ class EuroPVIReader(Reader):
                            "duplicate timestamp: listed twice in the sequence; the repeat is dropped",
                            "dropped_row")
                 raw, ts_str = raw[~dup], [t for t, d in zip(ts_str, dup) if not d]
+            shared = np.array([t in owner for t in ts_str], bool)
+            if shared.any():
+                others = pd.Series([owner[t] for t, s in zip(ts_str, shared) if s])
+                for other, n in others.value_counts().sort_index().items():
+                    q.add(path, f"seq_ts_dict/{seq_idx}", seq,
+                          f"shared timestamps: {n} of its {len(ts_str)} timestamps are also listed by "
+                          f"{other} (the same frames cannot be in two sequences); dropped here, kept "
+                          f"in {other}", "dropped_row")
+                raw, ts_str = raw[~shared], [t for t, s in zip(ts_str, shared) if not s]
+                if len(raw) == 0:
+                    q.add(path, f"seq_ts_dict/{seq_idx}", seq, "empty sequence: every timestamp is "
+                          "listed by an earlier sequence; dropped", "dropped_sequence")
+                    continue
+            owner.update(dict.fromkeys(ts_str, seq))
             bad = first_unsorted(raw)
             if bad >= 0:
                 q.add(path, f"seq_ts_dict/{seq_idx}", f"{seq} @ {raw[bad]}",
@@ -212,7 +243,10 @@ class EuroPVIReader(Reader):
                     continue
                 annots = entry.get("annotations") if isinstance(entry, dict) else None
                 if not isinstance(annots, list):
-                    raise IngestError(path, f"ts_anno_dict/{t}/annotations", "missing or not a list")
+                    q.add(path, f"ts_anno_dict/{t}/annotations", f"{seq} @ {t}",
+                          f"malformed frame: annotations is {type(annots).__name__ if annots is not None else 'null'}"
+                          f", not a list; frame kept without agents", "kept")
+                    continue
                 for k, a in enumerate(annots):
                     rec = f"{seq} @ {t} #{k}"
                     parsed = _annotation(a)
@@ -233,6 +267,8 @@ class EuroPVIReader(Reader):
         frames = (pd.concat(frame_parts, ignore_index=True) if frame_parts else
                   schema.empty("frames").assign(raw_ts=pd.Series(dtype="int64")))
         agents = _clean_annotations(pd.DataFrame.from_records(rows, columns=ANN_COLUMNS), path, q)
+        agents = check_positions(q, path, "pos", agents, {r["sequence"]: r["dt"] for r in seq_rows},
+                                 self.position_resolution_m, self.max_range_m, self.max_speed_mps)
         frames = _attach_ego(frames, agents, path, q)
         poses = self._attach_pose(root, stem, path, frames, agents, q)
         quarantine_track_gaps(q, path, agents)
@@ -252,9 +288,14 @@ class EuroPVIReader(Reader):
         poses: dict[str, dict[int, tuple[list, list]]] = {}
         for seq, idx in frames.groupby("sequence", sort=True).indices.items():
             pose_path = base / stem / seq.split("/", 1)[1] / POSE_FILE
-            if not pose_path.exists():
+            if not _exists(pose_path, path, seq, q):
                 continue
-            by_ts, poses[seq] = _read_pose(pose_path)
+            try:
+                by_ts, poses[seq] = _read_pose(pose_path, seq, q)
+            except IngestError as e:
+                q.add(pose_path, e.field, seq, f"unreadable pose file: {e}; the sequence's ego yaw and "
+                      f"sensor ego poses are NaN", "kept")
+                continue
             raw = frames["raw_ts"].to_numpy()[idx]
             got = np.array([by_ts.get(int(t), np.nan) for t in raw])
             missing = np.isnan(got)
@@ -280,6 +321,8 @@ class EuroPVIReader(Reader):
         for seq, idx in tqdm(groups.items(), desc=f"{stem} sensors", leave=False,
                              disable=len(groups) < PROGRESS_MIN):
             seq_dir = base / stem / seq.split("/", 1)[1]
+            if not _exists(seq_dir, None, seq, q):
+                continue  # a sequence id too long for a folder name was reported by _attach_pose
             files = {s: _sensor_files(seq_dir / s, SENSOR_EXT[s]) for s in SENSOR_NAMES}
             if not any(files.values()) and not (seq_dir / CALIBRATION_FILE).exists():
                 continue  # no sensors recorded for this sequence
@@ -360,7 +403,8 @@ def _to_us(raw: np.ndarray, unit: str) -> np.ndarray:
 
 
 def _annotation(a: Any) -> tuple[int, str, float, float, float] | str:
-    """(inst_id, class, x, y, z) or the name of the first malformed field."""
+    """(inst_id, class, x, y, z) or the name of the first malformed field.  ``z`` is NaN when
+    ``pos[2]`` is null (``_clean_annotations`` reports it and uses 0, as for a 2-element pos)."""
     if not isinstance(a, dict):
         return "annotation"
     inst = a.get("inst_id")
@@ -372,11 +416,11 @@ def _annotation(a: Any) -> tuple[int, str, float, float, float] | str:
     if not isinstance(c, str):
         return "class"
     pos = a.get("pos")
-    if not isinstance(pos, list) or len(pos) < 2:
+    if not isinstance(pos, list) or len(pos) < 2 or any(isinstance(v, bool) for v in pos[:3]):
         return "pos"
     try:
         x, y = float(pos[0]), float(pos[1])
-        z = float(pos[2]) if len(pos) > 2 else 0.0
+        z = (np.nan if pos[2] is None else float(pos[2])) if len(pos) > 2 else 0.0
     except (TypeError, ValueError):
         return "pos"
     return inst, c, x, y, z
@@ -396,12 +440,16 @@ def _clean_annotations(ann: pd.DataFrame, path: Path, q: Quarantine) -> pd.DataF
 
     if n:
         xyz = ann[["x", "y", "z"]].to_numpy(dtype=np.float64)  # (N, 3)
-        drop(nonfinite_rows(xyz), "pos", "non-finite position: NaN or inf in pos; annotation dropped")
+        drop(nonfinite_rows(xyz[:, :2]), "pos", "non-finite position: NaN or inf in pos; annotation dropped")
+        no_z = keep & ~np.isfinite(xyz[:, 2])
+        q.add_many(path, "pos", rec[no_z], "unknown z: pos[2] is null, NaN or inf; x, y kept, z set to 0 "
+                   "(as for a 2-element pos)", "kept")
+        ann.loc[no_z, "z"] = 0.0
         cls = ann["cls"].to_numpy(dtype=object)
         unknown = keep & ~np.isin(cls, FILE_CLASSES)
         drop(unknown, "class", [f"unknown class: {c!r} (expected one of {'|'.join(FILE_CLASSES)}); "
                                 f"annotation dropped" for c in cls[unknown]])
-        inst = ann["inst"].to_numpy(dtype=np.int64)
+        inst = ann["inst"].to_numpy(dtype=object)  # Python ints: any size (ids beyond 64 bits stay exact)
         drop(keep & (cls == "ego") & (inst != EGO_INST_ID), "class",
              "ego class on a non-ego instance: class 'ego' but inst_id != 0; annotation dropped")
         wrong = keep & (inst == EGO_INST_ID) & (cls != "ego")
@@ -413,7 +461,7 @@ def _clean_annotations(ann: pd.DataFrame, path: Path, q: Quarantine) -> pd.DataF
                                      inst[kidx])
         drop(dup, "inst_id", "duplicate annotation: instance annotated twice in one frame; repeat dropped")
     a = ann[keep].reset_index(drop=True)
-    is_ego = a["inst"].to_numpy() == EGO_INST_ID
+    is_ego = a["inst"].to_numpy(dtype=object) == EGO_INST_ID
     return pd.DataFrame({
         "sequence": a["sequence"], "frame": a["frame"], "timestamp": a["timestamp"],
         "instance": np.where(is_ego, schema.EGO_INSTANCE, a["inst"].astype(str).to_numpy()),
@@ -437,33 +485,53 @@ def _attach_ego(frames: pd.DataFrame, agents: pd.DataFrame, path: Path, q: Quara
     return frames
 
 
-def _read_pose(path: Path) -> tuple[dict[int, float], dict[int, tuple[list, list]]]:
-    """(``{raw timestamp: ego yaw}``, ``{raw timestamp: (translation, rotation)}``) of one pose file."""
+def _exists(p: Path, pose_of: Path | None, seq: str, q: Quarantine) -> bool:
+    """``p.exists()``; a name the file system cannot hold (too long) is reported (once: when
+    ``pose_of``, the annotation file, is given) and counts as absent."""
+    try:
+        return p.exists()
+    except OSError as e:
+        if pose_of is not None:
+            q.add(pose_of, "seq_ts_dict", seq, f"sensor folder name impossible: {e.strerror} "
+                  f"({len(str(p.parent).encode())} bytes); the sequence is read without pose and sensors",
+                  "kept")
+        return False
+
+
+def _read_pose(path: Path, seq: str, q: Quarantine) -> tuple[dict[int, float], dict[int, tuple[list, list]]]:
+    """(``{raw timestamp: ego yaw}``, ``{raw timestamp: (translation, rotation)}``) of one pose file.
+
+    ``IngestError`` when the file as a whole is unusable (corrupt JSON, no ``poses`` object, wrong
+    ``frame``); a malformed entry is one ``kept`` row (NaN pose at that timestamp)."""
     doc = load_json(path)
     if not isinstance(doc, dict) or not isinstance(doc.get("poses"), dict):
         raise IngestError(path, "poses", "missing or not a JSON object")
     if doc.get("frame") != POSE_FRAME:
         raise IngestError(path, "frame", f"expected {POSE_FRAME!r}, got {doc.get('frame')!r}")
-    keys = list(doc["poses"])
-    rot, trans = [], []
-    for k in keys:
-        entry = doc["poses"][k] if isinstance(doc["poses"][k], dict) else {}
+    ts, rot, trans = [], [], []
+    for k, entry in doc["poses"].items():
+        entry = entry if isinstance(entry, dict) else {}
         r, t = entry.get("rotation"), entry.get("translation")
-        if not (isinstance(r, list) and len(r) == 4):
-            raise IngestError(path, f"poses/{k}/rotation", "expected a quaternion [w, x, y, z]")
-        if not (isinstance(t, list) and len(t) == 3):
-            raise IngestError(path, f"poses/{k}/translation", "expected [x, y, z]")
+        bad = ("" if k.lstrip("-").isdigit() else "timestamp: not an integer string") or \
+              ("" if _numbers(r, 4) else "rotation: not a quaternion [w, x, y, z] of numbers") or \
+              ("" if _numbers(t, 3) else "translation: not [x, y, z] numbers")
+        if bad:
+            q.add(path, f"poses/{k}", f"{seq} @ {k}", f"malformed pose: {bad}; ego pose NaN at this "
+                  f"timestamp", "kept")
+            continue
+        ts.append(int(k))
         rot.append(r)
         trans.append(t)
-    try:
-        ts = [int(k) for k in keys]
-        quat = np.asarray(rot, dtype=np.float64).reshape(-1, 4)  # (P, 4)
-        xyz = np.asarray(trans, dtype=np.float64).reshape(-1, 3)  # (P, 3)
-    except (TypeError, ValueError):
-        raise IngestError(path, "poses", "timestamps must be integer strings, rotations and translations "
-                                         "numbers") from None
+    quat = np.asarray(rot, dtype=np.float64).reshape(-1, 4)  # (P, 4)
+    xyz = np.asarray(trans, dtype=np.float64).reshape(-1, 3)  # (P, 3)
     full = {t: (x.tolist(), r.tolist()) for t, x, r in zip(ts, xyz, quat)}
     return dict(zip(ts, yaw_from_quaternion(quat).tolist())), full
+
+
+def _numbers(v: Any, n: int) -> bool:
+    """Whether ``v`` is a list of ``n`` JSON numbers (not booleans)."""
+    return isinstance(v, list) and len(v) == n and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
 
 
 # ------------------------------------------------------------------------------------ sensors

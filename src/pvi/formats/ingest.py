@@ -11,7 +11,8 @@ from typing import Any
 import pandas as pd
 
 from pvi.formats import build_reader
-from pvi.formats.common import IngestError, Tables, summarise, write_tables
+from pvi.data.schema import OutputError, check_output
+from pvi.formats.common import DEFECT, SHARED_OPTIONS, IngestError, Tables, summarise, write_tables
 
 PIPELINE_KEYS = ("source", "raw", "val_ids")  # keys of datasets.<D> that are not reader options
 SIM_MARKER = "NOT_SIMULATED.txt"  # what the simulate stage leaves when source is real
@@ -20,12 +21,16 @@ SIM_MARKER = "NOT_SIMULATED.txt"  # what the simulate stage leaves when source i
 def reader_options(params: dict[str, Any], dataset: str) -> dict[str, Any]:
     """Options of dataset ``dataset``'s reader: ``ingest.<dataset>`` (defaults for formats not in
     ``datasets``), overridden by ``datasets.<dataset>`` without the pipeline keys, plus the shared
-    ``ingest.frame_step_tolerance``."""
+    ``ingest`` keys (``SHARED_OPTIONS``: frame-step and clock tolerances, plausibility bounds)."""
     ingest = params.get("ingest") or {}
     opts = dict(ingest.get(dataset) or {})
     ds = (params.get("datasets") or {}).get(dataset) or {}
     opts.update({k: v for k, v in ds.items() if k not in PIPELINE_KEYS})
-    opts["frame_step_tolerance"] = ingest["frame_step_tolerance"]
+    missing = [k for k in SHARED_OPTIONS if k not in ingest]
+    if missing:
+        raise ValueError(f"params.yaml: ingest lacks {missing}")
+    opts.update({k: ingest[k] for k in SHARED_OPTIONS})
+    opts["max_speed_mps"] = {str(k): float(v) for k, v in ingest["max_speed_mps"].items()}
     if "auto_step_range_s" in opts:
         opts["auto_step_range_s"] = tuple(opts["auto_step_range_s"])
     return opts
@@ -45,8 +50,10 @@ def check_raw(raw: str | Path, dataset: str) -> Path:
 
 
 def run(dataset: str, raw: str | Path, out: str | Path, params: dict[str, Any]) -> tuple[Tables, list[Path]]:
-    """Read ``raw`` with the reader of ``dataset`` and write the tables under ``out``."""
+    """Read ``raw`` with the reader of ``dataset`` and write the tables under ``out`` (checked
+    before anything is read; written whole or not at all, see ``write_tables``)."""
     reader = build_reader(dataset, **reader_options(params, dataset))
+    check_output(out, "folder")
     tables = reader.read(check_raw(raw, dataset))
     return tables, write_tables(tables, out)
 
@@ -61,7 +68,8 @@ def format_summary(dataset: str, tables: Tables, written: list[Path]) -> str:
     lines.append(f"  tracks per class:     {s['tracks_per_class']}")
     lines.append(f"  sensors: {s['sensor_rows']} rows ({s['sensor_files_existing']} files exist), "
                  f"{s['calibrations']} calibrations")
-    lines.append(f"  quarantine: {s['quarantine_rows']} rows")
+    lines.append(f"  quarantine: {s['quarantine_rows']} rows, {s['quarantine_defects']} of them defects "
+                 f"(severity / action / kind):")
     lines += [f"    {n:8d}  {k}" for k, n in s["quarantine_by_reason"].items()]
     lines += [f"  wrote {p} ({p.stat().st_size} bytes)" for p in written]
     return "\n".join(lines)
@@ -69,7 +77,7 @@ def format_summary(dataset: str, tables: Tables, written: list[Path]) -> str:
 
 def format_rows(q: pd.DataFrame, limit: int) -> str:
     """The first ``limit`` quarantine rows, one per line."""
-    rows = [f"  {r.file} | {r.field} | {r.record} | {r.action} | {r.reason}"
+    rows = [f"  {r.file} | {r.field} | {r.record} | {r.action} ({r.severity}) | {r.reason}"
             for r in q.head(limit).itertuples(index=False)]
     if len(q) > limit:
         rows.append(f"  ... and {len(q) - limit} more (see {q.attrs.get('csv', 'quarantine.csv')})")
@@ -77,20 +85,25 @@ def format_rows(q: pd.DataFrame, limit: int) -> str:
 
 
 def main(dataset: str, raw: str, out: str, params: dict[str, Any], strict: bool) -> int:
-    """Run the stage; exit code 0 ok, 1 strict and quarantined rows, 2 a data error."""
+    """Run the stage; exit code 0 ok, 1 strict and defect rows, 2 a data, output or params error."""
     try:
         tables, written = run(dataset, raw, out, params)
-    except IngestError as e:
+    except (IngestError, OutputError) as e:
         print(f"ingest {dataset}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # writing the tables (disk full, permissions): the old output is intact
+        print(f"ingest {dataset}: error writing {out}: {e}", file=sys.stderr)
         return 2
     except ValueError as e:  # unknown format / reader options: a params problem
         print(f"ingest {dataset}: error in params: {e}", file=sys.stderr)
         return 2
     print(format_summary(dataset, tables, written))
-    if strict and len(tables.quarantine):
-        q = tables.quarantine
-        q.attrs["csv"] = str(Path(out) / "quarantine.csv")
-        print(f"ingest {dataset}: strict mode: {len(q)} quarantine row(s):\n"
-              f"{format_rows(q, int(params['ingest']['max_rows_printed']))}", file=sys.stderr)
+    q = tables.quarantine
+    defects = q[q["severity"] == DEFECT]
+    if strict and len(defects):
+        defects.attrs["csv"] = str(Path(out) / "quarantine.csv")
+        print(f"ingest {dataset}: strict mode: {len(defects)} quarantine row(s) of severity {DEFECT} "
+              f"({len(q) - len(defects)} info rows do not count):\n"
+              f"{format_rows(defects, int(params['ingest']['max_rows_printed']))}", file=sys.stderr)
         return 1
     return 0

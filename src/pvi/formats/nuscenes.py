@@ -11,8 +11,11 @@ Normalisation:
 * ego pose of a frame = the ``ego_pose`` of the sample's LIDAR_TOP key-frame ``sample_data``
   (as the devkit does); yaw from its quaternion, z as given (0 in nuScenes);
 * agents = ``sample_annotation`` rows (box centre, yaw of the rotation quaternion, size [w, l, h]),
-  ``instance`` = instance token, ``category`` = category name and ``cls`` by ``category_class``,
-  plus the ego rows (instance ``"ego"``) from the frames;
+  ``instance`` = instance token, ``category`` = category name and ``cls`` by ``category_class``
+  (of the name mapped by ``category_map``: a user's renamed categories -> official names), plus the
+  ego rows (instance ``"ego"``) from the frames.  A category outside the official taxonomy
+  (``CATEGORIES``) is read by its prefix but reported, one ``kept`` row per category with its
+  annotation count (a renamed ``human.pedestrian.adult`` would otherwise silently become ``other``);
 * sensors = key-frame ``sample_data`` rows (sweeps, ``is_key_frame`` false, are not listed: windows
   live on keyframes), sensor = channel of its calibrated_sensor's sensor, path = filename relative
   to the dataroot, ``exists`` checked with one directory listing per folder (no sensor file is
@@ -28,7 +31,8 @@ Bad input: missing table / folder, corrupt JSON or a missing field of a table: `
 Record-level problems are quarantined (see ``read``): duplicate tokens, dangling tokens (scene,
 sample, instance, category, calibrated_sensor, sensor, ego_pose), non-finite boxes, two samples of a
 scene at one timestamp, an instance annotated twice in one sample, chain/timestamp disagreement,
-missing sensor files (``missing_file``), frame gaps and track gaps (``kept``).
+missing sensor files (``missing_file``, severity info), frame gaps and track gaps (``kept``, info),
+scenes on another clock (``check_clocks``: dropped) and implausible positions (``check_positions``).
 """
 from __future__ import annotations
 
@@ -45,12 +49,15 @@ import pyarrow as pa
 
 from pvi.data import schema
 from pvi.formats.common import (
+    INFO,
     US_PER_S,
     IngestError,
     Quarantine,
     Reader,
     Tables,
+    check_clocks,
     check_frame_steps,
+    check_positions,
     column,
     files_exist,
     finish,
@@ -63,6 +70,7 @@ from pvi.formats.common import (
     lookup,
     nonfinite_rows,
     quarantine_track_gaps,
+    representable_bound,
     str_column,
     yaw_from_quaternion,
 )
@@ -78,6 +86,19 @@ VERSION_SPLITS = {"v1.0-trainval": ("train", "val"), "v1.0-test": ("test",),
                   "v1.0-mini": ("mini_train", "mini_val")}
 UNKNOWN = "unknown"
 MB = 1 << 20
+# The official category names: the 23 annotated classes of v1.0 and the 9 more of nuScenes-lidarseg
+# (category.json of v1.0-trainval / v1.0-mini with lidarseg).
+CATEGORIES = (
+    "animal", "human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.construction_worker",
+    "human.pedestrian.personal_mobility", "human.pedestrian.police_officer", "human.pedestrian.stroller",
+    "human.pedestrian.wheelchair", "movable_object.barrier", "movable_object.debris",
+    "movable_object.pushable_pullable", "movable_object.trafficcone", "static_object.bicycle_rack",
+    "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.car", "vehicle.construction",
+    "vehicle.emergency.ambulance", "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer",
+    "vehicle.truck",
+    "noise", "flat.driveable_surface", "flat.other", "flat.sidewalk", "flat.terrain", "static.manmade",
+    "static.other", "static.vegetation", "vehicle.ego",
+)
 
 
 def category_class(category: str, without_rider: bool = False) -> str:
@@ -169,8 +190,14 @@ class NuScenesReader(Reader):
 
     version: str  # v1.0-mini | v1.0-trainval | v1.0-test (the folder name)
     json_chunk_mb: float  # bytes of JSON parsed at once (bounds peak memory)
+    category_map: dict[str, str]  # a dataset's category name -> the official name it stands for
 
     name: ClassVar[str] = "nuscenes"
+
+    def __post_init__(self) -> None:
+        bad = sorted(v for v in self.category_map.values() if v not in CATEGORIES)
+        if bad:
+            raise ValueError(f"datasets.nuscenes.category_map: {bad} are not official nuScenes category names")
 
     def _path(self, root: Path, table: str) -> Path:
         return root / self.version / f"{table}.json"
@@ -219,9 +246,21 @@ class NuScenesReader(Reader):
         sensors, calibrations, pose_tok = self._sensor_data(root, q, tabs, smp)
         frames, sensors = self._poses(root, q, smp, pose_tok, sensors)
         agents = pd.concat([self._annotations(root, q, tabs, smp), _ego_rows(frames)], ignore_index=True)
-        quarantine_track_gaps(q, self._path(root, "sample_annotation"), agents)
-        return finish(q, sequences=pd.DataFrame(seq_rows, columns=list(schema.SEQUENCES)),
-                      frames=frames, agents=agents, sensors=sensors, calibrations=calibrations)
+        seqs = pd.DataFrame(seq_rows, columns=list(schema.SEQUENCES))
+        ann_path = self._path(root, "sample_annotation")
+        agents = check_positions(q, ann_path, "translation", agents, dict(zip(seqs["sequence"], seqs["dt"])),
+                                 self.position_resolution_m, self.max_range_m, self.max_speed_mps)
+        dropped = check_clocks(q, seqs, [self._path(root, "sample")] * len(seqs), "timestamp",
+                               self.sequence_dt_tolerance, " nuScenes timestamps are microseconds.")
+        keep = lambda df: df[~df["sequence"].isin(dropped)]  # noqa: E731
+        agents = keep(agents)
+        quarantine_track_gaps(q, ann_path, agents)
+        unofficial = seqs.loc[seqs["source_split"] == UNKNOWN, "sequence"]
+        q.add_many(self._path(root, "scene"), "name", unofficial[~unofficial.isin(dropped)].tolist(),
+                   f"unofficial scene: not in the official {self.version} scene lists, source_split "
+                   f"'{UNKNOWN}'; the split stage needs it in split.split_file", "kept", INFO)
+        return finish(q, sequences=keep(seqs), frames=keep(frames), agents=agents, sensors=keep(sensors),
+                      calibrations=calibrations)
 
     def _check_folder(self, root: Path) -> None:
         tdir = root / self.version
@@ -367,7 +406,7 @@ class NuScenesReader(Reader):
         d_channel = c_channel[d_calib[di]]
         q.add_many(path, "filename", d_path[~exists],
                    [f"missing sensor file: {c} file not found under the dataroot; row kept with "
-                    f"exists=False" for c in d_channel[~exists]], "missing_file")
+                    f"exists=False" for c in d_channel[~exists]], "missing_file", INFO)
         sensors = pd.DataFrame({
             "sequence": smp.seq[d_sample[di]], "frame": smp.frame[d_sample[di]],
             "timestamp": sd["timestamp"][di], "sensor": d_channel, "path": d_path,
@@ -429,6 +468,12 @@ class NuScenesReader(Reader):
         q.add_many(path, "translation", _strings(ego["token"])[bad],
                    "non-finite ego pose: malformed or NaN/inf translation or rotation; ego pose NaN",
                    "kept")
+        huge = ~bad & (np.abs(xyz) >= representable_bound(self.position_resolution_m)).any(axis=1)
+        q.add_many(path, "translation", _strings(ego["token"])[huge],
+                   f"unrepresentable ego pose: |coordinate| >= {representable_bound(self.position_resolution_m):.3g} m "
+                   f"cannot be held to ingest.position_resolution_m = {self.position_resolution_m} m; ego pose NaN",
+                   "kept")
+        bad |= huge
         xyz = np.where(bad[:, None], np.nan, xyz)  # (E, 3)
         rot = np.where(bad[:, None], np.nan, rot)  # (E, 4)
         has, ei = has[ei >= 0], ei[ei >= 0]
@@ -518,10 +563,18 @@ class NuScenesReader(Reader):
                                                    "rotation; kept with NaN yaw", "kept")
         k = np.flatnonzero(keep)
         cat_names = _strings(category["name"])
+        official = np.array([self.category_map.get(c, c) for c in cat_names], dtype=object)
         # class per (category, without-rider) pair: a handful of unique combinations
         combo = ci[k] * 2 + ann["attribute_tokens"][k]
         uniq, inv = np.unique(combo, return_inverse=True)
-        cls = np.array([category_class(cat_names[u // 2], bool(u % 2)) for u in uniq], dtype=object)[inv]
+        cls = np.array([category_class(official[u // 2], bool(u % 2)) for u in uniq], dtype=object)[inv]
+        n_of = pd.Series(ci[k]).value_counts()
+        for c in sorted(set(n_of.index.tolist())):
+            if official[c] not in CATEGORIES:
+                q.add(self._path(root, "category"), "name", _strings(category["token"])[c],
+                      f"unknown category: {cat_names[c]!r} is not in the nuScenes taxonomy; its {n_of[c]} "
+                      f"annotation(s) read as class {category_class(official[c])!r} by its prefix (a renamed "
+                      f"category? map it in datasets.nuscenes.category_map)", "kept")
         sz = np.where(size_bad[k, None], np.nan, size[k])  # (K, 3) w, l, h
         yaw = np.where(rot_bad[k], np.nan, yaw_from_quaternion(rot[k]))
         return pd.DataFrame({

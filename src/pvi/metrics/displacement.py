@@ -12,24 +12,32 @@ from typing import Sequence
 
 import numpy as np
 
-# A horizon must be within this fraction of a frame step of a whole number of steps.
+# Default tolerance (fraction of a step): float noise of h / dt only.  Real clocks need more: the
+# windows carry the stated one (params extract.clock_tolerance_steps, ``Windows.clock_tolerance_steps``).
 STEP_TOLERANCE = 1e-3
 
 
-def horizon_steps(horizons_s: Sequence[float], dt: float, pred_len: int) -> list[int]:
+def horizon_steps(horizons_s: Sequence[float], dt: float, pred_len: int,
+                  tolerance: float | None = None) -> list[int]:
     """Each horizon in seconds as a number of future steps of ``dt`` seconds.
 
-    Raises ValueError naming the horizon if it is not a whole number of steps, not positive, or
-    beyond the predicted ``pred_len * dt`` seconds.
+    ``dt`` is a measured frame step (real keyframe periods are 0.499896 s, not 0.5 s): a horizon
+    within ``tolerance`` of a step (``None``: ``STEP_TOLERANCE``) of a whole number of steps is that
+    number.  Raises ValueError naming the horizon if it is not a whole number of steps within the
+    tolerance, not positive, or beyond the predicted ``pred_len * dt`` seconds.
     """
     if not dt > 0:
         raise ValueError(f"dt must be positive, got {dt}")
+    tol = STEP_TOLERANCE if tolerance is None else float(tolerance)
+    if not 0 <= tol < 0.5:
+        raise ValueError(f"clock tolerance {tol} steps must be in [0, 0.5) (beyond, the rounding is ambiguous)")
     steps = []
     for h in horizons_s:
         k = h / dt
         kr = int(round(k))
-        if kr < 1 or abs(k - kr) > STEP_TOLERANCE:
-            raise ValueError(f"horizon {h} s is not a positive whole number of {dt} s steps")
+        if kr < 1 or abs(k - kr) > tol:
+            raise ValueError(f"horizon {h} s is not a positive whole number of {dt} s steps "
+                             f"({k:.4f} steps; clock tolerance {tol} of a step)")
         if kr > pred_len:
             raise ValueError(f"horizon {h} s is beyond the predicted {pred_len} steps x {dt} s = {pred_len * dt:g} s")
         steps.append(kr)

@@ -53,6 +53,7 @@ def summarize(
     horizons_s: Sequence[float],
     prefix: str,
     best_of: str = "agent",
+    clock_tolerance_steps: float | None = None,
     log_pdf_min: float | None = None,
     closest_approach: np.ndarray | None = None,
     distance_bins_m: Sequence[float] | None = None,
@@ -70,7 +71,7 @@ def summarize(
     if too_many:
         raise ValueError(f"n_samples {too_many} not in 1..{n_have} (the samples drawn)")
     gt = np.asarray(gt, dtype=np.float64)
-    steps = horizon_steps(horizons_s, dt, gt.shape[1])
+    steps = horizon_steps(horizons_s, dt, gt.shape[1], clock_tolerance_steps)
     cls = np.asarray(cls)
     n_agents = gt.shape[0]
 

@@ -138,7 +138,7 @@ class _Result:
 def _quarantine_row(raw_root: Path, rec: dict[str, Any], field: str, reason: str) -> dict[str, str]:
     return {"file": str(raw_root / rec["path"]), "field": field,
             "record": f"{rec['sequence']}/{int(rec['frame'])}/{rec['sensor']}", "reason": reason,
-            "action": ZEROED}
+            "action": ZEROED, "severity": "defect"}  # an unusable sensor file or record
 
 
 def _pose(rec: dict[str, Any], raw_root: Path, q: list[dict[str, str]]) -> tuple[Pose, Pose] | None:

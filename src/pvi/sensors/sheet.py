@@ -60,11 +60,17 @@ def real_keyframe_panel(root: Path, params: dict[str, Any]) -> tuple[pd.DataFram
     peds["row"], peds["window"] = np.arange(len(peds)), 0
     cfg = dataclasses.replace(RenderConfig.from_params(params, "nuscenes"), workers=1,
                               out_px=int(params["render"]["crop_px"]))
-    idx, crops, bev, _ = render_targets(peds, t.sensors, t.calibrations, root, cfg)
+    idx, crops, bev, bad = render_targets(peds, t.sensors, t.calibrations, root, cfg)
     base = (peds["z"] - peds["height"] / 2).abs().to_numpy()
     on_ground = base <= float(params["render"]["contact_sheet"]["real_max_base_m"])
     ok = np.flatnonzero(idx["in_view"] & idx["has_camera"] & (idx["bev_points"] > 0) & on_ground)
     if not len(ok):
+        if len(bad):  # the cause is a file, not the scene: say which
+            r = bad.iloc[0]
+            return (f"real keyframe {root}: {len(bad)} unusable sensor file(s), e.g. {r['file']}: {r['reason']}")
+        gone = t.sensors[~t.sensors["exists"] & t.sensors["sensor"].isin([cfg.camera_sensor, cfg.lidar_sensor])]
+        if len(gone):
+            return f"real keyframe {root}: sensor file(s) missing: {', '.join(gone['path'])}"
         return f"real keyframe {root}: no pedestrian on the ground in view with lidar returns"
     i = ok[np.argmin(idx["dist_to_ego"].to_numpy()[ok])]
     return idx.iloc[[i]], crops[i], bev[i]

@@ -43,7 +43,6 @@ IN_DOMAIN = "in_domain"
 EXPERIMENTS = (IN_DOMAIN, "transfer", "joint", "ethucy")  # MLflow tag ``experiment``
 SAME_DATA = (IN_DOMAIN, "ethucy")  # experiments that test on the data the model was trained on
 PARAMS_SECTION = {"transfer": "transfer", "joint": "joint", "ethucy": "ethucy_experiment"}
-DT_REL_TOL = 1e-6  # a transfer evaluation needs the model's frame step (float noise only)
 
 
 @dataclass
@@ -135,7 +134,7 @@ def evaluate_run(
     metrics = rounded(summarize(
         samples, test_w.fut[tgt], test_w.cls[tgt], test_w.agents["window"].to_numpy()[tgt],
         dt=test_w.dt, n_samples=ecfg.n_samples, horizons_s=ecfg.horizons_s, prefix="test",
-        best_of=ecfg.best_of, log_pdf_min=ecfg.nll_log_pdf_min,
+        best_of=ecfg.best_of, log_pdf_min=ecfg.nll_log_pdf_min, clock_tolerance_steps=test_w.clock_tolerance_steps,
         closest_approach=test_w.agents["closest_approach"].to_numpy(dtype=float)[tgt],
         distance_bins_m=ecfg.distance_bins_m,
     ))
@@ -172,11 +171,20 @@ def evaluate_run(
 
 
 def check_transfer_data(config: dict[str, Any], test_w: Any, cfg_path: Path, windows_dir: str | Path) -> None:
-    """A model evaluated on other data needs windows at its frame step and prediction length."""
-    for key, have in (("dt", float(test_w.dt)), ("pred_len", int(test_w.pred_len))):
-        want = config.get(key)
-        if want is None:
+    """A model evaluated on other data needs windows at its frame step and prediction length.
+
+    Both frame steps are measured (real clocks drift): they are the same step when over the whole
+    predicted horizon they differ by at most the windows' clock tolerance (a fraction of a step)."""
+    from pvi.data.windows import same_frame_step
+
+    for key in ("dt", "pred_len"):
+        if config.get(key) is None:
             raise ValueError(f"{cfg_path}: field {key!r} missing")
-        if abs(float(want) - have) > DT_REL_TOL * abs(float(want)):
-            raise ValueError(f"{windows_dir}: windows have {key}={have}, the model of {cfg_path} was trained with "
-                             f"{key}={want} (resample / extract the evaluation data to match)")
+    if int(config["pred_len"]) != int(test_w.pred_len):
+        raise ValueError(f"{windows_dir}: windows have pred_len={test_w.pred_len}, the model of {cfg_path} was "
+                         f"trained with pred_len={config['pred_len']} (extract the evaluation data to match)")
+    if not same_frame_step(float(config["dt"]), float(test_w.dt), int(test_w.pred_len), test_w.clock_tolerance_steps):
+        raise ValueError(f"{windows_dir}: windows have dt={test_w.dt}, the model of {cfg_path} was trained with "
+                         f"dt={config['dt']}: more than the clock tolerance of "
+                         f"{test_w.clock_tolerance_steps} of a step apart over {test_w.pred_len} steps "
+                         f"(resample / extract the evaluation data to match)")

@@ -129,6 +129,7 @@ def validate(model: Predictor, w: Windows, cfg: TrainConfig, *, protocol: str, s
     return summarize(
         samples, w.fut[tgt], w.cls[tgt], w.agents["window"].to_numpy()[tgt],
         dt=w.dt, n_samples=[cfg.val_n_samples], horizons_s=cfg.val_horizons_s, prefix=split,
+        clock_tolerance_steps=w.clock_tolerance_steps,
     )
 
 
