@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     try:
-        check_output(args.out, "folder")
+        check_output(args.out, "folder", "splits.parquet")
         windows = combine_windows({name: Windows.load(w) for name, w, _ in args.part})
         splits = combine_splits({name: read_splits(s) for name, _, s in args.part})
     except (FileNotFoundError, KeyError, ValueError) as e:

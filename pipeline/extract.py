@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
                 section = section[key]
             params["extract"] = {**params["extract"], args.dataset: section}
         cfg = ExtractConfig.from_params(params, args.dataset)
-        check_output(args.out, "folder")
+        check_output(args.out, "folder", "meta.json")
         tables = read_interim(args.interim)
         windows, summary = extract_windows(
             tables["sequences"], tables["frames"], tables["agents"], cfg, source=str(args.interim / "agents.parquet")

@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     cfg = load_params()["transfer"]["resample"]
     try:
-        check_output(args.out, "folder")
+        check_output(args.out, "folder", "sequences.parquet")
         tables = read_interim(args.interim)
         out, summary = resample_interim(tables, float(cfg["target_dt_s"]), float(cfg["rel_tolerance"]),
                                         source=str(args.interim))

@@ -234,8 +234,9 @@ def test_sequences_with_different_dt():
     b = make_tables({"1": ("ped", list(range(12)), line(range(12)))}, 12, seq="s1", dt=0.12)
     s, f, ag = (pd.concat([x, y], ignore_index=True) for x, y in zip(a, b))
     cfg = ExtractConfig(obs_len=3, pred_len=3, min_obs=3, stride=1, dt_rel_tolerance=0.05)
-    with pytest.raises(ValueError, match="dt_rel_tolerance"):
+    with pytest.raises(ValueError, match="dt_rel_tolerance") as err:
         extract_windows(s, f, ag, cfg)
+    assert "'s0' (0.1 s)" in str(err.value) and "'s1' (0.12 s)" in str(err.value)  # names the sequences
     loose = ExtractConfig(obs_len=3, pred_len=3, min_obs=3, stride=1, dt_rel_tolerance=0.5)
     w, summary = extract_windows(s, f, ag, loose)
     assert w.dt == pytest.approx(0.11) and summary["dt_range"] == [0.1, 0.12]

@@ -139,12 +139,14 @@ class OutputError(ValueError):
     """An output path a stage cannot write; the message names the path and what is wrong."""
 
 
-def check_output(path: str | Path, kind: str = "folder") -> Path:
+def check_output(path: str | Path, kind: str = "folder", marker: str | None = None) -> Path:
     """``path`` as a ``Path`` if a stage can write it (``kind`` folder or file), else ``OutputError``.
 
     Checked before any input is read: ``path`` must not be an existing entry of the other kind,
-    every existing ancestor must be a folder, and the nearest existing ancestor must be writable
-    (missing parents are created by the stage, as a fresh clone has no ``data/interim/``).
+    an existing non-empty folder must be an earlier output of the stage (hold the file ``marker``:
+    a stage replaces its output folder whole and must never delete a user's folder), every existing
+    ancestor must be a folder, and the nearest existing ancestor must be writable (missing parents
+    are created by the stage, as a fresh clone has no ``data/interim/``).
     """
     path = Path(path)
     if kind not in ("folder", "file"):
@@ -152,6 +154,9 @@ def check_output(path: str | Path, kind: str = "folder") -> Path:
     if path.exists() and (path.is_dir() != (kind == "folder")):
         raise OutputError(f"{path}: output {kind} expected, but a {'folder' if path.is_dir() else 'file'} "
                           f"is there (choose another --out)")
+    if marker and path.is_dir() and any(path.iterdir()) and not (path / marker).exists():
+        raise OutputError(f"{path}: the folder holds other files and is no earlier output of this stage "
+                          f"(no {marker}); choose another --out (the stage replaces its output folder whole)")
     parent = path.absolute().parent
     while not parent.exists():
         parent = parent.parent

@@ -530,8 +530,16 @@ def files_exist(root: str | Path, rel_paths: Iterable[str]) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # JSON
 # ----------------------------------------------------------------------------------------------
+# an integer literal of 20 or more digits (not part of a float): beyond 64 bits, where orjson
+# returns a float silently (2**64 + 5 -> 1.8446744073709552e19); the standard library keeps it exact
+_LONG_INT = re.compile(rb"(?<![\d.eE+-])-?\d{20,}(?![\d.eE])")
+
+
 def _loads(blob: bytes | bytearray) -> Any:
-    """orjson; the standard library as a fallback for NaN/Infinity literals (which orjson rejects)."""
+    """orjson; the standard library for NaN/Infinity literals (which orjson rejects) and for
+    integers beyond 64 bits (which orjson turns into floats)."""
+    if _LONG_INT.search(blob):
+        return json.loads(bytes(blob))
     try:
         return orjson.loads(blob)
     except orjson.JSONDecodeError:

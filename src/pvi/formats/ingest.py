@@ -4,6 +4,7 @@
 """
 from __future__ import annotations
 
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from pvi.data.schema import OutputError, check_output
 from pvi.formats.common import DEFECT, SHARED_OPTIONS, IngestError, Tables, summarise, write_tables
 
 PIPELINE_KEYS = ("source", "raw", "val_ids")  # keys of datasets.<D> that are not reader options
+MARKER = "sequences.parquet"  # what makes a folder an earlier output of this stage
 SIM_MARKER = "NOT_SIMULATED.txt"  # what the simulate stage leaves when source is real
 
 
@@ -53,9 +55,19 @@ def run(dataset: str, raw: str | Path, out: str | Path, params: dict[str, Any]) 
     """Read ``raw`` with the reader of ``dataset`` and write the tables under ``out`` (checked
     before anything is read; written whole or not at all, see ``write_tables``)."""
     reader = build_reader(dataset, **reader_options(params, dataset))
-    check_output(out, "folder")
+    check_output(out, "folder", MARKER)
     tables = reader.read(check_raw(raw, dataset))
     return tables, write_tables(tables, out)
+
+
+def remove_stale(out: str | Path) -> str:
+    """After a failed ingest: remove the tables an earlier run left in ``out`` (they do not describe
+    this input, and extract would run on them without a word); returns a note for the message."""
+    out = Path(out)
+    if not (out.is_dir() and (out / MARKER).exists()):
+        return ""
+    shutil.rmtree(out)
+    return f"\n  the earlier tables in {out} were removed: they do not describe this input"
 
 
 def format_summary(dataset: str, tables: Tables, written: list[Path]) -> str:
@@ -88,11 +100,14 @@ def main(dataset: str, raw: str, out: str, params: dict[str, Any], strict: bool)
     """Run the stage; exit code 0 ok, 1 strict and defect rows, 2 a data, output or params error."""
     try:
         tables, written = run(dataset, raw, out, params)
-    except (IngestError, OutputError) as e:
+    except OutputError as e:
         print(f"ingest {dataset}: error: {e}", file=sys.stderr)
         return 2
-    except OSError as e:  # writing the tables (disk full, permissions): the old output is intact
-        print(f"ingest {dataset}: error writing {out}: {e}", file=sys.stderr)
+    except IngestError as e:
+        print(f"ingest {dataset}: error: {e}{remove_stale(out)}", file=sys.stderr)
+        return 2
+    except OSError as e:  # writing the tables (disk full, permissions)
+        print(f"ingest {dataset}: error writing {out}: {e}{remove_stale(out)}", file=sys.stderr)
         return 2
     except ValueError as e:  # unknown format / reader options: a params problem
         print(f"ingest {dataset}: error in params: {e}", file=sys.stderr)

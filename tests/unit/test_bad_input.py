@@ -1,0 +1,458 @@
+"""Damaged and unusual input (issue 10): each case asserts the quarantine row (file, field, record,
+reason) or the error text, AND that the good data is intact (sequences, tracks, frames).
+
+The releases are small hand-made ones in the real formats (``real_data``): pedestrians walking
+straight lines around an ego, so every count is known.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from real_data import REPO, Clock, europvi_release, nuscenes_release
+
+from pvi.data.splits import make_splits, split_ethucy
+from pvi.data.tracks import read_interim
+from pvi.formats import build_reader
+from pvi.formats.europvi import EuroPVIReader
+from pvi.formats.ingest import main as ingest_main
+from pvi.formats.ingest import reader_options
+from pvi.params import load_params
+
+PARAMS = load_params(REPO / "params.yaml")
+EU_CLOCK = Clock(period_s=0.1)
+NU_CLOCK = Clock(period_s=0.5)
+
+
+def read(ds: str, root: Path, **over):
+    return build_reader(ds, **(reader_options(PARAMS, ds) | over)).read(root)
+
+
+def rows(t, action: str | None = None) -> pd.DataFrame:
+    q = t.quarantine
+    return q if action is None else q[q["action"] == action]
+
+
+def counts(t) -> tuple[int, int, int]:
+    """(sequences, tracks without the ego, frames)."""
+    a = t.agents[t.agents["instance"] != "ego"]
+    return len(t.sequences), a.groupby(["sequence", "instance"]).ngroups, len(t.frames)
+
+
+def load(root: Path, stem: str) -> dict:
+    return json.loads((root / f"{stem}.json").read_text())
+
+
+def save(root: Path, stem: str, doc: dict) -> None:
+    (root / f"{stem}.json").write_text(json.dumps(doc))
+
+
+@pytest.fixture
+def eu(tmp_path):
+    """A clean release (6 train, 2 val + 2 test sequences of 50 frames, 3 pedestrians each) and its
+    counts as read."""
+    w = europvi_release(tmp_path / "eu", EU_CLOCK, seed=5)
+    t = read("europvi", w.root)
+    assert counts(t) == (10, 30, 500) and (rows(t)["severity"] == "info").all()
+    return w, t
+
+
+def annotations(doc: dict, seq_idx: str, frame: int) -> list[dict]:
+    return doc["ts_anno_dict"][doc["seq_ts_dict"][seq_idx][frame]]["annotations"]
+
+
+# ---- Euro-PVI: tracebacks before ---------------------------------------------------------------
+def test_inst_id_beyond_64_bits_is_kept_exactly(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    big = 2**64 + 5  # OverflowError in the int64 conversion before
+    for f in range(50):
+        for a in annotations(doc, "0", f):
+            if a["inst_id"] == 2:
+                a["inst_id"] = big
+    save(w.root, "train", doc)
+    t = read("europvi", w.root)
+    assert (rows(t)["severity"] == "info").all() and counts(t) == counts(clean)
+    track = t.agents[(t.agents["sequence"] == "train/0") & (t.agents["instance"] == str(big))]
+    assert len(track) == 50 and (track["cls"] == "ped").all()
+
+
+def test_sequence_id_too_long_for_a_sensor_folder(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    long_id = "9" * 300  # > 255 bytes: OSError "File name too long" before
+    doc["seq_ts_dict"][long_id] = doc["seq_ts_dict"].pop("5")
+    save(w.root, "train", doc)
+    (w.root / "sensors" / "train" / "0").mkdir(parents=True)  # a sensors folder exists
+    t = read("europvi", w.root)
+    q = rows(t, "kept")
+    assert list(zip(q["file"], q["field"], q["record"])) == [(str(w.root / "train.json"), "seq_ts_dict",
+                                                              f"train/{long_id}")]
+    assert "sensor folder name impossible" in q["reason"].iloc[0] and "too long" in q["reason"].iloc[0]
+    assert counts(t) == counts(clean) and f"train/{long_id}" in set(t.sequences["sequence"])
+
+
+# ---- Euro-PVI: silent before --------------------------------------------------------------------
+def test_boolean_coordinate_is_not_a_number(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    ts = doc["seq_ts_dict"]["1"][7]
+    ann = doc["ts_anno_dict"][ts]["annotations"]
+    k = next(i for i, a in enumerate(ann) if a["inst_id"] == 1)
+    ann[k]["pos"] = [True, ann[k]["pos"][1], 0.9]  # was read as x = 1.0
+    save(w.root, "train", doc)
+    t = read("europvi", w.root)
+    q = rows(t, "dropped_row")
+    assert list(zip(q["field"], q["record"])) == [(f"ts_anno_dict/{ts}/annotations/pos", f"train/1 @ {ts} #{k}")]
+    assert "malformed annotation" in q["reason"].iloc[0]
+    assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 1
+
+
+def test_implausible_jumps_spike_dropped_teleport_cut(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    for f in range(50):
+        for a in annotations(doc, "2", f):
+            if a["inst_id"] == 1 and f == 20:
+                a["pos"][0] += 500.0  # one frame 500 m off (5000 m/s at 10 Hz), then back
+            if a["inst_id"] == 2 and f >= 30:
+                a["pos"][1] += 500.0  # jumps 500 m and stays: a lost track
+    save(w.root, "train", doc)
+    t = read("europvi", w.root)
+    q = rows(t)
+    spike, cut = q[q["action"] == "dropped_row"].iloc[0], q[q["record"] == "train/2/2 @ frame 30"].iloc[0]
+    assert len(q) == 3 and q["reason"].iloc[2].startswith("track gap: 1 missing frame(s) (19 -> 21)")  # info
+    assert (spike["field"], spike["record"]) == ("pos", "train/2/1 @ frame 20")
+    assert "implausible jump: 500" in spike["reason"] and "and back" in spike["reason"] and "ped = 15" in spike["reason"]
+    assert (cut["field"], cut["action"]) == ("pos", "kept")
+    assert "the track is cut" in cut["reason"] and "'2#1'" in cut["reason"]
+    a = t.agents[t.agents["sequence"] == "train/2"]
+    assert len(a[a["instance"] == "1"]) == 49  # the spike row only
+    assert len(a[a["instance"] == "2"]) == 30 and len(a[a["instance"] == "2#1"]) == 20
+    s, tracks, frames = counts(t)
+    assert (s, tracks, frames) == (10, 31, 500) and len(t.agents) == len(clean.agents) - 1
+
+
+def test_two_sequences_listing_the_same_timestamps(eu):
+    """A val and a test sequence listing the same frames: they stay in the first one only."""
+    w, clean = eu
+    doc = load(w.root, "valtest")
+    val_idx, test_idx = list(doc["seq_ts_dict"])[0], list(doc["seq_ts_dict"])[2]
+    doc["seq_ts_dict"][test_idx] = doc["seq_ts_dict"][test_idx][:10] + doc["seq_ts_dict"][val_idx][:20]
+    save(w.root, "valtest", doc)
+    t = read("europvi", w.root)
+    first, later = sorted([val_idx, test_idx], key=int)
+    q = rows(t, "dropped_row")
+    q = q[q["field"].str.startswith("seq_ts_dict")]  # (+ the later one's own timestamps, now unreferenced)
+    assert list(zip(q["file"], q["field"], q["record"])) == [
+        (str(w.root / "valtest.json"), f"seq_ts_dict/{later}", f"valtest/{later}")]
+    n_later = len(doc["seq_ts_dict"][later])
+    assert f"20 of its {n_later} timestamps are also listed by valtest/{first}" in q["reason"].iloc[0]
+    n = t.frames.groupby("sequence").size()
+    assert n[f"valtest/{first}"] == len(doc["seq_ts_dict"][first]) and n[f"valtest/{later}"] == n_later - 20
+    assert not t.frames.duplicated("timestamp").any()
+    assert len(t.sequences) == 10
+
+
+def test_sequence_on_another_time_unit_is_dropped_and_named(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    old = doc["seq_ts_dict"]["3"]
+    new = [str(int(x) // 1000) for x in old]  # this one sequence in milliseconds
+    for o, n in zip(old, new):
+        doc["ts_anno_dict"][n] = doc["ts_anno_dict"].pop(o)
+    doc["seq_ts_dict"]["3"] = new
+    save(w.root, "train", doc)
+    t = read("europvi", w.root)
+    q = rows(t, "dropped_sequence")
+    assert list(zip(q["file"], q["field"], q["record"])) == [(str(w.root / "train.json"), "seq_ts_dict", "train/3")]
+    assert "other clock: measured frame step 0.0001 s is 0.001 x the dataset's 0.1 s" in q["reason"].iloc[0]
+    assert counts(t) == (9, 27, 450) and "train/3" not in set(t.agents["sequence"])
+
+
+def test_frame_without_annotations_list_keeps_the_dataset(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    ts = doc["seq_ts_dict"]["4"][10]
+    doc["ts_anno_dict"][ts]["annotations"] = None  # stopped the whole dataset before
+    save(w.root, "train", doc)
+    t = read("europvi", w.root)
+    q = rows(t)
+    bad = q[q["field"] == f"ts_anno_dict/{ts}/annotations"].iloc[0]
+    assert (bad["record"], bad["action"]) == (f"train/4 @ {ts}", "kept") and "annotations is null" in bad["reason"]
+    assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 4  # ego + 3 peds of one frame
+
+
+def test_truncated_pose_file_keeps_the_dataset(eu):
+    w, clean = eu
+    pose = w.root / "sensors" / "train" / "1" / "pose.json"
+    pose.parent.mkdir(parents=True)
+    pose.write_text('{"frame": "world", "poses": {"1": {"translation": [0, 0')  # truncated
+    t = read("europvi", w.root)
+    q = rows(t)
+    assert list(zip(q["file"], q["record"], q["action"])) == [(str(pose), "train/1", "kept")]
+    assert "unreadable pose file" in q["reason"].iloc[0] and "truncated JSON" in q["reason"].iloc[0]
+    assert counts(t) == counts(clean) and t.frames.loc[t.frames["sequence"] == "train/1", "ego_yaw"].isna().all()
+
+
+def test_null_z_keeps_x_and_y(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    ts = doc["seq_ts_dict"]["0"][3]
+    ann = doc["ts_anno_dict"][ts]["annotations"]
+    k = next(i for i, a in enumerate(ann) if a["inst_id"] == 3)
+    x, y = ann[k]["pos"][:2]
+    ann[k]["pos"] = [x, y, None]  # the whole annotation was dropped before
+    save(w.root, "train", doc)
+    t = read("europvi", w.root)
+    q = rows(t, "kept")
+    assert list(zip(q["field"], q["record"])) == [("pos", f"train/0 @ {ts} #{k}")] and "unknown z" in q["reason"].iloc[0]
+    r = t.agents[(t.agents["sequence"] == "train/0") & (t.agents["instance"] == "3") & (t.agents["frame"] == 3)]
+    assert r[["x", "y", "z"]].to_numpy().tolist() == [[x, y, 0.0]]
+    assert len(t.agents) == len(clean.agents)
+
+
+def test_unrepresentable_and_out_of_range_positions(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    for f in range(50):
+        for a in annotations(doc, "1", f):
+            if a["inst_id"] == 1 and f == 5:
+                a["pos"][0] = 1e39  # became inf with only a numpy warning
+            if a["inst_id"] == 3:
+                a["pos"][0] += 5000.0  # a whole track 5 km from the ego (another frame?)
+    save(w.root, "train", doc)
+    t = read("europvi", w.root)
+    q = rows(t, "dropped_row")
+    huge = q[q["reason"].str.startswith("unrepresentable")]
+    assert list(huge["record"]) == ["train/1/1 @ frame 5"] and "8.8e+12" in huge["reason"].iloc[0]
+    far = q[q["reason"].str.startswith("out of range")]
+    assert len(far) == 50 and (far["record"].str.startswith("train/1/3 @ frame")).all()
+    assert "from the ego" in far["reason"].iloc[0] and "max_range_m = 1000" in far["reason"].iloc[0]
+    assert counts(t) == (10, 29, 500) and len(t.agents) == len(clean.agents) - 51
+
+
+# ---- the ingest stage: outputs -----------------------------------------------------------------
+def test_bad_out_is_reported_before_any_input_is_read(eu, tmp_path, capsys, monkeypatch):
+    w, _ = eu
+    monkeypatch.setattr(EuroPVIReader, "read", lambda self, root: pytest.fail("input read before --out was checked"))
+    (tmp_path / "a_file").write_text("x")
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    for out, msg in ((tmp_path / "a_file", "output folder expected, but a file is there"),
+                     (tmp_path / "a_file" / "sub", "is a file, not a folder"),
+                     (foreign, "no earlier output of this stage")):
+        assert ingest_main("europvi", str(w.root), str(out), PARAMS, strict=False) == 2
+        err = capsys.readouterr().err
+        assert str(out) in err and msg in err and "Traceback" not in err
+    assert (foreign / "notes.txt").read_text() == "keep me"
+
+
+def test_failed_ingest_leaves_no_stale_tables(eu, tmp_path, capsys):
+    w, clean = eu
+    out = tmp_path / "interim"
+    assert ingest_main("europvi", str(w.root), str(out), PARAMS, strict=False) == 0
+    assert len(read_interim(out)["sequences"]) == 10
+    (w.root / "train.json").write_text('{"seq_ts_dict": {"0": ["1"')  # now corrupt
+    assert ingest_main("europvi", str(w.root), str(out), PARAMS, strict=False) == 2
+    err = capsys.readouterr().err
+    assert "train.json" in err and "truncated" in err and f"the earlier tables in {out} were removed" in err
+    assert not out.exists()
+    with pytest.raises(FileNotFoundError, match="run the ingest stage"):
+        read_interim(out)  # extract stops instead of running on the old tables
+
+
+def test_strict_passes_on_the_simulators_clean_data(tmp_path, capsys):
+    from pvi.sim.generate import simulate_dataset
+
+    p = copy.deepcopy(PARAMS)
+    p["simulate"]["europvi"].update(n_train=4, n_valtest=2)
+    p["simulate"]["nuscenes"].update(n_train=2, n_val=1)
+    for ds in ("europvi", "nuscenes"):
+        p["simulate"][ds]["sensors"]["enabled"] = False  # nuScenes: every sensor file absent (info rows)
+        simulate_dataset(ds, p, tmp_path / ds, workers=1)
+        assert ingest_main(ds, str(tmp_path / ds), str(tmp_path / f"i_{ds}"), p, strict=True) == 0, capsys.readouterr().err
+        q = pd.read_csv(tmp_path / f"i_{ds}" / "quarantine.csv")
+        assert (q["severity"] == "info").all()
+    q = pd.read_csv(tmp_path / "i_nuscenes" / "quarantine.csv")
+    assert len(q) > 0 and set(q["action"]) >= {"missing_file"}  # strict failed on these before
+
+
+# ---- nuScenes -----------------------------------------------------------------------------------
+@pytest.fixture
+def nu(tmp_path):
+    w = nuscenes_release(tmp_path / "nu", NU_CLOCK, seed=6)
+    t = read("nuscenes", w.root)
+    assert counts(t) == (6, 18, 96) and (rows(t)["severity"] == "info").all()
+    return w, t
+
+
+def test_category_outside_the_taxonomy_is_reported_and_can_be_mapped(tmp_path):
+    w = nuscenes_release(tmp_path / "nu", NU_CLOCK, seed=6, category="pedestrian.adult")  # renamed
+    t = read("nuscenes", w.root)
+    q = rows(t, "kept")
+    assert list(zip(q["file"], q["field"], q["record"])) == [(str(w.root / "v1.0-trainval" / "category.json"),
+                                                              "name", "c_ped")]
+    assert "'pedestrian.adult' is not in the nuScenes taxonomy; its 288 annotation(s) read as class 'other'" \
+        in q["reason"].iloc[0] and "category_map" in q["reason"].iloc[0]
+    assert counts(t) == (6, 18, 96) and set(t.agents.loc[t.agents["instance"] != "ego", "cls"]) == {"other"}
+    fixed = read("nuscenes", w.root, category_map={"pedestrian.adult": "human.pedestrian.adult"})
+    assert (rows(fixed)["severity"] == "info").all()
+    assert set(fixed.agents.loc[fixed.agents["instance"] != "ego", "cls"]) == {"ped"}
+    assert (fixed.agents.loc[fixed.agents["instance"] != "ego", "category"] == "pedestrian.adult").all()
+    with pytest.raises(ValueError, match="not official nuScenes category names"):
+        read("nuscenes", w.root, category_map={"pedestrian.adult": "human.adult"})
+
+
+def test_scene_on_another_clock_is_dropped_and_named(nu):
+    w, clean = nu
+    d = w.root / "v1.0-trainval"
+    for table in ("sample", "sample_data", "ego_pose"):
+        recs = json.loads((d / f"{table}.json").read_text())
+        for r in recs:
+            if r["token"].startswith("scene-0004"):
+                r["timestamp"] *= 1000  # nanoseconds in one scene
+        (d / f"{table}.json").write_text(json.dumps(recs))
+    t = read("nuscenes", w.root)
+    q = rows(t, "dropped_sequence")
+    assert list(zip(q["file"], q["field"], q["record"])) == [(str(d / "sample.json"), "timestamp", "scene-0004")]
+    assert "is 1000 x the dataset's 0.5 s" in q["reason"].iloc[0]
+    assert counts(t) == (5, 15, 80) and "scene-0004" not in set(t.sensors["sequence"])
+
+
+def test_nuscenes_boolean_translation_is_not_a_number(nu):
+    w, clean = nu
+    path = w.root / "v1.0-trainval" / "sample_annotation.json"
+    recs = json.loads(path.read_text())
+    recs[7]["translation"] = [True, recs[7]["translation"][1], 0.9]
+    path.write_text(json.dumps(recs))
+    t = read("nuscenes", w.root)
+    q = rows(t, "dropped_row")
+    assert list(zip(q["field"], q["record"])) == [("translation", recs[7]["token"])]
+    assert "non-finite position: malformed" in q["reason"].iloc[0]
+    assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 1
+
+
+# ---- splits --------------------------------------------------------------------------------------
+def test_empty_val_or_test_split_is_an_error(eu, nu):
+    _, t_eu = eu
+    _, t_nu = nu
+    p = copy.deepcopy(PARAMS)
+    p["split"]["europvi_require_all_val_ids"] = False
+    no_val = t_eu.sequences[~t_eu.sequences["sequence"].isin(["valtest/" + str(i) for i in range(2000)]
+                                                          ) | t_eu.sequences["sequence"].str.startswith("train")]
+    ok, info = make_splits("europvi", t_eu.sequences, p)
+    assert info["counts"] == {"train": 6, "val": 2, "test": 2}
+    only_test = t_eu.sequences[~t_eu.sequences["sequence"].isin(ok.loc[ok["split"] == "val", "sequence"])]
+    with pytest.raises(ValueError, match=r"split\(s\) \['val'\] would be empty.*datasets.europvi.val_ids"):
+        make_splits("europvi", only_test, p)
+    assert len(no_val) == 6
+    p["split"]["nuscenes_val_fraction"] = 0.1  # 0.1 x 4 train scenes rounds to 0
+    with pytest.raises(ValueError, match=r"\['val'\] would be empty.*nuscenes_val_fraction"):
+        make_splits("nuscenes", t_nu.sequences, p)
+
+
+def test_unofficial_scene_is_named_and_a_split_file_assigns_it(tmp_path, nu):
+    _, t = nu
+    seqs = t.sequences.copy()
+    seqs.loc[seqs["sequence"] == "scene-0012", ["sequence", "source_split"]] = ["my-own-scene", "unknown"]
+    p = copy.deepcopy(PARAMS)
+    p["split"]["nuscenes_val_fraction"] = 0.25
+    with pytest.raises(ValueError, match=r"for 1 sequence\(s\): \['my-own-scene'\].*split.split_file"):
+        make_splits("nuscenes", seqs, p)
+    f = tmp_path / "splits.csv"
+    f.write_text("sequence,split\nmy-own-scene,test\nnot-in-data,train\n")
+    p["split"]["split_file"] = str(f)
+    table, info = make_splits("nuscenes", seqs, p)
+    assert table.set_index("sequence")["split"]["my-own-scene"] == "test" and len(table) == 6
+    assert info["split_file"] == {"path": str(f), "assigned": 1, "listed_not_in_data": 1}
+    assert info["counts"] == {"train": 3, "val": 1, "test": 2}
+    f.write_text("sequence,split\nmy-own-scene,holdout\n")
+    with pytest.raises(ValueError, match="field 'split' must be one of"):
+        make_splits("nuscenes", seqs, p)
+
+
+# ---- ETH/UCY --------------------------------------------------------------------------------------
+def _eth_file(path: Path, seed: int, n: int = 24) -> None:
+    rng = np.random.default_rng(seed)
+    lines = []
+    for ped in range(2):
+        start, vel = rng.uniform(0, 10, 2), rng.normal(size=2)
+        lines += [(k * 10, ped + 1, *(start + vel * 0.4 * k)) for k in range(n)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(f"{f}\t{p}\t{x:.3f}\t{y:.3f}\n" for f, p, x, y in sorted(lines)))
+
+
+def test_trajectron_raw_folder_layout(tmp_path, caplog):
+    """Trajectron++'s experiments/pedestrians/raw/: five scene folders and a raw/ folder (all_data,
+    train, val) holding the same data; it stopped the split naming no file before."""
+    import logging
+
+    scenes = ["eth", "hotel", "univ", "zara1", "zara2"]
+    root = tmp_path / "raw"
+    for i, s in enumerate(scenes):
+        for sub in ("train", "val", "test"):
+            _eth_file(root / s / sub / f"{s}_{sub}.txt", seed=10 * i + len(sub))
+    for sub in ("all_data", "train", "val"):
+        _eth_file(root / "raw" / sub / "biwi_eth.txt", seed=99)
+    (root / "README.md").write_text("not data\n")
+    reader = build_reader("ethucy", **reader_options(PARAMS, "ethucy"))
+    with caplog.at_level(logging.INFO, logger="pvi.formats.ethucy"):
+        t = reader.read(root, scenes=scenes)
+    assert sorted(set(t.sequences["source_split"])) == sorted(f"{s}/{sub}" for s in scenes for sub in ("train", "val", "test"))
+    assert len(t.sequences) == 15 and len(t.agents) == 15 * 48 and len(t.quarantine) == 0
+    logged = [r.getMessage() for r in caplog.records if "ignored" in r.getMessage()]
+    assert len(logged) == 1 and "README.md" in logged[0] and "raw" in logged[0]
+    for s in scenes:
+        table, _ = split_ethucy(t.sequences, s, source=str(root))
+        assert sorted(table["split"]) == ["test", "train", "val"]
+    everything = reader.read(root)  # without scenes: every .txt, raw/ included
+    with pytest.raises(ValueError, match=r"1 file\(s\) are not in such a folder: \[.*raw/raw/all_data/biwi_eth\.txt"):
+        split_ethucy(everything.sequences, "eth", source=str(root))
+    with pytest.raises(Exception, match=r"zara3: field 'scene': scene folder not found"):
+        reader.read(root, scenes=["zara3"])
+
+
+def test_zero_byte_eth_file_is_quarantined(tmp_path):
+    _eth_file(tmp_path / "zara1" / "test" / "a.txt", seed=1)
+    _eth_file(tmp_path / "zara1" / "train" / "b.txt", seed=2)
+    (tmp_path / "zara1" / "train" / "empty.txt").write_bytes(b"")
+    t = read("ethucy", tmp_path)
+    q = rows(t)
+    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [
+        (str(tmp_path / "zara1" / "train" / "empty.txt"), "-", "zara1/train/empty", "dropped_sequence")]
+    assert "empty file: 0 bytes" in q["reason"].iloc[0]
+    assert counts(t) == (2, 4, 48)
+
+
+# ---- the contact sheet --------------------------------------------------------------------------
+def test_contact_sheet_names_a_corrupt_image(tmp_path):
+    from pvi.sensors.sheet import real_keyframe_panel
+
+    keyframe = REPO.parent / "shared" / "data" / "real" / "nuscenes-keyframe"
+    if not (keyframe / "expected.json").exists():
+        pytest.skip(f"real nuScenes keyframe fixture not found at {keyframe}")
+    root = tmp_path / "kf"
+    shutil.copytree(keyframe, root)
+    front = next((root / "samples" / "CAM_FRONT").glob("*.jpg"))
+    front.write_bytes(front.read_bytes()[:200])  # truncated JPEG
+    msg = real_keyframe_panel(root, PARAMS)
+    assert isinstance(msg, str) and str(front) in msg and "unusable sensor file" in msg
+    assert "no pedestrian" not in msg
+
+
+# ---- the pipeline script: no traceback for any of the above --------------------------------------
+def test_ingest_script_reports_a_bad_out_without_traceback(eu, tmp_path):
+    w, _ = eu
+    (tmp_path / "f").write_text("x")
+    r = subprocess.run([sys.executable, "pipeline/ingest.py", "--dataset", "europvi", "--raw", str(w.root),
+                        "--out", str(tmp_path / "f" / "interim")], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "is a file, not a folder" in r.stderr
