@@ -56,6 +56,17 @@ def _walk(rng: np.random.Generator, n: int, t_s: np.ndarray, origin: np.ndarray,
     return start[:, None] + vel[:, None] * t_s[None, :, None]
 
 
+def _scene(rng: np.random.Generator, clock: Clock, n: int, start_us: int, origin, ego_speed: float,
+           ped_offset: tuple[float, float], spread_m: float, n_peds: int
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One recording: timestamps (F,), the ego driving +x (F, 2), pedestrians (n_peds, F, 2)."""
+    ts = clock.stamps(n, start_us, rng)
+    t_s = (ts - ts[0]) / US
+    o = np.asarray(origin, np.float64) + rng.uniform(-500, 500, 2)
+    ego = o + np.stack([ego_speed * t_s, np.zeros_like(t_s)], axis=1)
+    return ts, ego, _walk(rng, n_peds, t_s, o + np.asarray(ped_offset), 1.3, spread_m)
+
+
 def val_ids() -> list[int]:
     return json.loads((REPO / "data" / "europvi_val_ids.json").read_text())["val_seq_ids"]
 
@@ -72,12 +83,8 @@ def europvi_release(root: Path, clock: Clock, n_train: int = 6, n_val: int = 2, 
     for stem, ids in (("train", list(range(n_train))), ("valtest", vids[:n_val] + others[:n_test])):
         seq_ts, ts_anno = {}, {}
         for idx in ids:
-            ts = clock.stamps(n_frames, start, rng)
+            ts, ego, peds = _scene(rng, clock, n_frames, start, origin, 4.0, (20.0, 0.0), 8.0, n_peds)
             start = int(ts[-1]) + 60 * US
-            t_s = (ts - ts[0]) / US
-            o = np.asarray(origin, np.float64) + rng.uniform(-500, 500, 2)
-            ego = o + np.stack([4.0 * t_s, np.zeros_like(t_s)], axis=1)
-            peds = _walk(rng, n_peds, t_s, o + [20.0, 0.0], 1.3, 8.0)
             seq = f"{stem}/{idx}"
             out.tracks[seq] = {"ego": (ts, ego), **{str(k + 1): (ts, peds[k]) for k in range(n_peds)}}
             seq_ts[str(idx)] = [str(t) for t in ts]
@@ -117,12 +124,8 @@ def nuscenes_release(root: Path, clock: Clock, train_scenes=(1, 2, 4, 5), val_sc
     start = T0_US
     for num in list(train_scenes) + list(val_scenes):
         name = f"scene-{num:04d}"
-        ts = clock.stamps(n_samples, start, rng)
+        ts, ego, peds = _scene(rng, clock, n_samples, start, origin, 6.0, (25.0, 5.0), 10.0, n_peds)
         start = int(ts[-1]) + 30 * US
-        t_s = (ts - ts[0]) / US
-        o = np.asarray(origin, np.float64) + rng.uniform(-500, 500, 2)
-        ego = o + np.stack([6.0 * t_s, np.zeros_like(t_s)], axis=1)
-        peds = _walk(rng, n_peds, t_s, o + [25.0, 5.0], 1.3, 10.0)
         toks = [f"{name}_s{k}" for k in range(n_samples)]
         t["scene"].append({"token": f"{name}_tok", "log_token": "log0", "nbr_samples": n_samples,
                            "first_sample_token": toks[0], "last_sample_token": toks[-1], "name": name,

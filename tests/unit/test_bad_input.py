@@ -68,6 +68,14 @@ def annotations(doc: dict, seq_idx: str, frame: int) -> list[dict]:
     return doc["ts_anno_dict"][doc["seq_ts_dict"][seq_idx][frame]]["annotations"]
 
 
+def one_annotation(doc: dict, seq_idx: str, frame: int, inst_id: int) -> tuple[str, int, dict]:
+    """(timestamp string, index in the frame's list, the annotation) of one instance in one frame."""
+    ts = doc["seq_ts_dict"][seq_idx][frame]
+    ann = doc["ts_anno_dict"][ts]["annotations"]
+    k = next(i for i, a in enumerate(ann) if a["inst_id"] == inst_id)
+    return ts, k, ann[k]
+
+
 # ---- Euro-PVI: tracebacks before ---------------------------------------------------------------
 def test_inst_id_beyond_64_bits_is_kept_exactly(eu):
     w, clean = eu
@@ -103,10 +111,8 @@ def test_sequence_id_too_long_for_a_sensor_folder(eu):
 def test_boolean_coordinate_is_not_a_number(eu):
     w, clean = eu
     doc = load(w.root, "train")
-    ts = doc["seq_ts_dict"]["1"][7]
-    ann = doc["ts_anno_dict"][ts]["annotations"]
-    k = next(i for i, a in enumerate(ann) if a["inst_id"] == 1)
-    ann[k]["pos"] = [True, ann[k]["pos"][1], 0.9]  # was read as x = 1.0
+    ts, k, a = one_annotation(doc, "1", 7, 1)
+    a["pos"] = [True, a["pos"][1], 0.9]  # was read as x = 1.0
     save(w.root, "train", doc)
     t = read("europvi", w.root)
     q = rows(t, "dropped_row")
@@ -205,11 +211,9 @@ def test_truncated_pose_file_keeps_the_dataset(eu):
 def test_null_z_keeps_x_and_y(eu):
     w, clean = eu
     doc = load(w.root, "train")
-    ts = doc["seq_ts_dict"]["0"][3]
-    ann = doc["ts_anno_dict"][ts]["annotations"]
-    k = next(i for i, a in enumerate(ann) if a["inst_id"] == 3)
-    x, y = ann[k]["pos"][:2]
-    ann[k]["pos"] = [x, y, None]  # the whole annotation was dropped before
+    ts, k, a = one_annotation(doc, "0", 3, 3)
+    x, y = a["pos"][:2]
+    a["pos"] = [x, y, None]  # the whole annotation was dropped before
     save(w.root, "train", doc)
     t = read("europvi", w.root)
     q = rows(t, "kept")
