@@ -1,7 +1,7 @@
 """Readers of the raw on-disk formats, one class per format behind ``common.Reader``.
 
 ``READERS`` maps a dataset format name to its reader class; ``build_reader(name, **options)`` makes
-one from its options (params.yaml ``datasets.<name>`` + ``ingest.frame_step_tolerance``).
+one from its options (params.yaml ``datasets.<name>`` + the shared ``ingest`` keys, ``SHARED_OPTIONS``).
 """
 from __future__ import annotations
 

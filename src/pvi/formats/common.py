@@ -339,113 +339,138 @@ def check_positions(q: Quarantine, file: str | Path, field: str, agents: pd.Data
     """Plausibility of the AGENTS rows (columns sequence, frame, instance, cls, x, y, z) of one
     file: returns the rows kept, with tracks cut at implausible jumps (module docstring).
 
-    ``dt_of``: the frame step of each sequence (s).  Vectorised; a Python loop runs only over
-    the rows it reports.
+    ``dt_of``: the frame step of each sequence (s).  Vectorised over integer codes of sequence,
+    instance and class; a Python loop runs only over the rows it reports.
     """
     if len(agents) == 0:
         return agents
     a = agents.reset_index(drop=True)
-    rec = lambda r: [f"{s}/{i} @ frame {f}" for s, i, f in  # noqa: E731
-                     zip(a["sequence"].to_numpy()[r], a["instance"].to_numpy()[r], a["frame"].to_numpy()[r])]
-    keep = np.ones(len(a), bool)
+    unknown = sorted(set(a["cls"].astype(str).unique()) - set(max_speed_mps))
+    if unknown:
+        raise ValueError(f"ingest.max_speed_mps: no bound for class(es) {unknown}")
+    c = _Codes(a)
 
+    def rec(mask: np.ndarray) -> list[str]:
+        return [f"{c.seq_names[s]}/{c.inst_names[i]} @ frame {f}"
+                for s, i, f in zip(c.seq[mask], c.inst[mask], c.frame[mask])]
+
+    keep = np.ones(len(a), bool)
     # 1. coordinates float64 cannot hold to the resolution (1e39 and the like)
     bound = representable_bound(resolution_m)
     xyz = a[["x", "y", "z"]].to_numpy(dtype=np.float64)  # (N, 3)
     huge = (np.abs(xyz) >= bound).any(axis=1)
-    q.add_many(file, field, rec(huge), f"unrepresentable position: |coordinate| >= {bound:.3g} m cannot "
-               f"be held to ingest.position_resolution_m = {resolution_m} m; row dropped", "dropped_row")
+    if huge.any():
+        q.add_many(file, field, rec(huge), f"unrepresentable position: |coordinate| >= {bound:.3g} m cannot "
+                   f"be held to ingest.position_resolution_m = {resolution_m} m; row dropped", "dropped_row")
     keep &= ~huge
 
     # 2. range: rows far from their frame's ego (without an ego: the sequence's median position)
-    is_ego = (a["instance"] == schema.EGO_INSTANCE).to_numpy()
-    key = pd.MultiIndex.from_arrays([a["sequence"], a["frame"]])
-    ego = a[is_ego & keep].set_index(["sequence", "frame"])[["x", "y"]]
-    ego = ego[~ego.index.duplicated()]
-    centre = np.array(ego.reindex(key).to_numpy(dtype=np.float64))  # (N, 2), NaN without an ego row
-    med = a[~is_ego & keep].groupby("sequence")[["x", "y"]].median()
-    no_ego = np.isnan(centre).any(axis=1)
-    centre[no_ego] = med.reindex(a["sequence"][no_ego]).to_numpy(dtype=np.float64)
+    frame_key = c.seq * (int(c.frame.max(initial=0)) + 1) + c.frame  # (N,) one int per (sequence, frame)
+    ego_rows = np.flatnonzero(c.is_ego & keep)
+    ego_at = pd.Index(frame_key[ego_rows]).get_indexer(frame_key)  # (N,) -1: no ego in that frame
+    if len(ego_rows) and not pd.Index(frame_key[ego_rows]).is_unique:
+        ego_at = pd.Index(frame_key[ego_rows]).drop_duplicates().get_indexer(frame_key)  # first ego row wins
+        ego_rows = ego_rows[~pd.Index(frame_key[ego_rows]).duplicated()]
+    centre = np.full((len(a), 2), np.nan)
+    has = ego_at >= 0
+    centre[has] = xyz[ego_rows[ego_at[has]], :2]
+    others = ~c.is_ego & keep
+    med = pd.DataFrame(xyz[others, :2], columns=["x", "y"]).groupby(c.seq[others]).median()
+    med = med.reindex(np.arange(len(c.seq_names))).to_numpy(dtype=np.float64)  # (S, 2)
+    centre[~has] = med[c.seq[~has]]
     dist = np.hypot(xyz[:, 0] - centre[:, 0], xyz[:, 1] - centre[:, 1])  # (N,)
-    far = keep & ~is_ego & (dist > max_range_m)
-    q.add_many(file, field, rec(far), [
-        f"out of range: {d:.4g} m from the {'ego' if not e else 'median position of its sequence'} "
-        f"(ingest.max_range_m = {max_range_m}); row dropped" for d, e in zip(dist[far], no_ego[far])],
-        "dropped_row")
+    far = keep & ~c.is_ego & (dist > max_range_m)
+    if far.any():
+        q.add_many(file, field, rec(far), [
+            f"out of range: {d:.4g} m from the {'ego' if e else 'median position of its sequence'} "
+            f"(ingest.max_range_m = {max_range_m}); row dropped" for d, e in zip(dist[far], has[far])],
+            "dropped_row")
     keep &= ~far
 
     # 3. implausible jumps along each track
-    a = a[keep].reset_index(drop=True)
-    a["instance"] = _cut_jumps(q, file, field, a, dt_of, max_speed_mps)
-    return a[a["instance"].notna()].reset_index(drop=True)
+    dt_seq = np.array([dt_of.get(s, np.nan) for s in c.seq_names], dtype=np.float64)  # (S,)
+    speed_cls = np.array([max_speed_mps[k] for k in c.cls_names], dtype=np.float64)  # (K,)
+    new_inst = _cut_jumps(q, file, field, c, np.flatnonzero(keep), xyz[:, :2], dt_seq[c.seq],
+                          speed_cls[c.cls])
+    if new_inst is not None:  # spikes dropped or tracks cut
+        a = a.assign(instance=new_inst)
+        keep &= a["instance"].notna().to_numpy()
+    return a[keep].reset_index(drop=True)
 
 
-def _cut_jumps(q: Quarantine, file: str | Path, field: str, a: pd.DataFrame, dt_of: dict[str, float],
-               max_speed_mps: dict[str, float]) -> pd.Series:
-    """New instance ids (NA: a lone outlier row, dropped) of the rows of ``a``; see module docstring."""
-    inst = a["instance"].astype(object).to_numpy().copy()
-    cls = a["cls"].astype(str).to_numpy()
-    unknown = sorted(set(cls) - set(max_speed_mps))
-    if unknown:
-        raise ValueError(f"ingest.max_speed_mps: no bound for class(es) {unknown}")
-    seq_code = pd.factorize(a["sequence"])[0]
-    inst_code = pd.factorize(a["instance"])[0]
-    fr = a["frame"].to_numpy(dtype=np.int64)
-    order = np.lexsort((fr, inst_code, seq_code))  # by track, then frame
-    xy = a[["x", "y"]].to_numpy(dtype=np.float64)[order]  # (N, 2)
-    dt = a["sequence"].astype(str).map(dt_of).to_numpy(dtype=np.float64)[order]
-    bound = np.array([max_speed_mps[c] for c in cls[order]], dtype=np.float64)
-    track = seq_code[order].astype(np.int64) * (inst_code.max() + 1) + inst_code[order]
-    ego = inst[order] == schema.EGO_INSTANCE
-    f = fr[order]
+class _Codes:
+    """Integer codes of the agents table's sequence, instance and class columns (and names)."""
 
-    def speeds(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per step rows[k] -> rows[k+1]: same track, distance, duration, too fast."""
-        same = track[rows[1:]] == track[rows[:-1]]
-        d = np.hypot(*(xy[rows[1:]] - xy[rows[:-1]]).T)
-        dur = (f[rows[1:]] - f[rows[:-1]]) * dt[rows[1:]]
-        fast = same & (d > bound[rows[1:]] * dur)
-        return same, d, dur, fast
+    def __init__(self, a: pd.DataFrame) -> None:
+        self.seq, self.seq_names = pd.factorize(a["sequence"])
+        self.inst, self.inst_names = pd.factorize(a["instance"])
+        self.cls, self.cls_names = pd.factorize(a["cls"].astype(str))
+        self.seq_names = np.asarray(self.seq_names, dtype=object)
+        self.inst_names = np.asarray(self.inst_names, dtype=object)
+        self.frame = a["frame"].to_numpy(dtype=np.int64)
+        self.is_ego = self.inst == (int(np.flatnonzero(self.inst_names == schema.EGO_INSTANCE)[0])
+                                    if (self.inst_names == schema.EGO_INSTANCE).any() else -1)
+
+
+def _cut_jumps(q: Quarantine, file: str | Path, field: str, c: _Codes, rows_in: np.ndarray, xy: np.ndarray,
+               dt: np.ndarray, bound: np.ndarray) -> pd.Series | None:
+    """New instance ids of all rows of the table (NA: not among ``rows_in``, or a lone outlier,
+    dropped), None when no row is dropped or renamed; ``xy``, ``dt`` (s), ``bound`` (m/s) per row.
+    See the module docstring."""
+    order = rows_in[np.lexsort((c.frame[rows_in], c.inst[rows_in], c.seq[rows_in]))]  # by track, then frame
+    track = c.seq[order].astype(np.int64) * (len(c.inst_names) + 1) + c.inst[order]
+    p, f, ego = xy[order], c.frame[order], c.is_ego[order]
+    lim = bound[order] * dt[order]  # (N,) metres per frame at the bound
+
+    def steps(r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per step r[k] -> r[k+1]: same track, distance, frames elapsed, too fast."""
+        same = track[r[1:]] == track[r[:-1]]
+        d = np.hypot(*(p[r[1:]] - p[r[:-1]]).T)
+        n = f[r[1:]] - f[r[:-1]]
+        return same, d, n, same & (d > lim[r[1:]] * n)
+
+    def why(i: int, d: float, n: int) -> tuple[str, str]:
+        r = order[i]
+        name = c.cls_names[c.cls[r]]
+        return (f"{c.seq_names[c.seq[r]]}/{c.inst_names[c.inst[r]]} @ frame {f[i]}",
+                f"{d:.4g} m in {n * dt[r]:.3g} s ({d / (n * dt[r]):.4g} m/s > ingest.max_speed_mps.{name} = "
+                f"{bound[r]:g})")
 
     rows = np.arange(len(order))
-    same, d, dur, fast = speeds(rows)
+    same, d, n, fast = steps(rows)
     # a lone outlier: too fast into it and out of it, while skipping it is plausible
     spike = np.zeros(len(rows), bool)
     if len(rows) > 2:
-        skip_d = np.hypot(*(xy[rows[2:]] - xy[rows[:-2]]).T)
-        skip_dur = (f[rows[2:]] - f[rows[:-2]]) * dt[rows[2:]]
-        spike[1:-1] = fast[:-1] & fast[1:] & (skip_d <= bound[rows[2:]] * skip_dur) & ~ego[1:-1]
+        skip = np.hypot(*(p[2:] - p[:-2]).T) <= lim[2:] * (f[2:] - f[:-2])
+        spike[1:-1] = fast[:-1] & fast[1:] & skip & ~ego[1:-1]
     for i in np.flatnonzero(spike):
-        r = order[i]
-        q.add(file, field, f"{a['sequence'].iat[r]}/{inst[r]} @ frame {f[i]}",
-              f"implausible jump: {d[i - 1]:.4g} m in {dur[i - 1]:.3g} s and back "
-              f"({d[i - 1] / dur[i - 1]:.4g} m/s > ingest.max_speed_mps.{cls[r]} = {bound[i]:g}); "
-              f"this row dropped", "dropped_row")
+        record, detail = why(i, d[i - 1], n[i - 1])
+        q.add(file, field, record, f"implausible jump: {detail} and back; this row dropped", "dropped_row")
     rows = rows[~spike]
-    same, d, dur, fast = speeds(rows)
-    cut_piece = np.zeros(len(rows), np.int64)
+    same, d, n, fast = steps(rows)
+    cut = np.zeros(len(rows), np.int64)  # 1 where a new piece of the track starts
     for k in np.flatnonzero(fast):
-        i, r = rows[k + 1], order[rows[k + 1]]
-        if ego[i]:
-            q.add(file, field, f"{a['sequence'].iat[r]}/{inst[r]} @ frame {f[i]}",
-                  f"implausible ego jump: {d[k]:.4g} m in {dur[k]:.3g} s ({d[k] / dur[k]:.4g} m/s > "
-                  f"ingest.max_speed_mps.ego = {bound[i]:g}); kept", "kept")
-            continue
-        cut_piece[k + 1] = 1
-    pieces = cut_piece.copy()  # pieces so far within each track (cumulative, reset per track)
+        record, detail = why(rows[k + 1], d[k], n[k])
+        if ego[rows[k + 1]]:
+            q.add(file, field, record, f"implausible ego jump: {detail}; kept", "kept")
+        else:
+            cut[k + 1] = 1
+    if not spike.any() and not cut.any():
+        return None
+    csum = np.cumsum(cut)
     start = np.r_[True, ~same]
-    csum = np.cumsum(pieces)
-    pieces = csum - np.maximum.accumulate(np.where(start, csum - pieces, 0))
-    for k in np.flatnonzero(cut_piece):
-        i, r = rows[k], order[rows[k]]
-        new = f"{inst[r]}{TRACK_CUT}{pieces[k]}"
-        q.add(file, field, f"{a['sequence'].iat[r]}/{inst[r]} @ frame {f[i]}",
-              f"implausible jump: {d[k - 1]:.4g} m in {dur[k - 1]:.3g} s ({d[k - 1] / dur[k - 1]:.4g} m/s > "
-              f"ingest.max_speed_mps.{cls[r]} = {bound[i]:g}); the track is cut: rows from here on are "
-              f"instance {new!r}", "kept")
+    pieces = csum - np.maximum.accumulate(np.where(start, csum - cut, 0))  # cuts so far within the track
+    inst = c.inst_names[c.inst]  # (all rows,) object
     out = np.full(len(inst), None, dtype=object)
-    kept_rows = order[rows]
-    out[kept_rows] = [f"{inst[r]}{TRACK_CUT}{p}" if p else inst[r] for r, p in zip(kept_rows, pieces)]
+    kept = order[rows]
+    out[kept] = inst[kept]
+    for k in np.flatnonzero(cut):
+        record, detail = why(rows[k], d[k - 1], n[k - 1])
+        r = kept[k]
+        q.add(file, field, record, f"implausible jump: {detail}; the track is cut: rows from here on are "
+              f"instance {f'{inst[r]}{TRACK_CUT}{pieces[k]}'!r}", "kept")
+    cut_rows = pieces > 0
+    out[kept[cut_rows]] = [f"{inst[r]}{TRACK_CUT}{m}" for r, m in zip(kept[cut_rows], pieces[cut_rows])]
     return pd.Series(pd.array(out, dtype="string"))
 
 
