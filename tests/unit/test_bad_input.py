@@ -180,6 +180,7 @@ def test_sequence_on_another_time_unit_is_dropped_and_named(eu):
     q = rows(t, "dropped_sequence")
     assert list(zip(q["file"], q["field"], q["record"])) == [(str(w.root / "train.json"), "seq_ts_dict", "train/3")]
     assert "other clock: measured frame step 0.0001 s is 0.001 x the dataset's 0.1 s" in q["reason"].iloc[0]
+    assert len(rows(t)) == 1  # one row says it all: no jump or unreferenced-timestamp rows of it
     assert counts(t) == (9, 27, 450) and "train/3" not in set(t.agents["sequence"])
 
 

@@ -104,12 +104,18 @@ class EthUcyReader(Reader):
         if not seqs:
             raise IngestError(root, "raw", f"every {SUFFIX} file is empty (see the quarantine rows)")
         seq_table = pd.DataFrame(seqs, columns=list(schema.SEQUENCES))
-        dropped = check_clocks(q, seq_table, paths, "frame", self.sequence_dt_tolerance,
-                               " Give its frame period in ingest.ethucy.frame_period_overrides.")
+        dropped = set(check_clocks(q, seq_table, paths, "frame", self.sequence_dt_tolerance,
+                                   " Give its frame period in ingest.ethucy.frame_period_overrides."))
+        kept = []
+        for s, path, a in zip(seqs, paths, agents):  # per file, on the clock it was read with
+            if s["sequence"] not in dropped:
+                a = check_positions(q, path, "x,y", a, {s["sequence"]: s["dt"]}, self.position_resolution_m,
+                                    self.max_range_m, self.max_speed_mps)
+                quarantine_track_gaps(q, path, a)
+                kept.append(a)
         keep = lambda df: df[~df["sequence"].isin(dropped)]  # noqa: E731
-        return finish(q, sequences=keep(seq_table),
-                      frames=keep(pd.concat(frames, ignore_index=True)),
-                      agents=keep(pd.concat(agents, ignore_index=True)),
+        return finish(q, sequences=keep(seq_table), frames=keep(pd.concat(frames, ignore_index=True)),
+                      agents=pd.concat(kept, ignore_index=True) if kept else schema.empty("agents"),
                       sensors=schema.empty("sensors"), calibrations=schema.empty("calibrations"))
 
     def period(self, stem: str) -> float:
@@ -175,9 +181,6 @@ class EthUcyReader(Reader):
                                "instance": ped[k].astype(str), "cls": "ped", "category": CATEGORY,
                                "x": data[k, 2], "y": data[k, 3], "z": 0.0, "yaw": np.nan,
                                "width": np.nan, "length": np.nan, "height": np.nan})
-        agents = check_positions(q, path, "x,y", agents, {seq: dt}, self.position_resolution_m,
-                                 self.max_range_m, self.max_speed_mps)
-        quarantine_track_gaps(q, path, agents)
         return seq_row, frames, agents
 
 

@@ -132,7 +132,12 @@ class EuroPVIReader(Reader):
                                              "valtest.json)")
             docs.append((stem, path, *_parse_doc(path, load_json(path))))
         unit = self._unit(docs)
-        parts = [self._read_file(root, stem, path, seq_ts, ts_anno, unit, q)
+        steps = pd.DataFrame([(f"{stem}/{idx}", _step(ts, path, idx, unit), path)
+                              for stem, path, seq_ts, _ in docs for idx, ts in seq_ts.items()],
+                             columns=["sequence", "dt", "file"])
+        other_clock = set(check_clocks(q, steps, steps["file"].tolist(), "seq_ts_dict", self.sequence_dt_tolerance,
+                                       " (datasets.europvi.timestamp_unit is one unit for both files.)"))
+        parts = [self._read_file(root, stem, path, seq_ts, ts_anno, unit, q, other_clock)
                  for stem, path, seq_ts, ts_anno in docs]
         seq_rows, frames, agents, sensors, cals = (pd.concat([p[i] for p in parts], ignore_index=True)
                                                    for i in range(5))
@@ -146,13 +151,7 @@ class EuroPVIReader(Reader):
                            f"single frame: dt cannot be measured, set to the dataset median "
                            f"{fallback:.6g} s", "kept", INFO)
             seq_rows.loc[one, "dt"] = fallback
-        dropped = check_clocks(q, seq_rows, [file_of[s] for s in seq_rows["source_split"]], "seq_ts_dict",
-                               self.sequence_dt_tolerance, " (datasets.europvi.timestamp_unit is one unit "
-                               "for both files.)")
-        keep = lambda df: df[~df["sequence"].isin(dropped)]  # noqa: E731
-        return finish(q, sequences=keep(seq_rows), frames=keep(frames), agents=keep(agents),
-                      sensors=keep(sensors), calibrations=cals[~cals["calibration_id"].str.rsplit(
-                          "/", n=1).str[0].isin(dropped)] if len(cals) else cals)
+        return finish(q, sequences=seq_rows, frames=frames, agents=agents, sensors=sensors, calibrations=cals)
 
     # ------------------------------------------------------------------------------------------
     def _unit(self, docs: list[tuple[str, Path, dict, dict]]) -> str:
@@ -183,8 +182,10 @@ class EuroPVIReader(Reader):
 
     # ------------------------------------------------------------------------------------------
     def _read_file(self, root: Path, stem: str, path: Path, seq_ts: dict[str, Any],
-                   ts_anno: dict[str, Any], unit: str, q: Quarantine
+                   ts_anno: dict[str, Any], unit: str, q: Quarantine, skip: set[str]
                    ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+        """The tables of one file; the sequences in ``skip`` (on another clock, already quarantined)
+        are left out with their annotations."""
         seq_rows: list[dict[str, Any]] = []
         frame_parts: list[pd.DataFrame] = []
         rows: list[tuple[Any, ...]] = []  # one per annotation, columns ANN_COLUMNS
@@ -194,6 +195,9 @@ class EuroPVIReader(Reader):
                             leave=False, disable=len(seq_ts) < PROGRESS_MIN):
             seq = f"{stem}/{seq_idx}"
             ts_str = [str(t) for t in seq_ts[seq_idx]]
+            if seq in skip:
+                used.update(ts_str)  # its annotations go with it (one dropped_sequence row says so)
+                continue
             raw = _ints(seq_ts[seq_idx], path, seq_idx)  # (F,)
             if len(raw) == 0:
                 q.add(path, f"seq_ts_dict/{seq_idx}", seq, "empty sequence: no timestamps; dropped",
@@ -394,6 +398,14 @@ def _ints(ts: list[Any], path: Path, seq_idx: str) -> np.ndarray:
             raise IngestError(path, f"seq_ts_dict/{seq_idx}",
                               f"timestamp {t!r} is not an integer string") from None
     return out
+
+
+def _step(ts: list[Any], path: Path, seq_idx: str, unit: str) -> float:
+    """The measured frame step (s) of one ``seq_ts_dict`` entry, NaN with fewer than two timestamps."""
+    try:
+        return frame_step(_to_us(np.unique(_ints(ts, path, seq_idx)), unit))
+    except ValueError:
+        return np.nan
 
 
 def _to_us(raw: np.ndarray, unit: str) -> np.ndarray:

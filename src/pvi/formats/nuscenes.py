@@ -247,13 +247,12 @@ class NuScenesReader(Reader):
         frames, sensors = self._poses(root, q, smp, pose_tok, sensors)
         agents = pd.concat([self._annotations(root, q, tabs, smp), _ego_rows(frames)], ignore_index=True)
         seqs = pd.DataFrame(seq_rows, columns=list(schema.SEQUENCES))
-        ann_path = self._path(root, "sample_annotation")
-        agents = check_positions(q, ann_path, "translation", agents, dict(zip(seqs["sequence"], seqs["dt"])),
-                                 self.position_resolution_m, self.max_range_m, self.max_speed_mps)
         dropped = check_clocks(q, seqs, [self._path(root, "sample")] * len(seqs), "timestamp",
                                self.sequence_dt_tolerance, " nuScenes timestamps are microseconds.")
         keep = lambda df: df[~df["sequence"].isin(dropped)]  # noqa: E731
-        agents = keep(agents)
+        ann_path = self._path(root, "sample_annotation")
+        agents = check_positions(q, ann_path, "translation", keep(agents), dict(zip(seqs["sequence"], seqs["dt"])),
+                                 self.position_resolution_m, self.max_range_m, self.max_speed_mps)
         quarantine_track_gaps(q, ann_path, agents)
         unofficial = seqs.loc[seqs["source_split"] == UNKNOWN, "sequence"]
         q.add_many(self._path(root, "scene"), "name", unofficial[~unofficial.isin(dropped)].tolist(),
