@@ -2,8 +2,9 @@
 
     python pipeline/ingest.py --dataset D --raw PATH --out data/interim/D [--strict]
 
-Reads params `datasets.D` and `ingest`; writes one parquet per table plus quarantine.csv and prints
-a summary.  `--strict` (or ingest.strict) makes any quarantine row a non-zero exit.
+Reads params `datasets.D` and `ingest`; checks --out before reading anything, writes one parquet per
+table plus quarantine.csv (into a temporary folder renamed over --out when complete) and prints a
+summary.  `--strict` (or ingest.strict) makes any quarantine row of severity `defect` a non-zero exit.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--dataset", required=True, help="format / dataset name (europvi, nuscenes, ethucy)")
     p.add_argument("--raw", required=True, help="raw data folder")
     p.add_argument("--out", required=True, help="output folder for the tables")
-    p.add_argument("--strict", action="store_true", help="fail on any quarantine row")
+    p.add_argument("--strict", action="store_true", help="fail on any quarantine row of severity defect")
     p.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
     return p.parse_args(argv)
 
