@@ -24,17 +24,22 @@ points in the lidar frame) -- intensity survives the round trip; nuScenes ``.pcd
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from pvi.sim.rig import Lidar
-from pvi.sim.scene import INTENSITY, Scene
+from pvi.sim.scene import INTENSITY, Prism, Scene
 
 NUSCENES_COLUMNS = 5  # x, y, z, intensity, ring
 RAISED_RES_M = 0.1  # resolution of the raised-surface lookup raster
 EPS = 1e-9
+BROAD_PHASE_MARGIN_M = 1e-3  # slack of the conservative skip tests of cast_lidar (m)
+MATERIALS = tuple(INTENSITY)  # material names <-> small integer codes (cheaper than strings per ray)
+MATERIAL_CODE = {m: i for i, m in enumerate(MATERIALS)}
+MATERIAL_INTENSITY = np.array([INTENSITY[m] for m in MATERIALS])
 
 
 @dataclass(frozen=True)
@@ -78,20 +83,67 @@ class _RaisedMap:
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         if not self.ok:
             return np.zeros(xy.shape[:-1], bool)
-        finite = np.isfinite(xy).all(axis=-1)
-        ij = np.round((np.where(finite[..., None], xy, self.lo) - self.lo) / RAISED_RES_M).astype(np.int64)
-        inside = finite & (ij[..., 0] >= 0) & (ij[..., 1] >= 0) & (ij[..., 0] < self.mask.shape[1]) & (ij[..., 1] < self.mask.shape[0])
+        # cell indices as floats (NaN / inf fail every bound test), then one flat lookup
+        fi = np.round((xy[..., 0] - self.lo[0]) / RAISED_RES_M)
+        fj = np.round((xy[..., 1] - self.lo[1]) / RAISED_RES_M)
+        h, w = self.mask.shape
+        inside = (fi >= 0) & (fj >= 0) & (fi < w) & (fj < h)
         out = np.zeros(xy.shape[:-1], bool)
-        out[inside] = self.mask[ij[inside][:, 1], ij[inside][:, 0]] > 0
+        out[inside] = self.mask.ravel()[fj[inside].astype(np.int64) * w + fi[inside].astype(np.int64)] > 0
         return out
 
 
-def _ray_prism(o: np.ndarray, d: np.ndarray, fp: np.ndarray, z0: float, z1: float) -> np.ndarray:
-    """Entry distance (R,) of rays o + t d (d (R, 3)) into a convex prism, inf where missed."""
+@dataclass(frozen=True)
+class _Solid:
+    """A prism's per-scene constants for the ray test: the footprint with z = 0 appended (K, 3) and
+    the outward edge normals (K, 2) (the same arithmetic as ``_ray_prism`` would do per call)."""
+
+    fp3: np.ndarray
+    normals: np.ndarray
+
+
+def _solid(p: Prism) -> _Solid:
+    edges = np.roll(p.footprint, -1, axis=0) - p.footprint
+    return _Solid(np.column_stack([p.footprint, np.zeros(len(p.footprint))]),
+                  np.column_stack([edges[:, 1], -edges[:, 0]]))
+
+
+class _StaticCache:
+    """Per-scene work on the static parts (one sequence casts many sweeps over the same scene): the
+    raised-surface raster and the prisms' constants, rebuilt when another scene comes."""
+
+    def __init__(self) -> None:
+        self.key: tuple | None = None
+
+    def get(self, scene: Scene) -> tuple[_RaisedMap, list[_Solid], np.ndarray]:
+        key = (id(scene.prisms), id(scene.raised), len(scene.prisms), len(scene.raised), scene.raised_z)
+        if key != self.key:
+            self.refs = (scene.prisms, scene.raised)  # keep the ids alive
+            self.raised, self.solids = _RaisedMap(scene), [_solid(p) for p in scene.prisms]
+            self.padded = _padded([p.footprint for p in scene.prisms])
+            self.key = key
+        return self.raised, self.solids, self.padded
+
+
+_STATIC = _StaticCache()
+
+
+@lru_cache(maxsize=8)
+def _directions(spec: LidarSpec) -> np.ndarray:
+    d = spec.directions()
+    d.flags.writeable = False
+    return d
+
+
+def _ray_prism(o: np.ndarray, d: np.ndarray, fp: np.ndarray, z0: float, z1: float,
+               normals: np.ndarray | None = None) -> np.ndarray:
+    """Entry distance (R,) of rays o + t d (d (R, 3)) into a convex prism, inf where missed
+    (``normals``: the footprint's outward edge normals, when precomputed)."""
     t_in = np.zeros(len(d))
     t_out = np.full(len(d), np.inf)
-    edges = np.roll(fp, -1, axis=0) - fp
-    normals = np.column_stack([edges[:, 1], -edges[:, 0]])  # outward (CCW footprint)
+    if normals is None:
+        edges = np.roll(fp, -1, axis=0) - fp
+        normals = np.column_stack([edges[:, 1], -edges[:, 0]])  # outward (CCW footprint)
     num = np.sum(normals * (fp - o[:2]), axis=1)  # (K,)
     den = d[:, :2] @ normals.T  # (R, K)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -110,35 +162,73 @@ def _ray_prism(o: np.ndarray, d: np.ndarray, fp: np.ndarray, z0: float, z1: floa
     return np.where(hit, t_in, np.inf)
 
 
+def _padded(footprints: list[np.ndarray]) -> np.ndarray:
+    """(S, K, 2) footprints padded to the longest by repeating their last vertex."""
+    k = max((len(f) for f in footprints), default=1)
+    out = np.zeros((len(footprints), k, 2))
+    for i, f in enumerate(footprints):
+        out[i, :len(f)] = f
+        out[i, len(f):] = f[-1]
+    return out
+
+
+def _horizontal_range(o: np.ndarray, fp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(S,) min and max horizontal distance from ``o`` (xy) to each convex CCW polygon of ``fp``
+    (S, K, 2; padded by repeating a vertex); min 0 where ``o`` is inside (or on) one."""
+    a = fp - o
+    e = np.roll(fp, -1, axis=1) - fp
+    cross = a[..., 0] * e[..., 1] - a[..., 1] * e[..., 0]  # >= 0 for every edge: o is inside
+    far = np.sqrt((a * a).sum(axis=-1).max(axis=1))
+    ee = (e * e).sum(axis=-1)
+    u = np.clip(-(a * e).sum(axis=-1) / np.where(ee > 0, ee, 1.0), 0.0, 1.0)
+    q = a + u[..., None] * e  # nearest point of each edge, relative to o
+    near = np.sqrt((q * q).sum(axis=-1).min(axis=1))
+    return np.where((cross >= 0).all(axis=1), 0.0, near), far
+
+
 def cast_lidar(scene: Scene, ego_pose: np.ndarray, lidar: Lidar, spec: LidarSpec,
                rng: np.random.Generator) -> np.ndarray:
-    """(N, 5) float32 returns of one sweep: x, y, z in the LIDAR frame, intensity, ring."""
+    """(N, 5) float32 returns of one sweep: x, y, z in the LIDAR frame, intensity, ring.
+
+    Speed (the result is the same as testing every ray of a prism's azimuth columns): a prism is
+    only tested on the rays of its columns that could still change the sweep -- rays that already
+    hit something nearer than the prism's nearest footprint point, and rays whose slope passes
+    above or below the prism over its horizontal distance range, are skipped (both bounds are
+    conservative by ``BROAD_PHASE_MARGIN_M``).  The static scene's raster and prism constants are
+    computed once per scene."""
     to_world = ego_pose @ lidar.extrinsic
     rot, o = to_world[:3, :3], to_world[:3, 3]
-    d_l = spec.directions()  # (B, A, 3)
+    d_l = _directions(spec)  # (B, A, 3)
     n_b, n_a = d_l.shape[:2]
     d = d_l.reshape(-1, 3) @ rot.T  # (R, 3) world
-    best = np.full(len(d), np.inf)
-    mat = np.full(len(d), "", dtype=object)
+    raised, static_solids, static_padded = _STATIC.get(scene)
     # ground
     down = d[:, 2] < -EPS
     with np.errstate(divide="ignore"):
         t0 = np.where(down, -o[2] / d[:, 2], np.inf)
         t1 = np.where(down, (scene.raised_z - o[2]) / d[:, 2], np.inf)
-    raised = _RaisedMap(scene)
-    r1 = raised(o[:2] + np.where(np.isfinite(t1), t1, 0.0)[:, None] * d[:, :2]) & down
-    r0 = raised(o[:2] + np.where(np.isfinite(t0), t0, 0.0)[:, None] * d[:, :2]) & down
-    t_ground = np.where(r1, t1, np.where(r0, 0.5 * (t0 + t1), t0))
-    best = t_ground
-    mat[:] = "far_ground"
-    mat[r1] = "sidewalk"
-    mat[~r1 & r0] = "kerb"
+    r1, r0 = np.zeros(len(d), bool), np.zeros(len(d), bool)
+    dd = d[down, :2]
+    r1[down] = raised(o[:2] + t1[down][:, None] * dd)
+    r0[down] = raised(o[:2] + t0[down][:, None] * dd)
+    best = np.where(r1, t1, np.where(r0, 0.5 * (t0 + t1), t0))
+    mat = np.full(len(d), MATERIAL_CODE["far_ground"], np.int16)
+    mat[r1] = MATERIAL_CODE["sidewalk"]
+    mat[~r1 & r0] = MATERIAL_CODE["kerb"]
     # prisms, on the azimuth columns they span
     az_cols = np.arange(n_a)
+    beam_idx = np.arange(n_b)[:, None] * n_a
     step = np.radians(spec.azimuth_step_deg)
     inv = np.linalg.inv(to_world)
-    for p in scene.solids:
-        loc = (np.column_stack([p.footprint, np.zeros(len(p.footprint))]) @ inv[:3, :3].T + inv[:3, 3])[:, :2]
+    hxy = np.hypot(d[:, 0], d[:, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope = np.where(hxy > EPS, d[:, 2] / hxy, np.nan)  # dz per metre of horizontal distance
+    solids = static_solids + [_solid(p) for p in scene.agents]
+    ranges = [_horizontal_range(o[:2], static_padded), _horizontal_range(o[:2], _padded([p.footprint for p in scene.agents]))]
+    near_all, far_all = (np.concatenate([r[k] for r in ranges]) for k in (0, 1))
+    m = BROAD_PHASE_MARGIN_M
+    for p, s, near, far in zip(scene.solids, solids, near_all, far_all):
+        loc = (s.fp3 @ inv[:3, :3].T + inv[:3, 3])[:, :2]
         if np.min(np.hypot(loc[:, 0], loc[:, 1])) > spec.max_range_m:
             continue
         ang = np.arctan2(loc[:, 1], loc[:, 0])
@@ -149,13 +239,19 @@ def cast_lidar(scene: Scene, ego_pose: np.ndarray, lidar: Lidar, spec: LidarSpec
         else:
             lo, hi = centre + rel.min(), centre + rel.max()
             cols = np.arange(int(np.floor(lo / step)) - 1, int(np.ceil(hi / step)) + 2) % n_a
-        idx = (np.arange(n_b)[:, None] * n_a + cols[None, :]).ravel()
-        t = _ray_prism(o, d[idx], p.footprint, p.z0, p.z1)
-        closer = t < best[idx]
-        best[idx[closer]] = t[closer]
-        mat[idx[closer]] = p.material
+        idx = (beam_idx + cols[None, :]).ravel()
+        k = slope[idx]
+        z_a, z_b = o[2] + k * near, o[2] + k * far  # ray height at the nearest / farthest distance
+        miss = (np.minimum(z_a, z_b) > p.z1 + m) | (np.maximum(z_a, z_b) < p.z0 - m)
+        cand = idx[~miss & ~(best[idx] < near - m)]  # (NaN slope: never skipped)
+        if not len(cand):
+            continue
+        t = _ray_prism(o, d[cand], p.footprint, p.z0, p.z1, s.normals)
+        closer = t < best[cand]
+        best[cand[closer]] = t[closer]
+        mat[cand[closer]] = MATERIAL_CODE[p.material]
     # the ground's material under road-level hits
-    road = (mat == "far_ground") & (best <= spec.max_range_m)
+    road = (mat == MATERIAL_CODE["far_ground"]) & (best <= spec.max_range_m)
     if road.any():
         mat[road] = _ground_material(scene, o[:2] + best[road][:, None] * d[road, :2])
     keep = np.isfinite(best) & (best >= spec.min_range_m) & (best <= spec.max_range_m)
@@ -164,14 +260,15 @@ def cast_lidar(scene: Scene, ego_pose: np.ndarray, lidar: Lidar, spec: LidarSpec
     it_noise = rng.standard_normal(len(best)) * spec.intensity_noise
     r = best[keep] + rng_noise[keep]
     pts = d_l.reshape(-1, 3)[keep] * r[:, None]
-    inten = np.clip(np.array([INTENSITY[m] for m in mat[keep]]) + it_noise[keep], 0.0, 255.0)
+    inten = np.clip(MATERIAL_INTENSITY[mat[keep]] + it_noise[keep], 0.0, 255.0)
     ring = np.repeat(np.arange(n_b), n_a)[keep]
     return np.column_stack([pts, inten, ring]).astype(np.float32)
 
 
 def _ground_material(scene: Scene, xy: np.ndarray) -> np.ndarray:
-    """Material name of road-level ground points (N, 2): the topmost road-level layer under each."""
-    out = np.full(len(xy), "far_ground", dtype=object)
+    """Material codes (``MATERIAL_CODE``) of road-level ground points (N, 2): the topmost
+    road-level layer under each."""
+    out = np.full(len(xy), MATERIAL_CODE["far_ground"], np.int16)
     if not len(xy):
         return out
     lo = xy.min(axis=0) - 1.0
@@ -183,7 +280,7 @@ def _ground_material(scene: Scene, xy: np.ndarray) -> np.ndarray:
             names.append(material)
         cv2.fillPoly(codes, [np.round((poly[:, :2] - lo) / RAISED_RES_M).astype(np.int32)], names.index(material))
     ij = np.round((xy - lo) / RAISED_RES_M).astype(np.int64)
-    return np.array(names, dtype=object)[codes[ij[:, 1], ij[:, 0]]]
+    return np.array([MATERIAL_CODE[n] for n in names], np.int16)[codes[ij[:, 1], ij[:, 0]]]
 
 
 def write_pcd(path: Path, points: np.ndarray) -> None:
