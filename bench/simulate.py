@@ -8,6 +8,10 @@ profiles must show (closest approach, acceleration vs distance, ego braking), me
     # simulated sensors: ms per camera image / lidar sweep, bytes per file, and the default
     # profile's sensor frames and disk extrapolated from the first N sequences:
     .venv/bin/python bench/simulate.py --dataset europvi --sensors 20
+    # the same, before / after in one run: the code of another checkout (its src/) measured first
+    # in a subprocess, then this one; "digest" (sha256 of every file written) says whether the
+    # bytes are the same
+    .venv/bin/python bench/simulate.py --dataset both --sensors 10 --compare-src /tmp/base/src
     # nuScenes at the v1.0-trainval annotation count (~1.2 M sample_annotation rows), for readers:
     .venv/bin/python bench/simulate.py --dataset nuscenes --set "simulate.nuscenes.world.static_objects_per_seq=[75,95]" --write /tmp/sim
 
@@ -18,7 +22,9 @@ accel(<5 m) / accel(12-20 m) >= 1.2, ego braking in > 30 % of the sequences; nus
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import os
 import subprocess
 import sys
 import time
@@ -103,6 +109,8 @@ def measure_sensors(dataset: str, params: dict, n: int, out: Path) -> dict:
     c = cfg.sensors.camera
     t = {"render_ms": [], "jpeg_ms": [], "lidar_ms": [], "write_lidar_ms": []}
     size = {"jpg": [], "lidar": [], "points": []}
+    digest = hashlib.sha256()
+    cpu = 0.0
     out.mkdir(parents=True, exist_ok=True)
     for job in [j for j in jobs if j.sensors][:n]:
         lg = simulate_job(job)
@@ -112,6 +120,7 @@ def measure_sensors(dataset: str, params: dict, n: int, out: Path) -> dict:
             yaw = float(lg.ego_yaw[f])
             pose = pose_matrix(lg.ego_xyz[f], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
             scene = scene_at(static, lg, int(f))
+            c0 = time.process_time()
             t0 = time.perf_counter()
             img = render_camera(scene, pose, cam, near_m=c.near_m, tile_m=c.tile_m, max_range_m=c.max_range_m,
                                 noise_sigma=c.noise_sigma, rng=rng)
@@ -126,10 +135,13 @@ def measure_sensors(dataset: str, params: dict, n: int, out: Path) -> dict:
             else:
                 path.write_bytes(nuscenes_bin(pts))
             t4 = time.perf_counter()
+            cpu += time.process_time() - c0
             for k, v in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
                 t[k].append(v * 1e3)
             size["jpg"].append(len(jpg))
             size["lidar"].append(path.stat().st_size)
+            digest.update(jpg)
+            digest.update(path.read_bytes())
             size["points"].append(len(pts))
     frames = len(size["jpg"])
     per_frame = (np.mean(size["jpg"]) + np.mean(size["lidar"])) if frames else 0.0
@@ -141,7 +153,33 @@ def measure_sensors(dataset: str, params: dict, n: int, out: Path) -> dict:
             "points_per_sweep": int(np.mean(size["points"])),
             "plan_sensor_frames": total, "plan_files": 2 * total,
             "plan_sensor_gb": round(total * per_frame / 1e9, 2),
-            "plan_cpu_min": round(total * ms / 1e3 / 60, 1)}
+            "ms_per_frame": round(float(ms), 1), "cpu_ms_per_frame": round(cpu / max(frames, 1) * 1e3, 1),
+            "plan_cpu_min": round(total * ms / 1e3 / 60, 1),
+            "digest": digest.hexdigest()[:16]}
+
+
+def compare(datasets: list[str], args: argparse.Namespace) -> None:
+    """Sensor figures of the code under ``--compare-src`` (a subprocess running this script with
+    that ``src`` first on the path) and of this checkout, in one run, with the speed-up per frame."""
+    out = Path(args.write or "/tmp/pvi-bench-sensors")
+    print(f"load average before: {os.getloadavg()}", flush=True)
+    for d in datasets:
+        cmd = [sys.executable, __file__, "--dataset", d, "--sensors", str(args.sensors), "--params", args.params,
+               "--write", str(out / "before"), *sum((["--set", x] for x in args.set), [])]
+        env = {**os.environ, "PYTHONPATH": str(Path(args.compare_src).resolve())}
+        before = json.loads(subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout)
+        params = load_params(args.params)
+        for x in args.set:
+            _set(params, x)
+        after = measure_sensors(d, params, args.sensors, out / "after" / d)
+        keys = ["render_ms", "jpeg_ms", "lidar_ms", "write_lidar_ms", "ms_per_frame", "cpu_ms_per_frame", "plan_cpu_min", "jpg_kb",
+                "lidar_kb", "points_per_sweep", "digest"]
+        print(f"{d}: {after['frames_measured']} frames, {args.compare_src} (before) vs this checkout (after)")
+        for k in keys:
+            print(f"  {k:17s} {before[k]!s:>18} {after[k]!s:>18}")
+        print(f"  speed-up per frame {before['ms_per_frame'] / after['ms_per_frame']:.2f}x; "
+              f"same bytes: {before['digest'] == after['digest']}", flush=True)
+    print(f"load average after: {os.getloadavg()} (machine shared: compare the two columns, not runs)")
 
 
 def main() -> None:
@@ -154,11 +192,15 @@ def main() -> None:
     ap.add_argument("--write", default=None, help="also write the files under this folder, time it and report du")
     ap.add_argument("--sensors", type=int, default=None,
                     help="benchmark the sensor files of the first N sequences (written under --write or /tmp)")
+    ap.add_argument("--compare-src", default=None,
+                    help="with --sensors: also measure the src/ folder of another checkout (before / after)")
     args = ap.parse_args()
     params = load_params(args.params)
     for s in args.set:
         _set(params, s)
     datasets = ["europvi", "nuscenes"] if args.dataset == "both" else [args.dataset]
+    if args.sensors is not None and args.compare_src:
+        return compare(datasets, args)
     if args.sensors is not None:
         for d in datasets:
             res = measure_sensors(d, params, args.sensors, Path(args.write or "/tmp/pvi-bench-sensors") / d)

@@ -14,6 +14,7 @@ from pvi.data.extract import ExtractConfig, _window_frames
 from pvi.params import load_params
 from pvi.sensors.lidar import load_points
 from pvi.sim import nuscenes as nu
+from pvi.sim.config import load_config
 from pvi.sim.camera import _clip, _planes, encode_jpeg, render_camera
 from pvi.sim.generate import jobs_from_params, rngs, simulate_dataset, simulate_job
 from pvi.sim.lidar import LidarSpec, cast_lidar, write_pcd
@@ -24,6 +25,7 @@ from pvi.sim.sensors import sensor_frames, write_nuscenes_sensors
 REPO = Path(__file__).resolve().parents[2]
 PARAMS = load_params(REPO / "params.yaml")
 EMPTY = Scene(ground=[], kerbs=[], prisms=[])
+PARAMS_LIDAR = load_config("europvi", PARAMS).sensors.lidar
 SPEC = LidarSpec(beams=16, elevation_deg=(-15.0, 5.0), azimuth_step_deg=1.0, min_range_m=1.0,
                  max_range_m=60.0, range_noise_m=0.0, dropout_prob=0.0, intensity_noise=0.0)
 
@@ -130,6 +132,50 @@ def test_lidar_box_returns_lie_on_its_faces():
     assert np.isclose(pts[near | top, 3], 60.0).all()  # the vehicle material's intensity
 
 
+def test_lidar_broad_phase_changes_nothing(monkeypatch):
+    """The skip tests of cast_lidar (occlusion, ray slope) only leave out rays that cannot change
+    the sweep: with them disabled (an infinite margin) every return is the same, bit for bit, on
+    a cluttered street (buildings the sensor stands beside, poles, cars, pedestrians)."""
+    from pvi.sim import lidar as sim_lidar
+    from pvi.sim.scene import scene_from_world
+
+    job = [j for j in jobs_from_params("europvi", tiny_params()) if j.sensors][0]
+    lg = simulate_job(job)
+    static = scene_from_world(lg.world)
+    from pvi.sim.sensors import europvi_rig, scene_at
+
+    _, lidar = europvi_rig(job.cfg.sensors)
+    spec = LidarSpec.from_config(PARAMS_LIDAR)  # the default sweep (tiny_params thins it)
+    for f in (4, 9, 14):
+        yaw = float(lg.ego_yaw[f])
+        pose = pose_matrix(lg.ego_xyz[f], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+        scene = scene_at(static, lg, f)
+        fast = cast_lidar(scene, pose, lidar, spec, np.random.default_rng(f))
+        with monkeypatch.context() as m:
+            m.setattr(sim_lidar, "BROAD_PHASE_MARGIN_M", np.inf)
+            full = cast_lidar(scene, pose, lidar, spec, np.random.default_rng(f))
+        assert len(scene.solids) > 10 and len(fast) > 20_000
+        assert fast.tobytes() == full.tobytes()
+
+
+def test_clip_and_wall_fast_paths_match_the_plain_construction():
+    """The vectorised Sutherland-Hodgman clip gives the hand-computed polygon, and one-tile walls
+    built at once are exactly ``_tiles`` of each edge."""
+    from pvi.sim.camera import _tiles, _wall_quads
+
+    square = np.array([[-1.0, -1.0, 2.0], [1.0, -1.0, 2.0], [1.0, 1.0, 2.0], [-1.0, 1.0, 2.0]])
+    keep_x_below_half = np.array([[-1.0, 0.0, 0.0, 0.5]])  # 0.5 - x >= 0
+    np.testing.assert_array_equal(_clip(square, keep_x_below_half),
+                                  [[-1.0, -1.0, 2.0], [0.5, -1.0, 2.0], [0.5, 1.0, 2.0], [-1.0, 1.0, 2.0]])
+    assert _clip(square, np.array([[1.0, 0.0, 0.0, 5.0]])) is square  # wholly inside: untouched
+    assert len(_clip(square, np.array([[1.0, 0.0, 0.0, -5.0]]))) == 0  # wholly outside: nothing
+    fp = np.array([[0.3, 0.1], [0.1, 0.3], [-0.2, 0.25], [-0.3, -0.1], [0.05, -0.33]])
+    nxt = np.roll(fp, -1, axis=0)
+    walls = _wall_quads(fp, nxt, 0.07, 1.81)
+    for k in range(len(fp)):
+        assert np.array_equal(walls[k:k + 1], _tiles(fp[k], nxt[k], 0.07, 1.81, 3.0))
+
+
 def test_pcd_round_trip_keeps_intensity(tmp_path):
     pts = cast_lidar(with_agents(EMPTY, ["ped"], np.array([[8.0, 1.0, 0.9]]), np.array([[0.6, 0.6, 1.8]]), np.zeros(1)),
                      ego_pose(0, 0, 0), Lidar((0.0, 0.0, 1.8), (1.0, 0, 0, 0)),
@@ -138,6 +184,26 @@ def test_pcd_round_trip_keeps_intensity(tmp_path):
     back = load_points(tmp_path / "a.pcd")
     np.testing.assert_array_equal(back, pts[:, :4])
     assert len(np.unique(back[:, 3])) > 10  # noisy intensities survived, not a constant
+
+
+def test_pcd_bytes_are_open3ds(tmp_path):
+    """Our PCD writer writes byte for byte what open3d's tensor API writes for a sweep, and open3d
+    reads it back with the intensities (the format stays the one the release tools read)."""
+    import open3d as o3d
+
+    pts = cast_lidar(with_agents(EMPTY, ["ped"], np.array([[8.0, 1.0, 0.9]]), np.array([[0.6, 0.6, 1.8]]), np.zeros(1)),
+                     ego_pose(0, 0, 0), Lidar((0.0, 0.0, 1.8), (1.0, 0, 0, 0)),
+                     LidarSpec(16, (-15.0, 5.0), 1.0, 1.0, 60.0, 0.02, 0.1, 5.0), np.random.default_rng(3))
+    pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(pts[:, :3])))
+    pc.point["intensity"] = o3d.core.Tensor(np.ascontiguousarray(pts[:, 3:4]))
+    assert o3d.t.io.write_point_cloud(str(tmp_path / "o3d.pcd"), pc, write_ascii=False)
+    write_pcd(tmp_path / "ours.pcd", pts)
+    assert (tmp_path / "ours.pcd").read_bytes() == (tmp_path / "o3d.pcd").read_bytes()
+    back = o3d.t.io.read_point_cloud(str(tmp_path / "ours.pcd"))
+    np.testing.assert_array_equal(back.point["positions"].numpy(), pts[:, :3])
+    np.testing.assert_array_equal(back.point["intensity"].numpy()[:, 0], pts[:, 3])
+    write_pcd(tmp_path / "empty.pcd", pts[:0])  # a sweep without returns is a valid, empty file
+    assert load_points(tmp_path / "empty.pcd").shape == (0, 4)
 
 
 # ---- sequence files --------------------------------------------------------------------------

@@ -18,6 +18,7 @@ the painter's order can be wrong for faces that interpenetrate (none do in the s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import cv2
@@ -44,15 +45,13 @@ def _clip(poly: np.ndarray, planes: np.ndarray) -> np.ndarray:
         inside = d >= 0
         if inside.all():
             continue
+        # vertex i is kept if inside, followed by the crossing of edge i -> i+1 where it crosses
         nxt = np.roll(np.arange(len(out)), -1)
-        pts = []
-        for i, j in zip(range(len(out)), nxt):
-            if inside[i]:
-                pts.append(out[i])
-            if inside[i] != inside[j]:
-                t = d[i] / (d[i] - d[j])
-                pts.append(out[i] + t * (out[j] - out[i]))
-        out = np.array(pts).reshape(-1, 3)
+        cross = inside != inside[nxt]
+        with np.errstate(divide="ignore", invalid="ignore"):  # (t is only used where an edge crosses)
+            t = d / (d - d[nxt])
+            slots = np.stack([out, out + t[:, None] * (out[nxt] - out)], axis=1)  # (N, 2, 3)
+        out = slots[np.column_stack([inside, cross])].reshape(-1, 3)
     return out
 
 
@@ -101,6 +100,14 @@ class _Faces:
     anchor: np.ndarray
 
 
+def _wall_quads(a: np.ndarray, b: np.ndarray, z0: float, z1: float) -> np.ndarray:
+    """(E, 4, 3) one-tile walls from a to b (E, 2): ``_tiles`` of edges that need no cutting, for
+    many edges at once (the same corner arithmetic)."""
+    x1 = a + 1.0 * (b - a)  # as _tiles' a + s (b - a) at s = 1
+    lo, hi = np.full((len(a), 1), float(z0)), np.full((len(a), 1), float(z1))
+    return np.stack([np.hstack([a, lo]), np.hstack([x1, lo]), np.hstack([x1, hi]), np.hstack([a, hi])], axis=1)
+
+
 def _faces(prisms: list[Prism], kerbs: list[np.ndarray], tile_m: float) -> _Faces:
     quads, colours, normals = [], [], []
 
@@ -110,10 +117,20 @@ def _faces(prisms: list[Prism], kerbs: list[np.ndarray], tile_m: float) -> _Face
         normals.append(np.broadcast_to(normal, (len(q), 3)))
 
     up = np.array([0.0, 0.0, 1.0])
+    one_tile_high = lambda z0, z1: max(1, int(np.ceil((z1 - z0) / (TILE_HEIGHT_FACTOR * tile_m)))) == 1  # noqa: E731
     for p in prisms:
         fp = p.footprint
         add(_fan_quads(np.column_stack([fp, np.full(len(fp), p.z1)])), _shade(p.colour, up), up)
-        for a, b in zip(fp, np.roll(fp, -1, axis=0)):
+        nxt = np.roll(fp, -1, axis=0)
+        lengths = [np.linalg.norm(b - a) for a, b in zip(fp, nxt)]
+        if one_tile_high(p.z0, p.z1) and all(max(1, int(np.ceil(n / tile_m))) == 1 for n in lengths):
+            walls = _wall_quads(fp, nxt, p.z0, p.z1)  # (K, 4, 3): small prisms (agents, poles, bins)
+            for k, (a, b) in enumerate(zip(fp, nxt)):
+                e = b - a
+                n = np.array([e[1], -e[0], 0.0]) / max(np.hypot(*e), 1e-12)
+                add(walls[k:k + 1], _shade(p.colour, n), n)
+            continue
+        for a, b in zip(fp, nxt):
             e = b - a
             n = np.array([e[1], -e[0], 0.0]) / max(np.hypot(*e), 1e-12)  # outward for a CCW footprint
             add(_tiles(a, b, p.z0, p.z1, tile_m), _shade(p.colour, n), n)
@@ -137,6 +154,15 @@ def _static_faces(scene: Scene, tile_m: float) -> _Faces:
     return _STATIC_CACHE["faces"]
 
 
+@lru_cache(maxsize=4)
+def _sky(height: int, width: int) -> np.ndarray:
+    """An (H, W, 3) image of the sky colour (copied per frame: cheaper than filling it)."""
+    img = np.empty((height, width, 3), np.uint8)
+    img[:] = SKY
+    img.flags.writeable = False
+    return img
+
+
 def render_camera(scene: Scene, ego_pose: np.ndarray, cam: Camera, *, near_m: float = 0.1, tile_m: float = 3.0,
                   max_range_m: float = 150.0, noise_sigma: float = 0.0,
                   rng: np.random.Generator | None = None) -> np.ndarray:
@@ -146,8 +172,7 @@ def render_camera(scene: Scene, ego_pose: np.ndarray, cam: Camera, *, near_m: fl
     world_to_cam = np.linalg.inv(cam_to_world)
     eye = cam_to_world[:3, 3]
     planes = _planes(cam, near_m)
-    img = np.empty((cam.height, cam.width, 3), np.uint8)
-    img[:] = SKY
+    img = _sky(cam.height, cam.width).copy()
     scale = float(1 << SUBPIXEL_BITS)
 
     def fill(poly_world: np.ndarray, colour: tuple[int, int, int]) -> None:
@@ -178,13 +203,21 @@ def render_camera(scene: Scene, ego_pose: np.ndarray, cam: Camera, *, near_m: fl
         side = qc @ planes[:, :3].T + planes[:, 3]  # (F, 4, P)
         culled = (side < 0).all(axis=1).any(axis=1)  # wholly outside one plane
         inside = (side >= 0).all(axis=(1, 2))
-        for k in np.argsort(-dist, kind="stable"):
+        # the faces wholly inside every plane are projected at once (the same numbers as one by one)
+        px = np.zeros((len(qc), 4, 2), np.int32)
+        px[inside] = np.round(cam.project(qc[inside]) * scale).astype(np.int32)
+        rgb = colours.tolist()
+        for k in np.argsort(-dist, kind="stable").tolist():
             if culled[k]:
                 continue
-            pc = qc[k] if inside[k] else _clip(qc[k], planes)
-            if len(pc) >= 3:
-                cv2.fillPoly(img, [np.round(cam.project(pc) * scale).astype(np.int32)],
-                             tuple(int(v) for v in colours[k]), lineType=cv2.LINE_8, shift=SUBPIXEL_BITS)
+            if inside[k]:
+                poly = px[k]
+            else:
+                pc = _clip(qc[k], planes)
+                if len(pc) < 3:
+                    continue
+                poly = np.round(cam.project(pc) * scale).astype(np.int32)
+            cv2.fillPoly(img, [poly], rgb[k], lineType=cv2.LINE_8, shift=SUBPIXEL_BITS)
     if noise_sigma > 0:
         if rng is None:
             raise ValueError("render_camera: noise_sigma > 0 needs an rng")
@@ -194,7 +227,8 @@ def render_camera(scene: Scene, ego_pose: np.ndarray, cam: Camera, *, near_m: fl
         level = np.full_like(u, a)
         plus = cv2.cvtColor(cv2.subtract(u, level), cv2.COLOR_GRAY2RGB)  # saturating uint8 arithmetic
         minus = cv2.cvtColor(cv2.subtract(level, u), cv2.COLOR_GRAY2RGB)
-        img = cv2.subtract(cv2.add(img, plus), minus)
+        cv2.add(img, plus, dst=img)
+        cv2.subtract(img, minus, dst=img)
     return img
 
 

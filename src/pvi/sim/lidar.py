@@ -17,8 +17,8 @@ return is dropped with probability ``dropout_prob``; ranges get Gaussian noise
 ``range_noise_m``; intensity = material intensity (``pvi.sim.scene.INTENSITY``) + Gaussian
 ``intensity_noise``, clipped to 0..255.
 
-Files: Euro-PVI ``.pcd`` written by open3d's tensor API (binary, FIELDS x y z intensity, float32,
-points in the lidar frame) -- intensity survives the round trip; nuScenes ``.pcd.bin`` = float32
+Files: Euro-PVI ``.pcd`` (binary, FIELDS x y z intensity, float32, points in the lidar frame; the
+bytes open3d's tensor API writes, written directly) -- intensity survives the round trip; nuScenes ``.pcd.bin`` = float32
 (N, 5) x, y, z, intensity, ring, as the devkit's ``LidarPointCloud.from_file`` reads it.
 """
 from __future__ import annotations
@@ -283,15 +283,22 @@ def _ground_material(scene: Scene, xy: np.ndarray) -> np.ndarray:
     return np.array([MATERIAL_CODE[n] for n in names], np.int16)[codes[ij[:, 1], ij[:, 0]]]
 
 
-def write_pcd(path: Path, points: np.ndarray) -> None:
-    """Euro-PVI sweep (N, >=4) -> binary ``.pcd`` (x y z intensity, float32) via open3d."""
-    import open3d as o3d
+PCD_HEADER = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\n"
+              "TYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
 
-    pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points[:, :3], dtype=np.float32)))
-    pc.point["intensity"] = o3d.core.Tensor(np.ascontiguousarray(points[:, 3:4], dtype=np.float32))
+
+def pcd_bytes(points: np.ndarray) -> bytes:
+    """Binary PCD v0.7 bytes (FIELDS x y z intensity, float32, unorganised) of a sweep (N, >=4):
+    byte for byte what open3d's ``t.io.write_point_cloud(..., write_ascii=False)`` writes for
+    these fields (checked by ``tests/unit/test_sim_sensors.py``), without its per-file cost."""
+    data = np.ascontiguousarray(points[:, :4], dtype="<f4")
+    return PCD_HEADER.format(n=len(data)).encode("ascii") + data.tobytes()
+
+
+def write_pcd(path: Path, points: np.ndarray) -> None:
+    """Euro-PVI sweep (N, >=4) -> binary ``.pcd`` (x y z intensity, float32; ``pcd_bytes``)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not o3d.t.io.write_point_cloud(str(path), pc, write_ascii=False):
-        raise OSError(f"{path}: open3d could not write the point cloud")
+    path.write_bytes(pcd_bytes(points))
 
 
 def nuscenes_bin(points: np.ndarray) -> bytes:
