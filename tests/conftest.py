@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
+from typing import Iterator
 from pathlib import Path
 
 import pytest
@@ -19,9 +20,15 @@ class MiniRun:
 
 
 @pytest.fixture(scope="session")
-def mini_run_session(tmp_path_factory: pytest.TempPathFactory) -> MiniRun:
-    """ONE `dvc repro` of the mini profile per pytest session (integration + regression tests)."""
+def mini_run_session(tmp_path_factory: pytest.TempPathFactory) -> Iterator[MiniRun]:
+    """ONE `dvc repro` of the mini profile per pytest session (integration + regression tests).
+
+    The stages' ``python`` commands go through a fork server (``tests/forkserver.py``: torch,
+    MLflow, pandas imported once) for the whole session; ``PVI_TEST_FORKSERVER=0`` turns it off."""
     work = tmp_path_factory.mktemp("mini") / "repo"
-    env = mini_run.make_copy(work)
-    mini_run.repro(work, env)
-    return MiniRun(work, env, mini_run.snapshot(work))
+    server = mini_run.start_forkserver(work, mini_run.make_copy(work))
+    try:
+        mini_run.repro(work, server.env)
+        yield MiniRun(work, server.env, mini_run.snapshot(work))
+    finally:
+        server.stop()

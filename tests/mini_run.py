@@ -14,6 +14,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -32,9 +33,11 @@ def run(cmd: list[str], cwd: Path, env: dict[str, str]) -> str:
     return proc.stdout + proc.stderr
 
 
-def make_copy(work: Path, extra: dict[str, Any] | None = None) -> dict[str, str]:
-    """Copy the repository to ``work`` with the mini profile (and ``extra`` top-level params
-    merged over it); returns the environment for commands run there."""
+def make_copy(work: Path, extra: dict[str, Any] | None = None, profile: str = "mini",
+              overrides: dict[str, Any] | None = None) -> dict[str, str]:
+    """Copy the repository to ``work`` with ``profile`` (``default``: params.yaml as it is), then
+    ``overrides`` (dotted keys, as a profile file) and ``extra`` (top-level params) merged over it;
+    returns the environment for commands run there."""
     files = subprocess.run(
         ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
     ).stdout.split()
@@ -49,16 +52,66 @@ def make_copy(work: Path, extra: dict[str, Any] | None = None) -> dict[str, str]
     env["MLFLOW_TRACKING_URI"] = f"sqlite:///{work / 'mlflow-test.db'}"
     env["GIT_AUTHOR_NAME"] = env["GIT_COMMITTER_NAME"] = "test"
     env["GIT_AUTHOR_EMAIL"] = env["GIT_COMMITTER_EMAIL"] = "test@example.invalid"
-    run([sys.executable, "-m", "pvi.profiles", "mini", "--write", "params.yaml"], work, env)
-    if extra:
+    if profile != "default":
+        run([sys.executable, "-m", "pvi.profiles", profile, "--write", "params.yaml"], work, env)
+    if extra or overrides:
+        from pvi.profiles import apply  # the profiles' own dotted-key merge
+
         params_path = work / "params.yaml"
-        params = yaml.safe_load(params_path.read_text())
-        params.update(extra)
+        params = apply(yaml.safe_load(params_path.read_text()), overrides or {})
+        params.update(extra or {})
         params_path.write_text(yaml.safe_dump(params, sort_keys=False))
     run(["git", "init", "-q"], work, env)
     run(["git", "add", "-A"], work, env)
     run(["git", "commit", "-qm", "mini"], work, env)
     return env
+
+
+class ForkServer:
+    """A running ``tests/forkserver.py`` for the commands of one copy (``start_forkserver``)."""
+
+    def __init__(self, proc: subprocess.Popen | None, env: dict[str, str]) -> None:
+        self.proc, self.env = proc, env
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def start_forkserver(work: Path, env: dict[str, str], timeout_s: float = 300.0,
+                     preload: tuple[str, ...] = ()) -> ForkServer:
+    """Start the fork server for the copy at ``work`` (its socket and ``python`` shim beside the
+    copy, not in it) and return it with the environment that routes the stages' ``python`` through
+    it.  ``PVI_TEST_FORKSERVER=0`` (or a server that does not come up) gives the plain environment."""
+    if os.environ.get("PVI_TEST_FORKSERVER", "1") == "0":
+        return ForkServer(None, env)
+    import forkserver  # tests/forkserver.py (tests/ is on sys.path for every user of this module)
+
+    side = work.parent / f"{work.name}-forkserver"
+    (side / "bin").mkdir(parents=True, exist_ok=True)
+    shim = side / "bin" / "python"
+    shim.write_text(forkserver.CLIENT.format(python=sys.executable, env=forkserver.ENV_SOCKET))
+    shim.chmod(0o755)
+    sock = side / "sock"
+    log = open(side / "server.log", "wb")
+    # the server itself is not measured by coverage: each forked command starts its own (as the
+    # coverage .pth would in a new interpreter), else all of them would share one data file
+    server_env = {k: v for k, v in env.items() if k != "COVERAGE_PROCESS_START"}
+    proc = subprocess.Popen([sys.executable, forkserver.__file__, str(sock), *preload], cwd=work, env=server_env,
+                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.monotonic() + timeout_s
+    while not sock.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            return ForkServer(None, env)  # the plain interpreter: slower, same results
+        time.sleep(0.2)
+    routed = {**env, "PATH": f"{shim.parent}{os.pathsep}{env['PATH']}", forkserver.ENV_SOCKET: str(sock),
+              "PVI_FORKSERVER_PYTHONPATH": env.get("PYTHONPATH", "")}
+    return ForkServer(proc, routed)
 
 
 def repro(work: Path, env: dict[str, str]) -> str:

@@ -2,8 +2,9 @@
 to it over HTTP, and the report reads the same numbers back as the metrics JSON.
 
 Reuses the session's mini run (tests/conftest.py) for the data: the train / evaluate stage
-commands of every (dataset, run) are run again against the server, writing their models and
-metrics JSON under a temporary folder (the session copy is not changed).  The server is a
+commands of every (dataset, run) are run again against the server (two (dataset, run) pairs at a
+time, through the session's fork server), writing their models and metrics JSON under a
+temporary folder (the session copy is not changed).  The server is a
 subprocess in its own process group, killed at the end.
 """
 from __future__ import annotations
@@ -14,8 +15,8 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 import urllib.request
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from mini_run import VENV_BIN, run
 pytestmark = pytest.mark.slow
 
 START_TIMEOUT_S = 120  # the server's first start creates its database
+PARALLEL_RUNS = 2  # train + evaluate commands at a time (the machines have 2 cores)
 
 
 def free_port() -> int:
@@ -73,13 +75,18 @@ def test_pipeline_over_http_and_report_reads_it_back(mini_run_session, mlflow_se
     params = yaml.safe_load((work / "params.yaml").read_text())
     datasets, runs = list(params["datasets"]), list(params["runs"])
     metrics_dir = tmp_path / "metrics"
-    for ds in datasets:
+
+    def train_and_evaluate(ds: str, r: str) -> None:
         data = ["--windows", f"data/processed/{ds}/windows", "--splits", f"data/processed/{ds}/splits.parquet"]
-        for r in runs:
-            model = tmp_path / "models" / ds / r
-            run([sys.executable, "pipeline/train.py", "--dataset", ds, "--run", r, *data, "--out", str(model)], work, env)
-            run([sys.executable, "pipeline/evaluate.py", "--dataset", ds, "--run", r, "--model", str(model), *data,
-                 "--out", str(metrics_dir / ds / f"{r}.json")], work, env)
+        model = tmp_path / "models" / ds / r
+        run(["python", "pipeline/train.py", "--dataset", ds, "--run", r, *data, "--out", str(model)], work, env)
+        run(["python", "pipeline/evaluate.py", "--dataset", ds, "--run", r, "--model", str(model), *data,
+             "--out", str(metrics_dir / ds / f"{r}.json")], work, env)
+
+    # (dataset, run) pairs are independent: two at a time (each is one process, mostly one core)
+    with ThreadPoolExecutor(max_workers=PARALLEL_RUNS) as pool:
+        for f in [pool.submit(train_and_evaluate, ds, r) for ds in datasets for r in runs]:
+            f.result()
 
     from pvi.report.results import collect_results
 
