@@ -82,8 +82,9 @@ def write_shim(folder: Path) -> Path:
     return folder
 
 
-def run_repro(work: Path, env: dict[str, str], targets: list[str]) -> tuple[list[tuple[str, float]], float, int]:
-    """``dvc repro`` streamed: the (stage, time of its 'Running stage' line) list, the end time, rc."""
+def run_repro(work: Path, env: dict[str, str], targets: list[str]) -> tuple[list[tuple[str, float]], float, int, float]:
+    """``dvc repro`` streamed: the (stage, time of its 'Running stage' line) list, the end time, rc
+    and the CPU seconds of dvc and everything it waited for."""
     marks: list[tuple[str, float]] = []
     proc = subprocess.Popen(["dvc", "repro", *targets], cwd=work, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, bufsize=1)
@@ -95,10 +96,11 @@ def run_repro(work: Path, env: dict[str, str], targets: list[str]) -> tuple[list
             marks.append((m.group(1), time.time()))
             print(f"  [{time.strftime('%H:%M:%S')}] {m.group(1)}", flush=True)
         tail = (tail + [line])[-30:]
-    rc = proc.wait()
+    _, status, ru = os.wait4(proc.pid, 0)
+    proc.returncode = rc = os.waitstatus_to_exitcode(status)
     if rc:
         print("".join(tail), file=sys.stderr)
-    return marks, time.time(), rc
+    return marks, time.time(), rc, ru.ru_utime + ru.ru_stime
 
 
 def profile_breakdown(prof: Path) -> dict[str, float]:
@@ -166,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
             env["PVI_BENCH_CPROFILE"] = args.cprofile
         print(f"copy ready in {time.time() - t0:.1f} s: {work}; dvc repro {' '.join(args.targets)}", flush=True)
         t_start = time.time()
-        marks, t_end, rc = run_repro(work, env, args.targets)
+        marks, t_end, rc, cpu_all = run_repro(work, env, args.targets)
         cmds = sorted((json.loads(p.read_text()) for p in log.glob("*.json")), key=lambda r: r["start"])
         ends = [t for _, t in marks[1:]] + [t_end]
         rows = []
@@ -195,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
         before_first = marks[0][1] - t_start if marks else total
         print(f"\ndvc repro: {total:.1f} s wall for {len(rows)} stages (rc {rc}); dvc before the first stage "
               f"{before_first:.1f} s; commands {sum(r['cmd_wall'] for r in rows):.1f} s wall, "
-              f"{sum(r['cpu'] for r in rows):.1f} s CPU; DVC overhead {sum(r['overhead'] for r in rows):.1f} s")
+              f"{sum(r['cpu'] for r in rows):.1f} s CPU; DVC overhead {sum(r['overhead'] for r in rows):.1f} s wall, "
+              f"dvc's own CPU {cpu_all - sum(r['cpu'] for r in rows):.1f} s")
         profiles = {}
         for prof in sorted(log.glob("*.prof")):
             rec = json.loads(prof.with_suffix(".json").read_text())
@@ -205,8 +208,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {k:34s} {v:8.2f} s")
         print(f"load average after: {os.getloadavg()} (a shared machine: compare within one run)")
         if args.json:
-            args.json.write_text(json.dumps({"stages": rows, "families": fams, "total_s": total, "profiles": profiles},
-                                            indent=1))
+            args.json.write_text(json.dumps({"stages": rows, "families": fams, "total_s": total, "cpu_s": cpu_all,
+                                             "profiles": profiles}, indent=1))
         return rc
 
 

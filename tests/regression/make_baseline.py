@@ -24,8 +24,11 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="pvi-baseline-") as tmp:
         work = args.keep or Path(tmp) / "repo"
         print(f"mini profile: dvc repro in {work} ...", flush=True)
-        env = mini_run.make_copy(work)
-        mini_run.repro(work, env)
+        server = mini_run.start_forkserver(work, mini_run.make_copy(work))  # as the test session does
+        try:
+            mini_run.repro(work, server.env)
+        finally:
+            server.stop()
         snap = mini_run.snapshot(work)
     old = json.loads(BASELINE.read_text()) if BASELINE.exists() else {}
     write_baseline(snap)
