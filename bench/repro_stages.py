@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="pvi-repro-bench-") as tmp:
         work = args.work or Path(tmp) / "repo"
         t0 = time.time()
-        env = mini_run.make_copy(work, profile=args.profile, overrides=overrides)
+        env = mini_run.make_copy(work, profile=args.profile, overrides=overrides, keep_lock=True)  # as a user's
         if args.startup:
             rows = startup(env, work)
             print(f"{'command':55s} {'wall s':>7s} {'cpu s':>7s}")

@@ -34,15 +34,22 @@ def run(cmd: list[str], cwd: Path, env: dict[str, str]) -> str:
 
 
 def make_copy(work: Path, extra: dict[str, Any] | None = None, profile: str = "mini",
-              overrides: dict[str, Any] | None = None) -> dict[str, str]:
+              overrides: dict[str, Any] | None = None, keep_lock: bool = False) -> dict[str, str]:
     """Copy the repository to ``work`` with ``profile`` (``default``: params.yaml as it is), then
     ``overrides`` (dotted keys, as a profile file) and ``extra`` (top-level params) merged over it;
-    returns the environment for commands run there."""
+    returns the environment for commands run there.
+
+    The committed ``dvc.lock`` (the default profile's, ~80 stages, 200 KB) is left out unless
+    ``keep_lock``: none of its entries matches another profile's params, so every stage runs either
+    way, but DVC loads and rewrites the whole lock with its pure-Python round-trip YAML after every
+    stage (~2-5 CPU-seconds a stage for the committed one)."""
     files = subprocess.run(
         ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
     ).stdout.split()
     for rel in files:
         src = REPO / rel
+        if rel == "dvc.lock" and not keep_lock:
+            continue
         if src.is_file():
             (work / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, work / rel)

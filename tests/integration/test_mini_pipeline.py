@@ -44,8 +44,9 @@ def test_every_declared_output_exists(mini_repo):
             continue
         assert any(k == name or k.startswith(name + "@") for k in lock["stages"]), f"stage {name} never ran"
     assert set(expanded) <= set(lock["stages"]), sorted(set(expanded) - set(lock["stages"]))
-    # dvc.lock may also keep entries of stages this profile does not expand to (the committed lock is
-    # the default profile's, e.g. evaluate_transfer@tpp_pp): only the profile's stages must have outputs
+    # dvc.lock may also keep entries of stages this profile does not expand to (when the copy keeps
+    # the committed lock, the default profile's, e.g. evaluate_transfer@tpp_pp): only the profile's
+    # stages must have outputs
     for st_name in expanded:
         for out in lock["stages"][st_name].get("outs", []):
             assert (work / out["path"]).exists(), f"{st_name}: declared output {out['path']} is missing"
