@@ -42,7 +42,7 @@ def make_copy(work: Path, extra: dict[str, Any] | None = None, profile: str = "m
     The committed ``dvc.lock`` (the default profile's, ~80 stages, 200 KB) is left out unless
     ``keep_lock``: none of its entries matches another profile's params, so every stage runs either
     way, but DVC loads and rewrites the whole lock with its pure-Python round-trip YAML after every
-    stage (~2-5 CPU-seconds a stage for the committed one)."""
+    stage (a ruamel round-trip load + dump of the committed lock: 4.6 CPU-s here, at load 13)."""
     files = subprocess.run(
         ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
     ).stdout.split()
