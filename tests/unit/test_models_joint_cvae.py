@@ -10,7 +10,7 @@ import torch
 from pvi.models import MODELS, Batch, build_model
 from pvi.models.joint_cvae import JointCVAE
 from pvi.params import load_params
-from test_models_cvae import EGO, TINY, batch_of, moved, one_thread, overfit, samples, seeded, train_steps  # noqa: F401
+from test_models_cvae import EGO, TINY, batch_of, moved, one_thread, overfits, samples, seeded, train_steps  # noqa: F401
 
 JTINY = {**TINY, "attn_hidden": 8}
 M = "joint_beta_cvae"
@@ -80,10 +80,7 @@ def test_samples_differ_are_seeded_and_never_read_the_future():
 
 
 def test_overfits_eight_windows():
-    model = seeded(M, JTINY, True, True)
-    first, last = overfit(model, batch_of(8, 3), steps=150, lr=1e-2)
-    assert first["loss"] > 0 and last["loss"] < 0.5 * first["loss"]
-    assert last["ade"] < 0.5 * first["ade"]
+    overfits(lambda s: seeded(M, JTINY, True, True, seed=s), batch_of(8, 3))
 
 
 @pytest.mark.parametrize("pp", [False, True])
@@ -130,7 +127,8 @@ def test_ego_takes_the_first_slot():
     assert ego.tolist() == [False, True, False, False, False, False, True, False]
     assert sc.pad.slot.tolist() == [1, 0, 2, 3, 1, 2, 0, 3]  # the ego first, then row order
     # every weight on a later (or the same) slot is zero: the chain is autoregressive
-    assert (torch.triu(sc.w_prior[0]) == 0).all() and (torch.triu(sc.w_post[0]) == 0).all()
+    _, w_post, _ = model.posterior_inputs(shuffled, sc)
+    assert (torch.triu(sc.w_prior[0]) == 0).all() and (torch.triu(w_post[0]) == 0).all()
 
 
 def test_chain_is_causal_over_slots():
@@ -198,3 +196,50 @@ def test_uneven_windows_and_masked_history():
     assert torch.isfinite(samples(no_ego, b)[:, b.cls != EGO]).all()
     only_ego = b.select_agents(b.cls == EGO)  # pv false leaves nobody at all
     assert torch.isnan(samples(no_ego, only_ego)).all()
+
+
+# -- the joint posterior sees every agent's future (issue 9, point 2) -------------------------------
+def with_future(b: Batch, row: int, offset: tuple[float, float]) -> Batch:
+    """The batch with agent ``row``'s FUTURE bent by ``offset`` (growing linearly to it); its past unchanged."""
+    fut = b.fut.clone()
+    fut[row] += torch.linspace(0, 1, b.pred_len)[:, None] * torch.tensor(offset)
+    return dataclasses.replace(b, fut=fut)
+
+
+def posterior_and_prior(model, b: Batch, z: torch.Tensor | None = None):
+    """(posterior mu, logvar) (W, N, L) of the joint posterior and (prior mu, logvar) given latents
+    ``z`` (default: the posterior's own draw), with the global RNG seeded the same way."""
+    with torch.no_grad():
+        sc = model.scene(b, model.encode(b))
+        torch.manual_seed(0)
+        zq, mu_q, logvar_q = model.posterior_chain(b, sc)
+        mu_p, logvar_p = model.prior_given(sc, zq if z is None else z)
+    return sc, zq, (mu_q, logvar_q), (mu_p, logvar_p)
+
+
+@pytest.mark.parametrize("pv", [True, False])
+def test_joint_posterior_of_the_first_agent_sees_the_last_agents_future(pv):
+    """Eq. 3 with the release's attention over ALL agents' future encodings: bending the last agent's
+    future moves the first agent's posterior; no future ever moves the prior (given the same z),
+    nor the samples; without P-P (and P-V) nothing flows between agents."""
+    b = batch_of(2, 3)
+    model = seeded(M, JTINY, True, pv)
+    inp, _ = model.inputs(b)
+    sc, z, (mu_q, lv_q), (mu_p, lv_p) = posterior_and_prior(model, inp)
+    last_slot = int(sc.pad.valid[0].sum()) - 1
+    last_row = int(torch.nonzero((sc.pad.window == 0) & (sc.pad.slot == last_slot))[0, 0])  # row in inp
+    bent = with_future(inp, last_row, (2.0, -3.0))
+    _, _, (mu_q2, lv_q2), (mu_p2, lv_p2) = posterior_and_prior(model, bent, z)
+    assert changed(mu_q2[0, 0], mu_q[0, 0]) > 1e-6 and changed(lv_q2[0, 0], lv_q[0, 0]) > 1e-6  # slot 0 = first
+    torch.testing.assert_close(mu_p2, mu_p, rtol=0, atol=0)  # the prior reads X only
+    torch.testing.assert_close(lv_p2, lv_p, rtol=0, atol=0)
+    torch.testing.assert_close(mu_q2[1], mu_q[1], rtol=0, atol=0)  # another window's posterior: untouched
+    full_bent = with_future(b, int(inp.rows[last_row]), (2.0, -3.0))
+    torch.testing.assert_close(samples(model, full_bent), samples(model, b), rtol=0, atol=0, equal_nan=True)
+    alone = seeded(M, JTINY, False, False)  # no interactions: only an agent's own future reaches its posterior
+    inp0, _ = alone.inputs(b)
+    sc0, z0, (m0, _), _ = posterior_and_prior(alone, inp0)
+    last0 = int(torch.nonzero((sc0.pad.window == 0) & (sc0.pad.slot == int(sc0.pad.valid[0].sum()) - 1))[0, 0])
+    _, _, (m1, _), _ = posterior_and_prior(alone, with_future(inp0, last0, (2.0, -3.0)), z0)
+    torch.testing.assert_close(m1[0, :-1], m0[0, :-1], rtol=0, atol=0)
+    assert changed(m1[0, int(sc0.pad.slot[last0])], m0[0, int(sc0.pad.slot[last0])]) > 1e-6

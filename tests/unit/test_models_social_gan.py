@@ -137,7 +137,9 @@ def check_row_order_invariance(method: str, cfg: dict) -> None:
 
 
 def check_overfits(method: str, cfg: dict, steps: int) -> None:
-    """The variety (best-of-k) loss drops by at least half on 8 windows; the total too."""
+    """The variety (best-of-k) loss drops by at least half on 8 windows; the total drops too (by
+    less: at 10 Hz the released displacement variety is small next to the adversarial BCE ~0.7,
+    which does not fall while the discriminator trains, so the total no longer halves)."""
     w = straight_windows(n_windows=8, agents_per_window=3, pred_len=12, seed=1)
     b = batch_of(w)
     torch.manual_seed(0)
@@ -148,7 +150,7 @@ def check_overfits(method: str, cfg: dict, steps: int) -> None:
         last = model.training_step(b, opts, step)
     assert set(last) == {"loss", "variety", "g_adv", "d_loss"}
     assert last["variety"] < 0.5 * first["variety"], (first, last)
-    assert last["loss"] < 0.5 * first["loss"], (first, last)
+    assert last["loss"] < first["loss"] - 0.5 * (first["variety"] - last["variety"]), (first, last)
 
 
 def check_seeded_training(method: str, cfg: dict) -> None:
@@ -238,15 +240,17 @@ def test_fit_through_the_hook_resumes(tmp_path):
     check_loop_resume("social_gan", TINY, tmp_path)
 
 
-def test_variety_loss_is_the_per_window_best_of_k():
-    """Hand-computed: per window, the minimum over k of the summed squared velocity errors of its
-    targets, divided by their number of future steps, summed over windows; the ego does not count.
-    The second decode (with gradient) gets the noise of each window's best sample and the last."""
-    w = straight_windows(n_windows=2, agents_per_window=2, pred_len=3, dt=0.5, seed=2)  # rows: e p b | e p b
+@pytest.mark.parametrize("dt, expected", [(0.5, 1.125), (0.1, 0.045)])
+def test_variety_loss_is_the_per_window_best_of_k_on_displacements(dt, expected):
+    """Hand-computed: per window, the minimum over k of the summed squared DISPLACEMENT errors
+    (released ``l2_loss`` on ``pred_traj_gt_rel``: metres per step, not m/s) of its targets, divided
+    by their number of future steps, summed over windows; the ego does not count.  The second decode
+    (with gradient) gets the noise of each window's best sample and the last."""
+    w = straight_windows(n_windows=2, agents_per_window=2, pred_len=3, dt=dt, seed=2)  # rows: e p b | e p b
     b = batch_of(w)
     model = build_model("social_gan", {**TINY, "best_k": 3}, pp=True, pv=True)
     true_v = torch.as_tensor(np.diff(np.concatenate([w.hist[:, -1:], w.fut], 1), axis=1) / w.dt)  # (A, 3, 2)
-    e = torch.tensor([[9.0, 1.0, 2.0, 9.0, 0.5, 0.5],  # (k, A) error added to every step and coordinate
+    e = torch.tensor([[9.0, 1.0, 2.0, 9.0, 0.5, 0.5],  # (k, A) VELOCITY error (m/s) added to every step and coordinate
                       [9.0, 0.0, 3.0, 9.0, 1.0, 1.0],
                       [0.0, 2.0, 0.0, 0.0, 0.0, 2.0]])
     fake = true_v[None] + e[:, :, None, None]  # (k, A, 3, 2)
@@ -263,9 +267,11 @@ def test_variety_loss_is_the_per_window_best_of_k():
 
     model.decode = decode
     terms = model.loss(b)
-    # window 0 (targets 1, 2): sums 6 * (1 + 4) = 30, 6 * (0 + 9) = 54, 6 * (4 + 0) = 24 -> 24 (sample 2)
-    # window 1 (targets 4, 5): 6 * (0.25 + 0.25) = 3, 6 * (1 + 1) = 12, 6 * (0 + 4) = 24 -> 3 (sample 0)
-    assert terms["variety"].item() == pytest.approx(24 / 6 + 3 / 6, rel=1e-5)
+    # displacement error = e * dt on 3 steps x 2 coordinates: a target adds 6 e^2 dt^2
+    # window 0 (targets 1, 2): 6 dt^2 (1 + 4) = 30 dt^2, 54 dt^2, 24 dt^2 -> 24 dt^2 (sample 2)
+    # window 1 (targets 4, 5): 6 dt^2 (0.25 + 0.25) = 3 dt^2, 12 dt^2, 24 dt^2 -> 3 dt^2 (sample 0)
+    # variety = 24 dt^2 / 6 + 3 dt^2 / 6 = 4.5 dt^2: 1.125 at 2 Hz, 0.045 at 10 Hz
+    assert terms["variety"].item() == pytest.approx(expected, rel=1e-5)
     assert noises[1].tolist() == [[2, 2, 2, 0, 0, 0], [2] * 6]  # [best of the agent's window, last]
 
 

@@ -17,7 +17,7 @@ from pvi.data.features import VisualFeatures
 from pvi.models import Batch, build_model
 from pvi.train.runs import load_split
 from synth_windows import splits_for, straight_windows
-from test_models_cvae import EGO, TINY, one_thread, overfit, samples  # noqa: F401
+from test_models_cvae import EGO, TINY, one_thread, overfits, samples  # noqa: F401
 from test_models_joint_cvae import OTHER, PED, assert_moves, changed, check_same_seed_same_weights, moved
 
 REPO = Path(__file__).resolve().parents[2]
@@ -171,8 +171,7 @@ def test_overfits_eight_windows_and_same_seed_same_weights(tmp_path):
     fake_features(w, tmp_path / "features")
     b = visual_batch(tmp_path)
     assert b.n_windows == 8
-    first, last = overfit(vmodel(), b, steps=150, lr=1e-2)
-    assert last["loss"] < 0.5 * first["loss"] and last["ade"] < 0.5 * first["ade"]
+    overfits(lambda s: vmodel(seed=s), b)
     check_same_seed_same_weights(lambda s: vmodel(seed=s), b)
 
 

@@ -9,22 +9,35 @@ paper's Joint-beta-cVAE value; 0.08-0.12 works).  Per agent i, independently:
 * conditional prior p(z_i | x_i) = N(mu, diag exp(logvar)) from MLP(128 -> 128 -> 64), latent 32;
 * posterior q(z_i | x_i, y_i) from MLP(128 -> 128 -> 64) on a second encoder, LSTM(128) over the
   observed velocities followed by the future velocities (ground truth; training only);
-* decoder LSTM(128) on [x_i, z_i] repeated over the horizon -> per step 5 outputs: a velocity (in
-  units of ``vel_scale_mps``) integrated from the last observed position into the mean position,
-  and (sigma_x, sigma_y, rho) of a bivariate Gaussian on that position (learned observation noise,
-  Lucas et al. 2019);
-* loss = (sum over loss agents and observed future steps of the position NLL
-  + beta * sum over all agents of KL(q || p)) / number of loss agents (agents of ``loss_classes``
-  with at least one observed future step).  Logged terms: ``nll``, ``kl`` (per loss agent) and
-  ``ade`` (mean position decoded from the posterior sample, target agents).
+* decoder LSTM(128) on [x_i, z_i] repeated over the horizon -> per step t 5 outputs: a bivariate
+  Gaussian N(d_t; mu_t, Sigma_t) over the step's DISPLACEMENT d_t = p_t - p_{t-1} in metres (mean a
+  velocity in units of ``vel_scale_mps`` times dt; sigma_x, sigma_y, rho: learned observation
+  noise, Lucas et al. 2019), as the released Joint-beta-cVAE (its ``y`` is the per-step
+  displacement, its positions ``relative_to_abs`` = last observed position + cumulative sum).
 
-Departures from / choices beyond the paper (which gives only the Joint-beta-cVAE sizes):
-* the posterior MLP reads the posterior LSTM state only (it already encodes the observed
-  velocities); the class embedding (``class_dim``) is concatenated to every encoder step's input;
-* the paper "alternately optimizes the posterior and the prior"; here both are optimised jointly
-  by one gradient step on the ELBO;
-* ``sample`` draws z from the prior and returns the decoder's mean trajectory per z
-  (``sample_noise: true`` adds the per-step position noise instead, independent across steps);
+Loss (the released ``main.py`` reduction, so beta is the paper's beta on every dataset)::
+
+    loss = mean_{(i,t) in S} -log N(d_it; mu_it, Sigma_it)  +  beta * mean_{i in A} KL(q(z_i | x_i, y_i) || p(z_i | x_i))
+
+S: the (agent, step) pairs of agents of ``loss_classes`` whose step has both endpoints observed;
+A: every agent of the batch the model sees; z_i drawn from q (reparameterised).  The KL of one
+agent therefore weighs against the NLL of ONE step, for any ``pred_len`` (30 at 10 Hz, 6 at 2 Hz).
+Logged terms: ``nll``, ``kl`` (the two means) and ``ade`` (the mean trajectory decoded from the
+posterior sample, target agents).
+
+``sample`` (as the release's evaluation): z ~ p(z | x), then every step's displacement is drawn from
+its Gaussian and the draws are integrated, so the samples carry the output noise, accumulated over
+the horizon (``sample_noise: false`` returns the integrated means per z instead).
+
+Departures from the released code / the paper (measured effects: docs/models.md):
+* sigma = ``sigma_min_m`` + softplus(raw) and rho = ``rho_max`` tanh(raw) (the release: exp and
+  tanh, unbounded), so the NLL cannot diverge on a degenerate step;
+* the posterior encoder reads observed then future velocities (the release: observed
+  accelerations then future displacements); the posterior MLP reads the posterior LSTM state
+  only; the class embedding (``class_dim``) is concatenated to every encoder step's input (the
+  release: Linear(class) merged after the LSTM);
+* the paper "alternately optimizes the posterior and the prior"; here (as in the release) both
+  are optimised jointly by one gradient step on the loss;
 * Adam with an exponential lr decay per step (``lr_decay_per_step``, the paper's 0.9999) through
   the training loop's hook (``configure_optimizers`` / ``training_step``, see ``pvi.train.loop``);
   the paper's lr 3e-3 is ``train.lr`` of the run.
@@ -67,16 +80,17 @@ class CVAEConfig:
     mlp_hidden: int = 128  # prior / posterior MLP hidden units (-> 2 * latent_dim)
     vel_scale_mps: float = 2.0  # velocities are divided by this before encoding; decoder velocity unit
     acc_scale_mps2: float = 2.0  # accelerations are divided by this before encoding
-    sigma_min_m: float = 0.01  # lower bound of the position noise sigma (m)
+    sigma_min_m: float = 0.01  # lower bound of the per-step displacement sigma (m)
     rho_max: float = 0.95  # |rho| bound of the bivariate Gaussian
     loss_classes: list[str] = field(default_factory=lambda: ["ped", "bike"])  # agents whose future NLL is trained
-    sample_noise: bool = False  # sample: add the decoder's position noise (else the mean per z)
+    sample_noise: bool = True  # sample: draw each step's displacement from the decoder's Gaussian (false: its mean per z)
     lr_decay_per_step: float = 0.9999  # exponential lr decay per optimiser step (paper appendix)
 
 
 class TrajectoryDecoder(nn.Module):
-    """LSTM(hidden) on a context repeated over the horizon -> per-step bivariate Gaussian over the
-    position relative to the last observed one (mean = integrated velocities)."""
+    """LSTM(hidden) on a context repeated over the horizon -> per step a bivariate Gaussian over the
+    step's DISPLACEMENT (metres per step), as the released Joint-beta-cVAE decoder; positions are
+    the last observed one plus the cumulative displacements (``integrate``)."""
 
     def __init__(self, in_dim: int, hidden: int, vel_scale_mps: float, sigma_min_m: float, rho_max: float) -> None:
         super().__init__()
@@ -85,10 +99,10 @@ class TrajectoryDecoder(nn.Module):
         self.vel_scale, self.sigma_min, self.rho_max = vel_scale_mps, sigma_min_m, rho_max
 
     def forward(self, ctx: Tensor, pred_len: int, dt: float) -> BivariateGaussian:
-        """``ctx`` (B, in_dim) -> Gaussians with mu (B, pred_len, 2) in metres from the last position."""
+        """``ctx`` (B, in_dim) -> per-step displacement Gaussians, mu (B, pred_len, 2) in metres."""
         out, _ = self.lstm(ctx[:, None].expand(-1, pred_len, -1))  # (B, pred_len, hidden)
         raw = self.head(out)  # (B, pred_len, 5)
-        mu = torch.cumsum(raw[..., :2] * (self.vel_scale * dt), dim=1)  # (B, pred_len, 2) integrated displacements
+        mu = raw[..., :2] * (self.vel_scale * dt)  # (B, pred_len, 2) a velocity (units of vel_scale) times dt
         return BivariateGaussian.from_raw(raw, mu, self.sigma_min, self.rho_max)
 
 
@@ -156,27 +170,35 @@ class CVAE(Predictor):
         shape = (*lead, batch.n_agents, batch.pred_len)
         return BivariateGaussian(g.mu.reshape(*shape, 2), g.sigma.reshape(*shape, 2), g.rho.reshape(shape))
 
+    @staticmethod
+    def positions(batch: Batch, disp: Tensor) -> Tensor:
+        """Absolute positions (..., A, pred_len, 2) from per-step displacements ``disp`` (same shape):
+        the last observed position plus their cumulative sum (the release's ``relative_to_abs``)."""
+        return batch.hist[:, -1:] + torch.cumsum(disp, dim=-2)
+
     def _loss(self, batch: Batch) -> dict[str, Tensor]:
         cfg: CVAEConfig = self.cfg
         x_enc = self.encode(batch)  # (A, H)
         z, kl = self.latents_train(batch, x_enc)  # (A, L), (A,)
-        g = self.decode(batch, x_enc, z)  # mu (A, pred_len, 2)
-        rel_fut = batch.fut - batch.hist[:, -1:]  # (A, pred_len, 2) relative to the last observed position
+        g = self.decode(batch, x_enc, z)  # per-step displacement Gaussians, mu (A, pred_len, 2)
+        fut_vel, disp_mask = future_velocity(batch)  # (A, pred_len, 2) m/s, (A, pred_len) both endpoints observed
+        disp = fut_vel * batch.dt  # (A, pred_len, 2) ground-truth displacement of each step (m)
         classes = torch.tensor([CLASS_ID[c] for c in cfg.loss_classes], dtype=batch.cls.dtype, device=batch.device)
-        agents = torch.isin(batch.cls, classes) & batch.fut_mask.any(1)  # (A,) loss agents
-        step_mask = batch.fut_mask & agents[:, None]  # (A, pred_len)
-        nll = (g.nll(rel_fut) * step_mask).sum()  # () masked steps contribute 0
-        n = agents.sum().clamp(min=1)
-        nll, kl_sum = nll / n, kl.sum() / n
-        ade = masked_ade(batch.hist[:, -1:] + g.mu, batch).detach()
-        return {"loss": nll + cfg.beta * kl_sum, "nll": nll.detach(), "kl": kl_sum.detach(), "ade": ade}
+        agents = torch.isin(batch.cls, classes)  # (A,) agents whose future is trained
+        step_mask = disp_mask & agents[:, None]  # (A, pred_len)
+        # the released reduction: mean NLL over the (agent, step) pairs, mean KL over the agents, so
+        # beta weighs one agent's KL against ONE step's NLL whatever pred_len and the frame rate
+        nll = (g.nll(disp) * step_mask).sum() / step_mask.sum().clamp(min=1)  # () masked steps contribute 0
+        kl_mean = kl.sum() / max(batch.n_agents, 1)
+        ade = masked_ade(self.positions(batch, g.mu), batch).detach()
+        return {"loss": nll + cfg.beta * kl_mean, "nll": nll.detach(), "kl": kl_mean.detach(), "ade": ade}
 
     def _sample(self, batch: Batch, n: int, generator: torch.Generator | None) -> Tensor:
         x_enc = self.encode(batch)  # (A, H)
         z = self.latents_prior(batch, x_enc, n, generator)  # (n, A, L)
-        g = self.decode(batch, x_enc, z)  # mu (n, A, pred_len, 2)
-        rel = g.sample(generator) if self.cfg.sample_noise else g.mu  # (n, A, pred_len, 2)
-        return batch.hist[None, :, -1:] + rel
+        g = self.decode(batch, x_enc, z)  # mu (n, A, pred_len, 2) per-step displacements
+        disp = g.sample(generator) if self.cfg.sample_noise else g.mu  # (n, A, pred_len, 2)
+        return self.positions(batch, disp)
 
     # -- training hook (pvi.train.loop) ------------------------------------------------------------
     def configure_optimizers(self, train_cfg: Any) -> dict[str, torch.optim.Optimizer]:

@@ -86,13 +86,16 @@ class JointCVAEConfig(CVAEConfig):
 
 @dataclass
 class Scene:
-    """What the latent chain needs of a batch, per window slot (W windows, N slots)."""
+    """What the latent chains need of a batch, per window slot (W windows, N slots); X only."""
 
     pad: WindowPadding
     x: Tensor  # (W, N, H) observation encodings
-    own: Tensor  # (W, N, H + V) [social context s_i, visual features] shared by prior and posterior
+    rel: Tensor  # (W, N, N, 2) p_j - p_i at the last observed frame, / pos_scale_m
+    allowed: Tensor  # (W, N, N) bool: j may inform i (interaction_mask)
+    earlier: Tensor  # (W, N, N) bool: allowed and j < i (the autoregressive order)
+    visual: Tensor | None  # (W, N, V) visual features, or None
+    own: Tensor  # (W, N, H + V) the prior's [s_i, visual]: social attention over every allowed x_j
     w_prior: Tensor  # (W, N, N) prior attention weights over earlier agents (0 elsewhere)
-    w_post: Tensor  # (W, N, N) posterior attention weights over earlier agents
 
 
 class JointCVAE(CVAE):
@@ -115,10 +118,11 @@ class JointCVAE(CVAE):
                              cfg.visual_dim)
             for m in self.modalities
         })
-        self.social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
-        self.prior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
-        self.posterior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
-        in_dim = h + (h + self.visual_dim) + (h + lat)  # [x_i or h_i, s_i (+ visual), context over [h_j, z_j]]: 416
+        self.social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # prior: over every allowed x_j
+        self.posterior_social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # posterior: over every allowed h_j (futures)
+        self.prior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # prior chain over earlier [x_j, z_j]
+        self.posterior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # posterior chain over earlier [h_j, z_j]
+        in_dim = h + (h + self.visual_dim) + (h + lat)  # [x_i or h_i, s_i (+ visual), context over [x_j or h_j, z_j]]: 416
         self.prior = mlp([in_dim, cfg.mlp_hidden, 2 * lat])
         self.posterior = mlp([in_dim, cfg.mlp_hidden, 2 * lat])
 
@@ -144,15 +148,19 @@ class JointCVAE(CVAE):
         allowed = pad.pad_pairs(self.interaction_mask(batch))  # (W, N, N) j may inform i
         n = pad.n_slots
         earlier = allowed & torch.ones((n, n), dtype=torch.bool, device=batch.device).tril(-1)  # (W, N, N) j < i
-        own = [self.social(x, x, rel, allowed, x)]  # (W, N, H)
-        visual = self.visual_features(batch)
+        vis = self.visual_features(batch)
+        visual = None if vis is None else pad.pad(vis)  # (W, N, V)
+        return Scene(pad=pad, x=x, rel=rel, allowed=allowed, earlier=earlier, visual=visual,
+                     own=self._own(self.social, x, rel, allowed, visual),
+                     w_prior=self.prior_attn.weights(x, x, rel, earlier))
+
+    @staticmethod
+    def _own(attn: AdditiveAttention, enc: Tensor, rel: Tensor, allowed: Tensor, visual: Tensor | None) -> Tensor:
+        """(W, N, H [+ V]) [attention of each agent over EVERY allowed agent's encoding, visual features]."""
+        parts = [attn(enc, enc, rel, allowed, enc)]  # (W, N, H)
         if visual is not None:
-            own.append(pad.pad(visual))  # (W, N, V)
-        return Scene(
-            pad=pad, x=x, own=torch.cat(own, dim=-1),
-            w_prior=self.prior_attn.weights(x, x, rel, earlier),
-            w_post=self.posterior_attn.weights(x, x, rel, earlier),
-        )
+            parts.append(visual)  # (W, N, V)
+        return torch.cat(parts, dim=-1)
 
     @staticmethod
     def chain(head: nn.Module, own: Tensor, w: Tensor, h: Tensor, generator: torch.Generator | None
@@ -181,10 +189,25 @@ class JointCVAE(CVAE):
         return torch.stack(zs, 1), torch.stack(mus, 1), torch.stack(logvars, 1)
 
     # -- latents -------------------------------------------------------------------------------
+    def posterior_chain(self, batch: Batch, sc: Scene, generator: torch.Generator | None = None
+                        ) -> tuple[Tensor, Tensor, Tensor]:
+        """z, mu, logvar (W, N, L) of the joint posterior q(z_i | z_<i, X, Y) (Eq. 3): h_i reads agent
+        i's future; s^q_i attends over EVERY allowed agent's h_j (so every agent's future reaches
+        every agent's posterior, as in the release); the chain attends over the earlier [h_j, z_j]."""
+        own, w_post, h = self.posterior_inputs(batch, sc)
+        return self.chain(self.posterior, own, w_post, h, generator)
+
+    def posterior_inputs(self, batch: Batch, sc: Scene) -> tuple[Tensor, Tensor, Tensor]:
+        """The posterior chain's [h_i, s^q_i (+ visual)] (W, N, 2H [+ V]), its weights over the earlier
+        agents (W, N, N) and its values h (W, N, H)."""
+        h = sc.pad.pad(self.encode_posterior(batch))  # (W, N, H)
+        own = torch.cat([h, self._own(self.posterior_social, h, sc.rel, sc.allowed, sc.visual)], dim=-1)
+        w_post = self.posterior_attn.weights(h, h, sc.rel, sc.earlier)  # (W, N, N) keyed on the future-seeing encodings
+        return own, w_post, h
+
     def latents_train(self, batch: Batch, x_enc: Tensor) -> tuple[Tensor, Tensor]:
         sc = self.scene(batch, x_enc)
-        h = sc.pad.pad(self.encode_posterior(batch))  # (W, N, H)
-        z, mu_q, logvar_q = self.chain(self.posterior, torch.cat([h, sc.own], -1), sc.w_post, h, None)  # (W, N, L)
+        z, mu_q, logvar_q = self.posterior_chain(batch, sc)  # (W, N, L)
         mu_p, logvar_p = self.prior_given(sc, z)  # (W, N, L) each, on the posterior's z_<i
         kl = kl_diag_gaussian(mu_q, logvar_q, mu_p, logvar_p)  # (W, N)
         return sc.pad.unpad(z), sc.pad.unpad(kl)

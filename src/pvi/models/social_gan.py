@@ -25,16 +25,26 @@ Training (``training_step``, called by the training loop per batch; see ``pvi.tr
 ``d_steps`` = 2 discriminator updates (BCE with real labels ~ U(0.7, 1.2), fake labels 0), then one
 generator update on adversarial BCE (labels ~ U(0.7, 1.2)) + ``l2_weight`` x variety loss, with
 the generator's gradient clipped to L2 norm 1.5.  The variety loss is the released best-of-k
-(k = 20): per window, the minimum over k samples of the summed squared velocity errors of its
-target agents divided by their number of future steps, summed over the windows of the batch.
+(k = 20) on per-step DISPLACEMENTS (the release's ``l2_loss(pred_traj_fake_rel, pred_traj_gt_rel)``,
+metres per step): per window, the minimum over k samples of the summed squared displacement errors
+of its target agents divided by their number of future steps, summed over the windows of the
+batch.  The generator objective, in one formula::
+
+    L_G = BCE(D(x, y_hat), u) + l2_weight * sum_w min_k (sum_{i in w, t} |dt (v_hat^k_it - v_it)|^2) / (T_w)
+
+(u ~ U(0.7, 1.2) smoothed real labels; v the per-step velocities, so dt v is the displacement;
+T_w the number of (target, future step) pairs of window w); the discriminator minimises
+BCE(D(x, y), u) + BCE(D(x, y_hat), 0).
 Adam for both, generator lr = ``train.lr`` (released 1e-3), discriminator lr ``d_lr`` (1e-3).
 ``loss(batch)`` returns the generator objective (``loss``, ``variety``, ``g_adv``) without
 stepping; ``training_step`` adds ``d_loss`` (the last discriminator step's BCE).
 
 Departures from the released code (agrimgupta92/sgan), all deliberate:
 
-* inputs are the protocol's velocity features (m/s) instead of raw displacements, and the losses
-  are on velocities (displacement / dt): the same model sizes then suit 10 Hz and 2 Hz data;
+* inputs are the protocol's velocity features (m/s) instead of raw displacements (the
+  discriminator reads velocities too): the same model sizes then suit 10 Hz and 2 Hz data.  The
+  variety loss is on displacements as released (it was on velocities before issue 9, which
+  weighted it 1 / dt^2 = 100x (10 Hz) / 4x (2 Hz) more against the adversarial term);
   missing observed steps leave the encoder state unchanged (``layers.MaskedEncoder``, which also
   puts a ReLU after the input embedding; the release has none) where the release has no gaps;
 * the discriminator's last layer has no ReLU (the release's ``make_mlp`` puts one after the logit,
@@ -214,8 +224,8 @@ class SocialGAN(Predictor):
         window = batch.agent_window()  # (A,)
         steps = real.new_zeros(batch.n_windows).index_add_(0, window, mask.sum(-1).to(real.dtype))  # (W,)
 
-        def window_error(vel: Tensor) -> Tensor:  # (m, A, pred_len, 2) -> (m, W) summed squared errors
-            err = (((vel - real) ** 2).sum(-1) * mask).sum(-1)  # (m, A)
+        def window_error(vel: Tensor) -> Tensor:  # (m, A, pred_len, 2) -> (m, W) summed squared DISPLACEMENT errors
+            err = ((((vel - real) * batch.dt) ** 2).sum(-1) * mask).sum(-1)  # (m, A) metres per step, as the release
             return err.new_zeros((vel.shape[0], batch.n_windows)).index_add_(1, window, err)
 
         with torch.no_grad():
