@@ -428,7 +428,8 @@ models:
     heading_sigma_rad: 0.15    # heading noise (rad)
     min_speed_mps: 0.3         # below this speed the noise is absolute (m/s)
   cvae: &cvae                  # pvi.models.cvae (no interactions: pp/pv false)
-    beta: 1.0                  # KL weight: the plain ELBO
+    beta: 1.0                  # KL weight against the per-step MEAN NLL (released reduction): 1 = the paper's cVAE
+                               # (the exact ELBO in these units would be 1 / pred_len)
     loss_classes: [ped, bike]  # agents whose future NLL is trained
     latent_dim: 32             # z per agent (paper appendix)
     embed_dim: 32              # Linear(4 -> 32) input embedding of the encoders
@@ -437,9 +438,10 @@ models:
     mlp_hidden: 128            # prior / posterior MLP hidden units (-> 2 * latent_dim)
     vel_scale_mps: 2.0         # velocity scale of the encoder inputs and decoder outputs (m/s)
     acc_scale_mps2: 2.0        # acceleration scale of the encoder inputs (m/s^2)
-    sigma_min_m: 0.01          # lower bound of the decoder's position sigma (m)
+    sigma_min_m: 0.01          # lower bound of the decoder's per-step displacement sigma (m)
     rho_max: 0.95              # |rho| bound of the decoder's bivariate Gaussian
-    sample_noise: false        # sample: false = decoder mean per z; true = add its position noise
+    sample_noise: true         # sample: true = draw every step's displacement from the decoder's Gaussian
+                               # and integrate (the release); false = the integrated means per z
     lr_decay_per_step: 0.9999  # exponential lr decay per optimiser step (paper appendix)
   beta_cvae: &beta_cvae        # the same model with beta 0.1
     <<: *cvae

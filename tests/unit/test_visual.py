@@ -28,19 +28,22 @@ VTINY = {**TINY, "attn_hidden": 8, "visual_dim": 4, "camera_px": 8, "bev_px": 8,
 SPLIT_OF = {"s0": "train", "s1": "val", "s2": "test"}
 
 
-def fake_features(w, folder: Path, no_camera_every: int = 3) -> pd.DataFrame:
+def fake_features(w, folder: Path, no_camera_every: int = 3, out_of_view_every: int = 4) -> pd.DataFrame:
     """A features folder for the target rows of ``w`` (full windows), in shuffled row order; targets
-    whose row is a multiple of ``no_camera_every`` have no crop (zeros); crops / BEV encode their row."""
+    whose row is a multiple of ``no_camera_every`` have no camera file, those whose row is 1 modulo
+    ``out_of_view_every`` have one but are out of its view (``in_view`` false): both get an all-zero
+    crop, as the render stage writes; crops / BEV encode their row."""
     rows = np.flatnonzero(w.is_target)
     rows = np.random.default_rng(0).permutation(rows)
     n = len(rows)
     has_camera = rows % no_camera_every != 0
+    in_view = has_camera & (rows % out_of_view_every != 1)
     crops = np.zeros((n, PX, PX, 3), np.uint8)
-    crops[has_camera] = (rows[has_camera, None, None, None] * 7 + np.arange(PX)[None, :, None, None]) % 251
+    crops[in_view] = (rows[in_view, None, None, None] * 7 + np.arange(PX)[None, :, None, None]) % 251
     bev = (rows[:, None, None, None] / 100.0 + np.zeros((n, C, G, G))).astype(np.float16)
     folder.mkdir(parents=True, exist_ok=True)
     index = pd.DataFrame({"row": rows.astype(np.int64), "window": w.agents["window"].to_numpy()[rows],
-                          "instance": w.agents["instance"].to_numpy()[rows], "in_view": has_camera,
+                          "instance": w.agents["instance"].to_numpy()[rows], "in_view": in_view,
                           "has_camera": has_camera, "has_lidar": np.ones(n, bool), "bev_points": np.full(n, 10)})
     index.to_parquet(folder / "index.parquet", index=False)
     np.save(folder / "crops.npy", crops)
@@ -75,7 +78,8 @@ def test_batch_visual_fields_are_the_rows_own_crops_and_bev(data):
     for a in range(b.n_agents):
         i = pos.get(int(src[a]))
         assert bool(b.lidar_mask[a]) == (i is not None) == bool(w.is_target[src[a]])
-        assert bool(b.camera_mask[a]) == (i is not None and bool(index["has_camera"][i]))
+        # an out-of-view target's all-zero crop is no picture of it: masked like a missing camera
+        assert bool(b.camera_mask[a]) == (i is not None and bool(index["has_camera"][i]) and bool(index["in_view"][i]))
         if b.camera_mask[a]:
             np.testing.assert_array_equal(b.camera[a].numpy(), (crops[i].transpose(2, 0, 1) / np.float32(255)).astype(np.float32))
         else:
@@ -83,6 +87,9 @@ def test_batch_visual_fields_are_the_rows_own_crops_and_bev(data):
         if b.lidar_mask[a]:
             np.testing.assert_array_equal(b.lidar[a].numpy(), bev[i].astype(np.float32))
     assert b.camera_mask.any() and (~b.camera_mask & b.lidar_mask).any()  # both cases present
+    out_of_view = np.array([(i := pos.get(int(r))) is not None and bool(index["has_camera"][i]) and not index["in_view"][i]
+                            for r in src])
+    assert out_of_view.any() and not b.camera_mask[torch.from_numpy(out_of_view)].any()
     # visual camera only: no lidar fields; pv false keeps the visual fields aligned with the rows
     cam = visual_batch(root, "val", "camera")
     assert cam.lidar is None and cam.camera is not None
@@ -150,6 +157,15 @@ def test_the_targets_crop_and_bev_condition_its_prediction_missing_rows_do_not(d
     junk = b.camera.clone()
     junk[miss] = 0.7
     torch.testing.assert_close(samples(model, dataclasses.replace(b, camera=junk)), base, rtol=0, atol=0, equal_nan=True)
+    # so does a target whose camera file exists but who is out of its view (its stored crop is black)
+    _, _, index = data
+    view = dict(zip(index["row"].tolist(), (index["has_camera"] & ~index["in_view"]).tolist()))
+    part = load_split(root / "windows", root / "splits.parquet", "train", "leak_free")
+    oov = torch.tensor([view.get(int(r), False) for r in part.agents["source_row"].to_numpy()[b.rows.numpy()]])
+    assert oov.any()
+    with torch.no_grad():
+        cam = model.visual_features(b)[:, : VTINY["visual_dim"]]  # (A, D) camera part
+    torch.testing.assert_close(cam[oov], model.visual_encoders["camera"].missing.expand(int(oov.sum()), -1))
 
 
 def test_pp_pv_flags_hold_with_visual_input(data):
@@ -208,3 +224,54 @@ def test_train_and_evaluate_scripts_with_features(data, monkeypatch):
     # the features are part of the data identity: other features -> evaluate refuses the model
     np.save(root / "features/bev.npy", np.zeros((len(pd.read_parquet(root / "features/index.parquet")), C, G, G), np.float16))
     assert evaluate.main([*data_args, "--model=models/vis", "--features=features", "--out=m.json"]) == 1
+
+
+# -- the paper's 256 px crop path (issue 9, point 6) -------------------------------------------------
+KEYFRAME = REPO.parent / "shared" / "data" / "real" / "nuscenes-keyframe"
+
+
+def test_paper_256px_crops_render_and_condition_the_model(tmp_path):
+    """``render.out_px: 256`` (the paper's 256 x 256 crops, stored unresized) on the real nuScenes
+    keyframe's pedestrians, then Joint-beta-cVAE + camera with ``camera_px: 256`` trains a step and
+    samples from them; in-view crops are read, out-of-view ones take the missing embedding."""
+    if not (KEYFRAME / "expected.json").exists():
+        pytest.skip(f"real nuScenes keyframe fixture not found at {KEYFRAME}")
+    from pvi.formats import build_reader
+    from pvi.formats.common import write_tables
+    from pvi.formats.ingest import reader_options
+    from pvi.params import load_params
+    from pvi.sensors.render import RenderConfig, render_dataset
+    from test_sensors_render import write_windows
+
+    params = load_params(REPO / "params.yaml")
+    version = json.loads((KEYFRAME / "expected.json").read_text())["version"]
+    t = build_reader("nuscenes", **(reader_options(params, "nuscenes") | {"version": version})).read(KEYFRAME)
+    peds = t.agents[t.agents["cls"] == "ped"].head(6)  # a few targets
+    rows = pd.DataFrame({"window": 0, "sequence": peds["sequence"], "frame": peds["frame"], "instance": peds["instance"],
+                         "cls": "ped", "dist_to_ego": 0.0, "is_target": True})
+    write_tables(t, tmp_path / "interim")
+    cfg = dataclasses.replace(RenderConfig.from_params(params, "nuscenes"), out_px=256, workers=1)
+    render_dataset(write_windows(tmp_path / "rw", rows), tmp_path / "interim", KEYFRAME, tmp_path / "features",
+                   cfg, progress=False)
+    index = pd.read_parquet(tmp_path / "features" / "index.parquet")
+    assert np.load(tmp_path / "features" / "crops.npy", mmap_mode="r").shape == (len(rows), 256, 256, 3)
+    assert index["in_view"].any() and index["has_camera"].all()
+    # a windows folder whose target rows are the rendered ones (one window, straight tracks)
+    w = straight_windows(n_windows=1, agents_per_window=len(rows), seed=1)
+    w.save(tmp_path / "windows")
+    splits_for(w, {"s0": "train"}).to_parquet(tmp_path / "splits.parquet")
+    index.assign(row=np.flatnonzero(w.is_target)[index["row"].to_numpy()]).to_parquet(tmp_path / "features" / "index.parquet")
+    part = load_split(tmp_path / "windows", tmp_path / "splits.parquet", "train", "leak_free")
+    b = Batch.from_windows(part, "leak_free", visual=VisualFeatures.load(tmp_path / "features", "camera"))
+    assert b.camera.shape[-2:] == (256, 256)
+    assert b.camera_mask[b.is_target].tolist() == index["in_view"].tolist()
+    assert b.camera[b.camera_mask].amax() > 0 and b.camera[~b.camera_mask].abs().sum() == 0
+    torch.manual_seed(0)
+    model = build_model(M, {**VTINY, "camera_px": 256, "cnn_channels": [4, 4, 4, 4]}, True, True, "camera")
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    loss = model.loss(b)["loss"]
+    opt.zero_grad()
+    loss.backward()
+    assert model.visual_encoders["camera"].cnn.features[0].weight.grad.abs().sum() > 0  # the crops were read
+    opt.step()
+    assert torch.isfinite(samples(model, b, n=3)[:, b.is_target]).all()

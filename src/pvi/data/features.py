@@ -5,7 +5,7 @@ The contract (written by the render stage; read here):
 
 * ``index.parquet``: one row per prediction target; columns used here: ``row`` (int64, the agent
   row in the FULL windows arrays of ``data/processed/<dataset>/windows``, unique), ``has_camera``,
-  ``has_lidar`` (bool).  Other columns (window, sequence, frame, instance, cls, in_view,
+  ``in_view``, ``has_lidar`` (bool).  Other columns (window, sequence, frame, instance, cls,
   bev_points, dist_to_ego, ...) are carried but not read.
 * ``crops.npy``: uint8 (N, P, P, 3) RGB camera crops aligned with the index rows (zeros where none);
 * ``bev.npy``: float16 (N, C, G, G) lidar bird's-eye-view rasters aligned with the index rows;
@@ -15,7 +15,10 @@ The contract (written by the render stage; read here):
 Windows rows are the full arrays' rows: ``pvi.train.runs.load_split`` adds the column
 ``source_row`` to a split's ``agents`` table so a split's rows can be mapped back.  Agent rows that
 are not in the index (non-targets, the ego), or whose ``has_camera`` / ``has_lidar`` is false, get
-a false mask and zeros; the model replaces them with a learned "missing" embedding.
+a false mask and zeros; so do camera crops of targets that are not ``in_view`` (behind the camera
+or outside the image: the render stage stores an all-zero crop for them, which is no picture of
+the agent; 37 % of the default Euro-PVI targets).  The model replaces every false-mask row with a
+learned "missing" embedding.
 """
 from __future__ import annotations
 
@@ -31,7 +34,7 @@ import torch
 from pvi.data.windows import Windows
 
 INDEX_FILE, CROPS_FILE, BEV_FILE, META_FILE = "index.parquet", "crops.npy", "bev.npy", "meta.json"
-INDEX_COLUMNS = ("row", "has_camera", "has_lidar")
+INDEX_COLUMNS = ("row", "has_camera", "in_view", "has_lidar")
 SOURCE_ROW = "source_row"  # agents column: row of the full windows arrays (pvi.train.runs.load_split)
 MODALITIES = {"none": (), "camera": ("camera",), "lidar": ("lidar",), "camera+lidar": ("camera", "lidar")}
 RGB_MAX = 255.0
@@ -44,7 +47,7 @@ class VisualFeatures:
     folder: Path
     rows: np.ndarray  # (N,) int64 sorted full-windows agent rows of the index
     order: np.ndarray  # (N,) int64 index-row position of each entry of ``rows``
-    has_camera: np.ndarray  # (N,) bool, in index order
+    has_camera: np.ndarray  # (N,) bool, in index order: a crop of the agent exists (camera file AND in view)
     has_lidar: np.ndarray  # (N,) bool
     crops: np.ndarray  # (N, P, P, 3) uint8 (memory map)
     bev: np.ndarray  # (N, C, G, G) float16 (memory map)
@@ -86,7 +89,8 @@ class VisualFeatures:
             raise ValueError(f"{folder / META_FILE}: field 'bev_channels' names {len(names)} channels, bev.npy has {bev.shape[1]}")
         order = np.argsort(rows, kind="stable")
         return cls(folder, rows[order].astype(np.int64), order.astype(np.int64),
-                   index["has_camera"].to_numpy(dtype=bool), index["has_lidar"].to_numpy(dtype=bool),
+                   index["has_camera"].to_numpy(dtype=bool) & index["in_view"].to_numpy(dtype=bool),
+                   index["has_lidar"].to_numpy(dtype=bool),
                    crops, bev, meta, MODALITIES[visual])
 
     @property

@@ -72,7 +72,7 @@ VEL_FEATURES = 2  # [vx, vy] of the posterior encoder
 
 @dataclass
 class CVAEConfig:
-    beta: float = 1.0  # KL weight: 1 = ELBO (cvae); 0.1 = beta_cvae (paper: 0.08-0.12)
+    beta: float = 1.0  # KL weight against the per-step mean NLL: 1 = cvae; 0.1 = beta_cvae (paper: 0.08-0.12)
     latent_dim: int = 32  # z per agent (paper appendix)
     embed_dim: int = 32  # Linear(4 -> 32) input embedding of the encoders
     hidden: int = 128  # encoder, posterior and decoder LSTM units (paper appendix)
