@@ -615,3 +615,12 @@ ethucy_experiment:
   n_samples: 20                # Best-of-20 ADE / FDE (the published tables)
   best_of: agent               # agent: per-agent minimum | scene: Social-GAN's scene-joint minimum
   frame_step_s: 0.4            # 2.5 Hz annotation: horizon = extract.ethucy.pred_len x this (4.8 s)
+  # Each method's published ETH/UCY settings where they differ from its Euro-PVI / nuScenes ones,
+  # merged into every run of the method (model: hyper-parameters; train: overrides of `train`).
+  method_settings:
+    trajectron_pp:             # StanfordASL/Trajectron-plus-plus experiments/pedestrians (process_data.py,
+                               # models/<scene>_attention_radius_3/config.json)
+      model: {ped_radius_m: 3.0}   # PEDESTRIAN-PEDESTRIAN attention radius (its nuScenes preprocessing: 10 m)
+      train: {lr: 1.0e-3}      # learning_rate 0.001 (its nuScenes int_ee config: 0.003)
+    # social_gan: none -- its released ETH/UCY models (SGAN-20VP-20) ARE the settings of models.social_gan;
+    # joint_beta_cvae / cvae / sophie: no published ETH/UCY settings of their own

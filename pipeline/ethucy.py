@@ -3,7 +3,8 @@
     python pipeline/ethucy.py --root /data/ethucy --out reports/ethucy
 
 --root: the Social-GAN / Trajectron++ layout <root>/{eth,hotel,univ,zara1,zara2}/{train,val,test}/*.txt.
-Params: ethucy_experiment (scenes, runs, n_samples, best_of, frame_step_s), extract.ethucy,
+Params: ethucy_experiment (scenes, runs, n_samples, best_of, frame_step_s, method_settings: each
+method's published ETH/UCY settings merged into its runs), extract.ethucy,
 ingest.ethucy, runs.<run>, train, evaluate, seed, protocol.  Writes <out>/ethucy.md and
 <out>/ethucy.csv (ADE / FDE Best-of-20 per held-out scene and their mean), the windows, models and
 metrics JSON of each scene under <out>/work/<scene>/, and MLflow runs ethucy-<scene>/<method>.

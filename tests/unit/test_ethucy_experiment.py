@@ -82,3 +82,32 @@ def test_table_layout_hand_made(tmp_path):
     md = (tmp_path / "ethucy.md").read_text().splitlines()
     assert md[-1] == "| mean | 2.00 / 3.00 | 3.00 / 4.00 |"
     assert md[-3] == "| eth | 1.00 / 2.00 | 2.00 / 3.00 |"
+
+
+def test_each_method_trains_with_its_published_ethucy_settings(params):
+    """Trajectron++ on ETH/UCY: the release's pedestrian attention radius of 3 m (its nuScenes
+    preprocessing uses 10 m), from params; other methods and the in-domain runs are untouched."""
+    params["ethucy_experiment"]["runs"] = ["cv", "sgan_pp", "tpp_pp"]
+    assert params["runs"]["tpp_pp"]["model"]["ped_radius_m"] == 10.0  # the nuScenes / Euro-PVI setting
+    _, p = experiment_params(params)
+    assert p["runs"]["tpp_pp"]["model"]["ped_radius_m"] == 3.0
+    assert p["runs"]["tpp_pp"]["train"]["lr"] == pytest.approx(1e-3)
+    assert {k: v for k, v in p["runs"]["tpp_pp"]["model"].items() if k != "ped_radius_m"} == \
+        {k: v for k, v in params["runs"]["tpp_pp"]["model"].items() if k != "ped_radius_m"}
+    assert p["runs"]["sgan_pp"] == params["runs"]["sgan_pp"] and p["runs"]["tpp_pppv"] == params["runs"]["tpp_pppv"]
+    assert params["runs"]["tpp_pp"]["model"]["ped_radius_m"] == 10.0  # the caller's params are not altered
+    from pvi.train.runs import run_spec
+
+    assert run_spec(p, "tpp_pp").model["ped_radius_m"] == 3.0  # what train_run builds the model from
+
+
+@pytest.mark.parametrize("settings, match", [
+    ({"trajectron": {"model": {}}}, "unknown method 'trajectron'"),
+    ({"trajectron_pp": {"optim": {}}}, r"unknown key\(s\) \['optim'\]"),
+    ({"trajectron_pp": {"model": {"radius": 3.0}}}, r"unknown config field\(s\) \['radius'\]"),
+])
+def test_bad_method_settings_are_clear_errors(params, settings, match):
+    params["ethucy_experiment"]["runs"] = ["tpp_pp"]
+    params["ethucy_experiment"]["method_settings"] = settings
+    with pytest.raises(ValueError, match=match):
+        experiment_params(params)

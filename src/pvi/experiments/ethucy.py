@@ -11,6 +11,13 @@ files (``pvi.formats.ethucy``, reader options ``ingest.ethucy``), extract window
 prediction (12 x 0.4 s = 4.8 s), per scene and their mean, written as ``ethucy.md`` / ``ethucy.csv``.
 
 ETH/UCY has no ego vehicle: only P-P runs (``pv: false``) are accepted.
+
+Each method trains with its published ETH/UCY settings where they differ from the Euro-PVI /
+nuScenes ones: ``ethucy_experiment.method_settings.<method>`` (``model``: hyper-parameters,
+``train``: optimiser overrides) is merged into every run of that method (e.g. Trajectron++'s
+PEDESTRIAN-PEDESTRIAN attention radius of 3 m, ``experiments/pedestrians`` of the release, against
+10 m in its nuScenes preprocessing).  The merged run is what the MLflow run and its params hash
+record.
 """
 from __future__ import annotations
 
@@ -24,8 +31,10 @@ import pandas as pd
 from pvi.data.extract import ExtractConfig, extract_windows
 from pvi.data.splits import split_ethucy
 from pvi.formats import build_reader
+from pvi.models import MODELS
+from pvi.models.base import config_from_dict
 from pvi.train.evaluation import evaluate_run
-from pvi.train.runs import run_spec, train_run
+from pvi.train.runs import run_section, run_spec, train_run
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +58,34 @@ def experiment_params(params: dict[str, Any]) -> tuple[dict[str, Any], dict[str,
         spec = run_spec(params, run)
         if spec.pv:
             raise ValueError(f"params.yaml: ethucy_experiment.runs: run {run!r} has pv: true (ETH/UCY has no ego; P-P only)")
-    return cfg, out
+    return cfg, with_method_settings(out, cfg)
+
+
+SETTING_KEYS = ("model", "train")  # what ethucy_experiment.method_settings.<method> may override
+
+
+def with_method_settings(params: dict[str, Any], cfg: dict[str, Any]) -> dict[str, Any]:
+    """``params`` whose experiment runs have ``cfg["method_settings"][<their method>]`` merged into
+    their ``model`` / ``train`` (a clear error naming the field for an unknown method, key or model
+    hyper-parameter)."""
+    settings = cfg.get("method_settings") or {}
+    where = "params.yaml: ethucy_experiment.method_settings"
+    for method, over in settings.items():
+        if method not in MODELS:
+            raise ValueError(f"{where}: unknown method {method!r} (known: {', '.join(sorted(MODELS))})")
+        bad = sorted(set(over or {}) - set(SETTING_KEYS))
+        if bad:
+            raise ValueError(f"{where}.{method}: unknown key(s) {bad} (known: {', '.join(SETTING_KEYS)})")
+    out = copy.deepcopy(params)
+    for run in cfg["runs"]:
+        section = run_section(out, run)
+        spec = out[section][run]
+        over = settings.get(spec["method"]) or {}
+        merged = {**spec, **{k: {**(spec.get(k) or {}), **(over.get(k) or {})} for k in SETTING_KEYS if k in over}}
+        config_from_dict(MODELS[spec["method"]].Config, merged.get("model"),
+                         owner=f"{where}.{spec['method']}.model (run {run})")
+        out[section][run] = merged
+    return out
 
 
 def run_leave_one_out(root: str | Path, out_dir: str | Path, params: dict[str, Any]) -> pd.DataFrame:
