@@ -101,6 +101,8 @@ stages:
         - render.bev_max_height_m
         - render.sensors.${key}
         - render.ground
+        - render.scene
+        - datasets.${key}                        # version: the nuScenes tables holding map.json / log.json
       outs:
         - data/features/${key}
 
@@ -199,6 +201,65 @@ stages:
       - reports/metrics/${item.dataset}/${item.run}.json:
           cache: false
 
+
+  # SoPhie (params scene_runs: social + physical attention over the render stage's scene raster) on
+  # every dataset: the same scripts with --features, the render stage's output.
+  train_scene:
+    matrix:
+      dataset: ${datasets}
+      run: ${scene_runs}
+    cmd: >-
+      python pipeline/train.py --dataset ${item.dataset} --run ${item.run}
+      --windows data/processed/${item.dataset}/windows
+      --splits data/processed/${item.dataset}/splits.parquet
+      --features data/features/${item.dataset}
+      --out models/${item.dataset}/${item.run} --checkpoints checkpoints/${item.dataset}/${item.run}
+    deps:
+      - pipeline/train.py
+      - src/pvi/models
+      - src/pvi/train
+      - src/pvi/metrics
+      - src/pvi/data/features.py
+      - data/processed/${item.dataset}/windows
+      - data/processed/${item.dataset}/splits.parquet
+      - data/features/${item.dataset}
+    params:
+      - seed
+      - protocol
+      - train
+      - scene_runs.${item.run}
+    outs:
+      - models/${item.dataset}/${item.run}
+
+  evaluate_scene:
+    matrix:
+      dataset: ${datasets}
+      run: ${scene_runs}
+    cmd: >-
+      python pipeline/evaluate.py --dataset ${item.dataset} --run ${item.run}
+      --model models/${item.dataset}/${item.run}
+      --windows data/processed/${item.dataset}/windows
+      --splits data/processed/${item.dataset}/splits.parquet
+      --features data/features/${item.dataset}
+      --out reports/metrics/${item.dataset}/${item.run}.json
+    deps:
+      - pipeline/evaluate.py
+      - src/pvi/metrics
+      - src/pvi/models
+      - src/pvi/train
+      - src/pvi/data/features.py
+      - models/${item.dataset}/${item.run}
+      - data/processed/${item.dataset}/windows
+      - data/processed/${item.dataset}/splits.parquet
+      - data/features/${item.dataset}
+    params:
+      - seed
+      - protocol
+      - evaluate
+      - scene_runs.${item.run}
+    metrics:
+      - reports/metrics/${item.dataset}/${item.run}.json:
+          cache: false
 
   # Runs with camera / lidar input (params visual_runs) on visual_datasets only: the same scripts
   # with --features, the render stage's output.  visual_datasets is [] until the render stage
@@ -419,6 +480,7 @@ stages:
       - seed
       - protocol
       - runs
+      - scene_runs
       - visual_runs
       - visual_datasets
       - evaluate

@@ -398,6 +398,16 @@ render:                         # camera crops + lidar BEVs of every prediction 
   bev_size_m: 5.0               # BEV side, centred at the target (paper: 5 m x 5 m)
   bev_res_m: 0.125              # BEV cell side (40 x 40 cells; 9.6 KB/target at 3 float16 channels)
   bev_max_height_m: 3.0         # returns higher above ground are left out (canopies, facades above)
+  scene:                        # SoPhie's physical-attention input (pvi.sensors.scene; docs/models.md): a
+                                # north-up top-view raster per target, wider than the 5 m BEV
+    size_m: 20.0                # side, centred at the target (the 5 m BEV holds a building / parked car
+                                #   for few targets: docs/models.md)
+    res_m: 0.625                # cell side (32 x 32 cells)
+    source:                     # per dataset: lidar = the sweep's non-ground returns (BEV channels);
+      europvi: lidar            #   map = the nuScenes location map's drivable area (1 channel)
+      nuscenes: map             #   (sweeps exist for 20 of the 850 simulated nuScenes scenes, maps for all)
+    map_res_m: 1.0              # metres per pixel of the nuScenes maps/*.png: the simulator's
+                                #   (simulate.nuscenes.nuscenes.map_resolution_m); real nuScenes: 0.1
   sensors:                      # names of the front camera / lidar in the normalised sensors table
     europvi: {camera: camera, lidar: lidar}
     nuscenes: {camera: CAM_FRONT, lidar: LIDAR_TOP}
@@ -500,12 +510,17 @@ models:
     d_clip_norm: null          # discriminator clip (released: none)
     real_label_min: 0.7        # label smoothing: real targets ~ U(0.7, 1.2)
     real_label_max: 1.2
-  sophie: &sophie              # pvi.models.sophie: Social-GAN losses, social attention; visual none until the BEV exists
+  sophie: &sophie              # pvi.models.sophie: Social-GAN losses, social + physical attention (visual: scene)
     <<: *social_gan
     encoder_h_dim: 64          # SoPhie: hidden 64
     decoder_h_dim: 64
     disc_h_dim: 64
     n_slots: 64                # distance-ordered neighbour slots incl. self (public code MAX_PEDS)
+    scene_channels: null       # C of the render stage's scene.npy; null: taken from the data (recorded in config.json)
+    scene_px: 32               # scene rasters are resized to this input size (render.scene: 32 cells)
+    scene_cnn_channels: [16, 32]   # one VGG-like block (3x3 conv + ReLU, 2x2 max-pool) per entry: 8 x 8 cells
+    scene_convs_per_block: 1   # convs per block
+    physical_attn_hidden: 32   # hidden units of the additive attention over the cells
   joint_beta_cvae_visual: &joint_beta_cvae_visual   # Joint-beta-cVAE + {Camera, Lidar} (pvi.models.joint_cvae)
     <<: *joint_beta_cvae
     visual_dim: 32             # embedding per modality, concatenated to the prior / posterior inputs
@@ -526,14 +541,18 @@ runs:
   # pp = P-P only, pppv = P-P + P-V (paper Table 2); train: the paper's / released optimiser settings
   sgan_pp:     {method: social_gan, pp: true, pv: false, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
   sgan_pppv:   {method: social_gan, pp: true, pv: true, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
-  sophie_pp:   {method: sophie, pp: true, pv: false, visual: none, model: *sophie, train: {lr: 1.0e-3}}
-  sophie_pppv: {method: sophie, pp: true, pv: true, visual: none, model: *sophie, train: {lr: 1.0e-3}}
   tpp_pp:      {method: trajectron_pp, pp: true, pv: false, visual: none, model: *trajectron_pp, train: {lr: 1.0e-3}}
   tpp_pppv:    {method: trajectron_pp, pp: true, pv: true, visual: none, model: *trajectron_pp, train: {lr: 1.0e-3}}
   cvae:        {method: cvae, pp: false, pv: false, visual: none, model: *cvae, train: {lr: 1.0e-3}}
   beta_cvae:   {method: beta_cvae, pp: false, pv: false, visual: none, model: *beta_cvae, train: {lr: 1.0e-3}}
   jbcvae_pp:   {method: joint_beta_cvae, pp: true, pv: false, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
   jbcvae_pppv: {method: joint_beta_cvae, pp: true, pv: true, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
+
+# SoPhie (social + physical attention over the render stage's scene raster, render.scene): the
+# train_scene / evaluate_scene stages, on every dataset, with data/features/<dataset>.  Same fields as runs.
+scene_runs:
+  sophie_pp:   {method: sophie, pp: true, pv: false, visual: scene, model: *sophie, train: {lr: 1.0e-3}}
+  sophie_pppv: {method: sophie, pp: true, pv: true, visual: scene, model: *sophie, train: {lr: 1.0e-3}}
 
 # Runs with camera / lidar input: the train_visual / evaluate_visual stages, over visual_datasets
 # only (the sensors exist in full only for Euro-PVI).  They also read data/features/<dataset> (the

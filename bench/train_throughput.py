@@ -1,7 +1,7 @@
 """Training throughput of every run on this machine, and the predicted training time of the profile.
 
-For each run of params.yaml (``runs`` on every dataset, ``visual_runs`` on ``visual_datasets`` or
-the datasets given), at its own config (method, pp/pv, model hparams, train overrides), times
+For each run of params.yaml (``runs`` and ``scene_runs`` on every dataset, ``visual_runs`` on
+``visual_datasets`` or the datasets given), at its own config (method, pp/pv, model hparams, train overrides), times
 training steps (the loop's own step: ``training_step`` hook or loss/backward/Adam) on batches of
 ``train.batch_size`` windows of the extracted train split, and the validation draw
 (``sample`` of ``train.val_n_samples`` futures) on batches of the selection split.  Prints
@@ -11,8 +11,8 @@ the run's training stage from the params budget:
     epochs x (windows_per_epoch / train windows/s + selection windows / validation windows/s)
 
 (the whole split when ``windows_per_epoch`` / ``val_max_windows`` is null), then the total over
-all runs.  Visual runs without the render stage's ``data/features/<dataset>`` are timed on random
-crops / BEV rasters of the configured sizes (``--bev-channels``).  Needs the extract + split
+all runs.  Visual / scene runs without the render stage's ``data/features/<dataset>`` are timed on
+random crops / BEV / scene rasters of the configured sizes (``--bev-channels``, ``--scene-channels``).  Needs the extract + split
 stages' outputs (``dvc repro split``).
 
     .venv/bin/python bench/train_throughput.py [--datasets europvi nuscenes] [--runs R ...] [--steps 3] [--threads 2]
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pvi.data.features import VisualFeatures
+from pvi.data.features import MODALITIES, VisualFeatures
 from pvi.models import build_model
 from pvi.models.base import Batch
 from pvi.params import load_params
@@ -46,13 +46,17 @@ def one_step(model, opt, batch: Batch, step: int, cfg: TrainConfig) -> None:
         opt.step()
 
 
-def random_visual(batch: Batch, model_cfg: dict, bev_channels: int, gen: torch.Generator) -> Batch:
-    """The batch with random camera crops / BEV rasters on its target rows (no features folder)."""
+def random_visual(batch: Batch, visual: str, model_cfg: dict, gen: torch.Generator) -> Batch:
+    """The batch with random camera crops / BEV / scene rasters (those of ``visual``) on its target
+    rows (no features folder)."""
     a, tgt = batch.n_agents, batch.is_target
-    cam, bev = model_cfg.get("camera_px", 32), model_cfg.get("bev_px", 32)
-    return dataclasses.replace(
-        batch, camera=torch.rand((a, 3, cam, cam), generator=gen), camera_mask=tgt.clone(),
-        lidar=torch.rand((a, bev_channels, bev, bev), generator=gen), lidar_mask=tgt.clone())
+    sizes = {"camera": (3, model_cfg.get("camera_px", 32)), "lidar": (model_cfg.get("bev_channels"), model_cfg.get("bev_px", 32)),
+             "scene": (model_cfg.get("scene_channels"), model_cfg.get("scene_px", 32))}
+    fields = {}
+    for m in MODALITIES[visual]:
+        c, px = sizes[m]
+        fields[m], fields[f"{m}_mask"] = torch.rand((a, c, px, px), generator=gen), tgt.clone()
+    return dataclasses.replace(batch, **fields)
 
 
 def timed(fn, items) -> float:
@@ -65,10 +69,11 @@ def timed(fn, items) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--datasets", nargs="+", default=None, help="default: params datasets")
-    ap.add_argument("--runs", nargs="+", default=None, help="default: every run of runs and visual_runs")
+    ap.add_argument("--runs", nargs="+", default=None, help="default: every run of runs, visual_runs and scene_runs")
     ap.add_argument("--steps", type=int, default=3, help="timed steps per run (after 1 warm-up)")
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
     ap.add_argument("--bev-channels", type=int, default=4, help="BEV channels of the random rasters (no features folder)")
+    ap.add_argument("--scene-channels", type=int, default=3, help="scene raster channels of the random rasters (no features folder)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     params = load_params()
@@ -96,11 +101,10 @@ def main() -> None:
             vis = None
             model_cfg = dict(spec.model)
             if spec.visual != "none":
-                if features_dir.is_dir():
-                    vis = VisualFeatures.load(features_dir, spec.visual)
-                    model_cfg.setdefault("bev_channels", vis.bev_channels)
-                if model_cfg.get("bev_channels") is None:
-                    model_cfg["bev_channels"] = args.bev_channels
+                vis = VisualFeatures.load(features_dir, spec.visual) if features_dir.is_dir() else None
+                for m, key, default in (("lidar", "bev_channels", args.bev_channels), ("scene", "scene_channels", args.scene_channels)):
+                    if m in MODALITIES[spec.visual] and model_cfg.get(key) is None:
+                        model_cfg[key] = default if vis is None else (vis.bev_channels if m == "lidar" else vis.scene_channels)
             torch.manual_seed(0)
             model = build_model(spec.method, model_cfg, spec.pp, spec.pv, spec.visual)
             opt = make_optimizers(model, cfg)
@@ -112,7 +116,7 @@ def main() -> None:
                 for _ in range(k):
                     ids = np.sort(rng.choice(w.n_windows, size=min(cfg.batch_size, w.n_windows), replace=False))
                     b = Batch.from_windows(w, protocol, ids, visual=vis)
-                    out.append(random_visual(b, model_cfg, model_cfg["bev_channels"], gen)
+                    out.append(random_visual(b, spec.visual, model_cfg, gen)
                                if spec.visual != "none" and vis is None else b)
                 return out
 

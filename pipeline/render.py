@@ -1,4 +1,4 @@
-"""Stage `render`: camera crops + lidar BEVs of every prediction target of one dataset
+"""Stage `render`: camera crops + lidar BEVs (+ SoPhie's scene rasters) of every prediction target of one dataset
 (pvi.sensors.render); with --sheet, the contact sheet reports/figures/sensor_samples.png
 (pvi.sensors.sheet) from an existing render output."""
 from __future__ import annotations
@@ -42,9 +42,11 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", e)
         return 1
     log.info("%s: %d targets -> %s (crops %dx%d from %d px, BEV %d x %d cells of %.3f m, channels %s); "
-             "camera %d (in view %d), lidar %d; ground fits %s; %d quarantined sensor files (quarantine.csv)",
+             "camera %d (in view %d), lidar %d; scene rasters (%s, %d x %d cells of %.3f m) %d; ground fits %s; "
+             "%d quarantined sensor files (quarantine.csv)",
              args.dataset, s["n_targets"], args.out, cfg.out_px, cfg.out_px, cfg.crop_px, s["grid"], s["grid"],
              cfg.bev_res_m, s["bev_channels"], s["has_camera"], s["in_view_with_camera"], s["has_lidar"],
+             cfg.scene_source, s["scene_grid"], s["scene_grid"], cfg.scene_res_m, s["has_scene"],
              s["ground_fit"], s["quarantined_files"])
     return 0
 

@@ -4,7 +4,7 @@
         --interim data/interim --processed data/processed --tables reports/tables \
         --figures reports/figures/report --plots reports/plots --report reports/REPORT.md
 
-Params: datasets, seed, protocol, runs, visual_runs, visual_datasets, evaluate, report.  Writes (README, "Report"):
+Params: datasets, seed, protocol, runs, scene_runs, visual_runs, visual_datasets, evaluate, report.  Writes (README, "Report"):
 <tables>/results.{md,csv,tex} (every run), table1|table2|table3|table4|appendix_*.{md,tex,csv} (the
 paper's layout; markdown cells "ours (paper)"), <figures>/*.png (Fig. 2, Fig. 6, qualitative,
 training curves), <plots>/error_vs_distance.csv and <plots>/training/<dataset>_<run>.csv (dvc plots)
@@ -60,12 +60,14 @@ def main(argv: list[str] | None = None) -> int:
         datasets = list(params["datasets"])
         visual_runs, visual_datasets = list(params.get("visual_runs") or {}), list(params.get("visual_datasets") or [])
         horizons, n = params["evaluate"]["horizons_s"], max(params["evaluate"]["n_samples"])
-        in_domain = collect_results(args.metrics, list(params["runs"]), datasets)
+        # runs: every dataset; scene_runs (SoPhie with its scene raster): every dataset too
+        in_domain = collect_results(args.metrics, list(params["runs"]) + list(params.get("scene_runs") or {}), datasets)
         visual_present = [f"{d}/{r}" for d in visual_datasets for r in visual_runs
                           if (Path(args.metrics) / d / f"{r}.json").exists()]
         if visual_runs and visual_datasets and not visual_present:
             log.warning("no metrics of visual_runs %s on %s: camera/lidar rows are n/a", visual_runs, visual_datasets)
-        runs = list(params["runs"]) + [r for r in visual_runs if any(p.endswith(f"/{r}") for p in visual_present)]
+        runs = list(params["runs"]) + list(params.get("scene_runs") or {}) + \
+            [r for r in visual_runs if any(p.endswith(f"/{r}") for p in visual_present)]
         if visual_present:  # camera / lidar runs exist on visual_datasets only
             in_domain = pd.concat([in_domain, collect_results(args.metrics, visual_runs, visual_datasets)],
                                   ignore_index=True)

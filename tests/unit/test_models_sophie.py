@@ -2,6 +2,8 @@
 attention's neighbour order (observed distance only, self first, n_slots nearest) and padding."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,7 @@ import torch
 from pvi.data.schema import CLASS_ID
 from pvi.models import build_model
 from pvi.models.layers import WindowPadding
-from pvi.models.sophie import SoPhie, SoPhieConfig, SocialAttention
+from pvi.models.sophie import PhysicalAttention, SoPhie, SoPhieConfig, SocialAttention
 from synth_windows import straight_windows
 from test_models_social_gan import (  # noqa: F401  (single_thread: autouse fixture)
     TINY,
@@ -25,6 +27,7 @@ from test_models_social_gan import (  # noqa: F401  (single_thread: autouse fixt
     draw,
     moved,
     single_thread,
+    train_cfg,
 )
 
 TINY_SOPHIE = {**TINY, "n_slots": 8}
@@ -137,7 +140,75 @@ def test_social_attention_pads_to_n_slots_and_masks():
     assert all(torch.isfinite(p.grad).all() for p in att.parameters())
 
 
-def test_visual_inputs_are_not_accepted_yet():
-    assert SoPhie.visual_kinds == ("none",)
+# -- physical attention over the scene raster (issue 9, point 4) -------------------------------------
+SCENE_TINY = {**TINY_SOPHIE, "scene_channels": 2, "scene_px": 8, "scene_cnn_channels": [4], "physical_attn_hidden": 4}
+
+
+def with_scene(w, seed: int = 0):
+    """A batch of ``w`` whose target rows carry a random 2-channel 8 x 8 scene raster (mask true);
+    the ego rows have none."""
+    b = batch_of(w)
+    g = torch.Generator().manual_seed(seed)
+    scene = torch.rand((b.n_agents, 2, 8, 8), generator=g) * b.is_target[:, None, None, None]
+    return dataclasses.replace(b, scene=scene, scene_mask=b.is_target.clone())
+
+
+def test_sophie_reads_its_scene_raster_through_physical_attention():
+    """Changing an agent's scene raster changes its samples (and only its own: the raster enters
+    C^ph_i; no P-P / P-V here); a row without a raster takes the learned missing context, so its
+    pixels are never read; the social-only variant has no physical module."""
+    w = straight_windows(n_windows=2, agents_per_window=3, seed=3)
+    b = with_scene(w)
+    torch.manual_seed(0)
+    model = build_model("sophie", SCENE_TINY, pp=False, pv=False, visual="scene")
+    h_dim, bottleneck = model.cfg.encoder_h_dim, model.cfg.bottleneck_dim
+    assert isinstance(model.physical, PhysicalAttention) and model.context[0][0].in_features == h_dim + 2 * bottleneck
+    base = draw(model, b)
+    row = 1  # a pedestrian of window 0
+    other = b.scene.clone()
+    other[row] = 1.0 - other[row]
+    moved_scene = draw(model, dataclasses.replace(b, scene=other))
+    assert not torch.equal(moved_scene[:, row], base[:, row])
+    rest = torch.arange(b.n_agents) != row
+    torch.testing.assert_close(moved_scene[:, rest], base[:, rest], rtol=0, atol=0, equal_nan=True)
+    # no raster: the missing context, whatever the pixels
+    mask = b.scene_mask.clone()
+    mask[row] = False
+    blind = dataclasses.replace(b, scene_mask=mask)
+    torch.testing.assert_close(draw(model, blind), draw(model, dataclasses.replace(blind, scene=other)), rtol=0, atol=0,
+                               equal_nan=True)
+    with torch.no_grad():
+        h = model.encoder(b.vel * b.hist_mask[..., None], b.hist_mask, b.cls)
+        ctx = model.physical(h, b.scene, mask)
+    torch.testing.assert_close(ctx[row], model.physical.missing.detach())
+    with pytest.raises(ValueError, match="no scene input"):
+        model.sample(dataclasses.replace(b, scene=None, scene_mask=None), 2)
+    social_only = build_model("sophie", TINY_SOPHIE, pp=True, pv=True)
+    assert social_only.physical is None and social_only.context[0][0].in_features == h_dim + bottleneck
+
+
+def test_scene_training_is_seeded_and_learns_through_the_cnn():
+    """A training step reaches the scene CNN; the attention weights over the raster's cells move."""
+    w = straight_windows(n_windows=3, agents_per_window=3, seed=5)
+    b = with_scene(w)
+    torch.manual_seed(0)
+    model = build_model("sophie", SCENE_TINY, pp=True, pv=True, visual="scene")
+    opts = model.configure_optimizers(train_cfg())
+    before = model.physical.cnn[0].weight.detach().clone()
+    model.training_step(b, opts, 0)
+    assert not torch.equal(model.physical.cnn[0].weight, before)
+    with pytest.raises(ValueError, match="needs scene_channels"):
+        build_model("sophie", TINY_SOPHIE, True, True, visual="scene")
     with pytest.raises(ValueError, match="visual 'lidar' not supported"):
         build_model("sophie", {}, True, True, visual="lidar")
+    assert SoPhie.visual_kinds == ("none", "scene")
+
+
+def test_physical_attention_cells_and_masking():
+    torch.manual_seed(0)
+    att = PhysicalAttention(in_channels=1, in_px=8, channels=[3], convs_per_block=1, h_dim=5, attn_hidden=4, out_dim=6)
+    assert att.grid.shape == (16, 2) and att.grid.min() == -0.75 and att.grid.max() == 0.75  # 4 x 4 cell centres
+    h, x = torch.randn(3, 5), torch.rand(3, 1, 16, 16)  # 16 px rasters are resized to 8
+    out = att(h, x, torch.tensor([True, False, True]))
+    assert out.shape == (3, 6) and torch.equal(out[1], att.missing.detach())
+    assert torch.equal(att(h, x, torch.zeros(3, dtype=torch.bool)), att.missing.expand(3, -1))

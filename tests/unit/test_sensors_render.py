@@ -59,7 +59,8 @@ def real(tmp_path_factory):
     a = t.agents[t.agents["cls"].isin(["ego", "ped"])].sort_values("cls", kind="stable")
     rows = pd.DataFrame({"window": 0, "sequence": a["sequence"], "frame": a["frame"], "instance": a["instance"],
                          "cls": a["cls"], "dist_to_ego": 0.0, "is_target": a["cls"] == "ped"})
-    cfg = RenderConfig.from_params(PARAMS, "nuscenes")
+    # the keyframe is a v1.0-mini dataroot whose (placeholder) map is at the real 0.1 m per pixel
+    cfg = dataclasses.replace(RenderConfig.from_params(PARAMS, "nuscenes"), map_version=e["version"], map_res_m=0.1)
     return e, t, run(tmp_path_factory.mktemp("real"), t, rows, KEYFRAME, cfg), cfg
 
 

@@ -23,6 +23,7 @@ from test_models_joint_cvae import OTHER, PED, assert_moves, changed, check_same
 REPO = Path(__file__).resolve().parents[2]
 M = "joint_beta_cvae"
 PX, C, G = 8, 2, 8  # fake crop size, BEV channels, BEV grid
+CS = 3  # fake scene raster channels (grid G)
 VTINY = {**TINY, "attn_hidden": 8, "visual_dim": 4, "camera_px": 8, "bev_px": 8, "bev_channels": C,
          "cnn_channels": [4, 4], "cnn_convs_per_block": 1}
 SPLIT_OF = {"s0": "train", "s1": "val", "s2": "test"}
@@ -41,14 +42,20 @@ def fake_features(w, folder: Path, no_camera_every: int = 3, out_of_view_every: 
     crops = np.zeros((n, PX, PX, 3), np.uint8)
     crops[in_view] = (rows[in_view, None, None, None] * 7 + np.arange(PX)[None, :, None, None]) % 251
     bev = (rows[:, None, None, None] / 100.0 + np.zeros((n, C, G, G))).astype(np.float16)
+    has_scene = rows % 5 != 2
+    scene = (has_scene[:, None, None, None] * (rows[:, None, None, None] / 50.0 + np.arange(CS)[None, :, None, None])
+             + np.zeros((n, CS, G, G))).astype(np.float16)
     folder.mkdir(parents=True, exist_ok=True)
     index = pd.DataFrame({"row": rows.astype(np.int64), "window": w.agents["window"].to_numpy()[rows],
                           "instance": w.agents["instance"].to_numpy()[rows], "in_view": in_view,
-                          "has_camera": has_camera, "has_lidar": np.ones(n, bool), "bev_points": np.full(n, 10)})
+                          "has_camera": has_camera, "has_lidar": np.ones(n, bool), "bev_points": np.full(n, 10),
+                          "has_scene": has_scene})
     index.to_parquet(folder / "index.parquet", index=False)
     np.save(folder / "crops.npy", crops)
     np.save(folder / "bev.npy", bev)
-    (folder / "meta.json").write_text(json.dumps({"bev_channels": [f"c{i}" for i in range(C)], "out_px": PX, "grid": G}))
+    np.save(folder / "scene.npy", scene)
+    (folder / "meta.json").write_text(json.dumps({"bev_channels": [f"c{i}" for i in range(C)], "out_px": PX, "grid": G,
+                                                  "scene_channels": [f"s{i}" for i in range(CS)]}))
     return index
 
 
@@ -96,6 +103,18 @@ def test_batch_visual_fields_are_the_rows_own_crops_and_bev(data):
     sel = b.select_agents(b.is_target)
     torch.testing.assert_close(sel.camera, b.camera[b.is_target])
     assert Batch.from_windows(part, "leak_free").camera is None
+    # visual scene (SoPhie): each target's own scene raster, mask = has_scene; nothing else loaded
+    sc = visual_batch(root, "val", "scene")
+    assert sc.camera is None and sc.lidar is None and sc.scene.shape == (sc.n_agents, CS, G, G)
+    scenes = np.load(root / "features/scene.npy")
+    for a in range(sc.n_agents):
+        i = pos.get(int(src[a]))
+        assert bool(sc.scene_mask[a]) == (i is not None and bool(index["has_scene"][i]))
+        if sc.scene_mask[a]:
+            np.testing.assert_array_equal(sc.scene[a].numpy(), scenes[i].astype(np.float32))
+        else:
+            assert float(sc.scene[a].abs().sum()) == 0.0
+    assert sc.scene_mask.any() and (~sc.scene_mask & sc.is_target).any()
 
 
 @pytest.mark.parametrize("damage, match", [
@@ -107,12 +126,17 @@ def test_batch_visual_fields_are_the_rows_own_crops_and_bev(data):
     (lambda f: np.save(f / "crops.npy", np.zeros((2, PX, PX, 3), np.uint8)), "crops.npy: expected uint8"),
     (lambda f: (f / "meta.json").write_text("{"), "meta.json: not valid JSON"),
     (lambda f: (f / "meta.json").write_text(json.dumps({"bev_channels": ["a"]})), "'bev_channels' names 1 channels"),
+    (lambda f: (f / "scene.npy").unlink(), "scene.npy: missing"),
+    (lambda f: pd.read_parquet(f / "index.parquet").drop(columns="has_scene").to_parquet(f / "index.parquet"),
+     "index.parquet: column 'has_scene' missing"),
+    (lambda f: np.save(f / "scene.npy", np.zeros((2, CS, G, G), np.float16)), r"scene.npy: expected float \(N="),
+    (lambda f: (f / "meta.json").write_text(json.dumps({"scene_channels": ["a"]})), "'scene_channels' names 1 channels"),
 ])
 def test_bad_features_folders_are_clear_errors(data, damage, match):
     root, _, _ = data
     damage(root / "features")
     with pytest.raises((ValueError, FileNotFoundError), match=match):
-        VisualFeatures.load(root / "features")
+        VisualFeatures.load(root / "features", "scene" if "scene" in match else "camera+lidar")
 
 
 # -- the model ------------------------------------------------------------------------------------
@@ -226,6 +250,37 @@ def test_train_and_evaluate_scripts_with_features(data, monkeypatch):
     assert evaluate.main([*data_args, "--model=models/vis", "--features=features", "--out=m.json"]) == 1
 
 
+def test_train_and_evaluate_scripts_with_scene_features(data, monkeypatch):
+    """A scene_runs entry (SoPhie with its scene raster): trained and evaluated by the same scripts
+    with --features; the raster's channels come from the data; tagged visual=scene."""
+    import yaml
+
+    root, _, _ = data
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    params["train"].update(epochs=1, batch_size=4, windows_per_epoch=None, val_max_windows=None)
+    params["evaluate"]["batch_size"] = 4
+    model = {"embedding_dim": 4, "encoder_h_dim": 8, "decoder_h_dim": 12, "mlp_dim": 8, "bottleneck_dim": 4,
+             "pool_hidden_dim": 8, "disc_h_dim": 8, "best_k": 2, "n_slots": 4, "scene_px": G,
+             "scene_cnn_channels": [4], "physical_attn_hidden": 4}
+    params["scene_runs"] = {"soph": {"method": "sophie", "pp": True, "pv": True, "visual": "scene", "model": model}}
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    (root / "dvc.yaml").write_text("stages: {}\n")
+    monkeypatch.chdir(root)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root / 'mlflow.db'}")
+    data_args = ["--dataset=nuscenes", "--run=soph", "--windows=windows", "--splits=splits.parquet"]
+    train, evaluate = _script("train"), _script("evaluate")
+    assert train.main([*data_args, "--features=features", "--out=models/soph", "--checkpoints=ckpt"]) == 0
+    config = json.loads((root / "models/soph/config.json").read_text())
+    assert config["cfg"]["scene_channels"] == CS and config["visual"] == "scene"
+    assert evaluate.main([*data_args, "--model=models/soph", "--features=features", "--out=m.json"]) == 0
+    assert np.isfinite(json.loads((root / "m.json").read_text())["test/fde_3s_n20"])
+    import mlflow
+
+    runs = mlflow.MlflowClient().search_runs([mlflow.get_experiment_by_name("pvi").experiment_id], "tags.run = 'soph'")
+    assert {r.info.run_name for r in runs} == {"nuscenes/sophie+pp+pv+scene"}
+    assert {r.data.tags["visual"] for r in runs} == {"scene"}
+
+
 # -- the paper's 256 px crop path (issue 9, point 6) -------------------------------------------------
 KEYFRAME = REPO.parent / "shared" / "data" / "real" / "nuscenes-keyframe"
 
@@ -250,7 +305,8 @@ def test_paper_256px_crops_render_and_condition_the_model(tmp_path):
     rows = pd.DataFrame({"window": 0, "sequence": peds["sequence"], "frame": peds["frame"], "instance": peds["instance"],
                          "cls": "ped", "dist_to_ego": 0.0, "is_target": True})
     write_tables(t, tmp_path / "interim")
-    cfg = dataclasses.replace(RenderConfig.from_params(params, "nuscenes"), out_px=256, workers=1)
+    cfg = dataclasses.replace(RenderConfig.from_params(params, "nuscenes"), out_px=256, workers=1,
+                              map_version=version, map_res_m=0.1)
     render_dataset(write_windows(tmp_path / "rw", rows), tmp_path / "interim", KEYFRAME, tmp_path / "features",
                    cfg, progress=False)
     index = pd.read_parquet(tmp_path / "features" / "index.parquet")

@@ -9,6 +9,8 @@ The contract (written by the render stage; read here):
   bev_points, dist_to_ego, ...) are carried but not read.
 * ``crops.npy``: uint8 (N, P, P, 3) RGB camera crops aligned with the index rows (zeros where none);
 * ``bev.npy``: float16 (N, C, G, G) lidar bird's-eye-view rasters aligned with the index rows;
+* ``scene.npy`` (read for visual ``scene``, SoPhie): float16 (N, C_s, G_s, G_s) north-up scene rasters
+  (``pvi.sensors.scene``), with index column ``has_scene``;
 * ``meta.json``: channel names and sizes; when it lists ``bev_channels`` (names) their number must
   be C.  Sizes are otherwise taken from the arrays themselves.
 
@@ -34,9 +36,11 @@ import torch
 from pvi.data.windows import Windows
 
 INDEX_FILE, CROPS_FILE, BEV_FILE, META_FILE = "index.parquet", "crops.npy", "bev.npy", "meta.json"
+SCENE_FILE = "scene.npy"
 INDEX_COLUMNS = ("row", "has_camera", "in_view", "has_lidar")
 SOURCE_ROW = "source_row"  # agents column: row of the full windows arrays (pvi.train.runs.load_split)
-MODALITIES = {"none": (), "camera": ("camera",), "lidar": ("lidar",), "camera+lidar": ("camera", "lidar")}
+MODALITIES = {"none": (), "camera": ("camera",), "lidar": ("lidar",), "camera+lidar": ("camera", "lidar"),
+              "scene": ("scene",)}
 RGB_MAX = 255.0
 
 
@@ -53,6 +57,8 @@ class VisualFeatures:
     bev: np.ndarray  # (N, C, G, G) float16 (memory map)
     meta: dict[str, Any]
     modalities: tuple[str, ...] = ("camera", "lidar")  # what ``take`` returns
+    has_scene: np.ndarray | None = None  # (N,) bool, in index order (visual scene only)
+    scene: np.ndarray | None = None  # (N, C_s, G_s, G_s) float16 (memory map; visual scene only)
 
     @classmethod
     def load(cls, folder: str | Path, visual: str = "camera+lidar") -> "VisualFeatures":
@@ -60,8 +66,9 @@ class VisualFeatures:
         for anything missing or inconsistent."""
         folder = Path(folder)
         if visual not in MODALITIES or visual == "none":
-            raise ValueError(f"{folder}: visual {visual!r} has no features (known: camera, lidar, camera+lidar)")
-        for name in (INDEX_FILE, CROPS_FILE, BEV_FILE, META_FILE):
+            raise ValueError(f"{folder}: visual {visual!r} has no features (known: {', '.join(k for k in MODALITIES if k != 'none')})")
+        wants_scene = "scene" in MODALITIES[visual]
+        for name in (INDEX_FILE, CROPS_FILE, BEV_FILE, META_FILE, *((SCENE_FILE,) if wants_scene else ())):
             if not (folder / name).is_file():
                 raise FileNotFoundError(f"{folder / name}: missing (run the render stage)")
         try:
@@ -69,7 +76,7 @@ class VisualFeatures:
         except json.JSONDecodeError as exc:
             raise ValueError(f"{folder / META_FILE}: not valid JSON ({exc})") from exc
         index = pd.read_parquet(folder / INDEX_FILE)
-        for col in INDEX_COLUMNS:
+        for col in (*INDEX_COLUMNS, *(("has_scene",) if wants_scene else ())):
             if col not in index.columns:
                 raise ValueError(f"{folder / INDEX_FILE}: column {col!r} missing (have: {list(index.columns)})")
         rows = index["row"].to_numpy()
@@ -87,11 +94,21 @@ class VisualFeatures:
         names = meta.get("bev_channels")
         if isinstance(names, list) and len(names) != bev.shape[1]:
             raise ValueError(f"{folder / META_FILE}: field 'bev_channels' names {len(names)} channels, bev.npy has {bev.shape[1]}")
+        scene = has_scene = None
+        if wants_scene:
+            scene = np.load(folder / SCENE_FILE, mmap_mode="r")
+            if scene.ndim != 4 or scene.shape[0] != n or scene.shape[2] != scene.shape[3] or not np.issubdtype(scene.dtype, np.floating):
+                raise ValueError(f"{folder / SCENE_FILE}: expected float (N={n}, C, G, G), got {scene.dtype} {scene.shape}")
+            names = meta.get("scene_channels")
+            if isinstance(names, list) and len(names) != scene.shape[1]:
+                raise ValueError(f"{folder / META_FILE}: field 'scene_channels' names {len(names)} channels, "
+                                 f"scene.npy has {scene.shape[1]}")
+            has_scene = index["has_scene"].to_numpy(dtype=bool)
         order = np.argsort(rows, kind="stable")
         return cls(folder, rows[order].astype(np.int64), order.astype(np.int64),
                    index["has_camera"].to_numpy(dtype=bool) & index["in_view"].to_numpy(dtype=bool),
                    index["has_lidar"].to_numpy(dtype=bool),
-                   crops, bev, meta, MODALITIES[visual])
+                   crops, bev, meta, MODALITIES[visual], has_scene, scene)
 
     @property
     def crop_px(self) -> int:
@@ -104,6 +121,10 @@ class VisualFeatures:
     @property
     def bev_px(self) -> int:
         return int(self.bev.shape[2])
+
+    @property
+    def scene_channels(self) -> int:
+        return int(self.scene.shape[1]) if self.scene is not None else 0
 
     def lookup(self, source_rows: np.ndarray) -> np.ndarray:
         """(k,) int64 index row of each full-windows agent row, -1 where the index has none."""
@@ -133,4 +154,11 @@ class VisualFeatures:
             if mask.any():
                 grid[mask] = np.asarray(self.bev[idx[mask]], dtype=np.float32)
             out["lidar"], out["lidar_mask"] = torch.from_numpy(grid), torch.from_numpy(mask)
+        if "scene" in self.modalities:
+            mask = have & self.has_scene[np.maximum(idx, 0)]
+            g = self.scene.shape[2]
+            grid = np.zeros((len(idx), self.scene_channels, g, g), dtype=np.float32)
+            if mask.any():
+                grid[mask] = np.asarray(self.scene[idx[mask]], dtype=np.float32)
+            out["scene"], out["scene_mask"] = torch.from_numpy(grid), torch.from_numpy(mask)
         return out

@@ -36,7 +36,7 @@ from pvi.data.schema import CLASS_ID, EGO_INSTANCE
 from pvi.data.windows import Windows
 
 PROTOCOLS = ("leak_free", "paper")  # DESIGN.md, "Evaluation protocol"
-VISUAL_KINDS = ("none", "camera", "lidar", "camera+lidar")
+VISUAL_KINDS = ("none", "camera", "lidar", "camera+lidar", "scene")  # scene: SoPhie's top-view raster
 EGO_CLASS = CLASS_ID[EGO_INSTANCE]
 
 
@@ -76,6 +76,8 @@ class Batch:
     camera_mask: Tensor | None = None  # (A,) bool: the row has a camera crop
     lidar: Tensor | None = None  # (A, C, G, G) float32 lidar BEV raster, 0 where none
     lidar_mask: Tensor | None = None  # (A,) bool: the row has a lidar BEV
+    scene: Tensor | None = None  # (A, C, G, G) float32 north-up scene raster (pvi.sensors.scene), 0 where none
+    scene_mask: Tensor | None = None  # (A,) bool: the row has a scene raster
 
     @classmethod
     def from_windows(cls, w: Windows, protocol: str, window_ids: np.ndarray | None = None,

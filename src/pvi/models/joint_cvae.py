@@ -103,7 +103,7 @@ class JointCVAE(CVAE):
 
     Config = JointCVAEConfig
     interacts: ClassVar[bool] = True
-    visual_kinds = VISUAL_KINDS
+    visual_kinds = tuple(k for k in VISUAL_KINDS if k != "scene")  # the paper's camera / lidar inputs
 
     def _build_latents(self) -> None:
         cfg: JointCVAEConfig = self.cfg

@@ -225,7 +225,32 @@ class AdditiveAttention(nn.Module):
         return self.weights(query, key, rel, mask) @ value
 
 
-# -- visual encoders (Joint-beta-cVAE + {Camera, Lidar}) -------------------------------------------
+# -- visual encoders (Joint-beta-cVAE + {Camera, Lidar}; SoPhie's scene CNN) -----------------------
+def conv_blocks(in_channels: int, channels: list[int], convs_per_block: int) -> nn.Sequential:
+    """VGG-style blocks: per entry of ``channels``, ``convs_per_block`` x (3x3 conv, padding 1, +
+    ReLU) then a 2x2 max-pool (so the side halves per block)."""
+    layers: list[nn.Module] = []
+    c_in = in_channels
+    for c_out in channels:
+        for _ in range(convs_per_block):
+            layers += [nn.Conv2d(c_in, c_out, kernel_size=3, padding=1), nn.ReLU()]
+            c_in = c_out
+        layers.append(nn.MaxPool2d(2))
+    return nn.Sequential(*layers)
+
+
+def check_px(owner: str, in_px: int, blocks: int) -> None:
+    if in_px % (2 ** blocks):
+        raise ValueError(f"{owner}: input size {in_px} px is not divisible by 2^{blocks} (one max-pool per block)")
+
+
+def resized(x: Tensor, px: int) -> Tensor:
+    """``x`` (B, C, S, S) bilinearly resized to ``px`` when S differs."""
+    if x.shape[-1] == px:
+        return x
+    return F.interpolate(x, size=(px, px), mode="bilinear", align_corners=False)
+
+
 class SmallVGG(nn.Module):
     """A small VGG-16-like CNN: ``len(channels)`` blocks of ``convs_per_block`` x (3x3 conv,
     padding 1, + ReLU) followed by a 2x2 max-pool, then one Linear + ReLU to ``out_dim``.
@@ -237,25 +262,15 @@ class SmallVGG(nn.Module):
 
     def __init__(self, in_channels: int, in_px: int, channels: list[int], convs_per_block: int, out_dim: int) -> None:
         super().__init__()
-        if in_px % (2 ** len(channels)):
-            raise ValueError(f"SmallVGG: input size {in_px} px is not divisible by 2^{len(channels)} (one max-pool per block)")
-        layers: list[nn.Module] = []
-        c_in = in_channels
-        for c_out in channels:
-            for _ in range(convs_per_block):
-                layers += [nn.Conv2d(c_in, c_out, kernel_size=3, padding=1), nn.ReLU()]
-                c_in = c_out
-            layers.append(nn.MaxPool2d(2))
-        self.features = nn.Sequential(*layers)
+        check_px("SmallVGG", in_px, len(channels))
+        self.features = conv_blocks(in_channels, channels, convs_per_block)
         side = in_px // 2 ** len(channels)
-        self.fc = nn.Linear(c_in * side * side, out_dim)
+        self.fc = nn.Linear((channels[-1] if channels else in_channels) * side * side, out_dim)
         self.in_px = in_px
 
     def forward(self, x: Tensor) -> Tensor:
         """``x`` (B, C, S, S) -> (B, out_dim)."""
-        if x.shape[-1] != self.in_px:
-            x = F.interpolate(x, size=(self.in_px, self.in_px), mode="bilinear", align_corners=False)
-        return F.relu(self.fc(self.features(x).flatten(1)))
+        return F.relu(self.fc(self.features(resized(x, self.in_px)).flatten(1)))
 
 
 class VisualEncoder(nn.Module):

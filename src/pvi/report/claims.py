@@ -43,6 +43,7 @@ JBCVAE, TPP = _sel("joint_beta_cvae", True, True), _sel("trajectron_pp", True, T
 BETA, CVAE = _sel("beta_cvae", False, False), _sel("cvae", False, False)
 JBCVAE_CL = _sel("joint_beta_cvae", True, True, "camera+lidar")
 PV_METHODS = ("social_gan", "sophie", "trajectron_pp", "joint_beta_cvae")
+PAPER_VISUAL = {"sophie": "scene"}  # the input of a method's paper rows when not none (SoPhie: its scene raster)
 
 
 @dataclass
@@ -126,8 +127,9 @@ def pv_gain(long: pd.DataFrame, metric: str) -> Claim:
         look = _Lookup(long, metric)
         gains = {}
         for ds in (EUROPVI, NUSCENES):
-            pp = look.value(IN_DOMAIN, ds, _sel(method, True, False))
-            pppv = look.value(IN_DOMAIN, ds, _sel(method, True, True))
+            visual = PAPER_VISUAL.get(method, "none")
+            pp = look.value(IN_DOMAIN, ds, _sel(method, True, False, visual))
+            pppv = look.value(IN_DOMAIN, ds, _sel(method, True, True, visual))
             gains[ds] = pp - pppv
         missing += look.missing
         if look.missing or any(math.isnan(g) for g in gains.values()):

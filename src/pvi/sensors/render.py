@@ -16,10 +16,15 @@ zero arrays); a calibration record that does not exist, likewise.  Frames withou
 or whose file is missing (``exists`` false: ingest already lists those as ``missing_file``) get
 zero arrays without a new row.
 
+SoPhie's scene raster (``pvi.sensors.scene``, params ``render.scene``): a wider, north-up
+top-view raster per target, from the same sweep (source ``lidar``, Euro-PVI) or from the nuScenes
+map of the scene's location (source ``map``: every target, with or without sensor files).
+
 Outputs (``out_dir``): ``index.parquet`` (one row per target, columns ``INDEX_COLUMNS``),
-``crops.npy`` uint8 (N, out_px, out_px, 3) RGB, ``bev.npy`` float16 (N, C, G, G), ``meta.json``,
-``quarantine.csv``.  Rows of the arrays that stay zero are never written, so the ``.npy`` files
-are sparse on disk where few targets have sensors (nuScenes).
+``crops.npy`` uint8 (N, out_px, out_px, 3) RGB, ``bev.npy`` float16 (N, C, G, G), ``scene.npy``
+float16 (N, C_s, G_s, G_s), ``meta.json``, ``quarantine.csv``.  Rows of the arrays that stay zero
+are never written, so the ``.npy`` files are sparse on disk where few targets have sensors
+(nuScenes crops / BEVs).
 """
 from __future__ import annotations
 
@@ -36,16 +41,16 @@ import pandas as pd
 from tqdm import tqdm
 
 from pvi.data import schema
-from pvi.sensors import camera, lidar
+from pvi.sensors import camera, lidar, scene
 from pvi.sensors.errors import SensorFileError
 from pvi.sensors.geometry import Pose, in_image, project, sensor_to_world, yaw_of
 
 log = logging.getLogger("render")
 
 INDEX_COLUMNS = ("row", "window", "sequence", "frame", "instance", "cls", "in_view", "u", "v",
-                 "depth_m", "has_camera", "has_lidar", "bev_points", "dist_to_ego")
+                 "depth_m", "has_camera", "has_lidar", "bev_points", "has_scene", "dist_to_ego")
 ZEROED = "zeroed"  # quarantine action: the frame's targets get zero arrays and has_* false
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: + scene.npy / has_scene (SoPhie's scene raster)
 
 
 @dataclass(frozen=True)
@@ -61,19 +66,45 @@ class RenderConfig:
     camera_sensor: str
     lidar_sensor: str
     ground: lidar.GroundConfig
+    scene_source: str = "lidar"  # render.scene.source.<dataset>: lidar | map (pvi.sensors.scene)
+    scene_size_m: float = 20.0
+    scene_res_m: float = 0.625
+    map_res_m: float = 1.0  # metres per map pixel (source map)
+    map_version: str | None = None  # the nuScenes tables folder holding map.json / log.json (source map)
 
     @classmethod
     def from_params(cls, params: dict[str, Any], dataset: str) -> "RenderConfig":
         r = params["render"]
         names = r["sensors"][dataset]
+        sc = r["scene"]
+        source = sc["source"].get(dataset)
+        if source is None:
+            raise KeyError(f"params.yaml: render.scene.source has no entry for dataset {dataset!r}")
+        scene.channels(source)  # a clear error for an unknown source
+        ds = params["datasets"].get(dataset, {})
+        if source == "map" and ds.get("source") == "simulated":  # the simulator's maps: one resolution, two params
+            sim_res = params["simulate"][dataset]["nuscenes"]["map_resolution_m"]
+            if float(sim_res) != float(sc["map_res_m"]):
+                raise ValueError(f"params.yaml: render.scene.map_res_m ({sc['map_res_m']}) differs from "
+                                 f"simulate.{dataset}.nuscenes.map_resolution_m ({sim_res}), the simulated maps' resolution")
         return cls(crop_px=int(r["crop_px"]), out_px=int(r["out_px"]), bev_size_m=float(r["bev_size_m"]),
                    bev_res_m=float(r["bev_res_m"]), bev_max_height_m=float(r["bev_max_height_m"]),
                    workers=int(r["workers"]), camera_sensor=names["camera"], lidar_sensor=names["lidar"],
-                   ground=lidar.GroundConfig(**r["ground"], seed=int(params["seed"])))
+                   ground=lidar.GroundConfig(**r["ground"], seed=int(params["seed"])),
+                   scene_source=str(source), scene_size_m=float(sc["size_m"]), scene_res_m=float(sc["res_m"]),
+                   map_res_m=float(sc["map_res_m"]), map_version=ds.get("version"))
 
     @property
     def grid(self) -> int:
         return lidar.bev_grid(self.bev_size_m, self.bev_res_m)
+
+    @property
+    def scene_grid(self) -> int:
+        return lidar.bev_grid(self.scene_size_m, self.scene_res_m)
+
+    @property
+    def scene_channels(self) -> tuple[str, ...]:
+        return scene.channels(self.scene_source)
 
 
 # ---- inputs ----------------------------------------------------------------------------------------
@@ -128,8 +159,10 @@ class _Result:
     has_camera: np.ndarray
     has_lidar: np.ndarray
     bev_points: np.ndarray
+    has_scene: np.ndarray  # (n,) bool: a lidar scene raster (source lidar; the map source is rendered apart)
     crops: np.ndarray  # (n, out, out, 3) uint8 (zeros where nothing)
     bev: np.ndarray  # (n, C, G, G) float16
+    scene: np.ndarray  # (n, C_s, G_s, G_s) float16
     quarantine: list[dict[str, str]]
     ground: dict[str, int]
     n_frames: int
@@ -161,7 +194,8 @@ def _render_frame(f: _Frame, raw_root: Path, cfg: RenderConfig, q: list[dict[str
     res = {"u": np.full(n, np.nan), "v": np.full(n, np.nan), "depth": np.full(n, np.nan),
            "in_view": np.zeros(n, bool), "has_camera": np.zeros(n, bool), "has_lidar": np.zeros(n, bool),
            "bev_points": np.zeros(n, np.int64), "crops": np.zeros((n, out, out, 3), np.uint8),
-           "bev": np.zeros((n, len(lidar.BEV_CHANNELS), g, g), np.float16)}
+           "bev": np.zeros((n, len(lidar.BEV_CHANNELS), g, g), np.float16), "has_scene": np.zeros(n, bool),
+           "scene": np.zeros((n, len(cfg.scene_channels), cfg.scene_grid, cfg.scene_grid), np.float16)}
     if _has_file(f.cam):
         poses = _pose(f.cam, raw_root, q)
         if poses is not None:
@@ -195,6 +229,11 @@ def _render_frame(f: _Frame, raw_root: Path, cfg: RenderConfig, q: list[dict[str
                     bev, k = lidar.rasterise(world, height, f.centres[i, :2], heading, cfg.bev_size_m,
                                              cfg.bev_res_m, cfg.bev_max_height_m)
                     res["bev"][i], res["bev_points"][i] = bev.astype(np.float16), k
+                if cfg.scene_source == "lidar":
+                    res["has_scene"][:] = True
+                    for i in range(n):
+                        res["scene"][i] = scene.lidar_scene(world, height, f.centres[i, :2], cfg.scene_size_m,
+                                                            cfg.scene_res_m, cfg.bev_max_height_m).astype(np.float16)
     return res
 
 
@@ -206,8 +245,9 @@ def _render_sequence(args: tuple[list[_Frame], Path, RenderConfig]) -> _Result:
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return _Result(idx=np.concatenate([f.targets for f in frames]), u=cat["u"], v=cat["v"],
                    depth=cat["depth"], in_view=cat["in_view"], has_camera=cat["has_camera"],
-                   has_lidar=cat["has_lidar"], bev_points=cat["bev_points"], crops=cat["crops"],
-                   bev=cat["bev"], quarantine=q, ground=ground, n_frames=len(frames))
+                   has_lidar=cat["has_lidar"], bev_points=cat["bev_points"], has_scene=cat["has_scene"],
+                   crops=cat["crops"], bev=cat["bev"], scene=cat["scene"], quarantine=q, ground=ground,
+                   n_frames=len(frames))
 
 
 def _tasks(targets: pd.DataFrame, cams: pd.DataFrame, lids: pd.DataFrame
@@ -229,7 +269,7 @@ def _tasks(targets: pd.DataFrame, cams: pd.DataFrame, lids: pd.DataFrame
 
 # ---- the stage ---------------------------------------------------------------------------------
 RESULT_FIELD = {"u": "u", "v": "v", "depth_m": "depth", "in_view": "in_view", "has_camera": "has_camera",
-                "has_lidar": "has_lidar", "bev_points": "bev_points"}
+                "has_lidar": "has_lidar", "bev_points": "bev_points", "has_scene": "has_scene"}
 
 
 def _render_all(targets: pd.DataFrame, sensors: pd.DataFrame, calibrations: pd.DataFrame,
@@ -254,13 +294,14 @@ class _Collector:
         n = len(targets)
         self.cols = {"u": np.full(n, np.nan), "v": np.full(n, np.nan), "depth_m": np.full(n, np.nan),
                      "in_view": np.zeros(n, bool), "has_camera": np.zeros(n, bool),
-                     "has_lidar": np.zeros(n, bool), "bev_points": np.zeros(n, np.int64)}
+                     "has_lidar": np.zeros(n, bool), "bev_points": np.zeros(n, np.int64),
+                     "has_scene": np.zeros(n, bool)}
         self.quarantine: list[dict[str, str]] = []
         self.ground: dict[str, int] = {}
         self.n_frames = 0
 
     def add(self, r: _Result) -> tuple[np.ndarray, np.ndarray]:
-        """Store ``r``; returns the target rows whose crop / BEV hold data."""
+        """Store ``r``; returns the target rows whose crop / BEV (and lidar scene) hold data."""
         for name, field in RESULT_FIELD.items():
             self.cols[name][r.idx] = getattr(r, field)
         self.quarantine += r.quarantine
@@ -284,7 +325,7 @@ def render_targets(targets: pd.DataFrame, sensors: pd.DataFrame, calibrations: p
                    raw_root: str | Path, cfg: RenderConfig
                    ) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, pd.DataFrame]:
     """In memory (small inputs: tests, the contact sheet): index, crops, BEVs and quarantine of
-    ``targets`` (columns of ``targets_table``, any ``row`` / ``window`` values)."""
+    ``targets`` (columns of ``targets_table``, any ``row`` / ``window`` values); no scene rasters."""
     targets = targets.reset_index(drop=True)
     n, g = len(targets), cfg.grid
     crops = np.zeros((n, cfg.out_px, cfg.out_px, 3), np.uint8)
@@ -294,7 +335,9 @@ def render_targets(targets: pd.DataFrame, sensors: pd.DataFrame, calibrations: p
         cam_rows, lid_rows = col.add(r)
         crops[r.idx[cam_rows]] = r.crops[cam_rows]
         bev[r.idx[lid_rows]] = r.bev[lid_rows]
-    return col.index(), crops, bev, col.quarantine_frame()
+    index = col.index()
+    index["has_scene"] = False  # (no scene rasters here)
+    return index, crops, bev, col.quarantine_frame()
 
 
 def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: str | Path,
@@ -303,6 +346,11 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
     summary also stored in ``meta.json``."""
     windows_dir, interim_dir, raw_root, out_dir = map(Path, (windows_dir, interim_dir, raw_root, out_dir))
     tabs = {t: pd.read_parquet(interim_dir / f"{t}.parquet") for t in ("agents", "sensors", "calibrations")}
+    files = None
+    if cfg.scene_source == "map":  # before the long sensor pass: a broken map table fails at once
+        if cfg.map_version is None:
+            raise KeyError("params.yaml: render.scene.source map needs datasets.<dataset>.version (the nuScenes tables)")
+        files = scene.nuscenes_map_files(raw_root, cfg.map_version)
     for t in ("sensors", "calibrations"):
         missing = [c for c in getattr(schema, t.upper()) if c not in tabs[t].columns]
         if missing:
@@ -312,15 +360,26 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
     out_dir.mkdir(parents=True, exist_ok=True)
     crops = np.lib.format.open_memmap(out_dir / "crops.npy", "w+", np.uint8, (n, cfg.out_px, cfg.out_px, 3))
     bev = np.lib.format.open_memmap(out_dir / "bev.npy", "w+", np.float16, (n, c, g, g))
+    gs = cfg.scene_grid
+    scenes = np.lib.format.open_memmap(out_dir / "scene.npy", "w+", np.float16, (n, len(cfg.scene_channels), gs, gs))
     col = _Collector(targets)
     for r in _render_all(targets, tabs["sensors"], tabs["calibrations"], raw_root, cfg,
                          f"render {windows_dir.parent.name}", progress):
         cam_rows, lid_rows = col.add(r)
         crops[r.idx[cam_rows]] = r.crops[cam_rows]  # only rows with data: the rest stays sparse zeros
         bev[r.idx[lid_rows]] = r.bev[lid_rows]
+        if cfg.scene_source == "lidar":
+            scenes[r.idx[lid_rows]] = r.scene[lid_rows]
+    if files is not None:
+        raster, has, mq = scene.render_map_scenes(targets, pd.read_parquet(interim_dir / "sequences.parquet"), files,
+                                                  cfg.map_res_m, cfg.scene_size_m, cfg.scene_res_m)
+        scenes[:] = raster.astype(np.float16)
+        col.cols["has_scene"][:] = has
+        col.quarantine += mq
     crops.flush()
     bev.flush()
-    del crops, bev
+    scenes.flush()
+    del crops, bev, scenes
     index, q = col.index(), col.quarantine_frame()
     index.to_parquet(out_dir / "index.parquet", index=False)
     q.to_csv(out_dir / "quarantine.csv", index=False)
@@ -353,6 +412,10 @@ def _summary(index: pd.DataFrame, q: pd.DataFrame, ground: dict[str, int], cfg: 
         | {"ground": asdict(cfg.ground)},
         "grid": cfg.grid,
         "bev_channels": list(lidar.BEV_CHANNELS),
+        "scene_grid": cfg.scene_grid,
+        "scene_channels": list(cfg.scene_channels),
+        "scene_source": cfg.scene_source,
+        "scene_axes": scene.AXES,
         "bev_axes": "bev[n, c, row, col]: cell side bev_res_m; rows along the ego heading at the "
                     "sweep, row 0 = forward edge (+bev_size_m/2 ahead of the agent), col 0 = left edge; "
                     "the agent centre is the grid centre",
@@ -365,6 +428,7 @@ def _summary(index: pd.DataFrame, q: pd.DataFrame, ground: dict[str, int], cfg: 
         "has_lidar": int(index["has_lidar"].sum()),
         "in_view": int(index["in_view"].sum()),
         "in_view_with_camera": int((index["in_view"] & index["has_camera"]).sum()),
+        "has_scene": int(index["has_scene"].sum()),
         "quarantined_files": int(q["file"].nunique()) if len(q) else 0,
         "ground_fit": dict(sorted(ground.items())),
     }

@@ -52,16 +52,18 @@ class RunSpec:
     train: dict[str, Any] = field(default_factory=dict)  # overrides of params ``train``
 
 
-RUN_SECTIONS = ("runs", "visual_runs")  # params sections holding runs (visual_runs: the features stages)
+# params sections holding runs: visual_runs (camera / lidar) on visual_datasets and scene_runs (SoPhie's
+# scene raster) on every dataset train / evaluate with the render stage's features (dvc.yaml)
+RUN_SECTIONS = ("runs", "visual_runs", "scene_runs")
 
 
 def run_section(params: dict[str, Any], run: str) -> str:
-    """``runs`` or ``visual_runs``: the params section that defines run ``run``."""
+    """``runs``, ``visual_runs`` or ``scene_runs``: the params section that defines run ``run``."""
     for section in RUN_SECTIONS:
         if run in (params.get(section) or {}):
             return section
     known = sorted(r for section in RUN_SECTIONS for r in (params.get(section) or {}))
-    raise ValueError(f"params.yaml: run {run!r} not found in runs or visual_runs (known: {', '.join(known)})")
+    raise ValueError(f"params.yaml: run {run!r} not found in {' or '.join(RUN_SECTIONS)} (known: {', '.join(known)})")
 
 
 def run_spec(params: dict[str, Any], run: str) -> RunSpec:
@@ -87,13 +89,16 @@ def load_visual(spec: RunSpec, run: str, features_dir: str | Path | None) -> Vis
     if features_dir is None:
         raise ValueError(f"runs.{run}: visual {spec.visual!r} needs the render stage's features (--features DIR)")
     feats = VisualFeatures.load(features_dir, spec.visual)
-    if "lidar" in feats.modalities:
-        want = spec.model.get("bev_channels")
-        if want is None:  # taken from the data (and recorded in config.json's cfg)
-            spec.model = {**spec.model, "bev_channels": feats.bev_channels}
-        elif want != feats.bev_channels:
-            raise ValueError(f"{Path(features_dir) / 'bev.npy'}: {feats.bev_channels} BEV channels, "
-                             f"runs.{run}.model.bev_channels is {want}")
+    # raster channels the model is built for: taken from the data (and recorded in config.json's cfg)
+    for modality, field_name, file, have in (("lidar", "bev_channels", "bev.npy", feats.bev_channels),
+                                             ("scene", "scene_channels", "scene.npy", feats.scene_channels)):
+        if modality not in feats.modalities:
+            continue
+        want = spec.model.get(field_name)
+        if want is None:
+            spec.model = {**spec.model, field_name: have}
+        elif want != have:
+            raise ValueError(f"{Path(features_dir) / file}: {have} channels, runs.{run}.model.{field_name} is {want}")
     return feats
 
 
