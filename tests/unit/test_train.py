@@ -223,6 +223,7 @@ def repo(tmp_path_factory):
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["evaluate"]["batch_size"] = params["train"]["batch_size"] = 4
     params["runs"] = {r: params["runs"][r] for r in RUNS}  # the report reads every run of params
+    params["scene_runs"] = {}  # (SoPhie's scene runs need the render stage's features)
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     for ds, kw in DATASETS.items():
         w = straight_windows(n_windows=9, **kw)

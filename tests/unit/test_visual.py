@@ -223,21 +223,28 @@ def _script(name: str):
     return module
 
 
-def test_train_and_evaluate_scripts_with_features(data, monkeypatch):
+def scripts_in(root: Path, monkeypatch, section: str, run: str, spec: dict):
+    """The train / evaluate scripts, run in ``root`` with a 1-epoch params.yaml holding ``spec`` as
+    ``<section>.<run>`` and an MLflow store there."""
     import yaml
 
-    root, _, _ = data
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["train"].update(epochs=1, batch_size=4, windows_per_epoch=None, val_max_windows=None)
     params["evaluate"]["batch_size"] = 4
-    model = {k: v for k, v in VTINY.items() if k != "bev_channels"}  # null: taken from the data
-    params["visual_runs"] = {"vis": {"method": M, "pp": True, "pv": True, "visual": "camera+lidar", "model": model}}
+    params[section] = {run: spec}
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     (root / "dvc.yaml").write_text("stages: {}\n")
     monkeypatch.chdir(root)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root / 'mlflow.db'}")
+    return _script("train"), _script("evaluate")
+
+
+def test_train_and_evaluate_scripts_with_features(data, monkeypatch):
+    root, _, _ = data
+    model = {k: v for k, v in VTINY.items() if k != "bev_channels"}  # null: taken from the data
+    train, evaluate = scripts_in(root, monkeypatch, "visual_runs", "vis",
+                                 {"method": M, "pp": True, "pv": True, "visual": "camera+lidar", "model": model})
     data_args = ["--dataset=europvi", "--run=vis", "--windows=windows", "--splits=splits.parquet"]
-    train, evaluate = _script("train"), _script("evaluate")
     assert train.main([*data_args, "--out=models/vis"]) == 1  # no --features: one clear error
     assert train.main([*data_args, "--features=features", "--out=models/vis", "--checkpoints=ckpt"]) == 0
     config = json.loads((root / "models/vis/config.json").read_text())
@@ -253,22 +260,13 @@ def test_train_and_evaluate_scripts_with_features(data, monkeypatch):
 def test_train_and_evaluate_scripts_with_scene_features(data, monkeypatch):
     """A scene_runs entry (SoPhie with its scene raster): trained and evaluated by the same scripts
     with --features; the raster's channels come from the data; tagged visual=scene."""
-    import yaml
-
     root, _, _ = data
-    params = yaml.safe_load((REPO / "params.yaml").read_text())
-    params["train"].update(epochs=1, batch_size=4, windows_per_epoch=None, val_max_windows=None)
-    params["evaluate"]["batch_size"] = 4
     model = {"embedding_dim": 4, "encoder_h_dim": 8, "decoder_h_dim": 12, "mlp_dim": 8, "bottleneck_dim": 4,
              "pool_hidden_dim": 8, "disc_h_dim": 8, "best_k": 2, "n_slots": 4, "scene_px": G,
              "scene_cnn_channels": [4], "physical_attn_hidden": 4}
-    params["scene_runs"] = {"soph": {"method": "sophie", "pp": True, "pv": True, "visual": "scene", "model": model}}
-    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    (root / "dvc.yaml").write_text("stages: {}\n")
-    monkeypatch.chdir(root)
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root / 'mlflow.db'}")
+    train, evaluate = scripts_in(root, monkeypatch, "scene_runs", "soph",
+                                 {"method": "sophie", "pp": True, "pv": True, "visual": "scene", "model": model})
     data_args = ["--dataset=nuscenes", "--run=soph", "--windows=windows", "--splits=splits.parquet"]
-    train, evaluate = _script("train"), _script("evaluate")
     assert train.main([*data_args, "--features=features", "--out=models/soph", "--checkpoints=ckpt"]) == 0
     config = json.loads((root / "models/soph/config.json").read_text())
     assert config["cfg"]["scene_channels"] == CS and config["visual"] == "scene"

@@ -1,47 +1,63 @@
-"""Joint-beta-cVAE (the paper's method, Eq. 2-5 and appendix): a joint latent space over the
-agents of a window, factorised autoregressively over agents.
+"""Joint-beta-cVAE (the paper's method, Eq. 2-5 and appendix; the released code
+apratimbhattacharyya18/jbcvae): a joint latent space over the agents of a window, factorised
+autoregressively over agents.
 
 Per window with agents ordered 1..n (the ego first when ``pv``, then the others in window row
 order, i.e. by instance id as strings; the paper notes the factorisation is agnostic to the order):
 
 * x_i: the cVAE observation encoder (Linear(4 -> 32) + LSTM(128), class embedding; ``cvae.CVAE``);
-* s_i: social attention of agent i over all agents j != i of its window allowed by
+* h_i: the posterior LSTM(128) over agent i's observed VELOCITIES then its future velocities (the
+  released code feeds the observed acceleration then the future displacements there);
+* s_i: social attention of agent i over EVERY agent j != i of its window allowed by
   ``Predictor.interaction_mask`` (pp / pv), additive with 64 hidden units, keyed on x_i, x_j and
   the relative last observed position p_j - p_i (divided by ``pos_scale_m``); values x_j;
+* s^q_i: the same attention (its own weights) over every allowed agent's h_j: every agent's FUTURE
+  reaches every agent's posterior, as in the release's ``JointRecog.get_joint_feats``;
 * joint prior (Eq. 4) p(z_i | z_<i, X) = N(MLP([x_i, s_i, c^p_i])), with
   c^p_i = sum_{j<i} a^p_ij [x_j, z_j] an additive attention (64 hidden units, keyed as above) over
   the earlier allowed agents; MLP 416 -> 128 -> 64 (mean and log-variance of a 32-d latent);
-* joint posterior (Eq. 3) q(z_i | z_<i, X, Y) = N(MLP([h_i, s_i, c^q_i])) where h_i is the
-  posterior LSTM(128) over agent i's observed VELOCITIES then its future velocities (the released
-  code feeds the observed acceleration there; this follows the paper), and
-  c^q_i = sum_{j<i} a^q_ij [h_j, z_j] (its own attention, same keys); MLP 416 -> 128 -> 64;
-* decoder p(y_i | z_i, x_i): the cVAE decoder on [x_i, z_i] (the paper: conditioning on Z_<=i, X
-  is sufficient; here the other agents reach y_i only through z_i, which is how the joint latent
-  space carries the interactions);
-* loss (Eq. 5) = (sum_i NLL(y_i) over the loss agents' observed future steps
-  + beta * sum_i KL(q_i || p_i) over every agent of the window) / number of loss agents, the prior
-  evaluated on the posterior's z_<i (teacher forcing); beta = 0.1.  The ego's future is a training
-  target (``loss_classes`` includes ego) but never an input of ``sample``.
+* joint posterior (Eq. 3) q(z_i | z_<i, X, Y) = N(MLP([h_i, s^q_i, c^q_i])) with
+  c^q_i = sum_{j<i} a^q_ij [h_j, z_j] (its own attention, keyed on h_i, h_j and p_j - p_i);
+  MLP 416 -> 128 -> 64;
+* decoder p(y_i | z_i, x_i): the cVAE decoder on [x_i, z_i], a bivariate Gaussian per step over
+  the step's displacement (the paper: conditioning on Z_<=i, X is sufficient; here the other
+  agents reach y_i only through z_i, which is how the joint latent space carries the interactions).
 
-The attention weights depend only on X (encodings and positions), so they are computed once per
+Loss (Eq. 5 with the released ``main.py`` reduction; beta = 0.1)::
+
+    loss = mean_{(i,t) in S} -log N(d_it; mu_it, Sigma_it)
+           + beta * mean_{i in A} KL(q(z_i | z_<i, X, Y) || p(z_i | z_<i, X))
+
+S: the (agent, step) pairs of ``loss_classes`` agents (ego, ped, bike: the ego's future is a
+training target, never an input of ``sample``) whose step displacement d_it has both endpoints
+observed; A: every agent of the windows; z_<i from the posterior (teacher forcing for the prior).
+``sample``: z from the prior chain, each step's displacement drawn from its Gaussian and integrated
+(``cvae.CVAE``; ``sample_noise: false`` = the means).
+
+The attention weights depend only on the encodings and positions, so they are computed once per
 batch for all pairs; only the latent part of the context is filled in slot by slot (the loop runs
 over agent slots, vectorised over windows and samples).  Attention includes a learned "nobody" slot
 (see ``layers.AdditiveAttention``): the first agent of a window, or one with no allowed neighbour,
 gets a zero context.  With ``pp`` and ``pv`` false no information flows between agents and the
 model reduces to a cVAE with zero contexts.
 
-Departures: as in ``cvae`` (joint optimisation instead of the paper's alternating one, decoder
-mean per sample unless ``sample_noise``; lr decay per step through the training loop's hook).
+Departures (measured effects where known: docs/models.md): as in ``cvae`` (bounded sigma / rho,
+velocity inputs of the posterior encoder, class embedding per step, lr decay per step through the
+training loop's hook); the social attentions leave agent i out of its own softmax (the release
+attends over the window including i; h_i / x_i enter the MLPs directly) and have the "nobody"
+slot; the release's chain attention scores [enc_j, p_j - p_i] without a query term, ours add the
+query (x_i or h_i); the release masks agents by non-zero encodings, ours by P-P / P-V.
 
 Visual conditioning (Joint-beta-cVAE + {Camera, Lidar}; ``visual: camera | lidar | camera+lidar``):
 the target's camera crop (``Batch.camera``) and lidar BEV raster (``Batch.lidar``) each go
 through a small VGG-16-like CNN (``layers.SmallVGG``: ``cnn_channels`` blocks of
 ``cnn_convs_per_block`` 3x3 convs + ReLU and a 2x2 max-pool, one FC to ``visual_dim``; input
 resized to ``camera_px`` / ``bev_px``; far smaller than VGG-16 and trained from scratch so that
-CPU training is feasible).  The embeddings are concatenated to s_i, so both the prior and the
-posterior MLPs are conditioned on them.  Agents that are not targets or have no crop / BEV (mask
-false) get a learned "missing" embedding per modality (``layers.VisualEncoder``).  The decoder is
-not conditioned on them directly (the paper conditions the latent distributions).
+CPU training is feasible).  The embeddings are concatenated to s_i and s^q_i, so both the prior
+and the posterior MLPs are conditioned on them.  Agents that are not targets, have no crop / BEV,
+or are out of the camera's view (``in_view`` false: the stored crop is black) get a learned
+"missing" embedding per modality (``layers.VisualEncoder``).  The decoder is not conditioned on
+them directly (the paper conditions the latent distributions).
 """
 from __future__ import annotations
 
