@@ -11,7 +11,7 @@
   a negative draw is reflected (|s|, the agent keeps the noisy heading); heading noise is Gaussian
   with ``heading_sigma_rad``.  A standing agent's heading is atan2(0, 0) = 0 (+x of the world frame).
 
-Neither has trainable parameters: ``loss`` returns a zero total and the ADE of the deterministic
+Neither has trainable parameters (loss = 0): ``loss`` returns a zero total and the ADE of the deterministic
 prediction (``ade``) as a logged term, so the training loop runs uniformly.  Neither models
 interactions, so ``pp``/``pv`` change nothing for the targets (``pv=False`` still removes the ego
 rows from the inputs, as for every method).

@@ -90,7 +90,7 @@ class CVAEConfig:
 class TrajectoryDecoder(nn.Module):
     """LSTM(hidden) on a context repeated over the horizon -> per step a bivariate Gaussian over the
     step's DISPLACEMENT (metres per step), as the released Joint-beta-cVAE decoder; positions are
-    the last observed one plus the cumulative displacements (``integrate``)."""
+    the last observed one plus the cumulative displacements (``CVAE.positions``)."""
 
     def __init__(self, in_dim: int, hidden: int, vel_scale_mps: float, sigma_min_m: float, rho_max: float) -> None:
         super().__init__()
