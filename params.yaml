@@ -424,6 +424,16 @@ render:                         # camera crops + lidar BEVs of every prediction 
   bev_size_m: 5.0               # BEV side, centred at the target (paper: 5 m x 5 m)
   bev_res_m: 0.125              # BEV cell side (40 x 40 cells; 9.6 KB/target at 3 float16 channels)
   bev_max_height_m: 3.0         # returns higher above ground are left out (canopies, facades above)
+  scene:                        # SoPhie's physical-attention input (pvi.sensors.scene; docs/models.md): a
+                                # north-up top-view raster per target, wider than the 5 m BEV
+    size_m: 20.0                # side, centred at the target (the 5 m BEV holds a building / parked car
+                                #   for few targets: docs/models.md)
+    res_m: 0.625                # cell side (32 x 32 cells)
+    source:                     # per dataset: lidar = the sweep's non-ground returns (BEV channels);
+      europvi: lidar            #   map = the nuScenes location map's drivable area (1 channel)
+      nuscenes: map             #   (sweeps exist for 20 of the 850 simulated nuScenes scenes, maps for all)
+    map_res_m: 1.0              # metres per pixel of the nuScenes maps/*.png: the simulator's
+                                #   (simulate.nuscenes.nuscenes.map_resolution_m); real nuScenes: 0.1
   sensors:                      # names of the front camera / lidar in the normalised sensors table
     europvi: {camera: camera, lidar: lidar}
     nuscenes: {camera: CAM_FRONT, lidar: LIDAR_TOP}
@@ -454,7 +464,8 @@ models:
     heading_sigma_rad: 0.15    # heading noise (rad)
     min_speed_mps: 0.3         # below this speed the noise is absolute (m/s)
   cvae: &cvae                  # pvi.models.cvae (no interactions: pp/pv false)
-    beta: 1.0                  # KL weight: the plain ELBO
+    beta: 1.0                  # KL weight against the per-step MEAN NLL (released reduction): 1 = the paper's cVAE
+                               # (the exact ELBO in these units would be 1 / pred_len)
     loss_classes: [ped, bike]  # agents whose future NLL is trained
     latent_dim: 32             # z per agent (paper appendix)
     embed_dim: 32              # Linear(4 -> 32) input embedding of the encoders
@@ -463,9 +474,10 @@ models:
     mlp_hidden: 128            # prior / posterior MLP hidden units (-> 2 * latent_dim)
     vel_scale_mps: 2.0         # velocity scale of the encoder inputs and decoder outputs (m/s)
     acc_scale_mps2: 2.0        # acceleration scale of the encoder inputs (m/s^2)
-    sigma_min_m: 0.01          # lower bound of the decoder's position sigma (m)
+    sigma_min_m: 0.01          # lower bound of the decoder's per-step displacement sigma (m)
     rho_max: 0.95              # |rho| bound of the decoder's bivariate Gaussian
-    sample_noise: false        # sample: false = decoder mean per z; true = add its position noise
+    sample_noise: true         # sample: true = draw every step's displacement from the decoder's Gaussian
+                               # and integrate (the release); false = the integrated means per z
     lr_decay_per_step: 0.9999  # exponential lr decay per optimiser step (paper appendix)
   beta_cvae: &beta_cvae        # the same model with beta 0.1
     <<: *cvae
@@ -524,12 +536,17 @@ models:
     d_clip_norm: null          # discriminator clip (released: none)
     real_label_min: 0.7        # label smoothing: real targets ~ U(0.7, 1.2)
     real_label_max: 1.2
-  sophie: &sophie              # pvi.models.sophie: Social-GAN losses, social attention; visual none until the BEV exists
+  sophie: &sophie              # pvi.models.sophie: Social-GAN losses, social + physical attention (visual: scene)
     <<: *social_gan
     encoder_h_dim: 64          # SoPhie: hidden 64
     decoder_h_dim: 64
     disc_h_dim: 64
     n_slots: 64                # distance-ordered neighbour slots incl. self (public code MAX_PEDS)
+    scene_channels: null       # C of the render stage's scene.npy; null: taken from the data (recorded in config.json)
+    scene_px: 32               # scene rasters are resized to this input size (render.scene: 32 cells)
+    scene_cnn_channels: [16, 32]   # one VGG-like block (3x3 conv + ReLU, 2x2 max-pool) per entry: 8 x 8 cells
+    scene_convs_per_block: 1   # convs per block
+    physical_attn_hidden: 32   # hidden units of the additive attention over the cells
   joint_beta_cvae_visual: &joint_beta_cvae_visual   # Joint-beta-cVAE + {Camera, Lidar} (pvi.models.joint_cvae)
     <<: *joint_beta_cvae
     visual_dim: 32             # embedding per modality, concatenated to the prior / posterior inputs
@@ -550,14 +567,18 @@ runs:
   # pp = P-P only, pppv = P-P + P-V (paper Table 2); train: the paper's / released optimiser settings
   sgan_pp:     {method: social_gan, pp: true, pv: false, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
   sgan_pppv:   {method: social_gan, pp: true, pv: true, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
-  sophie_pp:   {method: sophie, pp: true, pv: false, visual: none, model: *sophie, train: {lr: 1.0e-3}}
-  sophie_pppv: {method: sophie, pp: true, pv: true, visual: none, model: *sophie, train: {lr: 1.0e-3}}
   tpp_pp:      {method: trajectron_pp, pp: true, pv: false, visual: none, model: *trajectron_pp, train: {lr: 1.0e-3}}
   tpp_pppv:    {method: trajectron_pp, pp: true, pv: true, visual: none, model: *trajectron_pp, train: {lr: 1.0e-3}}
   cvae:        {method: cvae, pp: false, pv: false, visual: none, model: *cvae, train: {lr: 1.0e-3}}
   beta_cvae:   {method: beta_cvae, pp: false, pv: false, visual: none, model: *beta_cvae, train: {lr: 1.0e-3}}
   jbcvae_pp:   {method: joint_beta_cvae, pp: true, pv: false, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
   jbcvae_pppv: {method: joint_beta_cvae, pp: true, pv: true, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
+
+# SoPhie (social + physical attention over the render stage's scene raster, render.scene): the
+# train_scene / evaluate_scene stages, on every dataset, with data/features/<dataset>.  Same fields as runs.
+scene_runs:
+  sophie_pp:   {method: sophie, pp: true, pv: false, visual: scene, model: *sophie, train: {lr: 1.0e-3}}
+  sophie_pppv: {method: sophie, pp: true, pv: true, visual: scene, model: *sophie, train: {lr: 1.0e-3}}
 
 # Runs with camera / lidar input: the train_visual / evaluate_visual stages, over visual_datasets
 # only (the sensors exist in full only for Euro-PVI).  They also read data/features/<dataset> (the
@@ -639,3 +660,12 @@ ethucy_experiment:
   n_samples: 20                # Best-of-20 ADE / FDE (the published tables)
   best_of: agent               # agent: per-agent minimum | scene: Social-GAN's scene-joint minimum
   frame_step_s: 0.4            # 2.5 Hz annotation: horizon = extract.ethucy.pred_len x this (4.8 s)
+  # Each method's published ETH/UCY settings where they differ from its Euro-PVI / nuScenes ones,
+  # merged into every run of the method (model: hyper-parameters; train: overrides of `train`).
+  method_settings:
+    trajectron_pp:             # StanfordASL/Trajectron-plus-plus experiments/pedestrians (process_data.py,
+                               # models/<scene>_attention_radius_3/config.json)
+      model: {ped_radius_m: 3.0}   # PEDESTRIAN-PEDESTRIAN attention radius (its nuScenes preprocessing: 10 m)
+      train: {lr: 1.0e-3}      # learning_rate 0.001 (its nuScenes int_ee config: 0.003)
+    # social_gan: none -- its released ETH/UCY models (SGAN-20VP-20) ARE the settings of models.social_gan;
+    # joint_beta_cvae / cvae / sophie: no published ETH/UCY settings of their own

@@ -1,47 +1,63 @@
-"""Joint-beta-cVAE (the paper's method, Eq. 2-5 and appendix): a joint latent space over the
-agents of a window, factorised autoregressively over agents.
+"""Joint-beta-cVAE (the paper's method, Eq. 2-5 and appendix; the released code
+apratimbhattacharyya18/jbcvae): a joint latent space over the agents of a window, factorised
+autoregressively over agents.
 
 Per window with agents ordered 1..n (the ego first when ``pv``, then the others in window row
 order, i.e. by instance id as strings; the paper notes the factorisation is agnostic to the order):
 
 * x_i: the cVAE observation encoder (Linear(4 -> 32) + LSTM(128), class embedding; ``cvae.CVAE``);
-* s_i: social attention of agent i over all agents j != i of its window allowed by
+* h_i: the posterior LSTM(128) over agent i's observed VELOCITIES then its future velocities (the
+  released code feeds the observed acceleration then the future displacements there);
+* s_i: social attention of agent i over EVERY agent j != i of its window allowed by
   ``Predictor.interaction_mask`` (pp / pv), additive with 64 hidden units, keyed on x_i, x_j and
   the relative last observed position p_j - p_i (divided by ``pos_scale_m``); values x_j;
+* s^q_i: the same attention (its own weights) over every allowed agent's h_j: every agent's FUTURE
+  reaches every agent's posterior, as in the release's ``JointRecog.get_joint_feats``;
 * joint prior (Eq. 4) p(z_i | z_<i, X) = N(MLP([x_i, s_i, c^p_i])), with
   c^p_i = sum_{j<i} a^p_ij [x_j, z_j] an additive attention (64 hidden units, keyed as above) over
   the earlier allowed agents; MLP 416 -> 128 -> 64 (mean and log-variance of a 32-d latent);
-* joint posterior (Eq. 3) q(z_i | z_<i, X, Y) = N(MLP([h_i, s_i, c^q_i])) where h_i is the
-  posterior LSTM(128) over agent i's observed VELOCITIES then its future velocities (the released
-  code feeds the observed acceleration there; this follows the paper), and
-  c^q_i = sum_{j<i} a^q_ij [h_j, z_j] (its own attention, same keys); MLP 416 -> 128 -> 64;
-* decoder p(y_i | z_i, x_i): the cVAE decoder on [x_i, z_i] (the paper: conditioning on Z_<=i, X
-  is sufficient; here the other agents reach y_i only through z_i, which is how the joint latent
-  space carries the interactions);
-* loss (Eq. 5) = (sum_i NLL(y_i) over the loss agents' observed future steps
-  + beta * sum_i KL(q_i || p_i) over every agent of the window) / number of loss agents, the prior
-  evaluated on the posterior's z_<i (teacher forcing); beta = 0.1.  The ego's future is a training
-  target (``loss_classes`` includes ego) but never an input of ``sample``.
+* joint posterior (Eq. 3) q(z_i | z_<i, X, Y) = N(MLP([h_i, s^q_i, c^q_i])) with
+  c^q_i = sum_{j<i} a^q_ij [h_j, z_j] (its own attention, keyed on h_i, h_j and p_j - p_i);
+  MLP 416 -> 128 -> 64;
+* decoder p(y_i | z_i, x_i): the cVAE decoder on [x_i, z_i], a bivariate Gaussian per step over
+  the step's displacement (the paper: conditioning on Z_<=i, X is sufficient; here the other
+  agents reach y_i only through z_i, which is how the joint latent space carries the interactions).
 
-The attention weights depend only on X (encodings and positions), so they are computed once per
+Loss (Eq. 5 with the released ``main.py`` reduction; beta = 0.1)::
+
+    loss = mean_{(i,t) in S} -log N(d_it; mu_it, Sigma_it)
+           + beta * mean_{i in A} KL(q(z_i | z_<i, X, Y) || p(z_i | z_<i, X))
+
+S: the (agent, step) pairs of ``loss_classes`` agents (ego, ped, bike: the ego's future is a
+training target, never an input of ``sample``) whose step displacement d_it has both endpoints
+observed; A: every agent of the windows; z_<i from the posterior (teacher forcing for the prior).
+``sample``: z from the prior chain, each step's displacement drawn from its Gaussian and integrated
+(``cvae.CVAE``; ``sample_noise: false`` = the means).
+
+The attention weights depend only on the encodings and positions, so they are computed once per
 batch for all pairs; only the latent part of the context is filled in slot by slot (the loop runs
 over agent slots, vectorised over windows and samples).  Attention includes a learned "nobody" slot
 (see ``layers.AdditiveAttention``): the first agent of a window, or one with no allowed neighbour,
 gets a zero context.  With ``pp`` and ``pv`` false no information flows between agents and the
 model reduces to a cVAE with zero contexts.
 
-Departures: as in ``cvae`` (joint optimisation instead of the paper's alternating one, decoder
-mean per sample unless ``sample_noise``; lr decay per step through the training loop's hook).
+Departures (measured effects where known: docs/models.md): as in ``cvae`` (bounded sigma / rho,
+velocity inputs of the posterior encoder, class embedding per step, lr decay per step through the
+training loop's hook); the social attentions leave agent i out of its own softmax (the release
+attends over the window including i; h_i / x_i enter the MLPs directly) and have the "nobody"
+slot; the release's chain attention scores [enc_j, p_j - p_i] without a query term, ours add the
+query (x_i or h_i); the release masks agents by non-zero encodings, ours by P-P / P-V.
 
 Visual conditioning (Joint-beta-cVAE + {Camera, Lidar}; ``visual: camera | lidar | camera+lidar``):
 the target's camera crop (``Batch.camera``) and lidar BEV raster (``Batch.lidar``) each go
 through a small VGG-16-like CNN (``layers.SmallVGG``: ``cnn_channels`` blocks of
 ``cnn_convs_per_block`` 3x3 convs + ReLU and a 2x2 max-pool, one FC to ``visual_dim``; input
 resized to ``camera_px`` / ``bev_px``; far smaller than VGG-16 and trained from scratch so that
-CPU training is feasible).  The embeddings are concatenated to s_i, so both the prior and the
-posterior MLPs are conditioned on them.  Agents that are not targets or have no crop / BEV (mask
-false) get a learned "missing" embedding per modality (``layers.VisualEncoder``).  The decoder is
-not conditioned on them directly (the paper conditions the latent distributions).
+CPU training is feasible).  The embeddings are concatenated to s_i and s^q_i, so both the prior
+and the posterior MLPs are conditioned on them.  Agents that are not targets, have no crop / BEV,
+or are out of the camera's view (``in_view`` false: the stored crop is black) get a learned
+"missing" embedding per modality (``layers.VisualEncoder``).  The decoder is not conditioned on
+them directly (the paper conditions the latent distributions).
 """
 from __future__ import annotations
 
@@ -86,13 +102,16 @@ class JointCVAEConfig(CVAEConfig):
 
 @dataclass
 class Scene:
-    """What the latent chain needs of a batch, per window slot (W windows, N slots)."""
+    """What the latent chains need of a batch, per window slot (W windows, N slots); X only."""
 
     pad: WindowPadding
     x: Tensor  # (W, N, H) observation encodings
-    own: Tensor  # (W, N, H + V) [social context s_i, visual features] shared by prior and posterior
+    rel: Tensor  # (W, N, N, 2) p_j - p_i at the last observed frame, / pos_scale_m
+    allowed: Tensor  # (W, N, N) bool: j may inform i (interaction_mask)
+    earlier: Tensor  # (W, N, N) bool: allowed and j < i (the autoregressive order)
+    visual: Tensor | None  # (W, N, V) visual features, or None
+    own: Tensor  # (W, N, H + V) the prior's [s_i, visual]: social attention over every allowed x_j
     w_prior: Tensor  # (W, N, N) prior attention weights over earlier agents (0 elsewhere)
-    w_post: Tensor  # (W, N, N) posterior attention weights over earlier agents
 
 
 class JointCVAE(CVAE):
@@ -100,7 +119,7 @@ class JointCVAE(CVAE):
 
     Config = JointCVAEConfig
     interacts: ClassVar[bool] = True
-    visual_kinds = VISUAL_KINDS
+    visual_kinds = tuple(k for k in VISUAL_KINDS if k != "scene")  # the paper's camera / lidar inputs
 
     def _build_latents(self) -> None:
         cfg: JointCVAEConfig = self.cfg
@@ -115,10 +134,11 @@ class JointCVAE(CVAE):
                              cfg.visual_dim)
             for m in self.modalities
         })
-        self.social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
-        self.prior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
-        self.posterior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)
-        in_dim = h + (h + self.visual_dim) + (h + lat)  # [x_i or h_i, s_i (+ visual), context over [h_j, z_j]]: 416
+        self.social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # prior: over every allowed x_j
+        self.posterior_social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # posterior: over every allowed h_j (futures)
+        self.prior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # prior chain over earlier [x_j, z_j]
+        self.posterior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # posterior chain over earlier [h_j, z_j]
+        in_dim = h + (h + self.visual_dim) + (h + lat)  # [x_i or h_i, s_i (+ visual), context over [x_j or h_j, z_j]]: 416
         self.prior = mlp([in_dim, cfg.mlp_hidden, 2 * lat])
         self.posterior = mlp([in_dim, cfg.mlp_hidden, 2 * lat])
 
@@ -144,15 +164,19 @@ class JointCVAE(CVAE):
         allowed = pad.pad_pairs(self.interaction_mask(batch))  # (W, N, N) j may inform i
         n = pad.n_slots
         earlier = allowed & torch.ones((n, n), dtype=torch.bool, device=batch.device).tril(-1)  # (W, N, N) j < i
-        own = [self.social(x, x, rel, allowed, x)]  # (W, N, H)
-        visual = self.visual_features(batch)
+        vis = self.visual_features(batch)
+        visual = None if vis is None else pad.pad(vis)  # (W, N, V)
+        return Scene(pad=pad, x=x, rel=rel, allowed=allowed, earlier=earlier, visual=visual,
+                     own=self._own(self.social, x, rel, allowed, visual),
+                     w_prior=self.prior_attn.weights(x, x, rel, earlier))
+
+    @staticmethod
+    def _own(attn: AdditiveAttention, enc: Tensor, rel: Tensor, allowed: Tensor, visual: Tensor | None) -> Tensor:
+        """(W, N, H [+ V]) [attention of each agent over EVERY allowed agent's encoding, visual features]."""
+        parts = [attn(enc, enc, rel, allowed, enc)]  # (W, N, H)
         if visual is not None:
-            own.append(pad.pad(visual))  # (W, N, V)
-        return Scene(
-            pad=pad, x=x, own=torch.cat(own, dim=-1),
-            w_prior=self.prior_attn.weights(x, x, rel, earlier),
-            w_post=self.posterior_attn.weights(x, x, rel, earlier),
-        )
+            parts.append(visual)  # (W, N, V)
+        return torch.cat(parts, dim=-1)
 
     @staticmethod
     def chain(head: nn.Module, own: Tensor, w: Tensor, h: Tensor, generator: torch.Generator | None
@@ -181,10 +205,25 @@ class JointCVAE(CVAE):
         return torch.stack(zs, 1), torch.stack(mus, 1), torch.stack(logvars, 1)
 
     # -- latents -------------------------------------------------------------------------------
+    def posterior_chain(self, batch: Batch, sc: Scene, generator: torch.Generator | None = None
+                        ) -> tuple[Tensor, Tensor, Tensor]:
+        """z, mu, logvar (W, N, L) of the joint posterior q(z_i | z_<i, X, Y) (Eq. 3): h_i reads agent
+        i's future; s^q_i attends over EVERY allowed agent's h_j (so every agent's future reaches
+        every agent's posterior, as in the release); the chain attends over the earlier [h_j, z_j]."""
+        own, w_post, h = self.posterior_inputs(batch, sc)
+        return self.chain(self.posterior, own, w_post, h, generator)
+
+    def posterior_inputs(self, batch: Batch, sc: Scene) -> tuple[Tensor, Tensor, Tensor]:
+        """The posterior chain's [h_i, s^q_i (+ visual)] (W, N, 2H [+ V]), its weights over the earlier
+        agents (W, N, N) and its values h (W, N, H)."""
+        h = sc.pad.pad(self.encode_posterior(batch))  # (W, N, H)
+        own = torch.cat([h, self._own(self.posterior_social, h, sc.rel, sc.allowed, sc.visual)], dim=-1)
+        w_post = self.posterior_attn.weights(h, h, sc.rel, sc.earlier)  # (W, N, N) keyed on the future-seeing encodings
+        return own, w_post, h
+
     def latents_train(self, batch: Batch, x_enc: Tensor) -> tuple[Tensor, Tensor]:
         sc = self.scene(batch, x_enc)
-        h = sc.pad.pad(self.encode_posterior(batch))  # (W, N, H)
-        z, mu_q, logvar_q = self.chain(self.posterior, torch.cat([h, sc.own], -1), sc.w_post, h, None)  # (W, N, L)
+        z, mu_q, logvar_q = self.posterior_chain(batch, sc)  # (W, N, L)
         mu_p, logvar_p = self.prior_given(sc, z)  # (W, N, L) each, on the posterior's z_<i
         kl = kl_diag_gaussian(mu_q, logvar_q, mu_p, logvar_p)  # (W, N)
         return sc.pad.unpad(z), sc.pad.unpad(kl)
