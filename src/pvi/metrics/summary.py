@@ -3,7 +3,8 @@
 Names (``<p>`` = prefix, the split; ``<h>`` = horizon in seconds, ``%g``; ``<N>`` = samples):
 
 * ``<p>/ade_<h>s_n<N>``, ``<p>/fde_<h>s_n<N>``: Best-of-N over the first N samples, mean over targets;
-* ``<p>/nll_<h>s``: KDE NLL over all samples given (the largest N);
+* ``<p>/nll_<h>s``: KDE NLL over all samples given (the evaluate stage draws ``evaluate.nll_n_samples``
+  for it, separately from the Best-of-N samples), mean over the targets that have one;
 * ``<p>/n_targets``: number of target agent rows (an agent present in several windows counts once
   per window, as in Trajectron++ and Social-GAN);
 * the same under ``<p>/<cls>/...`` for each target class (``ped``, ``bike``) and under
@@ -42,6 +43,86 @@ def approach_bins(closest_approach: np.ndarray, edges: Sequence[float]) -> list[
     return bins
 
 
+def _check(samples: np.ndarray, gt: np.ndarray, *, dt: float, n_samples: Sequence[int], horizons_s: Sequence[float],
+           best_of: str) -> list[int]:
+    """Validate the arguments; the horizons as steps."""
+    if best_of not in BEST_OF:
+        raise ValueError(f"best_of: unknown value {best_of!r} (known: {', '.join(BEST_OF)})")
+    n_have = samples.shape[0]
+    too_many = [n for n in n_samples if n > n_have or n < 1]
+    if too_many:
+        raise ValueError(f"n_samples {too_many} not in 1..{n_have} (the samples drawn)")
+    return horizon_steps(horizons_s, dt, np.shape(gt)[1])
+
+
+def per_target_errors(
+    samples: np.ndarray,
+    gt: np.ndarray,
+    window: np.ndarray,
+    *,
+    dt: float,
+    n_samples: Sequence[int],
+    horizons_s: Sequence[float],
+    best_of: str = "agent",
+) -> dict[str, np.ndarray]:
+    """Best-of-N ADE / FDE of each target: ``{"ade_<h>s_n<N>": (A,), "fde_<h>s_n<N>": (A,)}``.
+
+    samples (N, A, T, 2) and gt (A, T, 2) of the A target rows; window (A,) window index (for
+    ``best_of="scene"``: whole windows must be given together).  Best-of-N uses the first N samples.
+    """
+    steps = _check(samples, gt, dt=dt, n_samples=n_samples, horizons_s=horizons_s, best_of=best_of)
+    gt = np.asarray(gt, dtype=np.float64)
+    out: dict[str, np.ndarray] = {}
+    dist = distances(samples, gt)  # (N, A, T)
+    joint = np.asarray(window) if best_of == "scene" else None
+    for n in n_samples:
+        for h, k in zip(horizons_s, steps):
+            ade, fde = ade_fde(dist[:n], k)  # (n, A) each
+            out[f"ade_{h:g}s_n{n}"] = best_of_n(ade, joint)
+            out[f"fde_{h:g}s_n{n}"] = best_of_n(fde, joint)
+    return out
+
+
+def per_target_nll(samples: np.ndarray, gt: np.ndarray, *, dt: float, horizons_s: Sequence[float],
+                   log_pdf_min: float) -> dict[str, np.ndarray]:
+    """KDE NLL of each target over all the samples given: ``{"nll_<h>s": (A,)}``."""
+    gt = np.asarray(gt, dtype=np.float64)
+    steps = horizon_steps(horizons_s, dt, gt.shape[1])
+    logpdf = kde_log_density(samples, gt, log_pdf_min)  # (A, T)
+    return {f"nll_{h:g}s": kde_nll(logpdf, k) for h, k in zip(horizons_s, steps)}
+
+
+def aggregate(
+    per_agent: dict[str, np.ndarray],
+    cls: np.ndarray,
+    *,
+    prefix: str,
+    closest_approach: np.ndarray | None = None,
+    distance_bins_m: Sequence[float] | None = None,
+) -> dict[str, float]:
+    """Means over targets of every per-target metric, overall, per class and per closest-approach
+    bin (module docstring).  NaN entries (e.g. the KDE NLL of targets outside the NLL subset) are
+    left out of a mean; a metric with no finite value in a group is not reported for it."""
+    cls = np.asarray(cls)
+    n_agents = len(cls)
+    groups: list[tuple[str, np.ndarray]] = [("", np.ones(n_agents, dtype=bool))]
+    groups += [(f"{c}/", cls == CLASS_ID[c]) for c in TARGET_CLASSES]
+    if closest_approach is not None and distance_bins_m is not None:
+        groups += [(f"{label}/", mask) for label, mask in approach_bins(closest_approach, distance_bins_m)]
+    out: dict[str, float] = {}
+    for group, mask in groups:
+        count = int(mask.sum())
+        out[f"{prefix}/{group}n_targets"] = count
+        if count == 0 or group == "ca_unknown/":
+            continue
+        for name, values in per_agent.items():
+            v = np.asarray(values, dtype=np.float64)[mask]
+            finite = np.isfinite(v)
+            if finite.any():
+                out[f"{prefix}/{group}{name}"] = float(v[finite].mean())
+    return out
+
+
 def summarize(
     samples: np.ndarray,
     gt: np.ndarray,
@@ -57,48 +138,18 @@ def summarize(
     closest_approach: np.ndarray | None = None,
     distance_bins_m: Sequence[float] | None = None,
 ) -> dict[str, float]:
-    """Metrics of target agents.
+    """Metrics of target agents (``per_target_errors`` [+ ``per_target_nll`` over all samples] ->
+    ``aggregate``).
 
     samples (N, A, T, 2) and gt (A, T, 2) of the A target rows; cls (A,) class ids; window (A,)
     window index (for ``best_of="scene"``).  NLL is computed when ``log_pdf_min`` is given, the
     closest-approach breakdown when ``closest_approach`` (A,) and ``distance_bins_m`` are given.
     """
-    if best_of not in BEST_OF:
-        raise ValueError(f"best_of: unknown value {best_of!r} (known: {', '.join(BEST_OF)})")
-    n_have = samples.shape[0]
-    too_many = [n for n in n_samples if n > n_have or n < 1]
-    if too_many:
-        raise ValueError(f"n_samples {too_many} not in 1..{n_have} (the samples drawn)")
-    gt = np.asarray(gt, dtype=np.float64)
-    steps = horizon_steps(horizons_s, dt, gt.shape[1])
-    cls = np.asarray(cls)
-    n_agents = gt.shape[0]
-
-    groups: list[tuple[str, np.ndarray]] = [("", np.ones(n_agents, dtype=bool))]
-    groups += [(f"{c}/", cls == CLASS_ID[c]) for c in TARGET_CLASSES]
-    if closest_approach is not None and distance_bins_m is not None:
-        groups += [(f"{label}/", mask) for label, mask in approach_bins(closest_approach, distance_bins_m)]
-
-    per_agent: dict[str, np.ndarray] = {}  # metric name (without prefix/group) -> (A,)
-    if n_agents:
-        dist = distances(samples, gt)  # (N, A, T)
-        joint = np.asarray(window) if best_of == "scene" else None
-        for n in n_samples:
-            for h, k in zip(horizons_s, steps):
-                ade, fde = ade_fde(dist[:n], k)  # (n, A) each
-                per_agent[f"ade_{h:g}s_n{n}"] = best_of_n(ade, joint)
-                per_agent[f"fde_{h:g}s_n{n}"] = best_of_n(fde, joint)
+    _check(samples, gt, dt=dt, n_samples=n_samples, horizons_s=horizons_s, best_of=best_of)
+    per_agent: dict[str, np.ndarray] = {}
+    if np.shape(gt)[0]:
+        per_agent = per_target_errors(samples, gt, window, dt=dt, n_samples=n_samples, horizons_s=horizons_s,
+                                      best_of=best_of)
         if log_pdf_min is not None:
-            logpdf = kde_log_density(samples, gt, log_pdf_min)  # (A, T)
-            for h, k in zip(horizons_s, steps):
-                per_agent[f"nll_{h:g}s"] = kde_nll(logpdf, k)
-
-    out: dict[str, float] = {}
-    for group, mask in groups:
-        count = int(mask.sum())
-        out[f"{prefix}/{group}n_targets"] = count
-        if count == 0 or group == "ca_unknown/":
-            continue
-        for name, values in per_agent.items():
-            out[f"{prefix}/{group}{name}"] = float(values[mask].mean())
-    return out
+            per_agent.update(per_target_nll(samples, gt, dt=dt, horizons_s=horizons_s, log_pdf_min=log_pdf_min))
+    return aggregate(per_agent, cls, prefix=prefix, closest_approach=closest_approach, distance_bins_m=distance_bins_m)
