@@ -165,7 +165,6 @@ stages:
       - data/processed/${item.dataset}/windows
       - data/processed/${item.dataset}/splits.parquet
     params:
-      - seed
       - protocol
       - train
       - runs.${item.run}
@@ -198,6 +197,8 @@ stages:
     metrics:
       - reports/metrics/${item.dataset}/${item.run}.json:
           cache: false
+    outs:
+      - reports/metrics/${item.dataset}/${item.run}.targets.parquet   # per-target errors of every seed (the report's intervals)
 
 
   # Runs with camera / lidar input (params visual_runs) on visual_datasets only: the same scripts
@@ -223,7 +224,6 @@ stages:
       - data/processed/${item.dataset}/splits.parquet
       - data/features/${item.dataset}
     params:
-      - seed
       - protocol
       - train
       - visual_runs.${item.run}
@@ -259,6 +259,8 @@ stages:
     metrics:
       - reports/metrics/${item.dataset}/${item.run}.json:
           cache: false
+    outs:
+      - reports/metrics/${item.dataset}/${item.run}.targets.parquet   # per-target errors of every seed (the report's intervals)
 
   # ---- experiments (issue 5, section 2; README "Experiments") ----
   resample:            # Euro-PVI at the nuScenes frame rate (2 Hz)
@@ -333,7 +335,6 @@ stages:
       - src/pvi/metrics
       - data/processed/experiments/train-${item.train_set}
     params:
-      - seed
       - protocol
       - train
       - runs.${item.run}
@@ -368,33 +369,61 @@ stages:
     metrics:
       - reports/metrics/joint/${item.train_set}-${item.run}.json:
           cache: false
+    outs:
+      - reports/metrics/joint/${item.train_set}-${item.run}.targets.parquet
 
-  evaluate_transfer:   # nuScenes-trained runs on the Euro-PVI test split at 2 Hz
+  train_transfer:      # the like-with-like reference: trained on the Euro-PVI @ 2 Hz windows themselves
     foreach: ${transfer.runs}
     do:
       cmd: >-
-        python pipeline/evaluate.py --dataset nuscenes --run ${item} --model models/nuscenes/${item}
+        python pipeline/train.py --dataset europvi_2hz --run ${item}
         --windows data/processed/experiments/europvi_2hz/windows
         --splits data/processed/europvi/splits.parquet
-        --experiment transfer --eval-dataset europvi_2hz
-        --out reports/metrics/transfer/${item}.json
+        --out models/europvi_2hz/${item} --checkpoints checkpoints/europvi_2hz/${item}
       deps:
-        - pipeline/evaluate.py
-        - src/pvi/metrics
+        - pipeline/train.py
         - src/pvi/models
         - src/pvi/train
-        - models/nuscenes/${item}
+        - src/pvi/metrics
         - data/processed/experiments/europvi_2hz/windows
         - data/processed/europvi/splits.parquet
       params:
-        - seed
         - protocol
-        - evaluate
-        - transfer
+        - train
         - runs.${item}
-      metrics:
-        - reports/metrics/transfer/${item}.json:
-            cache: false
+      outs:
+        - models/europvi_2hz/${item}
+
+  evaluate_transfer:   # on the Euro-PVI test split at 2 Hz: trained on nuScenes, and (the reference) on Euro-PVI @ 2 Hz
+    matrix:
+      train_set: [nuscenes, europvi_2hz]
+      run: ${transfer.runs}
+    cmd: >-
+      python pipeline/evaluate.py --dataset ${item.train_set} --run ${item.run}
+      --model models/${item.train_set}/${item.run}
+      --windows data/processed/experiments/europvi_2hz/windows
+      --splits data/processed/europvi/splits.parquet
+      --experiment transfer --eval-dataset europvi_2hz
+      --out reports/metrics/transfer/${item.train_set}-${item.run}.json
+    deps:
+      - pipeline/evaluate.py
+      - src/pvi/metrics
+      - src/pvi/models
+      - src/pvi/train
+      - models/${item.train_set}/${item.run}
+      - data/processed/experiments/europvi_2hz/windows
+      - data/processed/europvi/splits.parquet
+    params:
+      - seed
+      - protocol
+      - evaluate
+      - transfer
+      - runs.${item.run}
+    metrics:
+      - reports/metrics/transfer/${item.train_set}-${item.run}.json:
+          cache: false
+    outs:
+      - reports/metrics/transfer/${item.train_set}-${item.run}.targets.parquet
 
   report:
     cmd: >-
@@ -405,7 +434,7 @@ stages:
       - pipeline/report.py
       - src/pvi/report
       - src/pvi/train/tracking.py
-      - src/pvi/train/evaluation.py   # load_model (qualitative figure)
+      - src/pvi/train/evaluation.py   # load_model (qualitative figure), the per-target parquet reader
       - src/pvi/models                # sampling the qualitative examples
       - src/pvi/data                  # Fig. 2 kinematics, windows (qualitative)
       - reports/metrics
@@ -418,10 +447,13 @@ stages:
       - datasets
       - seed
       - protocol
+      - train
       - runs
       - visual_runs
       - visual_datasets
       - evaluate
+      - transfer
+      - joint
       - report
     outs:
       - reports/tables:
@@ -436,7 +468,7 @@ stages:
 # `dvc plots show` (README, "Report"): data written by the report stage.
 plots:
   - reports/plots/training:
-      x: epoch
+      x: step
       y: [train_loss, select_metric]
       title: Training curves (train loss, selection val FDE) per run
   - error_vs_distance:

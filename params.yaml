@@ -519,8 +519,8 @@ models:
 # (pv: false removes the ego from the inputs); visual: none | camera | lidar | camera+lidar;
 # model: the method's hyper-parameters; train (optional): overrides of the `train` section.
 runs:
-  cv:         {method: cv, pp: false, pv: false, visual: none, model: *cv, train: {epochs: 0}}
-  cv_sampled: {method: cv_sampled, pp: false, pv: false, visual: none, model: *cv_sampled, train: {epochs: 0}}
+  cv:         {method: cv, pp: false, pv: false, visual: none, model: *cv, train: {max_steps: 0, seeds: [0]}}   # deterministic: one seed
+  cv_sampled: {method: cv_sampled, pp: false, pv: false, visual: none, model: *cv_sampled, train: {max_steps: 0}}
   # pp = P-P only, pppv = P-P + P-V (paper Table 2); train: the paper's / released optimiser settings
   sgan_pp:     {method: social_gan, pp: true, pv: false, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
   sgan_pppv:   {method: social_gan, pp: true, pv: true, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
@@ -542,21 +542,28 @@ visual_runs:
 
 train:
   device: cpu                  # cpu | cuda (an error when CUDA is asked and not available)
-  epochs: 10                   # 0: no optimisation, the initial weights are validated once
-  batch_size: 64               # windows per batch
+  # Budget (docs/results.md "Training budget"; bench/learning_curves.py measures where each run plateaus):
+  max_steps: 600               # optimiser steps at most (batches of batch_size windows); 0: no optimisation
+  val_every_steps: 50          # validate, select, checkpoint and test the plateau every this many steps (and at the last)
+  plateau_patience: 5          # P: stop once the last P validations improved the best selection metric ...
+  plateau_min_rel_improvement: 0.01   # ... by at most this fraction ("< 1 % better over the last 5"); patience null: never stop early
+  min_steps: 0                 # the plateau rule is not applied before this step
+  seeds: [0, 1, 2]             # one training per seed (one process, an MLflow run each, tag seed); tables: mean and spread
+  batch_size: 64               # windows per step
   lr: 1.0e-3                   # Adam
   grad_clip_norm: null         # max gradient L2 norm; null = no clipping
   val_n_samples: 20            # model selection: Best-of-N FDE at the last of val_horizons_s
-  val_horizons_s: [1.0, 2.0, 3.0]   # selection metrics logged per epoch (val/ade_1s_n20, ...)
-  # Budget (README "Training budget"; bench/train_throughput.py predicts the total from these):
-  windows_per_epoch: 1280      # an epoch = this many windows drawn from (seed, epoch); null: the whole split
+  val_horizons_s: [1.0, 2.0, 3.0]   # selection metrics logged per validation (val/ade_1s_n20, ...)
   val_max_windows: 256         # model selection on a fixed seeded subset of this many windows; null: all
-  patience: null               # stop after this many epochs without a better selection metric; null: never
 
 evaluate:
   n_samples: [20, 3]           # Best-of-N; max(n_samples) are drawn, smaller N use the first ones
   horizons_s: [1.0, 2.0, 3.0]  # seconds after the last observed frame
   best_of: agent               # agent: per-agent minimum | scene: Social-GAN's scene-joint minimum
+  # KDE NLL (docs/results.md "KDE NLL"): a sampling pass of its own, as Trajectron++ publishes it
+  nll_n_samples: 2000          # samples the KDE is fitted on per target and timestep (Trajectron++: 2000)
+  nll_max_windows: 200         # on a seeded subset of this many test windows (from `seed`, the same for every run); null: all
+  nll_batch_targets: 64        # targets per sampling batch of that pass (bounds memory: 2000 x 64 x 30 x 2 float64 = 61 MB)
   nll_log_pdf_min: -20.0       # KDE log-density clip (Trajectron++)
   distance_bins_m: [0, 5, 8, 12, 20, 30, 50]   # closest-approach bins of the error-vs-distance breakdown
   batch_size: 64               # windows per batch

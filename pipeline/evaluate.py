@@ -4,8 +4,10 @@
         --out reports/metrics/D/R.json
 
 Params: seed, protocol, evaluate, runs.R (or visual_runs.R, with --features DIR: the render stage's
-folder).  Writes the metrics JSON (DVC metrics) and logs an MLflow
-run <D>/<method>[+variant] (stage evaluate) with the metrics and the JSON as an artifact.
+folder).  Evaluates every seed of the model folder; writes the metrics JSON (DVC metrics: the mean
+over seeds, seed_std), the per-target parquet beside it (<out stem>.targets.parquet: one row per
+seed and test target) and logs one MLflow run <D>/<method>[+variant] per seed (stage evaluate,
+tag seed) with its metrics and the JSON as an artifact.
 
 Transfer / joint experiments (README "Experiments"): the model trained on D evaluated on another
 dataset's windows, e.g. the nuScenes model on Euro-PVI resampled to 2 Hz:

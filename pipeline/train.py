@@ -2,11 +2,14 @@
 
     python pipeline/train.py --dataset D --run R --windows DIR --splits FILE --out models/D/R
 
-Params: seed, protocol, train, runs.R (or visual_runs.R, with --features DIR: the render stage's
-folder).  Writes <out>/model.pt and <out>/config.json; logs an MLflow run <D>/<R> (stage train).
-A killed run resumes from <checkpoints>/checkpoint.pt (--checkpoints, default <out>; dvc.yaml
-passes checkpoints/<D>/<R>, a folder DVC does not delete) when run again with the same params and
-data; other params or data start afresh (the checkpoint's fingerprint).
+Params: protocol, train, runs.R (or visual_runs.R, with --features DIR: the render stage's
+folder).  Trains once per seed of train.seeds (in this process, one after the other): writes
+<out>/seed_<k>/model.pt and <out>/seed_<k>/config.json and logs one MLflow run <D>/<method> per
+seed (stage train, tag seed; metrics steps, wall_time_s, plateaued).  A killed run resumes from
+<checkpoints>/seed_<k>/checkpoint.pt (--checkpoints, default <out>; dvc.yaml passes
+checkpoints/<D>/<R>, a folder DVC does not delete) when run again with the same params and data
+(finished seeds are restored, not retrained); other params or data start afresh (the checkpoint's
+fingerprint).
 
 Several processes (CPU/gloo or one GPU each/nccl, pvi.train.distributed); the ``--`` is needed
 because torchrun would read ``--run`` as an abbreviation of its own ``--run-path``:
@@ -35,13 +38,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoints", help="folder of the resumable checkpoint (default: --out); under dvc repro a "
                                           "folder that is not a stage output, since DVC deletes outputs first")
     ap.add_argument("--features", help="the render stage's features folder (runs with visual input only)")
-    ap.add_argument("--stop-after-epochs", type=int, default=None,
-                    help="testing aid: stop (as if killed) after this many epochs, leaving the checkpoint")
+    ap.add_argument("--stop-after-steps", type=int, default=None,
+                    help="testing aid: stop (as if killed) at the first validation at or after this step, "
+                         "leaving the checkpoint")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         train_run(args.dataset, args.run, args.windows, args.splits, args.out, load_params(),
-                  stop_after=args.stop_after_epochs, checkpoint_dir=args.checkpoints, features_dir=args.features)
+                  stop_after=args.stop_after_steps, checkpoint_dir=args.checkpoints, features_dir=args.features)
     except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback
         log.error("%s", exc)
         return 1

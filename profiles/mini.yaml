@@ -14,7 +14,12 @@ simulate.nuscenes.sensors.lidar.azimuth_step_deg: 2.0
 # exercises every code path of those stages; the learned runs are covered in-domain).
 transfer.runs: [cv_sampled]
 joint.runs: [cv_sampled]
-train.epochs: 2                # every run trains, on a tiny budget
-train.windows_per_epoch: 32
+train.max_steps: 12            # every run trains, on a tiny budget, validated every 4 steps ...
+train.val_every_steps: 4
+train.plateau_patience: 1      # ... and stops at the second validation unless it is > 1 % better (the plateau path)
+train.batch_size: 16
+train.seeds: [0, 1]            # two seeds: the across-seeds path (mean, spread, intervals) in the same stages
 train.val_max_windows: 16
 train.val_n_samples: 5
+evaluate.nll_n_samples: 50     # the KDE NLL pass on a subset of the test windows
+evaluate.nll_max_windows: 8

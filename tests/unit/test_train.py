@@ -31,8 +31,8 @@ RUNS = ("cv", "cv_sampled")
 
 
 def _cfg(**kw) -> TrainConfig:
-    base = dict(device="cpu", epochs=4, batch_size=2, lr=0.05, grad_clip_norm=1.0, val_n_samples=5,
-                val_horizons_s=[1.0, 3.0])
+    base = dict(device="cpu", max_steps=4, batch_size=2, lr=0.05, grad_clip_norm=1.0, val_n_samples=5,
+                val_horizons_s=[1.0, 3.0], val_every_steps=1)
     return TrainConfig(**{**base, **kw})
 
 
@@ -86,12 +86,13 @@ def test_rng_state_round_trip_through_a_weights_only_file(tmp_path):
 
 
 # -- loop ---------------------------------------------------------------------------------------
-def test_cv_with_zero_epochs_validates_once_and_writes_the_model(tmp_path):
+def test_cv_with_zero_steps_validates_once_and_writes_the_model(tmp_path):
     train_w, val_w = _windows()
     model = build_model("cv", {}, False, False)
-    res = fit(model, train_w, val_w, _cfg(epochs=0), protocol="leak_free", select_split="val", seed=3,
+    res = fit(model, train_w, val_w, _cfg(max_steps=0), protocol="leak_free", select_split="val", seed=3,
               out_dir=tmp_path, fingerprint="fp")
-    assert res.finished and res.best_epoch == 0 and res.select_metric == "val/fde_3s_n5"
+    assert res.finished and res.best_step == 0 and res.select_metric == "val/fde_3s_n5"
+    assert res.steps_done == 0 and not res.plateaued
     assert [h["step"] for h in res.history] == [0]
     assert res.history[0]["val/fde_3s_n5"] == pytest.approx(0.0, abs=1e-5)
     assert res.history[0]["val/n_targets"] == int(val_w.is_target.sum())
@@ -103,7 +104,7 @@ def test_training_improves_and_selects_the_best_epoch(tmp_path):
     model, res = _fit(tmp_path)
     values = [h["val/fde_3s_n5"] for h in res.history]
     assert [h["step"] for h in res.history] == [1, 2, 3, 4]
-    assert res.best_value == min(values) and res.best_epoch == 1 + values.index(min(values))
+    assert res.best_value == min(values) and res.best_step == 1 + values.index(min(values))
     assert values[-1] < values[0]  # the gain moves towards 1
     assert set(res.history[0]) >= {"train/loss", "train/ade", "val/ade_1s_n5", "val/fde_1s_n5"}
     saved = torch.load(tmp_path / MODEL_FILE, weights_only=True)
@@ -113,10 +114,10 @@ def test_training_improves_and_selects_the_best_epoch(tmp_path):
 def test_killed_run_resumes_to_the_same_weights(tmp_path):
     full_model, full = _fit(tmp_path / "full")
     _, part = _fit(tmp_path / "resumed", stop_after=2)
-    assert not part.finished and part.epochs_done == 2
+    assert not part.finished and part.steps_done == 2
     assert (tmp_path / "resumed" / CHECKPOINT).exists() and not (tmp_path / "resumed" / MODEL_FILE).exists()
     ckpt = torch.load(tmp_path / "resumed" / CHECKPOINT, weights_only=True)
-    assert ckpt["epoch"] == 2 and ckpt["optimizer"] is not None and "rng" in ckpt
+    assert ckpt["step"] == 2 and ckpt["optimizer"] is not None and "rng" in ckpt
     resumed_model, resumed = _fit(tmp_path / "resumed")
     assert resumed.finished and resumed.history == full.history
     assert torch.equal(resumed_model.gain, full_model.gain)
@@ -136,9 +137,9 @@ def test_checkpoint_of_other_params_is_ignored(tmp_path):
 def test_empty_selection_split_keeps_the_last_weights(tmp_path, caplog):
     train_w, val_w = _windows()
     empty = val_w.select(np.zeros(0, dtype=np.int64))
-    res = fit(build_model("cv", {}, False, False), train_w, empty, _cfg(epochs=2), protocol="leak_free",
+    res = fit(build_model("cv", {}, False, False), train_w, empty, _cfg(max_steps=2), protocol="leak_free",
               select_split="val", seed=3, out_dir=tmp_path, fingerprint="fp")
-    assert res.finished and res.best_epoch == 2 and math.isnan(res.best_value)
+    assert res.finished and res.best_step == 2 and math.isnan(res.best_value)
     assert res.history[-1]["val/n_targets"] == 0
     assert "selection split 'val' has no target" in caplog.text
 
@@ -161,14 +162,18 @@ def test_read_splits_errors_name_file_and_field(tmp_path):
 
 
 def test_train_config_overrides_and_errors():
-    base = dict(device="cpu", epochs=100, batch_size=64, lr=1e-3, grad_clip_norm=None, val_n_samples=20,
-                val_horizons_s=[1.0, 2.0, 3.0])
-    cfg = resolve_train_config(base, {"epochs": 0})
-    assert cfg.epochs == 0 and cfg.lr == 1e-3 and cfg.grad_clip_norm is None
-    with pytest.raises(ValueError, match=r"train: unknown config field\(s\) \['epoch'\]"):
-        resolve_train_config(base, {"epoch": 0})
-    with pytest.raises(ValueError, match="train.epochs: expected an integer"):
-        resolve_train_config(base, {"epochs": 1.5})
+    base = dict(device="cpu", max_steps=100, batch_size=64, lr=1e-3, grad_clip_norm=None, val_n_samples=20,
+                val_horizons_s=[1.0, 2.0, 3.0], val_every_steps=10)
+    cfg = resolve_train_config(base, {"max_steps": 0})
+    assert cfg.max_steps == 0 and cfg.lr == 1e-3 and cfg.grad_clip_norm is None and cfg.seeds == [0]
+    with pytest.raises(ValueError, match=r"train: unknown config field\(s\) \['epochs'\]"):
+        resolve_train_config(base, {"epochs": 0})
+    with pytest.raises(ValueError, match="train.max_steps: expected an integer"):
+        resolve_train_config(base, {"max_steps": 1.5})
+    with pytest.raises(ValueError, match="train.val_every_steps: must be >= 1"):
+        resolve_train_config(base, {"val_every_steps": 0})
+    with pytest.raises(ValueError, match="train.seeds: expected a non-empty list of distinct integers"):
+        resolve_train_config(base, {"seeds": [1, 1]})
 
 
 # -- tracking helpers ---------------------------------------------------------------------------

@@ -1,38 +1,43 @@
-"""The training loop: epochs, model selection, checkpoints and resume.
+"""The training loop: a step budget, validation every k steps, the plateau rule, checkpoints, resume.
 
-* Each epoch visits the training windows in an order drawn from ``(seed, epoch)`` only, and
+* Budget (params ``train``; DESIGN.md "What makes a number trustworthy"): at most ``max_steps``
+  optimiser steps of ``batch_size`` windows.  Step ``s`` trains on batch ``s mod B`` of the
+  permutation of the training windows drawn from ``(seed, s div B)`` (B = floor(windows /
+  batch_size) full batches per pass over the data; the last partial batch of a pass is left out,
+  a different one every pass), so the data a step sees depends only on (seed, step) -- never on
+  how many steps ran before in this process (a resumed run sees the same batches).  Each step
   optimises ``model.loss(batch)["loss"]`` with Adam (skipped for models without trainable
-  parameters: their loss terms are still computed and logged).  Logged per epoch: the mean over
-  batches of every loss term (``train/<term>``) and the selection split's Best-of-N ADE/FDE at
-  ``val_horizons_s`` (``val/fde_3s_n20``; ``test/...`` under the ``paper`` protocol).
-* Model selection: the epoch with the lowest Best-of-``val_n_samples`` FDE at the last of
-  ``val_horizons_s`` on the validation split (``leak_free``) or the test split (``paper``, as the
-  official code did).  With 0 epochs the initial weights are validated once (step 0) and kept.
-  If the selection split has no target, the last epoch is kept (with a warning).
-* After every epoch a checkpoint (weights, optimizer, RNG states, epoch, best state, history,
-  the caller's ``extra``) is written atomically to ``<checkpoint_dir>/checkpoint.pt`` (default the
-  output folder; ``pipeline/train.py`` puts it outside the DVC output); a later call with the
-  same ``fingerprint`` resumes from it and ends with the same weights as an uninterrupted run
-  (the data order depends only on (seed, epoch); validation forks the RNG).  A checkpoint with
-  another fingerprint is ignored (started afresh, with a warning).  When training finishes the
-  selected weights are written to ``<out>/model.pt`` (a plain state_dict) and the checkpoint is
-  removed, so the output folder holds only deterministic files.
-* Budget (``train.windows_per_epoch``, ``train.val_max_windows``, ``train.patience``): an epoch
-  may visit only the first ``windows_per_epoch`` windows of its (seed, epoch) permutation (a
-  different seeded subsample each epoch, so a resumed run sees the same ones); model selection
-  may validate on a fixed seeded subset of ``val_max_windows`` selection windows (drawn once from
-  ``seed``); training stops early when the selection metric has not improved for ``patience``
-  epochs (decided from the checkpointed best epoch, so a resumed run stops at the same epoch).
-  None for any of them: the whole split / every epoch.
+  parameters: their loss terms are still computed and logged).
+* Validation every ``val_every_steps`` steps and at the last step: Best-of-``val_n_samples`` ADE /
+  FDE at ``val_horizons_s`` on the selection split (``val/fde_3s_n20``; ``test/...`` under the
+  ``paper`` protocol, as the official code did), restricted to a fixed seeded subset of
+  ``val_max_windows`` windows (drawn once from ``seed``), sampled with the same seed at every
+  validation (common random numbers: two validations differ by the weights only).  Logged at the
+  step: every validation metric and the mean over the interval's steps of every loss term
+  (``train/<term>``).  With ``max_steps`` 0 the initial weights are validated once (step 0) and kept.
+* Model selection: the weights of the validation with the lowest FDE at the last of
+  ``val_horizons_s`` (if the selection split has no target, the latest weights, with a warning).
+* Plateau (``plateau_patience`` P, ``plateau_min_rel_improvement`` r): with b_k the best selection
+  metric over validations 1..k, training stops at validation k once k > P, the step is at least
+  ``min_steps`` and b_{k-P} - b_k <= r * |b_{k-P}|: the last P validations improved the best by at
+  most r (relative), e.g. "less than 1 % better over the last 5 validations".  ``plateaued`` records
+  whether the rule held when training ended (False: the step budget ran out first).  P None: never.
+* After every validation a checkpoint (weights, optimizer, RNG states, step, best state, history,
+  wall time so far, the caller's ``extra``) is written atomically to ``<checkpoint_dir>/checkpoint.pt``
+  (default the output folder; ``pipeline/train.py`` puts it outside the DVC output); a later call
+  with the same ``fingerprint`` resumes from it and ends with the same weights as an uninterrupted
+  run (the data depends only on (seed, step); validation forks the RNG); one with another
+  fingerprint is ignored (started afresh, with a warning).  When training finishes the selected
+  weights are written to ``<out>/model.pt`` (a plain state_dict) and the checkpoint is removed, so
+  the output folder holds only deterministic files.
 * Training hook (for methods whose step is not "one loss, one optimiser", e.g. the GANs' separate
   discriminator updates): a model that defines ``training_step(batch, optimizers, step) -> dict of
   terms`` also defines ``configure_optimizers(cfg: TrainConfig) -> dict[str, Optimizer]``; the loop
   then builds the optimisers with the latter, calls the former once per batch instead of its own
   zero_grad/backward/clip/step (the model does all of that itself, ``train.grad_clip_norm``
   included), logs the returned terms like loss terms, and checkpoints every optimiser.  ``step``
-  is the global batch index ``epoch * batches_per_epoch + i`` (the same after a resume), so
-  per-step schedules can be computed from it without extra state.  Models without the hook train
-  exactly as before.
+  is the global step index (0-based, the same after a resume), so per-step schedules can be
+  computed from it without extra state.  Models without the hook train as before.
 * Multi-process training (``torchrun --nproc_per_node=K pipeline/train.py ...``, the process group
   set up by ``pvi.train.distributed.process_group``, gloo on cpu, nccl on cuda): each rank trains on
   a disjoint part of every global batch of ``train.batch_size`` windows, models without the hook
@@ -40,8 +45,8 @@
   their gradients all-reduced just before each optimiser step (``GradSync``); rank losses are
   weighted by their share of the batch's target agents so K processes end with the weights of one
   process (tests/unit/test_ddp.py).  Rank 0 validates and broadcasts its metrics (same selection
-  on every rank) and alone writes checkpoints and ``model.pt``.  Details and departures:
-  ``pvi.train.distributed``.  Without a process group nothing of this runs.
+  and plateau decision on every rank) and alone writes checkpoints and ``model.pt``.  Details and
+  departures: ``pvi.train.distributed``.  Without a process group nothing of this runs.
 """
 from __future__ import annotations
 
@@ -49,6 +54,7 @@ import copy
 import logging
 import math
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -59,7 +65,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from pvi.data.windows import Windows
 from pvi.metrics import summarize
-from pvi.models.base import Predictor, config_from_dict, iter_batches, sample_targets
+from pvi.models.base import Batch, Predictor, config_from_dict, sample_targets
 from pvi.train.distributed import (
     GradSync, LossModule, World, all_reduce_sums, barrier, broadcast_from_main, check_shardable, shard_weight, world,
 )
@@ -81,19 +87,33 @@ class TrainConfig:
     """params ``train`` merged with ``runs.<run>.train``."""
 
     device: str  # cpu | cuda
-    epochs: int  # 0: no optimisation, one validation pass
-    batch_size: int  # windows per batch
+    max_steps: int  # optimiser steps at most; 0: no optimisation, the initial weights are validated once
+    batch_size: int  # windows per step
     lr: float  # Adam learning rate
     grad_clip_norm: float | None  # max L2 norm of the gradients, None: no clipping
     val_n_samples: int  # Best-of-N used for model selection
     val_horizons_s: list[float]  # horizons of the logged selection metrics; selection uses the last
-    windows_per_epoch: int | None = None  # an epoch visits this many windows drawn from (seed, epoch); None: all
+    val_every_steps: int  # validate (select, checkpoint, test the plateau) every this many steps and at the last
     val_max_windows: int | None = None  # selection on a fixed seeded subset of this many windows; None: all
-    patience: int | None = None  # stop after this many epochs without a better selection metric; None: never
+    plateau_patience: int | None = None  # P: stop when the last P validations improved the best by <= r; None: never
+    plateau_min_rel_improvement: float = 0.0  # r: relative improvement of the best that still counts as progress
+    min_steps: int = 0  # the plateau rule is not applied before this step
+    seeds: list[int] = field(default_factory=lambda: [0])  # one training per seed (pvi.train.runs)
 
 
 def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
-    return config_from_dict(TrainConfig, {**train, **(overrides or {})}, owner="train")
+    cfg = config_from_dict(TrainConfig, {**train, **(overrides or {})}, owner="train")
+    for name in ("max_steps", "min_steps"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"train.{name}: must be >= 0, got {getattr(cfg, name)}")
+    for name in ("batch_size", "val_every_steps"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"train.{name}: must be >= 1, got {getattr(cfg, name)}")
+    if cfg.plateau_patience is not None and cfg.plateau_patience < 1:
+        raise ValueError(f"train.plateau_patience: must be >= 1 or null, got {cfg.plateau_patience}")
+    if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds):
+        raise ValueError(f"train.seeds: expected a non-empty list of distinct integers, got {cfg.seeds}")
+    return cfg
 
 
 def resolve_device(name: str, owner: str) -> torch.device:
@@ -106,23 +126,44 @@ def resolve_device(name: str, owner: str) -> torch.device:
 @dataclass
 class FitResult:
     finished: bool  # False when stopped by ``stop_after`` (a simulated kill)
-    epochs_done: int
-    best_epoch: int  # 0 = the initial weights
+    steps_done: int  # optimiser steps taken
+    best_step: int  # the step of the kept weights (0 = the initial weights)
     best_value: float  # the selection metric of the kept weights (NaN without selection targets)
     select_metric: str
-    history: list[dict[str, float]] = field(default_factory=list)  # logged metrics, one dict per step
+    plateaued: bool  # the plateau rule held when training ended (False: the step budget ran out)
+    wall_time_s: float  # training + validation time, summed over resumes
+    history: list[dict[str, float]] = field(default_factory=list)  # logged metrics, one dict per validation
 
 
 def selection_metric(split: str, cfg: TrainConfig) -> str:
     return f"{split}/fde_{cfg.val_horizons_s[-1]:g}s_n{cfg.val_n_samples}"
 
 
-def validate(model: Predictor, w: Windows, cfg: TrainConfig, *, protocol: str, split: str, seed: int, step: int,
+def plateau_reached(values: list[float], patience: int | None, min_rel: float) -> bool:
+    """The plateau rule (module docstring) on the selection metric of validations 1..k."""
+    if patience is None or len(values) <= patience or not all(math.isfinite(v) for v in values):
+        return False
+    best = np.minimum.accumulate(np.asarray(values, dtype=np.float64))  # (k,) best so far
+    before, now = best[-1 - patience], best[-1]
+    return bool(before - now <= min_rel * abs(before))
+
+
+def validation_steps(cfg: TrainConfig) -> list[int]:
+    """The steps after which training validates: every ``val_every_steps`` and the last (0 alone
+    when ``max_steps`` is 0)."""
+    if cfg.max_steps == 0:
+        return [0]
+    steps = list(range(cfg.val_every_steps, cfg.max_steps + 1, cfg.val_every_steps))
+    return steps if steps and steps[-1] == cfg.max_steps else steps + [cfg.max_steps]
+
+
+def validate(model: Predictor, w: Windows, cfg: TrainConfig, *, protocol: str, split: str, seed: int,
              visual: Any = None) -> dict[str, float]:
-    """Best-of-N ADE/FDE (and counts) of ``w``'s targets, sampled with a seed of (seed, step)."""
+    """Best-of-N ADE/FDE (and counts) of ``w``'s targets, sampled with the same seed of ``seed`` at
+    every validation."""
     device = resolve_device(cfg.device, "train.device")
     samples = sample_targets(
-        model, w, protocol, cfg.val_n_samples, cfg.batch_size, derive_seed(seed, PURPOSE_VALIDATE, step), device,
+        model, w, protocol, cfg.val_n_samples, cfg.batch_size, derive_seed(seed, PURPOSE_VALIDATE), device,
         desc=f"validate ({split})", visual=visual,
     )  # (N, T, pred_len, 2)
     tgt = w.is_target
@@ -182,18 +223,29 @@ def _load_optimizer_state(opt: Optimizers | None, state: Any) -> None:
         opt.load_state_dict(state)
 
 
-def windows_per_epoch(w: Windows, cfg: TrainConfig) -> int:
-    """How many training windows one epoch visits (``train.windows_per_epoch`` capped by the split)."""
-    return w.n_windows if cfg.windows_per_epoch is None else min(w.n_windows, cfg.windows_per_epoch)
+def windows_per_step(n_windows: int, cfg: TrainConfig) -> int:
+    """Windows of one step's (global) batch: ``train.batch_size`` capped by the split."""
+    return min(n_windows, cfg.batch_size)
 
 
-def batches_per_epoch(w: Windows, cfg: TrainConfig) -> int:
-    return math.ceil(windows_per_epoch(w, cfg) / cfg.batch_size)
+def batches_per_pass(n_windows: int, cfg: TrainConfig) -> int:
+    """Full batches per pass over the training windows (the partial last one is left out)."""
+    per = windows_per_step(n_windows, cfg)
+    return n_windows // per if per else 0
+
+
+def step_windows(n_windows: int, cfg: TrainConfig, seed: int, step: int) -> np.ndarray:
+    """The window ids of step ``step``'s batch (module docstring): batch ``step mod B`` of the
+    permutation drawn from ``(seed, step div B)``."""
+    per, b = windows_per_step(n_windows, cfg), batches_per_pass(n_windows, cfg)
+    order = np.random.default_rng((seed, step // b)).permutation(n_windows)
+    i = step % b
+    return order[i * per:(i + 1) * per]
 
 
 def selection_subset(w: Windows, cfg: TrainConfig, seed: int) -> np.ndarray | None:
     """The sorted window ids model selection validates on (``train.val_max_windows`` drawn once
-    from ``seed``: the same every epoch and after a resume), None for all windows."""
+    from ``seed``: the same at every validation and after a resume), None for all windows."""
     if cfg.val_max_windows is None or cfg.val_max_windows >= w.n_windows:
         return None
     rng = np.random.default_rng(derive_seed(seed, PURPOSE_VAL_SUBSET))
@@ -202,36 +254,33 @@ def selection_subset(w: Windows, cfg: TrainConfig, seed: int) -> np.ndarray | No
 
 @dataclass
 class _Distributed:
-    """What ``train_epoch`` needs to train one rank of a process group (``pvi.train.distributed``)."""
+    """What ``train_steps`` needs to train one rank of a process group (``pvi.train.distributed``)."""
 
     world: World
     loss_module: torch.nn.Module | None  # the DDP-wrapped ``LossModule`` (models without the hook)
     grad_sync: GradSync | None  # hook models: the optimisers' gradient sync
 
 
-def train_epoch(model: Predictor, opt: Optimizers | None, w: Windows, cfg: TrainConfig, *,
-                protocol: str, seed: int, epoch: int, ddp: _Distributed | None = None, visual: Any = None) -> dict[str, float]:
-    """One pass over ``w``; returns the mean over batches of each loss term as ``train/<term>``
+def train_steps(model: Predictor, opt: Optimizers | None, w: Windows, cfg: TrainConfig, *, protocol: str, seed: int,
+                first: int, last: int, ddp: _Distributed | None = None, visual: Any = None) -> dict[str, float]:
+    """Steps ``first .. last - 1``; returns the mean over them of each loss term as ``train/<term>``
     (under ``ddp``: this rank's shard of every batch, terms combined over the ranks)."""
     device = resolve_device(cfg.device, "train.device")
     model.train()
     sums: dict[str, float] = {}
-    n_batches = 0
-    shard = None if ddp is None else (ddp.world.rank, ddp.world.world_size)
-    batches = iter_batches(w, protocol, cfg.batch_size, shuffle=True, seed=(seed, epoch),
-                           desc=f"epoch {epoch + 1}/{cfg.epochs}", shard=shard,
-                           max_windows=windows_per_epoch(w, cfg), visual=visual)
     hook = getattr(model, "training_step", None)
-    step0 = epoch * batches_per_epoch(w, cfg)
-    for i, batch in enumerate(batches):
-        batch = batch.to(device)
+    for step in range(first, last):
+        ids = step_windows(w.n_windows, cfg, seed, step)
+        if ddp is not None:
+            ids = np.array_split(ids, ddp.world.world_size)[ddp.world.rank]
+        batch = Batch.from_windows(w, protocol, ids, visual=visual).to(device)
         weight = 1.0  # this rank's share of the global batch
         if ddp is not None:
             weight = shard_weight(int(batch.is_target.sum()), device)
             if ddp.grad_sync is not None:
                 ddp.grad_sync.scale = weight * ddp.world.world_size
         if hook is not None:
-            terms = hook(batch, opt, step0 + i)
+            terms = hook(batch, opt, step)
         elif ddp is not None and ddp.loss_module is not None:
             terms = ddp.loss_module(batch)
         else:
@@ -245,10 +294,9 @@ def train_epoch(model: Predictor, opt: Optimizers | None, w: Windows, cfg: Train
             opt.step()
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + (float(v.detach()) if ddp is None else float(v.detach()) * weight)
-        n_batches += 1
     if ddp is not None:
         sums = all_reduce_sums(sums, device)
-    return {f"train/{k}": v / max(n_batches, 1) for k, v in sorted(sums.items())}
+    return {f"train/{k}": v / max(last - first, 1) for k, v in sorted(sums.items())}
 
 
 def _setup_distributed(model: Predictor, opt: Optimizers | None, train_w: Windows, cfg: TrainConfig) -> _Distributed | None:
@@ -256,7 +304,7 @@ def _setup_distributed(model: Predictor, opt: Optimizers | None, train_w: Window
     wd = world()
     if wd.world_size == 1:
         return None
-    check_shardable(windows_per_epoch(train_w, cfg), cfg.batch_size, wd.world_size)
+    check_shardable(windows_per_step(train_w.n_windows, cfg), cfg.batch_size, wd.world_size)
     if opt is None:  # nothing to synchronise (e.g. the CV baselines)
         return _Distributed(wd, None, None)
     if hasattr(model, "training_step"):
@@ -283,14 +331,18 @@ def fit(
     stop_after: int | None = None,
     checkpoint_dir: str | Path | None = None,
     visual: Any = None,
+    keep_checkpoint: bool = False,
 ) -> FitResult:
     """Train ``model`` (seeded and built by the caller), select, write ``<out_dir>/model.pt``.
 
-    ``stop_after=k`` stops after epoch k without finishing (as if killed): the checkpoint stays and
-    a later call resumes.  ``extra`` (JSON-able) is stored in the checkpoint (e.g. the MLflow run id).
-    ``checkpoint_dir`` (default ``out_dir``) holds ``checkpoint.pt``; under ``dvc repro`` it must
-    be a folder DVC does not delete before the stage runs (``pipeline/train.py --checkpoints``).
-    ``visual``: the run's ``pvi.data.features.VisualFeatures`` (None for visual none).
+    ``stop_after=k`` stops at the first validation at or after step k without finishing (as if
+    killed): the checkpoint stays and a later call resumes.  ``extra`` (JSON-able) is stored in the
+    checkpoint (e.g. the MLflow run id).  ``checkpoint_dir`` (default ``out_dir``) holds
+    ``checkpoint.pt``; under ``dvc repro`` it must be a folder DVC does not delete before the stage
+    runs (``pipeline/train.py --checkpoints``).  ``visual``: the run's
+    ``pvi.data.features.VisualFeatures`` (None for visual none).  ``keep_checkpoint``: leave the
+    final checkpoint (it then holds the finished state: a later call with the same fingerprint only
+    rewrites ``model.pt`` from it, without training) for the caller to remove.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -301,6 +353,8 @@ def fit(
     opt = make_optimizers(model, cfg)
     metric = selection_metric(select_split, cfg)
     log_fn = log_fn or (lambda metrics, step: None)
+    if cfg.max_steps > 0 and batches_per_pass(train_w.n_windows, cfg) == 0:
+        raise ValueError(f"train: no training window to take {cfg.max_steps} steps on")
 
     ckpt_path = ckpt_dir / CHECKPOINT
     subset = selection_subset(select_w, cfg, seed)
@@ -312,15 +366,17 @@ def fit(
         model.load_state_dict(ckpt["model"])
         _load_optimizer_state(opt, ckpt["optimizer"])
         set_rng_state(ckpt["rng"])
-        start, best, history = int(ckpt["epoch"]), ckpt["best"], list(ckpt["history"])
-        log.info("%s: resuming after epoch %d of %d", ckpt_path, start, cfg.epochs)
+        done, best, history = int(ckpt["step"]), ckpt["best"], list(ckpt["history"])
+        elapsed = float(ckpt["wall_time_s"])
+        log.info("%s: resuming after step %d of %d", ckpt_path, done, cfg.max_steps)
     else:
-        start, best, history = 0, None, []
+        done, best, history, elapsed = 0, None, [], 0.0
     ddp = _setup_distributed(model, opt, train_w, cfg)
     main = ddp is None or ddp.world.is_main
+    t0 = time.perf_counter()
 
-    def validate_all(step: int) -> dict[str, float]:  # under DDP: rank 0's metrics on every rank
-        metrics = (validate(model, select_w, cfg, protocol=protocol, split=select_split, seed=seed, step=step, visual=visual)
+    def validate_all() -> dict[str, float]:  # under DDP: rank 0's metrics on every rank
+        metrics = (validate(model, select_w, cfg, protocol=protocol, split=select_split, seed=seed, visual=visual)
                    if main else None)
         return metrics if ddp is None else broadcast_from_main(metrics)
 
@@ -334,41 +390,51 @@ def fit(
         if not math.isfinite(value):
             log.warning("selection split %r has no target: keeping the latest weights (step %d)", select_split, step)
         if best is None or not math.isfinite(value) or value < best["value"]:
-            best = {"epoch": step, "value": value, "state": copy.deepcopy(model.state_dict())}
+            best = {"step": step, "value": value, "state": copy.deepcopy(model.state_dict())}
 
     def record(step: int, metrics: dict[str, float]) -> None:
         history.append({"step": step, **metrics})
         log_fn(metrics, step)
 
-    for epoch in range(start, cfg.epochs):
-        if stop_after is not None and epoch >= stop_after:
-            return FitResult(False, epoch, best["epoch"] if best else -1, best["value"] if best else math.nan, metric, history)
-        if cfg.patience is not None and best is not None and epoch - int(best["epoch"]) >= cfg.patience:
-            log.info("early stop before epoch %d: no better %s for %d epochs (train.patience)", epoch + 1, metric, cfg.patience)
+    def plateaued() -> bool:
+        values = [h.get(metric, math.nan) for h in history]
+        return done >= cfg.min_steps and plateau_reached(values, cfg.plateau_patience, cfg.plateau_min_rel_improvement)
+
+    stopped = plateaued()
+    pending = [s for s in validation_steps(cfg) if s > done or not history]
+    for step in pending:
+        if stopped:
             break
-        metrics = train_epoch(model, opt, train_w, cfg, protocol=protocol, seed=seed, epoch=epoch, ddp=ddp, visual=visual)
-        metrics.update(validate_all(epoch + 1))
-        record(epoch + 1, metrics)
-        consider(epoch + 1, metrics)
+        if stop_after is not None and done >= stop_after and history:
+            return FitResult(False, done, best["step"] if best else -1, best["value"] if best else math.nan, metric,
+                             False, elapsed + time.perf_counter() - t0, history)
+        metrics = train_steps(model, opt, train_w, cfg, protocol=protocol, seed=seed, first=done, last=step, ddp=ddp,
+                              visual=visual) if step > done else {}
+        done = step
+        metrics.update(validate_all())
+        record(step, metrics)
+        consider(step, metrics)
+        stopped = plateaued()
+        if stopped and done < cfg.max_steps and main:
+            log.info("plateau at step %d: %s improved by <= %g over the last %d validations; stopping (budget %d)",
+                     done, metric, cfg.plateau_min_rel_improvement, cfg.plateau_patience, cfg.max_steps)
         save({
-            "fingerprint": fingerprint, "epoch": epoch + 1, "model": model.state_dict(),
-            "optimizer": _optimizer_state(opt), "rng": get_rng_state(),
-            "best": best, "history": history, "extra": dict(extra or {}),
+            "fingerprint": fingerprint, "step": done, "model": model.state_dict(),
+            "optimizer": _optimizer_state(opt), "rng": get_rng_state(), "best": best, "history": history,
+            "wall_time_s": elapsed + time.perf_counter() - t0, "extra": dict(extra or {}),
         }, ckpt_path)
 
-    if cfg.epochs == 0:
-        metrics = validate_all(0)
-        record(0, metrics)
-        consider(0, metrics)
     assert best is not None
+    wall = elapsed + time.perf_counter() - t0
     model.load_state_dict(best["state"])
     save(best["state"], out_dir / MODEL_FILE)
-    if main:
+    if main and not keep_checkpoint:
         ckpt_path.unlink(missing_ok=True)
     if ddp is not None:
         if ddp.grad_sync is not None:
             ddp.grad_sync.remove()
         barrier()  # no rank returns before rank 0 wrote model.pt
     if main:
-        log.info("selected epoch %d (%s = %.4f); wrote %s", best["epoch"], metric, best["value"], out_dir / MODEL_FILE)
-    return FitResult(True, len([h for h in history if h["step"] > 0]), int(best["epoch"]), float(best["value"]), metric, history)
+        log.info("selected step %d (%s = %.4f) after %d steps (%s); wrote %s", best["step"], metric, best["value"],
+                 done, "plateaued" if stopped else "step budget", out_dir / MODEL_FILE)
+    return FitResult(True, done, int(best["step"]), float(best["value"]), metric, bool(stopped), wall, history)

@@ -1,12 +1,21 @@
 """One training run of the train/evaluate matrix (``train@<dataset>-<run>``), logged to MLflow.
 
 ``train_run`` resolves the run's params (``runs.<run>`` -> method, pp, pv, visual, model hparams,
-optional ``train`` overrides of params ``train``), loads the windows and splits, trains and
-selects (``pvi.train.loop.fit``), and writes ``<out>/model.pt`` and ``<out>/config.json``.  One
-MLflow run ``<dataset>/<method>[+variant]`` (``tracking.run_name``; stage ``train``) records it; a resumed training continues the
-MLflow run it started (its id is kept in the checkpoint).  Launched by ``torchrun`` with several
-processes, every rank trains its shard and only rank 0 logs to MLflow and writes config.json
-(``pvi.train.distributed``).
+optional ``train`` overrides of params ``train``), loads the windows and splits once, and trains
+and selects (``pvi.train.loop.fit``) once per seed of ``train.seeds``, one after the other in
+this process: seed k writes ``<out>/seed_<k>/model.pt`` and ``<out>/seed_<k>/config.json``
+(``seed_dirs`` lists them).  Each seed is one MLflow run ``<dataset>/<method>[+variant]``
+(``tracking.run_name``; stage ``train``, tag ``seed``) with the budget it used: metrics ``steps``,
+``wall_time_s``, ``plateaued`` (1/0; also a tag) and ``selected_step``.  Everything random in a
+seed's training (initial weights, data order, validation subset and samples) is drawn from that
+seed; params ``seed`` seeds the data stages.
+
+Resume: seed k checkpoints into ``<checkpoints>/seed_<k>/``; a finished seed keeps its final
+checkpoint until every seed is done, so a run killed during seed k+1 (and its output folder
+deleted by ``dvc repro``) restores seeds 0..k without training them again and resumes seed k+1;
+a resumed seed continues the MLflow run it started (its id is kept in the checkpoint).  Launched
+by ``torchrun`` with several processes, every rank trains its shard and only rank 0 logs to MLflow
+and writes config.json (``pvi.train.distributed``).
 """
 from __future__ import annotations
 
@@ -27,7 +36,7 @@ from pvi.models.base import PROTOCOLS, config_from_dict, feature_names
 from pvi.params import params_hash
 from pvi.train import tracking
 from pvi.train.distributed import process_group
-from pvi.train.loop import MODEL_FILE, SELECTION_SPLIT, FitResult, fit, peek_checkpoint, resolve_train_config
+from pvi.train.loop import CHECKPOINT, MODEL_FILE, SELECTION_SPLIT, FitResult, fit, peek_checkpoint, resolve_train_config
 from pvi.train.seeding import PURPOSE_INIT, derive_seed, seed_everything
 
 log = logging.getLogger(__name__)
@@ -37,7 +46,9 @@ CONFIG_FILE = "config.json"
 DATA_ERRORS = (FileNotFoundError, ValueError, KeyError, LookupError)
 SPLITS = ("train", "val", "test")
 # The params keys each stage reads (dvc.yaml); a run's ``params_hash`` tag hashes exactly these.
-STAGE_PARAMS = {"train": ("seed", "protocol", "train"), "evaluate": ("seed", "protocol", "evaluate")}
+# (Training draws everything random from the seeds of ``train.seeds``; ``seed`` seeds the data
+# stages and the evaluate stage's NLL subset.)
+STAGE_PARAMS = {"train": ("protocol", "train"), "evaluate": ("seed", "protocol", "evaluate")}
 
 
 @dataclass
@@ -144,6 +155,23 @@ def write_json(path: Path, obj: Any) -> None:
     path.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
 
 
+SEED_DIR = "seed_{}"
+
+
+def seed_dirs(model_dir: str | Path) -> list[tuple[int, Path]]:
+    """``(seed, folder)`` of every trained seed of a run's model folder, by seed; an error when
+    there is none (e.g. a model folder of the layout before seeds)."""
+    model_dir = Path(model_dir)
+    found = []
+    for p in model_dir.glob(SEED_DIR.format("*")):
+        tail = p.name.removeprefix(SEED_DIR.format(""))
+        if p.is_dir() and tail.lstrip("-").isdigit():
+            found.append((int(tail), p))
+    if not found:
+        raise FileNotFoundError(f"{model_dir}: no {SEED_DIR.format('<k>')}/ folder (run the train stage)")
+    return sorted(found)
+
+
 def train_run(
     dataset: str,
     run: str,
@@ -154,47 +182,60 @@ def train_run(
     stop_after: int | None = None,
     checkpoint_dir: str | Path | None = None,
     features_dir: str | Path | None = None,
-) -> FitResult:
-    """Train run ``run`` on ``dataset``; ``stop_after`` simulates a kill after that many epochs.
-    ``checkpoint_dir`` (default ``out_dir``) holds the resumable checkpoint; ``features_dir``: the
+) -> list[FitResult]:
+    """Train run ``run`` on ``dataset`` once per seed of ``train.seeds`` (module docstring); one
+    ``FitResult`` per seed trained.  ``stop_after`` simulates a kill at the first validation at or
+    after that step (of the first seed not finished yet: the results end with that unfinished one).
+    ``checkpoint_dir`` (default ``out_dir``) holds the resumable checkpoints; ``features_dir``: the
     render stage's folder, for runs whose ``visual`` is not none."""
     out_dir = Path(out_dir)
+    ckpt_root = Path(checkpoint_dir) if checkpoint_dir is not None else out_dir
     spec = run_spec(params, run)
     protocol = check_protocol(params["protocol"])
-    seed = int(params["seed"])
     cfg = resolve_train_config(params["train"], spec.train)
     select_split = SELECTION_SPLIT[protocol]
     train_w = load_split(windows_dir, splits_path, "train", protocol)
     select_w = load_split(windows_dir, splits_path, select_split, protocol)
     visual = load_visual(spec, run, features_dir)
-
-    config = {
+    base = {
         "dataset": dataset, "run": run, "method": spec.method, "cfg": spec.model, "pp": spec.pp, "pv": spec.pv,
-        "visual": spec.visual, "protocol": protocol, "seed": seed, "dt": train_w.dt,
+        "visual": spec.visual, "protocol": protocol, "dt": train_w.dt,
         "obs_len": train_w.obs_len, "pred_len": train_w.pred_len, "train": asdict(cfg),
         "data_hash": tracking.data_hash(windows_dir, splits_path, features_dir),
         "params_hash": params_hash(stage_params(params, "train", run)),
     }
-    fingerprint = params_hash(config)
-    seed_everything(derive_seed(seed, PURPOSE_INIT))  # before building: the initial weights are seeded
-    model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual)
-
+    results = []
     with process_group(cfg.device) as wd:
-        if not wd.is_main:  # torchrun rank > 0: trains its shard; rank 0 logs and writes (pvi.train.distributed)
-            return fit(model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
-                       out_dir=out_dir, fingerprint=fingerprint, stop_after=stop_after,
-                       checkpoint_dir=checkpoint_dir, visual=visual)
-        return _fit_logged(model, train_w, select_w, cfg, config, out_dir, fingerprint, stop_after,
-                           Path(checkpoint_dir) if checkpoint_dir is not None else out_dir, visual)
+        for seed in cfg.seeds:
+            config = {**base, "seed": seed}
+            seed_out, seed_ckpt = out_dir / SEED_DIR.format(seed), ckpt_root / SEED_DIR.format(seed)
+            fingerprint = params_hash(config)
+            seed_everything(derive_seed(seed, PURPOSE_INIT))  # before building: the initial weights are seeded
+            model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual)
+            if not wd.is_main:  # torchrun rank > 0: trains its shard; rank 0 logs and writes (pvi.train.distributed)
+                result = fit(model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
+                             out_dir=seed_out, fingerprint=fingerprint, stop_after=stop_after,
+                             checkpoint_dir=seed_ckpt, visual=visual, keep_checkpoint=True)
+            else:
+                result = _fit_logged(model, train_w, select_w, cfg, config, seed_out, fingerprint, stop_after,
+                                     seed_ckpt, visual)
+            results.append(result)
+            if not result.finished:
+                return results
+        if wd.is_main:  # every seed is done: the finished checkpoints are no longer needed
+            for seed in cfg.seeds:
+                (ckpt_root / SEED_DIR.format(seed) / CHECKPOINT).unlink(missing_ok=True)
+    return results
 
 
 def _fit_logged(model: Any, train_w: Windows, select_w: Windows, cfg: Any, config: dict[str, Any],
                 out_dir: Path, fingerprint: str, stop_after: int | None, checkpoint_dir: Path,
                 visual: VisualFeatures | None) -> FitResult:
-    """``fit`` inside the run's MLflow run (started, or continued after a resume); writes config.json."""
+    """``fit`` inside the seed's MLflow run (started, or continued after a resume; left alone when
+    a finished checkpoint of an already logged run is restored); writes config.json."""
     import mlflow
 
-    dataset, run, protocol, seed = config["dataset"], config["run"], config["protocol"], config["seed"]
+    protocol, seed = config["protocol"], config["seed"]
     select_split = SELECTION_SPLIT[protocol]
     experiment_id = tracking.setup_experiment()
     resume = peek_checkpoint(checkpoint_dir, fingerprint) or {}
@@ -202,6 +243,13 @@ def _fit_logged(model: Any, train_w: Windows, select_w: Windows, cfg: Any, confi
     if run_id and not tracking.run_exists(run_id):
         log.warning("checkpoint's MLflow run %s is not in %s; logging to a new run", run_id, tracking.tracking_uri())
         run_id = None
+    if run_id and tracking.run_status(run_id) == "FINISHED":  # a finished seed of a killed stage: restore only
+        result = fit(model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
+                     out_dir=out_dir, fingerprint=fingerprint, checkpoint_dir=checkpoint_dir, visual=visual,
+                     keep_checkpoint=True)
+        write_json(out_dir / CONFIG_FILE, finished_config(config, result))
+        log.info("seed %d: restored from its finished checkpoint (MLflow run %s)", seed, run_id)
+        return result
     active = mlflow.start_run(run_id=run_id, experiment_id=experiment_id, run_name=tracking.run_name(config))
     try:
         mlflow.set_tags(tracking.run_tags(config, stage="train", params_hash=config["params_hash"]))
@@ -211,19 +259,28 @@ def _fit_logged(model: Any, train_w: Windows, select_w: Windows, cfg: Any, confi
             model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
             out_dir=out_dir, fingerprint=fingerprint, extra={"mlflow_run_id": active.info.run_id},
             log_fn=lambda metrics, step: mlflow.log_metrics(metrics, step=step), stop_after=stop_after,
-            checkpoint_dir=checkpoint_dir, visual=visual,
+            checkpoint_dir=checkpoint_dir, visual=visual, keep_checkpoint=True,
         )
         if result.finished:
-            config["selection"] = {"metric": result.select_metric, "epoch": result.best_epoch,
-                                   "value": round(result.best_value, 6) if math.isfinite(result.best_value) else None}
-            config["epochs_done"] = result.epochs_done  # < train.epochs after an early stop (train.patience)
-            write_json(out_dir / CONFIG_FILE, config)
-            mlflow.log_metric("selected_epoch", result.best_epoch)
+            write_json(out_dir / CONFIG_FILE, finished_config(config, result))
+            mlflow.log_metrics({"selected_step": result.best_step, "steps": result.steps_done,
+                                "wall_time_s": round(result.wall_time_s, 3), "plateaued": float(result.plateaued)})
+            mlflow.set_tag("plateaued", str(result.plateaued).lower())
             mlflow.log_artifact(str(out_dir / CONFIG_FILE))
             mlflow.log_artifact(str(out_dir / MODEL_FILE))
-            log.info("wrote %s and %s (MLflow run %s)", out_dir / MODEL_FILE, out_dir / CONFIG_FILE, active.info.run_id)
+            log.info("seed %d: %d steps (%s), wrote %s and %s (MLflow run %s)", seed, result.steps_done,
+                     "plateaued" if result.plateaued else "step budget", out_dir / MODEL_FILE, out_dir / CONFIG_FILE,
+                     active.info.run_id)
     except BaseException as exc:
         mlflow.end_run(status="FAILED" if isinstance(exc, Exception) else "KILLED")
         raise
     mlflow.end_run(status="FINISHED" if result.finished else "KILLED")
     return result
+
+
+def finished_config(config: dict[str, Any], result: FitResult) -> dict[str, Any]:
+    """config.json of a finished seed: the run's config plus what training did (deterministic:
+    no wall time, which is in MLflow only)."""
+    value = round(result.best_value, 6) if math.isfinite(result.best_value) else None
+    return {**config, "selection": {"metric": result.select_metric, "step": result.best_step, "value": value},
+            "steps_done": result.steps_done, "plateaued": result.plateaued}

@@ -164,6 +164,13 @@ def find_latest_run(experiment_id: str, tags: Mapping[str, str]) -> Any | None:
     return runs[0] if runs else None
 
 
+def run_status(run_id: str) -> str:
+    """The MLflow status of run ``run_id`` (``FINISHED``, ``KILLED``, ...)."""
+    import mlflow
+
+    return str(mlflow.MlflowClient().get_run(run_id).info.status)
+
+
 def run_exists(run_id: str) -> bool:
     import mlflow
     from mlflow.exceptions import MlflowException
