@@ -4,7 +4,9 @@
         --interim data/interim --processed data/processed --tables reports/tables \
         --figures reports/figures/report --plots reports/plots --report reports/REPORT.md
 
-Params: datasets, seed, protocol, runs, visual_runs, visual_datasets, evaluate, report.  Writes (README, "Report"):
+Params: datasets, seed, protocol, train, runs, visual_runs, visual_datasets, evaluate, transfer, joint, report.
+Reads the per-seed MLflow evaluate / train runs and the per-target parquets beside the metrics
+JSONs (the claims' and sanity rows' bootstrap intervals).  Writes (docs/results.md, README "Report"):
 <tables>/results.{md,csv,tex} (every run), table1|table2|table3|table4|appendix_*.{md,tex,csv} (the
 paper's layout; markdown cells "ours (paper)"), <figures>/*.png (Fig. 2, Fig. 6, qualitative,
 training curves), <plots>/error_vs_distance.csv and <plots>/training/<dataset>_<run>.csv (dvc plots)
@@ -22,10 +24,13 @@ import pandas as pd
 
 from pvi.params import load_params
 from pvi.report import figures as fig
-from pvi.report.claims import check_claims, claims_config
+from pvi.report.claims import check_claims, claims_config, flagged, sanity
 from pvi.report.document import write_report
+from pvi.report.intervals import TargetStore
 from pvi.report.paper import paper_table, table1, table_keys, write_paper_table, write_table1
-from pvi.report.results import collect_experiments, collect_other_protocol, collect_results
+from pvi.report.results import (
+    aggregate_seeds, collect_budget, collect_experiments, collect_other_protocol, collect_results,
+)
 from pvi.report.tables import results_table, write_results
 from pvi.models.base import PROTOCOLS
 from pvi.train.runs import DATA_ERRORS
@@ -69,14 +74,22 @@ def main(argv: list[str] | None = None) -> int:
         if visual_present:  # camera / lidar runs exist on visual_datasets only
             in_domain = pd.concat([in_domain, collect_results(args.metrics, visual_runs, visual_datasets)],
                                   ignore_index=True)
-        written = write_results(results_table(in_domain, runs, horizons, n), args.tables, horizons, n)
         experiments = collect_experiments(args.metrics)
-        long = pd.concat([in_domain, experiments], ignore_index=True) if len(experiments) else in_domain
+        per_seed = pd.concat([in_domain, experiments], ignore_index=True) if len(experiments) else in_domain
+        long = aggregate_seeds(per_seed)  # one row per evaluation and metric: mean and spread over seeds
+        store = TargetStore(per_seed)
+        ccfg = claims_config(params)
+        checks = sanity(long, store, ccfg)
+        marks = {r.group: r.verdict for r in checks if r.group in flagged(checks)}
+        in_domain_long = long[long["experiment"] == "in_domain"]
+        result_marks = {(r.dataset, r.run): marks[r.group] for r in in_domain_long.drop_duplicates("group").itertuples()
+                        if r.group in marks}
+        written = write_results(results_table(in_domain_long, runs, horizons, n, result_marks), args.tables, horizons, n)
         stats = read_stats(args.stats)
         if stats is not None:
             written += write_table1(table1(stats), args.tables)
         for key in table_keys():
-            written += write_paper_table(paper_table(long, key), key, args.tables)
+            written += write_paper_table(paper_table(long, key, marks), key, args.tables)
 
         cfg = fig.figure_config(params)
         evd = fig.error_vs_distance_data(long, cfg.metric, datasets)
@@ -84,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         evd.to_csv(args.plots / "error_vs_distance.csv", index=False, float_format="%.4f", lineterminator="\n")
         written += [args.plots / "error_vs_distance.csv",
                     fig.plot_error_vs_distance(evd, cfg.metric, args.figures / "error_vs_distance.png", cfg.dpi)]
-        curves = fig.training_curves(long, cfg)
+        curves = fig.training_curves(per_seed, cfg)
         (args.plots / "training").mkdir(parents=True, exist_ok=True)
         for name, data in sorted(curves.items()):
             data.to_csv(args.plots / "training" / f"{name}.csv", index=False, float_format="%.6f", lineterminator="\n")
@@ -94,9 +107,10 @@ def main(argv: list[str] | None = None) -> int:
         qual = fig.qualitative_samples(long, {ds: args.processed / ds for ds in datasets}, params, cfg)
         written.append(fig.plot_qualitative(qual, args.figures / "qualitative.png", cfg))
 
-        claims = check_claims(long, claims_config(params))
+        claims = check_claims(long, store, ccfg)
         other = collect_other_protocol(in_domain, PROTOCOLS)
-        write_report(args.report, params, stats, claims, long, other, cfg.metric, written)
+        budget = collect_budget(per_seed)
+        write_report(args.report, params, stats, claims, long, other, cfg.metric, written, budget, checks)
         for path in [*written, args.report]:
             log.info("wrote %s", path)
         for c in claims:

@@ -39,8 +39,8 @@ def main(argv: list[str] | None = None) -> int:
                                           "folder that is not a stage output, since DVC deletes outputs first")
     ap.add_argument("--features", help="the render stage's features folder (runs with visual input only)")
     ap.add_argument("--stop-after-steps", type=int, default=None,
-                    help="testing aid: stop (as if killed) at the first validation at or after this step, "
-                         "leaving the checkpoint")
+                    help="testing aid: stop (as if killed) at the first validation after this many optimiser "
+                         "steps of the stage (all seeds counted), leaving the checkpoints")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:

@@ -53,7 +53,7 @@ MODELS = {"ddp": Gain, "hook": HookGain}
 
 
 def _windows():
-    # 5 training windows of 3 targets: global batches of 3 and 2 windows, shards of 2+1 and 1+1
+    # 5 training windows of 3 targets: global batches of 3 windows (full batches only), shards of 2+1
     w = straight_windows(n_windows=15, seed=5)
     splits = splits_for(w, {"s0": "train", "s1": "val", "s2": "test"})
     return w.split("train", splits), w.split("val", splits)
@@ -64,10 +64,10 @@ def _train(kind: str, out: Path) -> dict:
     model = MODELS[kind](CVConfig(), pp=False, pv=True)
     train_w, val_w = _windows()
     # clipping on: under DDP it acts on the synchronised gradient, as in one process
-    cfg = _cfg(epochs=3, batch_size=3, lr=0.05, grad_clip_norm=None if kind == "hook" else 0.5)
+    cfg = _cfg(max_steps=3, batch_size=3, lr=0.05, grad_clip_norm=None if kind == "hook" else 0.5)
     res = fit(model, train_w, val_w, cfg, protocol="leak_free", select_split="val", seed=3, out_dir=out, fingerprint="fp")
     return {"state": {k: v.tolist() for k, v in model.state_dict().items()}, "history": res.history,
-            "best_epoch": res.best_epoch}
+            "best_step": res.best_step}
 
 
 def _worker(rank: int, kind: str, tmp: str) -> None:
@@ -87,7 +87,7 @@ def test_two_gloo_processes_match_one_process(tmp_path, kind):
     assert ranks[0] == ranks[1]  # same weights, history and selection on every rank
     for name, value in single["state"].items():
         torch.testing.assert_close(torch.tensor(ranks[0]["state"][name]), torch.tensor(value), atol=1e-5, rtol=1e-5)
-    assert ranks[0]["best_epoch"] == single["best_epoch"]
+    assert ranks[0]["best_step"] == single["best_step"]
     assert [h["step"] for h in ranks[0]["history"]] == [1, 2, 3]
     for h_ddp, h_one in zip(ranks[0]["history"], single["history"]):
         assert h_ddp.keys() == h_one.keys()
@@ -117,7 +117,7 @@ def test_torchrun_two_cpu_processes_run_the_train_stage(tmp_path):
     repo = Path(__file__).resolve().parents[2]
     (tmp_path / "dvc.yaml").write_text((repo / "dvc.yaml").read_text())
     params = yaml.safe_load((repo / "params.yaml").read_text())
-    params["train"].update(epochs=1, batch_size=4)
+    params["train"].update(max_steps=1, batch_size=4, seeds=[0])
     params["runs"]["vae"] = {"method": "cvae", "pp": False, "pv": False, "visual": "none"}
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     w = straight_windows(n_windows=24, seed=1)
@@ -130,11 +130,11 @@ def test_torchrun_two_cpu_processes_run_the_train_stage(tmp_path):
     proc = subprocess.run(cmd, cwd=tmp_path, env={**os.environ, "MLFLOW_TRACKING_URI": uri}, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert sorted(p.name for p in (tmp_path / "models/vae").iterdir()) == ["config.json", MODEL_FILE]
-    assert proc.stderr.count("pvi.train.runs: wrote") == 1  # rank 0 only
+    assert sorted(p.name for p in (tmp_path / "models/vae/seed_0").iterdir()) == ["config.json", MODEL_FILE]
+    assert proc.stderr.count("pvi.train.runs: seed 0: 1 steps") == 1  # rank 0 only
     client = mlflow.MlflowClient(tracking_uri=uri)  # not the global URI: other tests set theirs
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
     assert [(r.data.tags["mlflow.runName"], r.info.status) for r in runs] == [("d/cvae", "FINISHED")]  # <dataset>/<method>[+variant]
     assert runs[0].data.tags["run"] == "vae"
     assert [m.step for m in client.get_metric_history(runs[0].info.run_id, "train/loss")] == [1]
-    torch.load(tmp_path / "models/vae" / MODEL_FILE, weights_only=True)
+    torch.load(tmp_path / "models/vae/seed_0" / MODEL_FILE, weights_only=True)

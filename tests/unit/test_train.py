@@ -257,54 +257,94 @@ def repo(tmp_path_factory):
 
 
 def _runs(repo, stage):
+    """``{(run name, seed): run}`` of one stage."""
     runs = repo["client"].search_runs([repo["exp"]], filter_string=f"tags.stage = '{stage}'")
-    return {r.data.tags["mlflow.runName"]: r for r in runs}
+    return {(r.data.tags["mlflow.runName"], int(r.data.tags["seed"])): r for r in runs}
+
+
+def _seeds(repo, run):
+    params = repo["params"]
+    return (params["runs"][run].get("train") or {}).get("seeds", params["train"]["seeds"])
 
 
 def test_train_runs_are_logged_with_tags_params_metrics_artifacts(repo):
     runs = _runs(repo, "train")
-    assert set(runs) == {f"{ds}/{r}" for ds in DATASETS for r in RUNS}
-    run = runs["europvi/cv_sampled"]
+    assert set(runs) == {(f"{ds}/{r}", s) for ds in DATASETS for r in RUNS for s in _seeds(repo, r)}
+    assert _seeds(repo, "cv") == [0] and len(_seeds(repo, "cv_sampled")) == 3  # params.yaml: cv is deterministic
+    run = runs[("europvi/cv_sampled", 1)]
     tags = run.data.tags
     assert {k: tags[k] for k in ("dataset", "method", "run", "pp", "pv", "visual", "protocol", "seed", "stage")} == {
         "dataset": "europvi", "method": "cv_sampled", "run": "cv_sampled", "pp": "false", "pv": "false",
-        "visual": "none", "protocol": "leak_free", "seed": str(repo["params"]["seed"]), "stage": "train"}
+        "visual": "none", "protocol": "leak_free", "seed": "1", "stage": "train"}
     assert tags["git_commit"] == "unknown" and len(tags["data_hash"]) == 16 and len(tags["params_hash"]) == 16
-    assert run.data.params["cfg.speed_sigma"] == "0.15" and run.data.params["train.epochs"] == "0"
+    assert run.data.params["cfg.speed_sigma"] == "0.15" and run.data.params["train.max_steps"] == "0"
     assert run.data.params["dt"] == "0.1" and run.info.status == "FINISHED"
-    assert "val/fde_3s_n20" in run.data.metrics and run.data.metrics["selected_epoch"] == 0
-    assert runs["europvi/cv"].data.metrics["val/fde_3s_n20"] == pytest.approx(0.0, abs=1e-5)
+    assert "val/fde_3s_n20" in run.data.metrics and run.data.metrics["selected_step"] == 0
+    assert run.data.metrics["steps"] == 0 and run.data.metrics["plateaued"] == 0 and run.data.metrics["wall_time_s"] > 0
+    assert tags["plateaued"] == "false"
+    assert runs[("europvi/cv", 0)].data.metrics["val/fde_3s_n20"] == pytest.approx(0.0, abs=1e-5)
     artifacts = {a.path for a in repo["client"].list_artifacts(run.info.run_id)}
     assert artifacts == {"config.json", "model.pt"}
     out = repo["root"] / "models/europvi/cv_sampled"
-    assert sorted(p.name for p in out.iterdir()) == ["config.json", "model.pt"]
-    config = json.loads((out / "config.json").read_text())
+    assert sorted(p.name for p in out.iterdir()) == ["seed_0", "seed_1", "seed_2"]
+    assert sorted(p.name for p in (out / "seed_1").iterdir()) == ["config.json", "model.pt"]
+    config = json.loads((out / "seed_1/config.json").read_text())
     assert {"method", "cfg", "pp", "pv", "visual", "protocol", "seed", "dataset", "dt", "data_hash"} <= set(config)
+    assert config["seed"] == 1 and config["steps_done"] == 0 and config["plateaued"] is False
     assert config["data_hash"] == tags["data_hash"] and config["selection"]["metric"] == "val/fde_3s_n20"
-    torch.load(out / "model.pt", weights_only=True)
+    torch.load(out / "seed_1/model.pt", weights_only=True)
+    assert not any((repo["root"] / "models").rglob("checkpoint.pt"))  # removed once every seed finished
 
 
 def test_metrics_json_and_evaluate_runs(repo):
     root, train_runs, eval_runs = repo["root"], _runs(repo, "train"), _runs(repo, "evaluate")
     assert set(eval_runs) == set(train_runs)
-    for name, run in eval_runs.items():
+    for (name, seed), run in eval_runs.items():
         ds, r = name.split("/")
         data = json.loads((root / f"reports/metrics/{ds}/{r}.json").read_text())
         keys = {f"test/{m}_{h}s_n{n}" for m in ("ade", "fde") for h in (1, 2, 3) for n in (20, 3)}
         keys |= {f"test/nll_{h}s" for h in (1, 2, 3)} | {"test/n_targets", "test/ped/fde_3s_n20", "test/bike/nll_3s",
-                                                       "test/ca_0-5m/fde_3s_n3", "test/ca_unknown/n_targets"}
+                                                       "test/ca_0-5m/fde_3s_n3", "test/ca_unknown/n_targets",
+                                                       "test/nll_n_targets"}
         assert keys <= set(data), name
+        assert data["seeds"] == _seeds(repo, r) and data["targets"] == f"{r}.targets.parquet"
+        assert (data["run"], data["train_dataset"], data["eval_dataset"], data["experiment"]) == (r, ds, ds, "in_domain")
         assert data["data_hash"] == run.data.tags["data_hash"] and data["params_hash"] == run.data.tags["params_hash"]
-        assert run.data.tags["train_run_id"] == train_runs[name].info.run_id
-        numbers = {k: v for k, v in data.items() if isinstance(v, (int, float))}
-        assert numbers == pytest.approx({k: run.data.metrics[k] for k in numbers})
-        assert all(round(v, 4) == v for v in numbers.values())
+        assert run.data.tags["train_run_id"] == train_runs[(name, seed)].info.run_id
         assert {a.path for a in repo["client"].list_artifacts(run.info.run_id)} == {f"{r}.json"}
+        numbers = {k: v for k, v in data.items() if isinstance(v, (int, float))}
+        assert all(round(v, 4) == v for v in numbers.values())
+        # the JSON holds the mean over seeds of the MLflow runs' metrics (and their spread)
+        per_seed = [eval_runs[(name, s)].data.metrics for s in data["seeds"]]
+        assert numbers == pytest.approx({k: float(np.mean([m[k] for m in per_seed])) for k in numbers}, abs=1e-4)
+        if len(data["seeds"]) > 1:
+            assert data["seed_std"]["test/fde_3s_n20"] == pytest.approx(
+                float(np.std([m["test/fde_3s_n20"] for m in per_seed], ddof=1)), abs=1e-4)
     cv = json.loads((root / "reports/metrics/nuscenes/cv.json").read_text())
-    assert cv["test/fde_3s_n20"] == 0.0 and cv["test/nll_3s"] == 20.0
+    assert cv["test/fde_3s_n20"] == 0.0 and cv["test/nll_3s"] == 20.0 and "seed_std" not in cv  # one seed
     assert cv["test/n_targets"] == 9 and cv["test/ped/n_targets"] + cv["test/bike/n_targets"] == 9
+    assert cv["test/nll_n_targets"] == 9  # 9 test windows < evaluate.nll_max_windows: every target
     sampled = json.loads((root / "reports/metrics/nuscenes/cv_sampled.json").read_text())
     assert 0 < sampled["test/fde_3s_n20"] < sampled["test/fde_3s_n3"]  # more samples, closer best
+    assert sampled["seed_std"]["test/fde_3s_n3"] > 0  # the seeds draw different samples
+
+
+def test_per_target_parquet_joins_and_matches_the_json(repo):
+    from pvi.train.evaluation import TARGET_KEYS, read_targets
+
+    root = repo["root"]
+    df, meta = read_targets(root / "reports/metrics/europvi/cv_sampled.targets.parquet")
+    data = json.loads((root / "reports/metrics/europvi/cv_sampled.json").read_text())
+    assert meta == {k: data[k] for k in ("run", "train_dataset", "eval_dataset", "experiment", "data_hash", "params_hash")}
+    assert sorted(df["seed"].unique()) == data["seeds"] and len(df) == 3 * data["test/n_targets"]
+    assert not df.duplicated(["seed", *TARGET_KEYS]).any()
+    for seed, g in df.groupby("seed"):  # per seed, the parquet's mean is that seed's MLflow metric
+        run = _runs(repo, "evaluate")[("europvi/cv_sampled", seed)]
+        assert g["fde_3s_n20"].mean() == pytest.approx(run.data.metrics["test/fde_3s_n20"], abs=1e-4)
+        assert g["nll_2s"].mean() == pytest.approx(run.data.metrics["test/nll_2s"], abs=1e-4)
+    cv, _ = read_targets(root / "reports/metrics/europvi/cv.targets.parquet")
+    joined = cv.merge(df[df["seed"] == 0], on=list(TARGET_KEYS), suffixes=("_cv", "_s"))
+    assert len(joined) == data["test/n_targets"]  # the same targets, joined exactly
 
 
 def test_report_tables_come_from_mlflow(repo):
@@ -320,17 +360,23 @@ def test_report_tables_come_from_mlflow(repo):
         for i, r in enumerate(RUNS):
             for m in ("ade", "fde"):
                 for h in (1, 2, 3):
-                    expected = eval_runs[f"{ds}/{r}"].data.metrics[f"test/{m}_{h}s_n20"]
-                    assert csv.at[i, f"{ds}/{m}_{h}s_n20"] == pytest.approx(expected, abs=1e-4)
+                    per_seed = [eval_runs[(f"{ds}/{r}", s)].data.metrics[f"test/{m}_{h}s_n20"] for s in _seeds(repo, r)]
+                    assert csv.at[i, f"{ds}/{m}_{h}s_n20"] == pytest.approx(float(np.mean(per_seed)), abs=1e-4)
+    assert csv.at[1, "sd:europvi/fde_3s_n20"] == pytest.approx(
+        float(np.std([eval_runs[("europvi/cv_sampled", s)].data.metrics["test/fde_3s_n20"] for s in (0, 1, 2)],
+                     ddof=1)), abs=1e-4)
     md = (tables / "results.md").read_text()
-    assert "| cv_sampled | cv_sampled | false | false |" in md and "europvi FDE 3s" in md
+    assert "| cv_sampled | cv_sampled | false | false |" in md and "europvi FDE 3s" in md and "mean±sd over seeds" in md
     assert r"\multicolumn{6}{c}{europvi" in (tables / "results.tex").read_text()
     stats = pd.read_csv(tables / "table1.csv")
     assert stats["Dataset"].tolist() == ["europvi", "nuscenes"] and stats["Pedestrians"].tolist() == [12, 12]
     assert "| europvi | n/a (Europe) | 3 (1077) | 0.01 (2.20) | 12 (6177) | 6 (1581) | yes (yes) | no (yes) |" in (
         tables / "table1.md").read_text()
     assert "cv (not in paper)" in (tables / "table3.md").read_text()
-    assert "## Claims of the paper, checked" in (repo["root"] / "reports/REPORT.md").read_text()
+    report = (repo["root"] / "reports/REPORT.md").read_text()
+    assert "## Claims of the paper, checked" in report and "### Verdicts" in report
+    assert "| Data | europvi: **SIMULATED**; nuscenes: **SIMULATED** |" in report
+    assert "| Seeds | 3 per learned run (0, 1, 2)" in report
 
 
 def test_report_uses_the_latest_matching_run_and_fails_without_one(repo, tmp_path):
@@ -346,11 +392,17 @@ def test_report_uses_the_latest_matching_run_and_fails_without_one(repo, tmp_pat
     long = collect_results(root / "reports/metrics", list(RUNS))
     used = long[(long["dataset"] == "nuscenes") & (long["run"] == "cv")]["mlflow_run_id"].unique().tolist()
     assert used == [latest[0].info.run_id]
+    sampled = long[(long["dataset"] == "nuscenes") & (long["run"] == "cv_sampled")]
+    assert sorted(sampled["seed"].unique()) == [0, 1, 2] and sampled["mlflow_run_id"].nunique() == 3
     stale = tmp_path / "metrics"
     shutil.copytree(root / "reports/metrics", stale)
     path = stale / "europvi/cv.json"
     path.write_text(json.dumps({**json.loads(path.read_text()), "params_hash": "0" * 16}))
     with pytest.raises(LookupError, match="no finished MLflow evaluate run"):
+        collect_results(stale, list(RUNS))
+    path.write_text(json.dumps({k: v for k, v in json.loads((root / "reports/metrics/europvi/cv.json").read_text()).items()
+                                if k != "seeds"}))
+    with pytest.raises(ValueError, match="europvi/cv.json: field 'seeds' missing"):
         collect_results(stale, list(RUNS))
     (stale / "europvi/cv.json").unlink()
     with pytest.raises(FileNotFoundError, match=r"metrics of runs \['cv'\] missing"):
@@ -361,19 +413,23 @@ def test_killed_training_resumes_in_the_same_mlflow_run(repo):
     from pvi.train.runs import train_run
 
     root, params = repo["root"], json.loads(json.dumps(repo["params"]))
-    params["runs"]["cv"]["train"] = {"epochs": 3}
+    params["runs"]["cv"]["train"] = {"max_steps": 3, "seeds": [0, 1]}
+    params["train"].update(val_every_steps=1, plateau_patience=None)
     args = ("nuscenes", "cv", root / "data/processed/nuscenes/windows", root / "data/processed/nuscenes/splits.parquet",
             root / "models/resume")
     part = train_run(*args, params, stop_after=1)
-    assert not part.finished and (root / "models/resume" / CHECKPOINT).exists()
-    run_id = peek_checkpoint(root / "models/resume", _fingerprint_of(root / "models/resume"))["mlflow_run_id"]
+    assert len(part) == 1 and not part[0].finished
+    ckpt = root / "models/resume/seed_0"
+    assert (ckpt / CHECKPOINT).exists()
+    run_id = peek_checkpoint(ckpt, _fingerprint_of(ckpt))["mlflow_run_id"]
     assert repo["client"].get_run(run_id).info.status == "KILLED"
     done = train_run(*args, params)
-    assert done.finished and [h["step"] for h in done.history] == [1, 2, 3]
+    assert [r.finished for r in done] == [True, True] and [h["step"] for h in done[0].history] == [1, 2, 3]
     run = repo["client"].get_run(run_id)
-    assert run.info.status == "FINISHED"
+    assert run.info.status == "FINISHED" and run.data.metrics["steps"] == 3
     assert [m.step for m in repo["client"].get_metric_history(run_id, "val/fde_3s_n20")] == [1, 2, 3]
-    assert json.loads((root / "models/resume/config.json").read_text())["selection"]["epoch"] == 1
+    assert json.loads((ckpt / "config.json").read_text())["selection"]["step"] == 1
+    assert not (ckpt / CHECKPOINT).exists()  # removed when every seed finished
 
 
 def _fingerprint_of(out: Path) -> str:
@@ -387,9 +443,9 @@ def test_paper_protocol_selects_on_test_and_evaluate_refuses_an_empty_test_split
     root, params = repo["root"], json.loads(json.dumps(repo["params"]))
     params["protocol"] = "paper"
     windows, splits = root / "data/processed/europvi/windows", root / "data/processed/europvi/splits.parquet"
-    res = train_run("europvi", "cv", windows, splits, tmp_path / "paper", params)
+    [res] = train_run("europvi", "cv", windows, splits, tmp_path / "paper", params)
     assert res.select_metric == "test/fde_3s_n20"
-    assert json.loads((tmp_path / "paper/config.json").read_text())["protocol"] == "paper"
+    assert json.loads((tmp_path / "paper/seed_0/config.json").read_text())["protocol"] == "paper"
     no_test = tmp_path / "no_test.parquet"
     pd.DataFrame({"sequence": ["s0", "s1", "s2"], "split": ["train", "val", "val"]}).to_parquet(no_test)
     with pytest.raises(ValueError, match="trained on data"):  # other splits = other data hash
@@ -409,7 +465,10 @@ def test_scripts_report_bad_input_as_one_error_line(repo, caplog):
     assert repo["train"].main(["--dataset=nuscenes", "--run=sgan", *data, "--out=models/x"]) == 1
     assert "run 'sgan' not found in runs or visual_runs" in caplog.text
     assert repo["evaluate"].main(["--dataset=nuscenes", "--run=cv", "--model=models/none", *data, "--out=m.json"]) == 1
-    assert "config.json: missing (run the train stage)" in caplog.text
+    assert "models/none: no seed_<k>/ folder (run the train stage)" in caplog.text
+    (repo["root"] / "models/broken/seed_0").mkdir(parents=True)
+    assert repo["evaluate"].main(["--dataset=nuscenes", "--run=cv", "--model=models/broken", *data, "--out=m.json"]) == 1
+    assert "seed_0/config.json: missing (run the train stage)" in caplog.text
     assert repo["report"].main(["--metrics=reports/none", "--stats=x.json", "--interim=i", "--processed=p", "--tables=t",
                                 "--figures=f", "--plots=pl", "--report=r.md"]) == 1
     assert "metrics folder not found" in caplog.text

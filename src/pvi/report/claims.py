@@ -1,38 +1,57 @@
-"""The paper's claims, checked with our numbers (never a hard-coded verdict).
+"""The paper's claims, and a sanity check of every learned row, with bootstrap intervals.
 
-Every check reads the results long table (``pvi.report.results``), finds its runs by tags
-(``pvi.report.paper.select_run``) and returns a ``Claim``: verdict ``holds``, ``does not hold`` or
-``not evaluated`` (with the missing runs), and the numbers compared.  Lower is better for every
-metric compared (``params report.claims.metric``, a ``test/`` metric without the prefix).
+Every check reads the seed-aggregated results table (``pvi.report.results.aggregate_seeds``),
+finds its evaluations by tags (``pvi.report.paper.select_run``), and compares PAIRED per-target
+errors of the same test targets (``pvi.report.intervals``: a 95 % bootstrap interval over targets
+and seeds).  A comparison ("part") is **holds** when the interval of its statistic excludes 0 in
+the claimed direction, **does not hold** when it excludes 0 the other way, else **inconclusive**.
+A claim is **does not hold** if any part does not hold, **holds** if every part holds and no run is
+missing, **not evaluated** (naming the missing runs) if runs are missing and no part failed, else
+**inconclusive**.  The compared metric is ``report.claims.metric`` (lower is better).
 
-* ``jbcvae_beats_tpp``: Joint-beta-cVAE (P-P + P-V) < Trajectron++ (P-P + P-V) on every dataset.
-* ``pv_gain_larger_on_europvi``: for every method run with P-P only and with P-P + P-V on both
-  datasets, gain = metric(P-P) - metric(P-P + P-V) is larger on Euro-PVI than on nuScenes
-  (methods without all four runs are listed as missing; none complete -> not evaluated).
-* ``transfer_worse``: for Trajectron++ and Joint-beta-cVAE (P-P + P-V), the nuScenes-trained model
-  evaluated on Euro-PVI (experiment ``transfer``) is worse than the Euro-PVI-trained one.
-* ``error_vs_distance``: for Joint-beta-cVAE (P-P + P-V) and beta-cVAE, on Euro-PVI the closest
-  populated closest-approach bin has the largest error; on nuScenes the error is flat: (max - min)
-  / mean over populated bins <= ``flat_max_rel_range``.  A bin is populated with at least
-  ``min_bin_targets`` targets.
-* ``camera_lidar_helps``: Joint-beta-cVAE + camera + lidar < Joint-beta-cVAE (P-P + P-V) on Euro-PVI.
-* ``beta_cvae_beats_cvae``: beta-cVAE < cVAE on every dataset.
+* ``jbcvae_beats_tpp``: FDE(Joint-beta-cVAE P-P+P-V) - FDE(Trajectron++ P-P+P-V) < 0, each dataset.
+* ``pv_gain_larger_on_europvi``: for each of Social-GAN, SoPhie, Trajectron++, Joint-beta-cVAE, the
+  relative P-V gain g = (FDE(P-P) - FDE(P-P+P-V)) / FDE(P-P) is larger on Euro-PVI:
+  g(europvi) - g(nuscenes) > 0 (datasets resampled independently).
+* ``transfer_worse``: like with like -- on the Euro-PVI test windows at 2 Hz (the same observation
+  for both), FDE(trained on Euro-PVI @ 2 Hz) - FDE(trained on nuScenes) < 0, for Trajectron++ and
+  Joint-beta-cVAE (P-P+P-V) (experiment ``transfer``, ``train_dataset`` europvi_2hz / nuscenes).
+* ``error_vs_distance``: for Joint-beta-cVAE (P-P+P-V) and beta-cVAE: on Euro-PVI the closest
+  populated closest-approach bin has the largest error (closest - max of the others > 0); on
+  nuScenes the error is flat ((max - min) / mean over the populated bins - ``flat_max_rel_range``
+  < 0).  Bins: ``evaluate.distance_bins_m``; populated: at least ``min_bin_targets`` targets.
+* ``camera_lidar_helps``: FDE(Joint-beta-cVAE + camera + lidar) - FDE(Joint-beta-cVAE P-P+P-V) < 0
+  on Euro-PVI.
+* ``beta_cvae_beats_cvae``: FDE(beta-cVAE) - FDE(cVAE) < 0, each dataset.
+
+``sanity``: every learned evaluation against sampled constant velocity (``cv_sampled``) on the same
+test targets: FDE(learned) - FDE(cv_sampled); "beats" only when the interval is below 0.  A noisy
+constant-velocity model is known to match many learned predictors on pedestrian data; rows that do
+not beat it are marked in every table (``flagged``).
 """
 from __future__ import annotations
 
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
+import numpy as np
 import pandas as pd
 
+from pvi.metrics import approach_bins
+from pvi.report.intervals import (
+    FAILS, HOLDS, INCONCLUSIVE, Arm, BootstrapConfig, Interval, TargetStore, bootstrap,
+)
 from pvi.report.paper import METRIC_PREFIX, select_run, source_runs
 from pvi.report.results import IN_DOMAIN
 
-HOLDS, FAILS, NOT_EVALUATED = "holds", "does not hold", "not evaluated"
-EUROPVI, NUSCENES = "europvi", "nuscenes"
+NOT_EVALUATED = "not evaluated"
+EUROPVI, NUSCENES, EUROPVI_2HZ = "europvi", "nuscenes", "europvi_2hz"
 CA_BIN = re.compile(r"^ca_(?:(?P<lo>[\d.]+)-(?P<hi>[\d.]+)m|ge(?P<ge>[\d.]+)m|lt(?P<lt>[\d.]+)m)$")
+BASELINES = ("cv", "cv_sampled")  # parameter-free methods (no sanity row, never flagged)
+SANITY_REF = "cv_sampled"
+BEATS, WORSE, NO_REF = "beats", "worse", "no reference"
 
 
 def _sel(method: str, pp: bool, pv: bool, visual: str = "none") -> dict[str, str]:
@@ -45,166 +64,272 @@ JBCVAE_CL = _sel("joint_beta_cvae", True, True, "camera+lidar")
 PV_METHODS = ("social_gan", "sophie", "trajectron_pp", "joint_beta_cvae")
 
 
+@dataclass(frozen=True)
+class ClaimConfig:
+    """params ``report.claims`` (+ ``evaluate.distance_bins_m``, ``seed``)."""
+
+    metric: str  # compared metric, e.g. fde_3s_n20
+    flat_max_rel_range: float  # nuScenes error-vs-distance is "flat" when (max - min) / mean <= this
+    min_bin_targets: int  # a closest-approach bin enters the error-vs-distance claim with this many targets
+    distance_bins_m: tuple[float, ...]  # closest-approach bin edges (the evaluate stage's)
+    bootstrap: BootstrapConfig
+
+
+@dataclass
+class Part:
+    """One comparison of a claim."""
+
+    label: str  # what is compared, e.g. "europvi: joint_beta_cvae vs trajectron_pp"
+    statistic: str  # what the interval is of
+    numbers: str  # the compared means
+    interval: Interval
+    claimed: str  # "negative" | "positive": the sign the claim predicts for the statistic
+
+    @property
+    def verdict(self) -> str:
+        return self.interval.verdict(self.claimed)
+
+    def line(self) -> str:
+        return f"{self.label}: {self.numbers}; {self.statistic} = {self.interval.text()} -> {self.verdict}"
+
+
 @dataclass
 class Claim:
     key: str
     text: str
-    verdict: str
-    details: list[str] = field(default_factory=list)  # one line per comparison
+    parts: list[Part] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)  # runs not found
+    notes: list[str] = field(default_factory=list)  # comparisons that could not be made, and why
+
+    @property
+    def verdict(self) -> str:
+        verdicts = [p.verdict for p in self.parts]
+        if FAILS in verdicts:
+            return FAILS
+        if self.missing or not verdicts:
+            return NOT_EVALUATED
+        return HOLDS if all(v == HOLDS for v in verdicts) and not self.notes else INCONCLUSIVE
+
+    @property
+    def details(self) -> list[str]:
+        return [p.line() for p in self.parts] + self.notes
 
     def line(self) -> str:
         miss = f" (missing runs: {', '.join(self.missing)})" if self.missing else ""
         return f"{self.verdict}{miss}"
 
 
-@dataclass(frozen=True)
-class ClaimConfig:
-    """params ``report.claims``."""
-
-    metric: str  # compared metric, e.g. fde_3s_n20
-    flat_max_rel_range: float  # nuScenes error-vs-distance is "flat" when (max - min) / mean <= this
-    min_bin_targets: int  # a closest-approach bin enters the error-vs-distance claim with this many targets
-
-
 def _describe(sel: Mapping[str, str]) -> str:
     return f"{sel['method']}(pp={sel['pp']},pv={sel['pv']},visual={sel['visual']})"
-
-
-class _Lookup:
-    """Metric values of the runs selected by tags, recording which were missing."""
-
-    def __init__(self, long: pd.DataFrame, metric: str):
-        self.long, self.metric, self.missing = long, metric, []
-
-    def run_id(self, experiment: str, dataset: str | None, sel: Mapping[str, str]) -> str | None:
-        source = {"experiment": experiment, **({"dataset": dataset} if dataset else {})}
-        rid = select_run(source_runs(self.long, source), sel, "claims")
-        if rid is None:
-            where = f"{experiment}:{dataset}" if dataset else experiment
-            self.missing.append(f"{where}/{_describe(sel)}")
-        return rid
-
-    def value(self, experiment: str, dataset: str | None, sel: Mapping[str, str], metric: str | None = None) -> float:
-        rid = self.run_id(experiment, dataset, sel)
-        if rid is None:
-            return math.nan
-        rows = self.long[(self.long["mlflow_run_id"] == rid) & (self.long["metric"] == METRIC_PREFIX + (metric or self.metric))]
-        return float(rows["value"].iloc[0]) if len(rows) else math.nan
-
-
-def _verdict(ok: Sequence[bool]) -> str:
-    return NOT_EVALUATED if not ok else (HOLDS if all(ok) else FAILS)
 
 
 def _f(x: float) -> str:
     return "n/a" if math.isnan(x) else f"{x:.4f}"
 
 
-def _less(name_a: str, a: float, name_b: str, b: float, ok: list[bool], details: list[str]) -> None:
-    """Compare a < b when both exist: append the verdict and a detail line."""
-    if math.isnan(a) or math.isnan(b):
-        return
-    ok.append(a < b)
-    details.append(f"{name_a} {_f(a)} {'<' if a < b else '>='} {name_b} {_f(b)}")
+class _Lookup:
+    """Evaluations selected by tags (recording which were missing), their mean metric and
+    per-target errors."""
+
+    def __init__(self, long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig):
+        self.long, self.store, self.cfg, self.missing = long, store, cfg, []
+
+    def group(self, experiment: str, dataset: str | None, sel: Mapping[str, str]) -> str | None:
+        source = {"experiment": experiment, **({"dataset": dataset} if dataset else {})}
+        gid = select_run(source_runs(self.long, source), sel, "claims")
+        if gid is None:
+            where = f"{experiment}:{dataset}" if dataset else experiment
+            extra = f" trained on {sel['train_dataset']}" if "train_dataset" in sel else ""
+            self.missing.append(f"{where}/{_describe(sel)}{extra}")
+        return gid
+
+    def mean(self, gid: str) -> float:
+        rows = self.long[(self.long["group"] == gid) & (self.long["metric"] == METRIC_PREFIX + self.cfg.metric)]
+        return float(rows["value"].iloc[0]) if len(rows) else math.nan
+
+    def arms(self, population: str, groups: Mapping[str, str]) -> dict[str, Arm]:
+        """Paired arms of ``groups`` ({arm name: group}) on the same targets of ``population``."""
+        mats, _ = self.store.paired(list(groups.values()), self.cfg.metric)
+        return {name: Arm(population, gid, m) for (name, gid), m in zip(groups.items(), mats)}
+
+    def interval(self, arms: Mapping[str, Arm], stat: Callable[[Mapping[str, np.ndarray]], np.ndarray], key: str) -> Interval:
+        return bootstrap(arms, stat, self.cfg.bootstrap, key)
 
 
-def _pairwise(key: str, text: str, long: pd.DataFrame, metric: str, better: Mapping[str, str],
-              worse: Mapping[str, str], datasets: Sequence[str]) -> Claim:
-    look, ok, details = _Lookup(long, metric), [], []
+def _difference(look: _Lookup, key: str, population: str, label: str, a: str, b: str, name_a: str, name_b: str,
+                claimed: str = "negative") -> Part:
+    """Part: mean(a) - mean(b) on the same targets."""
+    arms = look.arms(population, {"a": a, "b": b})
+    iv = look.interval(arms, lambda v: v["a"] - v["b"], f"{key}/{label}")
+    m = look.cfg.metric
+    return Part(label, f"{m}({name_a}) - {m}({name_b})", f"{_f(look.mean(a))} vs {_f(look.mean(b))}", iv, claimed)
+
+
+def _pairwise(key: str, text: str, long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig,
+              better: Mapping[str, str], worse: Mapping[str, str], datasets: Sequence[str]) -> Claim:
+    look, claim = _Lookup(long, store, cfg), Claim(key, text)
     for ds in datasets:
-        a, b = look.value(IN_DOMAIN, ds, better), look.value(IN_DOMAIN, ds, worse)
-        _less(f"{ds} {better['method']}", a, f"{worse['method']}", b, ok, details)
-    verdict = NOT_EVALUATED if look.missing else _verdict(ok)
-    return Claim(key, text, verdict, details, look.missing)
+        a, b = look.group(IN_DOMAIN, ds, better), look.group(IN_DOMAIN, ds, worse)
+        if a and b:
+            claim.parts.append(_difference(look, key, ds, f"{ds}: {_label(better)} vs {_label(worse)}", a, b,
+                                           _label(better), _label(worse)))
+    claim.missing = look.missing
+    return claim
 
 
-def pv_gain(long: pd.DataFrame, metric: str) -> Claim:
-    text = "The P-V gain is larger on Euro-PVI than on nuScenes for every method"
-    ok, details, missing = [], [], []
+def _label(sel: Mapping[str, str]) -> str:
+    flags = "".join(f"+{k}" for k in ("pp", "pv") if sel.get(k) == "true")
+    visual = f"+{sel['visual']}" if sel.get("visual", "none") != "none" else ""
+    return f"{sel['method']}{flags}{visual}"
+
+
+def pv_gain(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig) -> Claim:
+    claim = Claim("pv_gain_larger_on_europvi", "The P-V gain is larger on Euro-PVI than on nuScenes for every method "
+                  "(relative gain (P-P - P-P+P-V) / P-P)")
     for method in PV_METHODS:
-        look = _Lookup(long, metric)
-        gains = {}
+        look = _Lookup(long, store, cfg)
+        groups = {(ds, pv): look.group(IN_DOMAIN, ds, _sel(method, True, pv)) for ds in (EUROPVI, NUSCENES)
+                  for pv in (False, True)}
+        claim.missing += look.missing
+        if look.missing:
+            continue
+        arms = {}
         for ds in (EUROPVI, NUSCENES):
-            pp = look.value(IN_DOMAIN, ds, _sel(method, True, False))
-            pppv = look.value(IN_DOMAIN, ds, _sel(method, True, True))
-            gains[ds] = pp - pppv
-        missing += look.missing
-        if look.missing or any(math.isnan(g) for g in gains.values()):
-            continue
-        ok.append(gains[EUROPVI] > gains[NUSCENES])
-        details.append(f"{method}: gain europvi {_f(gains[EUROPVI])} {'>' if ok[-1] else '<='} nuscenes {_f(gains[NUSCENES])}")
-    return Claim("pv_gain_larger_on_europvi", text, _verdict(ok), details, missing)
+            arms.update({f"{ds}_{k}": v for k, v in look.arms(ds, {"pp": groups[(ds, False)], "pv": groups[(ds, True)]}).items()})
+
+        def gain(v: Mapping[str, np.ndarray], ds: str) -> np.ndarray:
+            return (v[f"{ds}_pp"] - v[f"{ds}_pv"]) / v[f"{ds}_pp"]
+
+        iv = look.interval(arms, lambda v: gain(v, EUROPVI) - gain(v, NUSCENES), f"{claim.key}/{method}")
+        means = {ds: (look.mean(groups[(ds, False)]), look.mean(groups[(ds, True)])) for ds in (EUROPVI, NUSCENES)}
+        rel = {ds: (pp - pv) / pp for ds, (pp, pv) in means.items()}
+        numbers = ", ".join(f"{ds} {_f(pp)} -> {_f(pv)} ({100 * rel[ds]:+.1f} %)" for ds, (pp, pv) in means.items())
+        claim.parts.append(Part(method, "gain(europvi) - gain(nuscenes)", numbers, iv, "positive"))
+    return claim
 
 
-def transfer(long: pd.DataFrame, metric: str) -> Claim:
-    text = "Training on nuScenes transfers worse to Euro-PVI than training on Euro-PVI"
-    look, ok, details = _Lookup(long, metric), [], []
+def transfer(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig) -> Claim:
+    claim = Claim("transfer_worse", "Training on nuScenes transfers worse to Euro-PVI than training on Euro-PVI "
+                  "(both on the Euro-PVI test windows at 2 Hz, same observation)")
+    look = _Lookup(long, store, cfg)
     for sel in (TPP, JBCVAE):
-        moved = look.value("transfer", None, {**sel, "train_dataset": NUSCENES})
-        home = look.value(IN_DOMAIN, EUROPVI, sel)
-        _less(f"{sel['method']} trained on europvi", home, "trained on nuscenes", moved, ok, details)
-    verdict = NOT_EVALUATED if look.missing else _verdict(ok)
-    return Claim("transfer_worse", text, verdict, details, look.missing)
+        home = look.group("transfer", EUROPVI_2HZ, {**sel, "train_dataset": EUROPVI_2HZ})
+        moved = look.group("transfer", EUROPVI_2HZ, {**sel, "train_dataset": NUSCENES})
+        if home and moved:
+            claim.parts.append(_difference(look, claim.key, EUROPVI_2HZ, f"{_label(sel)} on europvi_2hz", home, moved,
+                                           "trained on europvi_2hz", "trained on nuscenes"))
+    claim.missing = look.missing
+    return claim
 
 
-def ca_bins(long: pd.DataFrame, run_id: str, metric: str, min_targets: int) -> list[tuple[float, float, int]]:
-    """(bin lower edge, metric, n_targets) of the populated closest-approach bins of a run, by distance."""
-    vals = long[long["mlflow_run_id"] == run_id].set_index("metric")["value"]
-    out = []
-    for name, value in vals.items():
-        parts = name.removeprefix(METRIC_PREFIX).split("/")
-        if len(parts) != 2 or parts[1] != metric or not (m := CA_BIN.match(parts[0])):
-            continue
-        lo = float(m["lo"] or m["ge"] or 0.0) if not m["lt"] else -math.inf
-        n = int(vals.get(f"{METRIC_PREFIX}{parts[0]}/n_targets", 0))
-        if n >= min_targets:
-            out.append((lo, float(value), n))
-    return sorted(out)
+def _bin_edges(label: str) -> float:
+    m = CA_BIN.match(label)
+    return -math.inf if m is None or m["lt"] else float(m["lo"] or m["ge"])
 
 
-def error_vs_distance(long: pd.DataFrame, cfg: ClaimConfig) -> Claim:
-    text = ("Error is highest at close approach on Euro-PVI and flat on nuScenes "
-            f"(flat: (max - min) / mean <= {cfg.flat_max_rel_range:g} over bins with >= {cfg.min_bin_targets} targets)")
-    look, ok, details = _Lookup(long, cfg.metric), [], []
+def error_vs_distance(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig) -> Claim:
+    claim = Claim("error_vs_distance", "Error is highest at close approach on Euro-PVI and flat on nuScenes "
+                  f"(flat: (max - min) / mean <= {cfg.flat_max_rel_range:g} over bins with >= {cfg.min_bin_targets} targets)")
+    look = _Lookup(long, store, cfg)
     for sel in (JBCVAE, BETA):
         for ds in (EUROPVI, NUSCENES):
-            rid = look.run_id(IN_DOMAIN, ds, sel)
-            if rid is None:
+            gid = look.group(IN_DOMAIN, ds, sel)
+            if gid is None:
                 continue
-            bins = ca_bins(long, rid, cfg.metric, cfg.min_bin_targets)
+            errors, targets = store.matrix(gid, cfg.metric)
+            bins = [(label, mask) for label, mask in approach_bins(targets["closest_approach"].to_numpy(), cfg.distance_bins_m)
+                    if label != "ca_unknown" and int(mask.sum()) >= cfg.min_bin_targets]
+            bins.sort(key=lambda b: _bin_edges(b[0]))
             if len(bins) < 2:
-                details.append(f"{ds} {sel['method']}: fewer than 2 populated bins")
+                claim.notes.append(f"{ds} {sel['method']}: fewer than 2 populated bins")
                 continue
-            errs = [e for _, e, _ in bins]
-            shown = ", ".join(f"{lo:g}m: {_f(e)} (n={n})" for lo, e, n in bins)
+            arms = {label: Arm(ds, gid, errors, mask) for label, mask in bins}
+            names = [label for label, _ in bins]
+            full = {k: float(a.errors[:, a.mask].mean()) for k, a in arms.items()}
+            shown = ", ".join(f"{k.removeprefix('ca_')}: {_f(full[k])} (n={int(arms[k].mask.sum())})" for k in names)
             if ds == EUROPVI:
-                ok.append(errs[0] >= max(errs))
-                details.append(f"europvi {sel['method']}: closest bin {'is' if ok[-1] else 'is not'} the maximum [{shown}]")
+                iv = look.interval(arms, lambda v: v[names[0]] - np.max([v[k] for k in names[1:]], axis=0),
+                                   f"{claim.key}/{ds}/{sel['method']}")
+                claim.parts.append(Part(f"europvi {sel['method']}", "closest bin - max(other bins)", shown, iv, "positive"))
             else:
-                rel = (max(errs) - min(errs)) / (sum(errs) / len(errs))
-                ok.append(rel <= cfg.flat_max_rel_range)
-                details.append(f"nuscenes {sel['method']}: relative range {rel:.3f} {'<=' if ok[-1] else '>'} "
-                               f"{cfg.flat_max_rel_range:g} [{shown}]")
-    verdict = NOT_EVALUATED if look.missing or len(ok) < 4 else _verdict(ok)
-    return Claim("error_vs_distance", text, verdict, details, look.missing)
+                def flat(v: Mapping[str, np.ndarray]) -> np.ndarray:
+                    stack = np.stack([v[k] for k in names])  # (bins, B)
+                    return (stack.max(0) - stack.min(0)) / stack.mean(0) - cfg.flat_max_rel_range
+                iv = look.interval(arms, flat, f"{claim.key}/{ds}/{sel['method']}")
+                claim.parts.append(Part(f"nuscenes {sel['method']}",
+                                        f"(max - min) / mean - {cfg.flat_max_rel_range:g}", shown, iv, "negative"))
+    claim.missing = look.missing
+    return claim
 
 
-def check_claims(long: pd.DataFrame, cfg: ClaimConfig) -> list[Claim]:
-    """Every claim of the paper, in the order of the module docstring."""
-    m = cfg.metric
+def check_claims(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig) -> list[Claim]:
+    """Every claim of the paper, in the order of the module docstring (``long``: seed-aggregated)."""
     both = (EUROPVI, NUSCENES)
     return [
-        _pairwise("jbcvae_beats_tpp", "Joint-beta-cVAE beats Trajectron++ on both datasets", long, m, JBCVAE, TPP, both),
-        pv_gain(long, m),
-        transfer(long, m),
-        error_vs_distance(long, cfg),
-        _pairwise("camera_lidar_helps", "Camera + lidar improve Joint-beta-cVAE (Euro-PVI)", long, m, JBCVAE_CL, JBCVAE, (EUROPVI,)),
-        _pairwise("beta_cvae_beats_cvae", "beta-cVAE beats cVAE on both datasets", long, m, BETA, CVAE, both),
+        _pairwise("jbcvae_beats_tpp", "Joint-beta-cVAE beats Trajectron++ on both datasets", long, store, cfg,
+                  JBCVAE, TPP, both),
+        pv_gain(long, store, cfg),
+        transfer(long, store, cfg),
+        error_vs_distance(long, store, cfg),
+        _pairwise("camera_lidar_helps", "Camera + lidar improve Joint-beta-cVAE (Euro-PVI)", long, store, cfg,
+                  JBCVAE_CL, JBCVAE, (EUROPVI,)),
+        _pairwise("beta_cvae_beats_cvae", "beta-cVAE beats cVAE on both datasets", long, store, cfg, BETA, CVAE, both),
     ]
+
+
+@dataclass
+class Sanity:
+    """One learned evaluation against sampled constant velocity on the same test targets."""
+
+    group: str
+    experiment: str
+    dataset: str  # evaluated on
+    train_dataset: str
+    run: str
+    value: float
+    reference: float  # cv_sampled
+    interval: Interval | None  # of FDE(run) - FDE(cv_sampled)
+    note: str = ""
+
+    @property
+    def verdict(self) -> str:
+        if self.interval is None:
+            return NO_REF
+        v = self.interval.verdict("negative")
+        return BEATS if v == HOLDS else WORSE if v == FAILS else INCONCLUSIVE
+
+
+def sanity(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig) -> list[Sanity]:
+    """A ``Sanity`` row for every evaluation of a learned method in ``long`` (seed-aggregated)."""
+    look = _Lookup(long, store, cfg)
+    runs = long.drop_duplicates("group")
+    out = []
+    for r in runs[~runs["method"].isin(BASELINES)].itertuples(index=False):
+        refs = runs[(runs["method"] == SANITY_REF) & (runs["experiment"] == r.experiment) & (runs["dataset"] == r.dataset)]
+        same = refs[refs["train_dataset"] == r.train_dataset]
+        ref = (same if len(same) else refs)["group"].tolist()
+        row = Sanity(r.group, r.experiment, r.dataset, r.train_dataset, r.run, look.mean(r.group), math.nan, None)
+        if not ref:
+            row.note = f"no {SANITY_REF} evaluation on {r.experiment}:{r.dataset}"
+        else:
+            row.reference = look.mean(ref[0])
+            try:
+                arms = look.arms(r.dataset, {"a": r.group, "b": ref[0]})
+                row.interval = look.interval(arms, lambda v: v["a"] - v["b"], f"sanity/{r.group}")
+            except ValueError as exc:  # e.g. not the same test targets
+                row.note = str(exc)
+        out.append(row)
+    return out
+
+
+def flagged(rows: Sequence[Sanity]) -> set[str]:
+    """Groups of the learned evaluations that do not beat sampled constant velocity with the interval."""
+    return {r.group for r in rows if r.verdict != BEATS}
 
 
 def claims_config(params: Mapping[str, Any]) -> ClaimConfig:
     c = params["report"]["claims"]
+    boot = BootstrapConfig(n_boot=int(c["bootstrap_samples"]), confidence=float(c["confidence"]), seed=int(params["seed"]))
     return ClaimConfig(metric=str(c["metric"]), flat_max_rel_range=float(c["flat_max_rel_range"]),
-                       min_bin_targets=int(c["min_bin_targets"]))
+                       min_bin_targets=int(c["min_bin_targets"]),
+                       distance_bins_m=tuple(float(e) for e in params["evaluate"]["distance_bins_m"]), bootstrap=boot)

@@ -1,5 +1,12 @@
-"""``reports/REPORT.md``: which data, which protocol, each claim of the paper checked with our
-numbers (``pvi.report.claims``), the leak_free vs paper protocol gap, and the list of outputs."""
+"""``reports/REPORT.md``.
+
+Its first screen says everything needed to judge a verdict without opening another file: the data
+source (simulated / real), the protocol, the training budget (steps, and which runs stopped on the
+validation plateau and which ran out of steps), the seeds, how the intervals are made, and every
+claim's verdict with its interval; then the sanity rows (each learned run against sampled constant
+velocity).  Below: the training budget per run, the data, the protocol, each claim's comparisons,
+the leak_free vs paper protocol gap, and the list of outputs (docs/results.md explains how to read it).
+"""
 from __future__ import annotations
 
 import math
@@ -8,15 +15,121 @@ from typing import Any, Mapping, Sequence
 
 import pandas as pd
 
-from pvi.report.claims import Claim
+from pvi.report.claims import BASELINES, BEATS, Claim, Sanity
 from pvi.report.paper import METRIC_PREFIX
-from pvi.report.results import IN_DOMAIN
+from pvi.report.results import IN_DOMAIN, aggregate_seeds
+from pvi.report.tables import SANITY_MARK
 
 PROTOCOL_HOWTO = ("`dvc exp run -S protocol=paper` re-runs train + evaluate of every run under the paper "
                   "protocol (the data stages do not depend on `protocol`, so they are not re-run); the MLflow "
                   "runs it logs are tagged `protocol=paper` and the next report (under either protocol) "
                   "finds them by tags and fills this section. `git checkout params.yaml dvc.lock && dvc checkout` "
                   "returns to leak_free.")
+MAX_LISTED = 12  # runs named in a first-screen line before "and k more"
+
+
+def _data_sources(params: Mapping[str, Any]) -> str:
+    parts = []
+    for ds, spec in (params.get("datasets") or {}).items():
+        src = spec.get("source", "?")
+        parts.append(f"{ds}: **{'SIMULATED' if src == 'simulated' else 'real'}**"
+                     + ("" if src == "simulated" else f" (`{spec.get('raw')}`)"))
+    return "; ".join(parts)
+
+
+def _listed(items: Sequence[str]) -> str:
+    shown = ", ".join(items[:MAX_LISTED])
+    return shown + (f" and {len(items) - MAX_LISTED} more" if len(items) > MAX_LISTED else "")
+
+
+def budget_line(params: Mapping[str, Any], budget: pd.DataFrame) -> str:
+    t = params["train"]
+    rule = (f"stop on the validation plateau (the best val FDE improved by <= {100 * t['plateau_min_rel_improvement']:g} % "
+            f"over the last {t['plateau_patience']} validations)" if t.get("plateau_patience") else "no early stopping")
+    head = (f"at most {t['max_steps']} optimiser steps of {t['batch_size']} windows, validation every "
+            f"{t['val_every_steps']} steps, {rule}")
+    trained = budget[budget["max_steps"].fillna(0) > 0] if len(budget) else budget
+    if trained.empty:
+        return head + "; no trained run found."
+    plateaued = trained[trained["plateaued"] == True]  # noqa: E712 (None = not logged)
+    not_plateaued = trained[trained["plateaued"] != True]  # noqa: E712
+    line = (f"{head}. **{len(plateaued)} of {len(trained)}** trained seeds stopped on the plateau "
+            f"(steps: median {trained['steps'].median():.0f}, max {trained['steps'].max():.0f})")
+    if len(not_plateaued):
+        names = [f"{r.group.split(':', 1)[1]} seed {r.seed} ({r.steps:.0f} steps)" for r in not_plateaued.itertuples()]
+        line += f"; **NOT plateaued (budget ran out): {_listed(names)}** -- their numbers may still improve with more steps"
+    return line + "."
+
+
+def _nll_line(params: Mapping[str, Any], long: pd.DataFrame) -> str:
+    ev = params["evaluate"]
+    counts = long[long["metric"].isin([f"{METRIC_PREFIX}n_targets", f"{METRIC_PREFIX}nll_n_targets"])]
+    ratio = []
+    for _, g in counts.groupby("group"):
+        v = dict(zip(g["metric"], g["value"]))
+        if f"{METRIC_PREFIX}nll_n_targets" in v:
+            ratio.append((v[f"{METRIC_PREFIX}nll_n_targets"], v[f"{METRIC_PREFIX}n_targets"]))
+    where = ("every test target" if ev.get("nll_max_windows") is None else
+             f"the targets of a seeded subset of {ev['nll_max_windows']} test windows")
+    if ratio:
+        frac = [a / b for a, b in ratio if b]
+        where += f" ({min(frac):.0%}-{max(frac):.0%} of the test targets)" if frac else ""
+    return f"KDE NLL from {ev['nll_n_samples']} samples per target (Trajectron++: 2000) on {where}"
+
+
+def first_screen(params: Mapping[str, Any], long: pd.DataFrame, budget: pd.DataFrame, claims: Sequence[Claim],
+                 sanity: Sequence[Sanity], metric: str) -> list[str]:
+    ev, t, c = params["evaluate"], params["train"], params["report"]["claims"]
+    seeds = t.get("seeds", [])
+    lines = ["| | |", "|---|---|",
+             f"| Data | {_data_sources(params)} |",
+             f"| Protocol | `{params['protocol']}`; test split; claims compare Best-of-{max(ev['n_samples'])} `{metric}` "
+             f"(lower is better); {_nll_line(params, long)} |",
+             f"| Budget | {budget_line(params, budget)} |",
+             f"| Seeds | {len(seeds)} per learned run ({', '.join(map(str, seeds))}); tables show the mean ± standard "
+             "deviation over seeds |",
+             f"| Intervals | {100 * float(c['confidence']):g} % percentile bootstrap of each paired difference: test targets "
+             f"resampled (the same for both sides), seeds resampled per run, B = {c['bootstrap_samples']}, seeded from "
+             f"`seed`. **holds** = the interval excludes 0 in the claimed direction, **does not hold** = it excludes 0 "
+             "the other way, **inconclusive** = it contains 0 |",
+             "", "### Verdicts", "", "| Claim | Verdict | Comparisons: estimate [interval] |", "|---|---|---|"]
+    for cl in claims:
+        numbers = "; ".join(f"{p.label}: {p.statistic} = {p.interval.text()}" for p in cl.parts) or "--"
+        if cl.notes:
+            numbers += "; " + "; ".join(cl.notes)
+        lines.append(f"| {cl.text} | **{cl.line()}** | {numbers} |")
+    flagged = [r for r in sanity if r.verdict != BEATS]
+    lines += ["", f"**Sanity** (each learned run against sampled constant velocity, same test targets): "
+              f"{len(sanity) - len(flagged)} of {len(sanity)} beat it with the interval"
+              + (f"; marked {SANITY_MARK} in every table: {_listed([f'{r.group} ({r.verdict})' for r in flagged])}."
+                 if flagged else ".")]
+    return lines + [""]
+
+
+def sanity_section(rows: Sequence[Sanity], metric: str) -> list[str]:
+    lines = ["## Sanity: learned runs against sampled constant velocity", "",
+             f"`{metric}` of the run and of `cv_sampled` on the same test targets; interval of run - cv_sampled. "
+             f"**beats** = the interval is below 0; anything else is marked {SANITY_MARK} in every table.", "",
+             "| Evaluation | run | cv_sampled | run - cv_sampled [interval] | |", "|---|---|---|---|---|"]
+    for r in rows:
+        iv = r.interval.text() if r.interval is not None else r.note or "n/a"
+        lines.append(f"| {r.group} | {_f(r.value)} | {_f(r.reference)} | {iv} | {r.verdict} |")
+    return lines + [""]
+
+
+def budget_section(budget: pd.DataFrame) -> list[str]:
+    lines = ["## Training budget per run", "",
+             "From each seed's MLflow train run (metrics `steps`, `plateaued`, `wall_time_s`).", "",
+             "| Evaluation | seeds | steps | plateaued | train wall time (s) |", "|---|---|---|---|---|"]
+    trained = budget[budget["max_steps"].fillna(0) > 0] if len(budget) else budget
+    for group, g in trained.groupby("group", sort=False):
+        steps = "/".join(f"{s:.0f}" for s in g["steps"])
+        plat = "/".join("yes" if p is True else "NO" if p is False else "?" for p in g["plateaued"])
+        wall = "/".join(f"{w:.0f}" for w in g["wall_time_s"])
+        lines.append(f"| {group} | {'/'.join(map(str, g['seed']))} | {steps} | {plat} | {wall} |")
+    if trained.empty:
+        lines.append("| (no trained run) | | | | |")
+    return lines + [""]
 
 
 def data_section(params: Mapping[str, Any], stats: Mapping[str, Any] | None) -> list[str]:
@@ -39,18 +152,24 @@ def protocol_section(params: Mapping[str, Any]) -> list[str]:
             f"- Protocol `{params['protocol']}` (DESIGN.md, \"Evaluation protocol\"; `leak_free`: velocities from past "
             "positions only and model selection on the validation split; `paper`: the released code's derivatives "
             "and selection).",
-            f"- Metrics on the test split: Best-of-N (N = {ev['n_samples']}, minimum per {ev['best_of']}) ADE / FDE and "
-            f"KDE NLL (log-density clipped at {ev['nll_log_pdf_min']}) at t + {ev['horizons_s']} s.", ""]
+            f"- Metrics on the test split: Best-of-N (N = {ev['n_samples']}, minimum per {ev['best_of']}, the first N "
+            f"samples) ADE / FDE and KDE NLL (log-density clipped at {ev['nll_log_pdf_min']}, fitted on "
+            f"{ev['nll_n_samples']} samples of a separate sampling pass) at t + {ev['horizons_s']} s.", ""]
 
 
 def claims_section(claims: Sequence[Claim], metric: str) -> list[str]:
     lines = ["## Claims of the paper, checked", "",
-             f"Compared metric: `test/{metric}` (lower is better), from the MLflow evaluate runs.", "",
+             f"Compared metric: `test/{metric}` (lower is better), paired per-target errors from the evaluate stage's "
+             "`*.targets.parquet`; means from the MLflow evaluate runs.", "",
              "| Claim | Verdict | Numbers |", "|---|---|---|"]
     for c in claims:
         numbers = "; ".join(c.details) if c.details else "--"
         lines.append(f"| {c.text} | **{c.line()}** | {numbers} |")
     return lines + [""]
+
+
+def _f(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{x:.4f}"
 
 
 def protocol_gap_section(long: pd.DataFrame, other: pd.DataFrame, metric: str, protocol: str) -> list[str]:
@@ -60,9 +179,10 @@ def protocol_gap_section(long: pd.DataFrame, other: pd.DataFrame, metric: str, p
                         "MLflow, so the gap is not measured. To produce them: " + PROTOCOL_HOWTO, ""]
     key = METRIC_PREFIX + metric
     ours = long[(long["experiment"] == IN_DOMAIN) & (long["metric"] == key)].set_index(["dataset", "run"])["value"]
-    lines += [f"`test/{metric}`; gap = paper - leak_free.", "",
+    theirs = aggregate_seeds(other)
+    lines += [f"`test/{metric}` (means over the seeds found); gap = paper - leak_free.", "",
               "| Dataset | Run | leak_free | paper | gap |", "|---|---|---|---|---|"]
-    for r in other[other["metric"] == key].itertuples(index=False):
+    for r in theirs[theirs["metric"] == key].itertuples(index=False):
         here = float(ours.get((r.dataset, r.run), math.nan))
         by = {protocol: here, r.protocol: float(r.value)}
         lf, pa = by.get("leak_free", math.nan), by.get("paper", math.nan)
@@ -82,14 +202,22 @@ def outputs_section(written: Sequence[Path], root: Path) -> list[str]:
 
 
 def write_report(path: Path, params: Mapping[str, Any], stats: Mapping[str, Any] | None, claims: Sequence[Claim],
-                 long: pd.DataFrame, other: pd.DataFrame, metric: str, written: Sequence[Path]) -> Path:
-    runs = long.drop_duplicates("mlflow_run_id")
+                 long: pd.DataFrame, other: pd.DataFrame, metric: str, written: Sequence[Path],
+                 budget: pd.DataFrame, sanity: Sequence[Sanity]) -> Path:
+    """REPORT.md; ``long``: the seed-aggregated table, ``other``: per-seed runs of the other protocol,
+    ``budget``: ``pvi.report.results.collect_budget``."""
+    runs = long.drop_duplicates("group")
+    learned = runs[~runs["method"].isin(BASELINES)]
     head = ["# Euro-PVI reproduction: report", "",
-            "Generated by the `report` stage (pipeline/report.py) from the MLflow evaluate runs of the current data and "
-            f"params: {int((runs['experiment'] == IN_DOMAIN).sum())} in-domain evaluations, "
-            f"{int((runs['experiment'] != IN_DOMAIN).sum())} transfer / joint evaluations. Do not edit by hand.", ""]
-    body = (head + data_section(params, stats) + protocol_section(params) + claims_section(claims, metric)
-            + protocol_gap_section(long, other, metric, params["protocol"]) + outputs_section(written, path.parent.parent))
+            "Generated by the `report` stage (pipeline/report.py) from the MLflow runs and the per-target errors of the "
+            f"current data and params: {int((runs['experiment'] == IN_DOMAIN).sum())} in-domain evaluations "
+            f"({int((learned['experiment'] == IN_DOMAIN).sum())} of learned methods), "
+            f"{int((runs['experiment'] != IN_DOMAIN).sum())} transfer / joint evaluations. Do not edit by hand; "
+            "docs/results.md explains how to read it.", ""]
+    body = (head + first_screen(params, long, budget, claims, sanity, metric) + sanity_section(sanity, metric)
+            + budget_section(budget) + data_section(params, stats) + protocol_section(params)
+            + claims_section(claims, metric) + protocol_gap_section(long, other, metric, params["protocol"])
+            + outputs_section(written, path.parent.parent))
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(body))
     return path

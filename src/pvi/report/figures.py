@@ -3,17 +3,17 @@
 * ``error_vs_distance``: paper Fig. 6, Best-of-N error (params ``report.claims.metric``) per
   closest-approach bin (``test/ca_<bin>/...``) for Joint-beta-cVAE (P-P + P-V) and beta-cVAE on both
   datasets; x = the bin's lower edge.  Data: one wide CSV (distance_m, bin, ``<dataset>_<method>``).
-* ``training_curves``: per in-domain run, the MLflow metric history of its train run (the evaluate
-  run's ``train_run_id`` tag): the training loss and the selection metric per epoch.  Data: one CSV
-  per run (epoch, train_loss, select_metric).
+* ``training_curves``: per in-domain run and seed, the MLflow metric history of its train run (the
+  evaluate run's ``train_run_id`` tag): the training loss and the selection metric per validation.
+  Data: one CSV per run and seed (step, train_loss, select_metric).
 * ``kinematics``: paper Fig. 2, speed and acceleration norms (``pvi.data.interaction.kinematics``,
   smoothed) over time of a pedestrian / bicyclist and the ego, for the tracks with the closest
   approaches to the ego; spikes = local maxima of the acceleration norm above
   ``report.kinematics.spike_accel_mps2``.  Read from the interim tracks.
 * ``qualitative``: Best-of-N predictions of Trajectron++ (red) and Joint-beta-cVAE (blue), both
   P-P + P-V, on the test windows whose target comes closest to the ego: all samples thin, the best
-  one thick, the ground truth green, other agents grey, the ego black.  The models are the train
-  runs' MLflow artifacts (config.json, model.pt, loaded with ``weights_only``), sampled here with a
+  one thick, the ground truth green, other agents grey, the ego black.  The models are the first
+  seed's train runs' MLflow artifacts (config.json, model.pt, loaded with ``weights_only``), sampled here with a
   seed from params ``seed`` (so the samples are not the evaluate stage's).  No map is drawn (the
   windows carry no map).
 """
@@ -30,8 +30,8 @@ import numpy as np
 import pandas as pd
 
 from pvi.data.stats import _figure_module
-from pvi.report.claims import BETA, CA_BIN, JBCVAE, TPP, ca_bins
-from pvi.report.paper import select_run, source_runs
+from pvi.report.claims import BETA, CA_BIN, JBCVAE, TPP
+from pvi.report.paper import METRIC_PREFIX, select_run, source_runs
 from pvi.report.results import IN_DOMAIN
 
 log = logging.getLogger(__name__)
@@ -88,20 +88,37 @@ def _placeholder(path: Path, text: str, dpi: int) -> Path:
 # Fig. 6
 
 
+def ca_bins(long: pd.DataFrame, group: str, metric: str, min_targets: int) -> list[tuple[float, float, int]]:
+    """(bin lower edge, metric, n_targets) of the populated closest-approach bins of an evaluation
+    (``test/ca_<bin>/<metric>`` of the seed-aggregated table), by distance."""
+    vals = long[long["group"] == group].set_index("metric")["value"]
+    out = []
+    for name, value in vals.items():
+        parts = name.removeprefix(METRIC_PREFIX).split("/")
+        if len(parts) != 2 or parts[1] != metric or not (m := CA_BIN.match(parts[0])):
+            continue
+        lo = float(m["lo"] or m["ge"] or 0.0) if not m["lt"] else -math.inf
+        n = int(vals.get(f"{METRIC_PREFIX}{parts[0]}/n_targets", 0))
+        if n >= min_targets:
+            out.append((lo, float(value), n))
+    return sorted(out)
+
+
 def error_vs_distance_data(long: pd.DataFrame, metric: str, datasets: list[str]) -> pd.DataFrame:
-    """Wide table: distance_m (bin lower edge), bin, one column ``<dataset>_<method>`` per series."""
+    """Wide table: distance_m (bin lower edge), bin, one column ``<dataset>_<method>`` per series
+    (means over seeds)."""
     series: dict[str, dict[str, float]] = {}
     labels: dict[float, str] = {}
     for sel in (JBCVAE, BETA):
         for ds in datasets:
-            rid = select_run(source_runs(long, {"experiment": IN_DOMAIN, "dataset": ds}), sel, "error vs distance")
+            gid = select_run(source_runs(long, {"experiment": IN_DOMAIN, "dataset": ds}), sel, "error vs distance")
             col = f"{ds}_{sel['method']}"
             series[col] = {}
-            if rid is None:
+            if gid is None:
                 continue
-            for lo, err, _ in ca_bins(long, rid, metric, 1):
+            for lo, err, _ in ca_bins(long, gid, metric, 1):
                 series[col][lo] = err
-            for name in long.loc[long["mlflow_run_id"] == rid, "metric"]:
+            for name in long.loc[long["group"] == gid, "metric"]:
                 m = CA_BIN.match(name.split("/")[1]) if name.count("/") == 2 else None
                 if m and not m["lt"]:
                     labels[float(m["lo"] or m["ge"])] = name.split("/")[1]
@@ -131,16 +148,17 @@ def plot_error_vs_distance(data: pd.DataFrame, metric: str, path: Path, dpi: int
 
 
 def training_curves(long: pd.DataFrame, cfg: FigureConfig) -> dict[str, pd.DataFrame]:
-    """``<dataset>_<run>`` -> (epoch, train_loss, select_metric) from the MLflow train run history."""
+    """``<dataset>_<run>_seed<k>`` -> (step, train_loss, select_metric) from the MLflow history of
+    each seed's train run (``long``: the per-seed table, its ``train_run_id``)."""
     import mlflow
     from mlflow.exceptions import MlflowException
 
     client = mlflow.MlflowClient()
     out: dict[str, pd.DataFrame] = {}
-    runs = long[long["experiment"] == IN_DOMAIN].drop_duplicates(["dataset", "run"])
+    runs = long[long["experiment"] == IN_DOMAIN].drop_duplicates(["dataset", "run", "seed"])
     for r in runs.itertuples(index=False):
         if r.train_run_id in ("", "unknown"):
-            log.warning("%s/%s: evaluate run has no train_run_id; no training curve", r.dataset, r.run)
+            log.warning("%s/%s seed %s: evaluate run has no train_run_id; no training curve", r.dataset, r.run, r.seed)
             continue
         try:
             loss = {m.step: m.value for m in client.get_metric_history(r.train_run_id, cfg.train_metric)}
@@ -152,8 +170,8 @@ def training_curves(long: pd.DataFrame, cfg: FigureConfig) -> dict[str, pd.DataF
         except MlflowException as exc:
             raise LookupError(f"{r.dataset}/{r.run}: train run {r.train_run_id} not readable in MLflow ({exc})") from exc
         steps = sorted(set(loss) | set(select))
-        out[f"{r.dataset}_{r.run}"] = pd.DataFrame({
-            "epoch": steps, "train_loss": [loss.get(s, math.nan) for s in steps],
+        out[f"{r.dataset}_{r.run}_seed{r.seed}"] = pd.DataFrame({
+            "step": steps, "train_loss": [loss.get(s, math.nan) for s in steps],
             "select_metric": [select.get(s, math.nan) for s in steps]})
     return out
 
@@ -162,17 +180,18 @@ def plot_training_curves(curves: Mapping[str, pd.DataFrame], path: Path, dpi: in
     plt = _figure_module()
     drawn = {k: v for k, v in curves.items() if len(v) > 1}
     if not drawn:
-        return _placeholder(path, "Training curves: no run trained for more than one epoch", dpi)
+        return _placeholder(path, "Training curves: no run validated more than once", dpi)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for name in sorted(drawn):
         d = drawn[name]
-        axes[0].plot(d["epoch"], d["train_loss"], label=name)
-        axes[1].plot(d["epoch"], d["select_metric"], label=name)
-    for ax, title in zip(axes, ("training loss", "selection metric (val FDE)")):
+        axes[0].plot(d["step"], d["train_loss"], label=name, lw=0.8)
+        axes[1].plot(d["step"], d["select_metric"], label=name, lw=0.8)
+    for ax, title in zip(axes, ("training loss (mean over the steps since the last validation)",
+                                "selection metric (val FDE)")):
         ax.set_title(title, fontsize=9)
-        ax.set_xlabel("epoch")
+        ax.set_xlabel("optimiser step")
         ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=6)
+    axes[1].legend(fontsize=5, ncol=2)
     return _save(fig, path, dpi)
 
 
@@ -278,7 +297,8 @@ def qualitative_samples(long: pd.DataFrame, processed: Mapping[str, Path], param
     for ds, folder in processed.items():
         runs = source_runs(long, {"experiment": IN_DOMAIN, "dataset": ds})
         ids = {sel["method"]: select_run(runs, sel, "qualitative") for sel in (TPP, JBCVAE)}
-        train_ids = {m: runs.loc[runs["mlflow_run_id"] == rid, "train_run_id"].iloc[0] for m, rid in ids.items() if rid}
+        # the first seed's train run (``long`` is the seed-aggregated table)
+        train_ids = {m: runs.loc[runs["group"] == gid, "train_run_id"].iloc[0] for m, gid in ids.items() if gid}
         if len(train_ids) < 2 or "unknown" in train_ids.values():
             log.warning("%s: qualitative figure needs trained trajectron_pp and joint_beta_cvae (P-P+P-V) runs", ds)
             continue

@@ -23,7 +23,7 @@ from typing import Any, Mapping
 
 import pandas as pd
 
-from pvi.report.tables import MISSING, _fmt, _tex_escape, to_markdown
+from pvi.report.tables import MISSING, SANITY_MARK, SANITY_NOTE, _fmt, _tex_escape, fmt_mean_sd, to_markdown
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +42,9 @@ def table_keys() -> list[str]:
 
 
 def source_runs(long: pd.DataFrame, source: Mapping[str, str]) -> pd.DataFrame:
-    """One row per MLflow run of ``long`` (the results long table) that matches ``source``
-    (``experiment`` and optionally ``dataset``), in the order of ``long``."""
-    runs = long.drop_duplicates("mlflow_run_id")
+    """One row per evaluation (``group``) of ``long`` (the results long table) that matches
+    ``source`` (``experiment`` and optionally ``dataset``), in the order of ``long``."""
+    runs = long.drop_duplicates("group")
     keep = runs["experiment"] == source["experiment"]
     if "dataset" in source:
         keep &= runs["dataset"] == source["dataset"]
@@ -52,21 +52,23 @@ def source_runs(long: pd.DataFrame, source: Mapping[str, str]) -> pd.DataFrame:
 
 
 def select_run(runs: pd.DataFrame, select: Mapping[str, str], what: str = "") -> str | None:
-    """The MLflow run id of the first run whose tags match ``select`` (None: no such run)."""
+    """The ``group`` (one evaluation, all its seeds) of the first run whose tags match ``select``
+    (None: no such run)."""
     keep = pd.Series(True, index=runs.index)
     for tag, value in select.items():
         keep &= runs[tag].astype(str) == str(value)
-    ids = runs.loc[keep, "mlflow_run_id"].tolist()
+    ids = list(dict.fromkeys(runs.loc[keep, "group"]))
     if len(ids) > 1:
         log.warning("%s: %d runs match %s; using run %s", what, len(ids), dict(select), runs.loc[keep, "run"].iloc[0])
     return ids[0] if ids else None
 
 
-def metric_values(long: pd.DataFrame, run_id: str | None, columns: list[str]) -> list[float]:
-    """``test/<column>`` of MLflow run ``run_id`` for each column (NaN where missing)."""
-    if run_id is None:
+def metric_values(long: pd.DataFrame, group: str | None, columns: list[str], field: str = "value") -> list[float]:
+    """``test/<column>`` of evaluation ``group`` for each column (NaN where missing): the mean over
+    seeds (``field`` "value") or their spread ("spread")."""
+    if group is None:
         return [math.nan] * len(columns)
-    values = long[long["mlflow_run_id"] == run_id].set_index("metric")["value"]
+    values = long[long["group"] == group].set_index("metric")[field]
     return [float(values.get(METRIC_PREFIX + c, math.nan)) for c in columns]
 
 
@@ -74,42 +76,49 @@ def columns_of(spec: Mapping[str, Any]) -> list[str]:
     return [c for _, cols in spec["groups"] for c in cols]
 
 
-def paper_table(long: pd.DataFrame, key: str) -> pd.DataFrame:
-    """Table ``key`` of paper_numbers.json: columns label, run, the lead columns, then per metric
-    column ours (``<column>``) and the paper's (``paper:<column>``)."""
+def paper_table(long: pd.DataFrame, key: str, flags: Mapping[str, str] | None = None) -> pd.DataFrame:
+    """Table ``key`` of paper_numbers.json from the seed-aggregated long table: columns label, run,
+    ``sanity`` (``flags``: group -> the sanity verdict of rows that do not beat sampled constant
+    velocity; the label then ends in ``SANITY_MARK``), the lead columns, then per metric column ours
+    (``<column>``: mean over seeds), its spread over seeds (``sd:<column>``) and the paper's
+    (``paper:<column>``)."""
     spec = paper_numbers()["tables"][key]
     cols = columns_of(spec)
     runs = source_runs(long, spec["source"])
+    flags = flags or {}
     used: set[str] = set()
     rows = []
     for row in spec["rows"]:
-        run_id = select_run(runs, row["select"], f"{key} row {row['label']}")
-        if run_id is not None:
-            used.add(run_id)
-        rows.append(_row(long, runs, spec, row["label"], row, run_id, cols, row["paper"]))
+        group = select_run(runs, row["select"], f"{key} row {row['label']}")
+        if group is not None:
+            used.add(group)
+        rows.append(_row(long, runs, spec, row["label"], row, group, cols, row["paper"], flags))
     for r in runs.itertuples(index=False) if spec.get("extra_runs") else ():  # our runs that are not a paper row
-        if r.mlflow_run_id not in used:
+        if r.group not in used:
             sel = {"pp": r.pp, "pv": r.pv}
-            rows.append(_row(long, runs, spec, f"{r.run} (not in paper)", {"select": sel}, r.mlflow_run_id, cols,
-                             [math.nan] * len(cols)))
+            rows.append(_row(long, runs, spec, f"{r.run} (not in paper)", {"select": sel}, r.group, cols,
+                             [math.nan] * len(cols), flags))
     return pd.DataFrame(rows)
 
 
 def _row(long: pd.DataFrame, runs: pd.DataFrame, spec: Mapping[str, Any], label: str, row: Mapping[str, Any],
-         run_id: str | None, cols: list[str], paper: list[float]) -> dict[str, Any]:
-    out: dict[str, Any] = {"label": label}
-    out["run"] = runs.loc[runs["mlflow_run_id"] == run_id, "run"].iloc[0] if run_id is not None else MISSING
+         group: str | None, cols: list[str], paper: list[float], flags: Mapping[str, str]) -> dict[str, Any]:
+    flag = flags.get(group, "") if group is not None else ""
+    out: dict[str, Any] = {"label": label + (f" {SANITY_MARK}" if flag else "")}
+    out["run"] = runs.loc[runs["group"] == group, "run"].iloc[0] if group is not None else MISSING
+    out["sanity"] = flag
     lead = row.get("lead") or [CHECK.get(str(row["select"].get(t, "")), MISSING) for t in ("pp", "pv")]
     for name, value in zip(spec["lead"], lead):
         out[name] = value
-    for c, ours, pub in zip(cols, metric_values(long, run_id, cols), paper):
+    for c, ours, sd, pub in zip(cols, metric_values(long, group, cols), metric_values(long, group, cols, "spread"), paper):
         out[c] = ours
+        out[f"sd:{c}"] = sd
         out[f"paper:{c}"] = float(pub) if pub is not None else math.nan
     return out
 
 
-def _pair(ours: float, paper: float) -> str:
-    return f"{_fmt(ours)} ({_fmt(paper)})"
+def _pair(ours: float, sd: float, paper: float) -> str:
+    return f"{fmt_mean_sd(ours, sd)} ({_fmt(paper)})"
 
 
 def to_markdown_pairs(table: pd.DataFrame, key: str) -> str:
@@ -118,7 +127,7 @@ def to_markdown_pairs(table: pd.DataFrame, key: str) -> str:
     header = ["Method", "Run", *spec["lead"]] + [f"{g} {c.split('_')[1]}" for g, cs in spec["groups"] for c in cs]
     body = table[["label", "run", *spec["lead"]]].copy()
     for c in cols:
-        body[c] = [_pair(o, p) for o, p in zip(table[c], table[f"paper:{c}"])]
+        body[c] = [_pair(o, d, p) for o, d, p in zip(table[c], table[f"sd:{c}"], table[f"paper:{c}"])]
     return to_markdown(body, header)
 
 
@@ -145,7 +154,8 @@ def write_paper_table(table: pd.DataFrame, key: str, out_dir: str | Path) -> lis
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = paper_numbers()["tables"][key]
     md, tex, csv = (out_dir / f"{key}.{ext}" for ext in ("md", "tex", "csv"))
-    md.write_text(f"{spec['title']}. Cells: ours (paper); n/a = no such run.\n\n" + to_markdown_pairs(table, key))
+    md.write_text(f"{spec['title']}. Cells: ours, mean ± standard deviation over seeds (paper); n/a = no such run; "
+                  f"{SANITY_NOTE}\n\n" + to_markdown_pairs(table, key))
     tex.write_text(to_latex(table, key))
     table.to_csv(csv, index=False, float_format="%.4f", lineterminator="\n")
     return [md, tex, csv]

@@ -1,14 +1,20 @@
 """Evaluation results read back from MLflow (not from the metrics JSON files).
 
 For every dataset folder of ``reports/metrics`` and every run of params ``runs``, the metrics JSON
-(a DVC dep, so the report runs after every evaluation) names the ``data_hash`` and
-``params_hash`` of the current evaluation; the MLflow run used is the latest FINISHED run tagged
-``stage=evaluate`` with that dataset, run and hashes.  The JSON values are only cross-checked
-(a difference is logged as a warning).  Folders of ``reports/metrics`` that are not a dataset of
-params ``datasets`` are not read here: ``transfer/`` and ``joint/`` hold the experiments of
-``collect_experiments`` (any JSON file name; the MLflow run is the latest FINISHED evaluate run
-tagged ``experiment=<folder>`` with the JSON's hashes and, when the JSON has them, its
-``IDENTITY_FIELDS``, see NOTES-REPORT.md).
+(a DVC dep, so the report runs after every evaluation) names the ``data_hash``, ``params_hash``
+and ``seeds`` of the current evaluation; for each seed the MLflow run used is the latest FINISHED
+run tagged ``stage=evaluate`` with that dataset, run, hashes and seed.  The JSON values (means over
+seeds) are only cross-checked against the mean of the MLflow runs (a difference is logged as a
+warning).  Folders of ``reports/metrics`` that are not a dataset of params ``datasets`` are not
+read here: ``transfer/`` and ``joint/`` hold the experiments of ``collect_experiments`` (the MLflow
+runs are the latest FINISHED evaluate runs tagged ``experiment=<folder>`` with the JSON's hashes,
+seed and, when the JSON has them, its ``IDENTITY_FIELDS``).
+
+Two long tables (``RESULT_COLUMNS``): ``collect_*`` give one row per MLflow run (seed) and metric;
+``aggregate_seeds`` gives one row per evaluation and metric, ``value`` = the mean over its seeds and
+``spread`` = their standard deviation.  Every row names its evaluation by ``group``
+(``<experiment>:<train dataset>><dataset>/<run>``) and the per-target parquet the evaluate stage
+wrote beside the JSON (``targets``, ``pvi.report.intervals``).
 """
 from __future__ import annotations
 
@@ -24,9 +30,11 @@ from pvi.train import tracking
 
 log = logging.getLogger(__name__)
 
-CROSS_CHECK_TOL = 1e-9
+CROSS_CHECK_TOL = 1e-4  # the JSON mean is rounded to 1e-4 after averaging the rounded seeds
 RESULT_COLUMNS = ["dataset", "run", "method", "pp", "pv", "visual", "metric", "value", "mlflow_run_id",
-                  "experiment", "train_dataset", "protocol", "train_run_id", "data_hash"]
+                  "experiment", "train_dataset", "protocol", "train_run_id", "data_hash", "seed", "group", "targets",
+                  "spread", "n_seeds"]
+GROUP_KEYS = ["group", "metric"]
 IN_DOMAIN = "in_domain"
 EXPERIMENTS = ("transfer", "joint")  # reports/metrics/<experiment>/*.json
 # string fields of an experiment's metrics JSON that, when present, also select its MLflow run by tag
@@ -36,15 +44,19 @@ IDENTITY_FIELDS = ("train_dataset", "run")
 
 def identity_from_name(experiment: str, stem: str) -> dict[str, str]:
     """Tags ``train_dataset`` / ``run`` of an experiment metrics file from its name, as dvc.yaml names
-    them: ``joint/<train set>-<run>.json`` (set names hold no ``-``), ``transfer/<run>.json`` (trained
-    on nuScenes).  The evaluate stage does not write these fields into the JSON yet; fields the JSON
-    does hold take precedence."""
-    if experiment == "joint":
-        train_set, sep, run = stem.rpartition("-")
-        return {"train_dataset": train_set, "run": run} if sep and train_set and run else {}
+    them: ``<experiment>/<train set>-<run>.json`` (set names hold no ``-``); older transfer files
+    were ``transfer/<run>.json`` (trained on nuScenes).  Fields the JSON holds take precedence."""
+    train_set, sep, run = stem.rpartition("-")
+    if sep and train_set and run:
+        return {"train_dataset": train_set, "run": run}
     if experiment == "transfer":
         return {"run": stem}
     return {}
+
+
+def group_key(experiment: str, train_dataset: str, dataset: str, run: str) -> str:
+    """The name of one evaluation (all its seeds): ``<experiment>:<train dataset>><dataset>/<run>``."""
+    return f"{experiment}:{train_dataset}>{dataset}/{run}"
 
 
 def read_metrics_json(path: Path) -> dict:
@@ -58,13 +70,37 @@ def read_metrics_json(path: Path) -> dict:
     return data
 
 
-def _rows(found: Any, dataset: str, run: str, experiment: str) -> list[list[Any]]:
+def _rows(found: Any, dataset: str, run: str, experiment: str, targets: str) -> list[list[Any]]:
     """The long-table rows of one MLflow run (one per metric)."""
     t = found.data.tags
-    meta = [experiment, t.get("train_dataset", dataset), t.get("protocol", ""), t.get("train_run_id", "unknown"),
-            t.get("data_hash", "")]
+    train_dataset = t.get("train_dataset", dataset)
+    meta = [experiment, train_dataset, t.get("protocol", ""), t.get("train_run_id", "unknown"), t.get("data_hash", ""),
+            int(t.get("seed", 0)), group_key(experiment, train_dataset, dataset, run), targets, math.nan, 1]
     return [[dataset, run, t.get("method", ""), t.get("pp", ""), t.get("pv", ""), t.get("visual", ""), metric, value,
              found.info.run_id, *meta] for metric, value in sorted(found.data.metrics.items())]
+
+
+def _seed_runs(experiment_id: str, path: Path, data: dict, tags: dict[str, str]) -> list[Any]:
+    """The MLflow evaluate run of every seed the metrics JSON lists (an error naming the file when
+    one is missing)."""
+    seeds = data.get("seeds")
+    if not isinstance(seeds, list) or not seeds:
+        raise ValueError(f"{path}: field 'seeds' missing (written before seeds existed: re-run the evaluate stage)")
+    found = []
+    for seed in seeds:
+        want = {**tags, "seed": str(seed)}
+        run = tracking.find_latest_run(experiment_id, want)
+        if run is None:
+            raise LookupError(f"{path}: no finished MLflow evaluate run with tags {want} in {tracking.tracking_uri()} "
+                              f"(was the store moved? re-run the evaluate stage)")
+        found.append(run)
+    _cross_check(path, data, found)
+    return found
+
+
+def _targets_of(path: Path, data: dict) -> str:
+    name = data.get("targets")
+    return str(path.with_name(name)) if isinstance(name, str) else ""
 
 
 def collect_results(metrics_dir: str | Path, runs: Sequence[str], datasets: Sequence[str] | None = None) -> pd.DataFrame:
@@ -89,14 +125,8 @@ def collect_results(metrics_dir: str | Path, runs: Sequence[str], datasets: Sequ
             data = read_metrics_json(path)
             tags = {"stage": "evaluate", "dataset": ds_dir.name, "run": run,
                     "data_hash": data["data_hash"], "params_hash": data["params_hash"]}
-            found = tracking.find_latest_run(experiment_id, tags)
-            if found is None:
-                raise LookupError(
-                    f"{path}: no finished MLflow evaluate run with tags {tags} in {tracking.tracking_uri()} "
-                    f"(was the store moved? re-run `dvc repro -f evaluate@{ds_dir.name}-{run}`)"
-                )
-            _cross_check(path, data, found.data.metrics)
-            rows += _rows(found, ds_dir.name, run, IN_DOMAIN)
+            for found in _seed_runs(experiment_id, path, data, tags):
+                rows += _rows(found, ds_dir.name, run, IN_DOMAIN, _targets_of(path, data))
     if not rows:
         raise LookupError(f"{metrics_dir}: no evaluation results of runs {list(runs)}")
     return pd.DataFrame(rows, columns=RESULT_COLUMNS)
@@ -116,38 +146,95 @@ def collect_experiments(metrics_dir: str | Path) -> pd.DataFrame:
                     "data_hash": data["data_hash"], "params_hash": data["params_hash"]}
             tags.update(identity_from_name(experiment, path.stem))
             tags.update({k: data[k] for k in IDENTITY_FIELDS if isinstance(data.get(k), str)})
-            found = tracking.find_latest_run(experiment_id, tags)
-            if found is None:
-                raise LookupError(f"{path}: no finished MLflow evaluate run with tags {tags} in {tracking.tracking_uri()}")
-            if found.info.run_id in seen:
-                log.warning("%s and %s: the same MLflow run %s (their hashes agree; the JSON should name %s): "
-                            "the second is left out", seen[found.info.run_id], path, found.info.run_id, IDENTITY_FIELDS)
-                continue
-            seen[found.info.run_id] = path
-            _cross_check(path, data, found.data.metrics)
-            t = found.data.tags
-            rows += _rows(found, t.get("eval_dataset", t.get("dataset", "")), t.get("run", path.stem), experiment)
+            for found in _seed_runs(experiment_id, path, data, tags):
+                if found.info.run_id in seen:
+                    log.warning("%s and %s: the same MLflow run %s (their hashes agree; the JSON should name %s): "
+                                "the second is left out", seen[found.info.run_id], path, found.info.run_id, IDENTITY_FIELDS)
+                    continue
+                seen[found.info.run_id] = path
+                t = found.data.tags
+                rows += _rows(found, t.get("eval_dataset", t.get("dataset", "")), t.get("run", path.stem), experiment,
+                              _targets_of(path, data))
     return pd.DataFrame(rows, columns=RESULT_COLUMNS)
+
+
+def aggregate_seeds(long: pd.DataFrame) -> pd.DataFrame:
+    """One row per evaluation (``group``) and metric: ``value`` = mean over the seeds, ``spread`` =
+    their sample standard deviation (NaN with one seed), ``n_seeds``; ``mlflow_run_id`` lists the
+    seeds' runs (comma separated), ``train_run_id`` / ``seed`` are the first seed's."""
+    if long.empty:
+        return long.copy()
+    ordered = long.sort_values(["group", "metric", "seed"], kind="stable")
+    g = ordered.groupby(GROUP_KEYS, sort=False)
+    out = g.first().reset_index()
+    out["value"] = g["value"].mean().to_numpy()
+    out["spread"] = g["value"].std(ddof=1).to_numpy()
+    out["n_seeds"] = g["seed"].nunique().to_numpy()
+    out["mlflow_run_id"] = g["mlflow_run_id"].agg(lambda ids: ",".join(ids)).to_numpy()
+    order = {k: i for i, k in enumerate(dict.fromkeys(long["group"]))}  # first-seen order of the evaluations
+    out = out.sort_values("group", key=lambda c: c.map(order), kind="stable").reset_index(drop=True)
+    return out[RESULT_COLUMNS]
 
 
 def collect_other_protocol(long: pd.DataFrame, protocols: Sequence[str]) -> pd.DataFrame:
-    """For each in-domain (dataset, run) of ``long``, the latest FINISHED evaluate run on the same
-    data under each other protocol of ``protocols`` (tag ``protocol``); long table, maybe empty."""
+    """For each in-domain evaluation of ``long`` (either long table), the latest FINISHED evaluate
+    runs of its seeds on the same data under each other protocol of ``protocols`` (tag
+    ``protocol``); long table (one row per run and metric), maybe empty."""
     experiment_id = tracking.setup_experiment()
     rows: list[list[Any]] = []
-    runs = long[long["experiment"] == IN_DOMAIN].drop_duplicates(["dataset", "run"])
+    runs = long[long["experiment"] == IN_DOMAIN].drop_duplicates(["dataset", "run", "protocol"])
     for r in runs.itertuples(index=False):
+        seeds = sorted(long.loc[long["group"] == r.group, "seed"].unique())
         for other in (p for p in protocols if p != r.protocol):
-            found = tracking.find_latest_run(experiment_id, {"stage": "evaluate", "dataset": r.dataset, "run": r.run,
-                                                             "data_hash": r.data_hash, "protocol": other})
-            if found is not None:
-                rows += _rows(found, r.dataset, r.run, IN_DOMAIN)
+            for seed in seeds:
+                found = tracking.find_latest_run(experiment_id, {
+                    "stage": "evaluate", "dataset": r.dataset, "run": r.run, "data_hash": r.data_hash,
+                    "protocol": other, "seed": str(seed)})
+                if found is not None:
+                    rows += _rows(found, r.dataset, r.run, IN_DOMAIN, "")
     return pd.DataFrame(rows, columns=RESULT_COLUMNS)
 
 
-def _cross_check(path: Path, data: dict, mlflow_metrics: dict[str, float]) -> None:
+def _cross_check(path: Path, data: dict, runs: Sequence[Any]) -> None:
+    """The JSON's means over seeds against the mean of the seeds' MLflow metrics."""
     numbers = {k: v for k, v in data.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-    differ = [k for k, v in numbers.items()
-              if k not in mlflow_metrics or not math.isclose(v, mlflow_metrics[k], abs_tol=CROSS_CHECK_TOL)]
+    differ = []
+    for k, v in numbers.items():
+        values = [r.data.metrics.get(k) for r in runs]
+        if any(x is None for x in values) or not math.isclose(v, sum(values) / len(values), abs_tol=CROSS_CHECK_TOL):
+            differ.append(k)
     if differ:
-        log.warning("%s: %d metrics differ from the MLflow run (e.g. %s)", path, len(differ), differ[:3])
+        log.warning("%s: %d metrics differ from the mean of its MLflow runs (e.g. %s)", path, len(differ), differ[:3])
+
+
+BUDGET_COLUMNS = ["group", "experiment", "dataset", "train_dataset", "run", "method", "seed", "max_steps", "steps",
+                  "plateaued", "wall_time_s", "train_run_id"]
+
+
+def collect_budget(long: pd.DataFrame) -> pd.DataFrame:
+    """What each seed's training did, from its MLflow train run (``long``: the per-seed table):
+    ``max_steps`` (param ``train.max_steps``), ``steps``, ``plateaued`` (bool; NaN-free only for
+    runs that logged it) and ``wall_time_s``; one row per (evaluation, seed).  Runs without a known
+    train run get NaN."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    client = mlflow.MlflowClient()
+    rows = []
+    cache: dict[str, Any] = {}
+    for r in long.drop_duplicates(["group", "seed"]).itertuples(index=False):
+        info: dict[str, Any] = {"max_steps": math.nan, "steps": math.nan, "plateaued": None, "wall_time_s": math.nan}
+        if r.train_run_id not in ("", "unknown"):
+            if r.train_run_id not in cache:
+                try:
+                    cache[r.train_run_id] = client.get_run(r.train_run_id).data
+                except MlflowException as exc:
+                    raise LookupError(f"{r.group} seed {r.seed}: train run {r.train_run_id} not readable ({exc})") from exc
+            data = cache[r.train_run_id]
+            m = data.metrics
+            info = {"max_steps": float(data.params.get("train.max_steps", math.nan)), "steps": m.get("steps", math.nan),
+                    "plateaued": bool(m["plateaued"]) if "plateaued" in m else None,
+                    "wall_time_s": m.get("wall_time_s", math.nan)}
+        rows.append({"group": r.group, "experiment": r.experiment, "dataset": r.dataset, "train_dataset": r.train_dataset,
+                     "run": r.run, "method": r.method, "seed": r.seed, **info, "train_run_id": r.train_run_id})
+    return pd.DataFrame(rows, columns=BUDGET_COLUMNS)

@@ -285,7 +285,13 @@ def evaluate_run(
     seeds = seed_dirs(model_dir)
     visual = load_visual(spec, run, features_dir)
     data_hash = tracking.data_hash(windows_dir, splits_path, features_dir)
+    models = {seed: load_model(folder, device) for seed, folder in seeds}
+    for seed, folder in seeds:  # the model is the one asked for, trained on this data
+        _check_model(models[seed][1], folder, dataset, run, protocol, seed, experiment, data_hash)
     test_w = load_split(windows_dir, splits_path, "test", protocol)
+    if experiment not in SAME_DATA:
+        for seed, folder in seeds:
+            check_transfer_data(models[seed][1], test_w, folder / CONFIG_FILE, windows_dir)
     tgt = test_w.is_target
     if not tgt.any():
         raise ValueError(f"{windows_dir}: the test split of {splits_path} has no target agent")
@@ -305,10 +311,9 @@ def evaluate_run(
 
     per_seed: dict[int, dict[str, float | int]] = {}
     tables, configs, times = [], {}, {}
-    for seed, folder in seeds:
+    for seed, _ in seeds:
         t0 = time.perf_counter()
-        model, config = load_model(folder, device)
-        _check_model(config, folder, dataset, run, protocol, seed, experiment, data_hash, test_w, windows_dir)
+        model, config = models.pop(seed)
         values = evaluate_targets(model, test_w, protocol, ecfg, int(config["seed"]), device, nll_ids, visual=visual,
                                   desc=f"evaluate {dataset}/{run} seed {seed}")
         metrics = aggregate(values, ids["cls"].to_numpy(), prefix="test", closest_approach=closest,
@@ -353,7 +358,7 @@ def evaluate_run(
 
 
 def _check_model(config: dict[str, Any], folder: Path, dataset: str, run: str, protocol: str, seed: int,
-                 experiment: str, data_hash: str, test_w: Windows, windows_dir: str | Path) -> None:
+                 experiment: str, data_hash: str) -> None:
     """The seed's model is the one asked for, trained on the right data."""
     cfg_path = folder / CONFIG_FILE
     if (config["dataset"], config["run"], config["protocol"]) != (dataset, run, protocol):
@@ -366,8 +371,6 @@ def _check_model(config: dict[str, Any], folder: Path, dataset: str, run: str, p
     if experiment in SAME_DATA and data_hash != config["data_hash"]:
         raise ValueError(f"{cfg_path}: trained on data {config['data_hash']}, "
                          f"windows/splits now hash to {data_hash} (re-run the train stage)")
-    if experiment not in SAME_DATA:
-        check_transfer_data(config, test_w, cfg_path, windows_dir)
 
 
 def check_transfer_data(config: dict[str, Any], test_w: Any, cfg_path: Path, windows_dir: str | Path) -> None:

@@ -184,8 +184,9 @@ def train_run(
     features_dir: str | Path | None = None,
 ) -> list[FitResult]:
     """Train run ``run`` on ``dataset`` once per seed of ``train.seeds`` (module docstring); one
-    ``FitResult`` per seed trained.  ``stop_after`` simulates a kill at the first validation at or
-    after that step (of the first seed not finished yet: the results end with that unfinished one).
+    ``FitResult`` per seed trained.  ``stop_after`` simulates a kill at the first validation after
+    that many optimiser steps of the whole stage (every seed's steps counted; the results end with
+    the unfinished seed).
     ``checkpoint_dir`` (default ``out_dir``) holds the resumable checkpoints; ``features_dir``: the
     render stage's folder, for runs whose ``visual`` is not none."""
     out_dir = Path(out_dir)
@@ -209,15 +210,17 @@ def train_run(
         for seed in cfg.seeds:
             config = {**base, "seed": seed}
             seed_out, seed_ckpt = out_dir / SEED_DIR.format(seed), ckpt_root / SEED_DIR.format(seed)
-            fingerprint = params_hash(config)
+            # the seed's training does not depend on the other seeds: they are not part of its fingerprint
+            fingerprint = params_hash({**config, "train": {k: v for k, v in base["train"].items() if k != "seeds"}})
+            remaining = None if stop_after is None else stop_after - sum(r.steps_done for r in results)
             seed_everything(derive_seed(seed, PURPOSE_INIT))  # before building: the initial weights are seeded
             model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual)
             if not wd.is_main:  # torchrun rank > 0: trains its shard; rank 0 logs and writes (pvi.train.distributed)
                 result = fit(model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
-                             out_dir=seed_out, fingerprint=fingerprint, stop_after=stop_after,
+                             out_dir=seed_out, fingerprint=fingerprint, stop_after=remaining,
                              checkpoint_dir=seed_ckpt, visual=visual, keep_checkpoint=True)
             else:
-                result = _fit_logged(model, train_w, select_w, cfg, config, seed_out, fingerprint, stop_after,
+                result = _fit_logged(model, train_w, select_w, cfg, config, seed_out, fingerprint, remaining,
                                      seed_ckpt, visual)
             results.append(result)
             if not result.finished:
