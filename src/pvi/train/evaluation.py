@@ -283,9 +283,9 @@ def evaluate_run(
     ecfg = evaluate_config(params)
     device = resolve_device(ecfg.device, "evaluate.device")
     seeds = seed_dirs(model_dir)
+    models = {seed: load_model(folder, device) for seed, folder in seeds}
     visual = load_visual(spec, run, features_dir)
     data_hash = tracking.data_hash(windows_dir, splits_path, features_dir)
-    models = {seed: load_model(folder, device) for seed, folder in seeds}
     for seed, folder in seeds:  # the model is the one asked for, trained on this data
         _check_model(models[seed][1], folder, dataset, run, protocol, seed, experiment, data_hash)
     test_w = load_split(windows_dir, splits_path, "test", protocol)
