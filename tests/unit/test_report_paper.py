@@ -1,8 +1,10 @@
-"""The paper tables, claims, figures and REPORT.md on a hand-made MLflow store (SQLite file in
-tmp_path) with known numbers: evaluate runs tagged as the evaluate stage tags them, their metrics
-JSON files, and the transfer / joint runs of the contract in NOTES-REPORT.md."""
+"""The paper tables, claims with intervals, the sanity rows, figures and REPORT.md on a hand-made
+MLflow store (SQLite file in tmp_path) with known numbers: per-seed evaluate runs tagged as the
+evaluate stage tags them, their metrics JSON files and per-target parquets (the means of the runs
+are the means of the parquets), and the transfer / joint runs."""
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -11,53 +13,103 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from pvi.data.schema import CLASS_ID
+from pvi.metrics import aggregate
 from pvi.report import figures as fig
-from pvi.report.claims import FAILS, HOLDS, NOT_EVALUATED, ClaimConfig, check_claims
+from pvi.report.claims import (
+    BEATS, FAILS, HOLDS, INCONCLUSIVE, NOT_EVALUATED, WORSE, ClaimConfig, check_claims, flagged, sanity,
+)
 from pvi.report.document import write_report
+from pvi.report.intervals import BootstrapConfig, TargetStore
 from pvi.report.paper import paper_numbers, paper_table, table1, to_markdown_pairs, write_paper_table, write_table1
-from pvi.report.results import collect_experiments, collect_other_protocol, collect_results, identity_from_name
+from pvi.report.results import (
+    aggregate_seeds, collect_budget, collect_experiments, collect_other_protocol, collect_results, identity_from_name,
+)
 from pvi.train import tracking
+from pvi.train.evaluation import write_targets
 
-CFG = ClaimConfig(metric="fde_3s_n20", flat_max_rel_range=0.25, min_bin_targets=5)
+BINS = (0.0, 5.0, 8.0)
+CFG = ClaimConfig(metric="fde_3s_n20", flat_max_rel_range=0.25, min_bin_targets=5, distance_bins_m=BINS,
+                  bootstrap=BootstrapConfig(n_boot=400, confidence=0.95, seed=7))
 H = (1, 2, 3)
+SEEDS = (0, 1, 2)
+SEED_OFFSET = (-0.002, 0.0, 0.002)  # added to every target of a seed: the seeds' means differ by this
+NOISE = 0.01  # per-target noise (zero mean over a seed's targets), independent between runs
 # run key -> (method, pp, pv, visual, base FDE@3s on europvi, on nuscenes); FDE at h s = base * h / 3
 RUNS = {
     "cv": ("cv", False, False, "none", 2.0, 1.0),
+    "cv_sampled": ("cv_sampled", False, False, "none", 0.58, 0.150),
     "tpp_pp": ("trajectron_pp", True, False, "none", 0.60, 0.160),
-    "tpp_pppv": ("trajectron_pp", True, True, "none", 0.54, 0.155),   # P-V gain 0.06 vs 0.005: holds
+    "tpp_pppv": ("trajectron_pp", True, True, "none", 0.54, 0.155),   # P-V gain 10 % vs 3.1 %: holds
     "jbcvae_pp": ("joint_beta_cvae", True, False, "none", 0.56, 0.140),
     "jbcvae_pppv": ("joint_beta_cvae", True, True, "none", 0.51, 0.130),  # beats tpp on both: holds
-    "cvae": ("cvae", False, False, "none", 0.60, 0.20),
-    "beta_cvae": ("beta_cvae", False, False, "none", 0.62, 0.17),    # worse than cvae on europvi: does not hold
+    "cvae": ("cvae", False, False, "none", 0.60, 0.150),
+    "beta_cvae": ("beta_cvae", False, False, "none", 0.62, 0.17),    # worse than cvae: does not hold
 }
-CA = {"europvi": [0.9, 0.6, 0.5], "nuscenes": [0.15, 0.16, 0.15]}  # error per bin 0-5, 5-8, ge8 m
+# closest approach of the 60 targets: 10 in 0-5 m, 20 in 5-8 m, 30 beyond 8 m
+APPROACH = np.repeat([2.0, 6.0, 20.0], [10, 20, 30])
+# per-bin offsets of every in-domain run, zero mean over the targets: Euro-PVI highest at close
+# approach (base + 0.3 at 0-5 m); nuScenes flat (+-0.005)
+BIN_OFFSET = {"europvi": (0.3, 0.0, -0.1), "nuscenes": (0.005, 0.0, -0.005 / 3)}
 
 
 def _tags(**kw) -> dict[str, str]:
     return {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in kw.items()}
 
 
-def _eval_run(client, exp: str, metrics: dict[str, float], **tags) -> str:
+def _rng(*key) -> np.random.Generator:
+    return np.random.default_rng(int.from_bytes(hashlib.sha256(repr(key).encode()).digest()[:4], "little"))
+
+
+def _per_target(key: tuple, base: float, offsets: tuple[float, ...] | None = None) -> dict[int, dict[str, np.ndarray]]:
+    """Per seed: every metric of 60 targets; the FDE@3s of seed s has mean base + SEED_OFFSET[s] (+ the
+    bin offset in each closest-approach bin)."""
+    rng = _rng(*key)
+    bin_of = np.searchsorted(BINS, APPROACH, side="right") - 1  # 0, 1, 2
+    shift = np.zeros(len(APPROACH)) if offsets is None else np.asarray(offsets)[bin_of]
+    out = {}
+    for s, off in zip(SEEDS, SEED_OFFSET):
+        eps = rng.normal(size=len(APPROACH)) * NOISE
+        for b in range(3):  # zero mean in every closest-approach bin (so overall too)
+            eps[bin_of == b] -= eps[bin_of == b].mean()
+        fde3 = base + off + shift + eps  # (60,)
+        m = {}
+        for h in H:
+            m[f"fde_{h}s_n20"] = fde3 * h / 3
+            m[f"ade_{h}s_n20"] = fde3 * h / 6
+            m[f"fde_{h}s_n3"] = 2 * fde3 * h / 3
+            m[f"nll_{h}s"] = np.full(len(APPROACH), -3.0 + h)
+        out[s] = m
+    return out
+
+
+def _write(client, exp, metrics_dir: Path, json_path: Path, per_target, run_tags: dict, identity: dict) -> dict[int, str]:
+    """Per-seed MLflow evaluate runs, the metrics JSON (means over seeds) and the per-target parquet."""
     from mlflow.entities import Metric
 
-    run = client.create_run(exp, tags=_tags(stage="evaluate", **tags))
-    client.log_batch(run.info.run_id, metrics=[Metric(k, v, 0, 0) for k, v in metrics.items()])
-    client.set_terminated(run.info.run_id, "FINISHED")
-    return run.info.run_id
-
-
-def _metrics(base: float, ca: list[float] | None = None) -> dict[str, float]:
-    m = {}
-    for h in H:
-        m[f"test/fde_{h}s_n20"] = base * h / 3
-        m[f"test/ade_{h}s_n20"] = base * h / 6
-        m[f"test/fde_{h}s_n3"] = 2 * base * h / 3
-        m[f"test/nll_{h}s"] = -3.0 + h
-    for (label, n), err in zip((("ca_0-5m", 10), ("ca_5-8m", 20), ("ca_ge8m", 30)), ca or []):
-        m[f"test/{label}/fde_3s_n20"] = err
-        m[f"test/{label}/n_targets"] = n
-    m["test/ca_unknown/n_targets"] = 3
-    return m
+    cls = np.full(len(APPROACH), CLASS_ID["ped"])
+    ids, tables, means = {}, [], {}
+    for s, values in per_target.items():
+        m = aggregate(values, cls, prefix="test", closest_approach=APPROACH, distance_bins_m=BINS)
+        m["test/nll_n_targets"] = len(APPROACH)
+        run = client.create_run(exp, tags=_tags(stage="evaluate", seed=s, **run_tags))
+        client.log_batch(run.info.run_id, metrics=[Metric(k, float(v), 0, 0) for k, v in m.items()])
+        client.set_terminated(run.info.run_id, "FINISHED")
+        ids[s] = run.info.run_id
+        means[s] = m
+        tables.append(pd.DataFrame({"seed": s, "sequence": [f"q{i // 6}" for i in range(len(APPROACH))],
+                                    "frame": np.arange(len(APPROACH)) % 6, "instance": [str(i) for i in range(len(APPROACH))],
+                                    "window": np.arange(len(APPROACH)) // 6, "source_row": np.arange(len(APPROACH)),
+                                    "cls": cls, "closest_approach": APPROACH,
+                                    **{k: v.astype(np.float32) for k, v in values.items()}}))
+    keys = means[SEEDS[0]]
+    data = {k: round(float(np.mean([means[s][k] for s in SEEDS])), 4) for k in keys}
+    targets = json_path.with_name(json_path.stem + ".targets.parquet")
+    meta = {"data_hash": run_tags["data_hash"], "params_hash": run_tags["params_hash"], **identity}
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps({**data, **meta, "seeds": list(SEEDS), "targets": targets.name}))
+    write_targets(targets, pd.concat(tables, ignore_index=True), meta)
+    return ids
 
 
 @pytest.fixture(scope="module")
@@ -69,62 +121,91 @@ def store(tmp_path_factory):
     (root / "dvc.yaml").write_text("stages: {}\n")
     mp.chdir(root)
     import mlflow
-    from mlflow.entities import Metric
+    from mlflow.entities import Metric, Param
 
     exp = tracking.setup_experiment()
     client = mlflow.MlflowClient()
     metrics_dir = root / "metrics"
     for ds_i, ds in enumerate(("europvi", "nuscenes")):
         for run, (method, pp, pv, visual, *base) in RUNS.items():
-            ca = CA[ds] if method in ("joint_beta_cvae", "beta_cvae") else None
-            m = _metrics(base[ds_i], ca)
-            train = client.create_run(exp, tags=_tags(stage="train", dataset=ds, run=run))
-            client.log_batch(train.info.run_id, metrics=[
-                Metric(k, v, 0, e) for e in range(3) for k, v in (("train/loss", 3.0 - e), ("val/fde_3s_n20", 1.0 - 0.1 * e))])
-            client.set_terminated(train.info.run_id, "FINISHED")
-            _eval_run(client, exp, m, dataset=ds, run=run, method=method, pp=pp, pv=pv, visual=visual,
-                      protocol="leak_free", data_hash=f"d{ds}", params_hash=f"p{run}", experiment="in_domain",
-                      train_run_id=train.info.run_id)
-            path = metrics_dir / ds / f"{run}.json"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps({**m, "data_hash": f"d{ds}", "params_hash": f"p{run}"}))
-    # a paper-protocol evaluation of one run on the same data (protocol gap)
-    _eval_run(client, exp, _metrics(0.50), dataset="europvi", run="jbcvae_pppv", method="joint_beta_cvae", pp=True,
-              pv=True, visual="none", protocol="paper", data_hash="deuropvi", params_hash="other")
-    # transfer: trained on nuScenes, evaluated on Euro-PVI; only Trajectron++ P-P+P-V
-    t = _metrics(0.63)
-    _eval_run(client, exp, t, experiment="transfer", dataset="europvi_2hz", eval_dataset="europvi_2hz",
-              train_dataset="nuscenes", run="tpp_pppv", method="trajectron_pp", pp=True, pv=True, visual="none",
-              protocol="leak_free", data_hash="dt", params_hash="pt")
+            offsets = BIN_OFFSET[ds]  # a per-target difficulty every method shares (paired differences cancel it)
+            learned = method not in ("cv", "cv_sampled")
+            train_ids = {}
+            for s in SEEDS:
+                train = client.create_run(exp, tags=_tags(stage="train", dataset=ds, run=run, seed=s))
+                client.log_batch(train.info.run_id, metrics=[
+                    Metric(k, v, 0, e) for e in range(3) for k, v in (("train/loss", 3.0 - e), ("val/fde_3s_n20", 1.0 - 0.1 * e))]
+                    + [Metric("steps", 300.0 if learned else 0.0, 0, 0),
+                       Metric("plateaued", float(learned and not (run == "tpp_pp" and s == 2)), 0, 0),
+                       Metric("wall_time_s", 12.5, 0, 0)],
+                    params=[Param("train.max_steps", "600" if learned else "0")])
+                client.set_terminated(train.info.run_id, "FINISHED")
+                train_ids[s] = train.info.run_id
+            per_target = _per_target((ds, run), base[ds_i], offsets)
+            for s in SEEDS:  # the evaluate runs name their seed's train run
+                per_target[s]["_train"] = train_ids[s]
+            tags = dict(dataset=ds, run=run, method=method, pp=pp, pv=pv, visual=visual, protocol="leak_free",
+                        data_hash=f"d{ds}", params_hash=f"p{run}", experiment="in_domain")
+            _write_with_train(client, exp, metrics_dir, metrics_dir / ds / f"{run}.json", per_target, tags,
+                              {"run": run, "train_dataset": ds, "eval_dataset": ds, "experiment": "in_domain"})
+    # a paper-protocol evaluation of one run on the same data (protocol gap), every seed
+    _write(client, exp, root / "other", root / "other" / "x.json", _per_target(("paper",), 0.50),
+           dict(dataset="europvi", run="jbcvae_pppv", method="joint_beta_cvae", pp=True, pv=True, visual="none",
+                protocol="paper", data_hash="deuropvi", params_hash="other"), {})
+    # transfer, on the Euro-PVI test windows at 2 Hz: Trajectron++ P-P+P-V trained on nuScenes (0.63) and
+    # on Euro-PVI @ 2 Hz (0.54, the like-with-like reference); no Joint-beta-cVAE
+    for train_set, base in (("nuscenes", 0.63), ("europvi_2hz", 0.54)):
+        _write(client, exp, metrics_dir, metrics_dir / "transfer" / f"{train_set}-tpp_pppv.json",
+               _per_target(("transfer", train_set), base),
+               dict(experiment="transfer", dataset="europvi_2hz", eval_dataset="europvi_2hz", train_dataset=train_set,
+                    run="tpp_pppv", method="trajectron_pp", pp=True, pv=True, visual="none", protocol="leak_free",
+                    data_hash="dt", params_hash="pt"),
+               {"run": "tpp_pppv", "train_dataset": train_set, "eval_dataset": "europvi_2hz", "experiment": "transfer"})
     # joint: two evaluations of one run trained on different sets share data and params hashes;
-    # the file names (as dvc.yaml writes them) tell them apart: the evaluate stage's JSON has no
-    # train_dataset / run fields
-    (metrics_dir / "joint").mkdir()
+    # the identity fields of their JSONs (and the file names) tell them apart
     for train_set, base in (("nuscenes", 0.31), ("nuscenes+europvi", 0.30)):
-        j = _metrics(base)
-        _eval_run(client, exp, j, experiment="joint", dataset="nuscenes", eval_dataset="nuscenes", train_dataset=train_set,
-                  run="jbcvae_pp", method="joint_beta_cvae", pp=True, pv=False, visual="none", protocol="leak_free",
-                  data_hash="dj", params_hash="pj")
-        (metrics_dir / "joint" / f"{train_set}-jbcvae_pp.json").write_text(json.dumps(
-            {**j, "data_hash": "dj", "params_hash": "pj"}))
-    (metrics_dir / "transfer").mkdir()
-    (metrics_dir / "transfer" / "tpp_pppv.json").write_text(json.dumps({**t, "data_hash": "dt", "params_hash": "pt"}))
+        _write(client, exp, metrics_dir, metrics_dir / "joint" / f"{train_set}-jbcvae_pp.json",
+               _per_target(("joint", train_set), base),
+               dict(experiment="joint", dataset="nuscenes", eval_dataset="nuscenes", train_dataset=train_set,
+                    run="jbcvae_pp", method="joint_beta_cvae", pp=True, pv=False, visual="none", protocol="leak_free",
+                    data_hash="dj", params_hash="pj"),
+               {"run": "jbcvae_pp", "train_dataset": train_set, "eval_dataset": "nuscenes", "experiment": "joint"})
     yield metrics_dir, client
     mp.undo()
 
 
+def _write_with_train(client, exp, metrics_dir, json_path, per_target, tags, identity):
+    """``_write`` with each seed's evaluate run tagged with its train run."""
+    train = {s: v.pop("_train") for s, v in per_target.items()}
+    ids = _write(client, exp, metrics_dir, json_path, per_target, tags, identity)
+    for s, rid in ids.items():
+        client.set_tag(rid, "train_run_id", train[s])
+    return ids
+
+
 @pytest.fixture(scope="module")
-def long(store):
+def per_seed(store):
     metrics_dir, _ = store
     in_domain = collect_results(metrics_dir, list(RUNS), ["europvi", "nuscenes"])
     return pd.concat([in_domain, collect_experiments(metrics_dir)], ignore_index=True)
 
 
+@pytest.fixture(scope="module")
+def long(per_seed):
+    return aggregate_seeds(per_seed)
+
+
+@pytest.fixture(scope="module")
+def targets(per_seed):
+    return TargetStore(per_seed)
+
+
 def test_experiment_identity_from_file_names():
     assert identity_from_name("joint", "nuscenes+europvi-jbcvae_pp") == {"train_dataset": "nuscenes+europvi", "run": "jbcvae_pp"}
     assert identity_from_name("joint", "nuscenes-jbcvae_pppv") == {"train_dataset": "nuscenes", "run": "jbcvae_pppv"}
+    assert identity_from_name("transfer", "europvi_2hz-tpp_pp") == {"train_dataset": "europvi_2hz", "run": "tpp_pp"}
     assert identity_from_name("joint", "nodash") == {}
-    assert identity_from_name("transfer", "tpp_pppv") == {"run": "tpp_pppv"}
+    assert identity_from_name("transfer", "tpp_pppv") == {"run": "tpp_pppv"}  # the layout before the 2 Hz reference
 
 
 def test_joint_evaluations_with_equal_hashes_are_told_apart(long):
@@ -134,41 +215,51 @@ def test_joint_evaluations_with_equal_hashes_are_told_apart(long):
     assert values == [0.14, 0.30, 0.31]  # in-domain, trained on nuScenes + Euro-PVI, on nuScenes
 
 
-def test_collect_reads_in_domain_and_transfer(long):
-    runs = long.drop_duplicates("mlflow_run_id")
-    assert len(runs) == 2 * len(RUNS) + 3
-    tr = runs[runs["experiment"] == "transfer"].iloc[0]
-    assert (tr["dataset"], tr["train_dataset"], tr["method"]) == ("europvi_2hz", "nuscenes", "trajectron_pp")
-    assert set(runs.loc[runs["experiment"] == "in_domain", "protocol"]) == {"leak_free"}
+def test_collect_reads_every_seed_and_aggregates(per_seed, long):
+    runs = per_seed.drop_duplicates("mlflow_run_id")
+    assert len(runs) == (2 * len(RUNS) + 4) * len(SEEDS)  # every seed of every evaluation
+    groups = long.drop_duplicates("group")
+    assert len(groups) == 2 * len(RUNS) + 4
+    tr = groups[(groups["experiment"] == "transfer") & (groups["train_dataset"] == "nuscenes")].iloc[0]
+    assert (tr["dataset"], tr["method"], tr["group"]) == ("europvi_2hz", "trajectron_pp", "transfer:nuscenes>europvi_2hz/tpp_pppv")
+    assert set(groups.loc[groups["experiment"] == "in_domain", "protocol"]) == {"leak_free"}
+    row = long[(long["group"] == "in_domain:europvi>europvi/tpp_pppv") & (long["metric"] == "test/fde_3s_n20")].iloc[0]
+    assert row["value"] == pytest.approx(0.54) and row["n_seeds"] == 3
+    assert row["spread"] == pytest.approx(0.002)  # std of the seed means 0.538, 0.540, 0.542
+    assert len(row["mlflow_run_id"].split(",")) == 3
 
 
 def test_table3_rows_columns_and_paper_numbers(long, tmp_path):
     t = paper_table(long, "table3")
     spec = paper_numbers()["tables"]["table3"]
-    assert len(t) == len(spec["rows"]) + 1  # + cv, not a paper row
-    assert t["label"].iloc[-1] == "cv (not in paper)"
+    assert len(t) == len(spec["rows"]) + 2  # + cv, cv_sampled: not paper rows
+    assert t["label"].iloc[-2:].tolist() == ["cv (not in paper)", "cv_sampled (not in paper)"]
     jb = t[(t["label"] == "Joint-beta-cVAE") & (t["P-V"] == "yes")].iloc[0]
     assert jb["run"] == "jbcvae_pppv"
     assert jb["fde_3s_n20"] == pytest.approx(0.51) and jb["fde_1s_n20"] == pytest.approx(0.17)
+    assert jb["sd:fde_3s_n20"] == pytest.approx(0.002)
     assert jb["paper:fde_3s_n20"] == pytest.approx(0.51) and jb["paper:nll_3s"] == pytest.approx(-0.05)
     sg = t[t["label"] == "Social-GAN"].iloc[0]
     assert sg["run"] == "n/a" and math.isnan(sg["fde_3s_n20"]) and sg["paper:fde_1s_n20"] == pytest.approx(0.14)
     md = to_markdown_pairs(t, "table3").splitlines()
     assert md[0].startswith("| Method | Run | P-P | P-V | Best of N=20 1s | Best of N=20 2s | Best of N=20 3s | KDE NLL 1s")
     text = "\n".join(md)
-    assert "| Joint-beta-cVAE | jbcvae_pppv | yes | yes | 0.17 (0.09) | 0.34 (0.27) | 0.51 (0.51) | -2.00 (-3.75) |" in text
+    assert "| Joint-beta-cVAE | jbcvae_pppv | yes | yes | 0.17±0.00 (0.09) | 0.34±0.00 (0.27) | 0.51±0.00 (0.51) | -2.00±0.00 (-3.75) |" in text
     assert "| Social-GAN | n/a | yes | -- | n/a (0.14) |" in text
     md_p, tex_p, csv_p = write_paper_table(t, "table3", tmp_path)
     tex = tex_p.read_text()
     assert r"\multicolumn{3}{c}{Best of N=20} & \multicolumn{3}{c}{KDE NLL}" in tex
     assert "Joint-beta-cVAE & yes & yes & 0.17 & 0.34 & 0.51 & -2.00 & -1.00 & 0.00" in tex
     assert pd.read_csv(csv_p)["paper:fde_3s_n20"].iloc[0] == pytest.approx(0.65)
+    assert "mean ± standard deviation over seeds" in md_p.read_text()
 
 
 def test_transfer_and_joint_tables_show_na_for_missing_runs(long):
     t4 = paper_table(long, "table4")
-    assert t4["fde_3s_n20"].iloc[0] == pytest.approx(0.63)  # Trajectron++ transfer
+    assert t4["fde_3s_n20"].iloc[0] == pytest.approx(0.63)  # Trajectron++ trained on nuScenes
     assert math.isnan(t4["fde_3s_n20"].iloc[1])  # no Joint-beta-cVAE transfer run
+    ref = t4[t4["label"].str.startswith("Trajectron++, trained on Euro-PVI @ 2 Hz")].iloc[0]
+    assert ref["fde_3s_n20"] == pytest.approx(0.54) and math.isnan(ref["paper:fde_3s_n20"])
     joint = paper_table(long, "appendix_joint")
     assert joint["fde_3s_n20"].tolist() == pytest.approx([0.31, 0.30]) and joint["nuScenes"].tolist() == ["yes", "yes"]
     assert joint["Euro-PVI"].tolist() == ["--", "yes"]
@@ -176,27 +267,82 @@ def test_transfer_and_joint_tables_show_na_for_missing_runs(long):
     assert n3["fde_3s_n3"].tolist() == pytest.approx([1.08, 1.02])
 
 
-def test_claims_hold_fail_and_not_evaluated(long):
-    claims = {c.key: c for c in check_claims(long, CFG)}
-    assert claims["jbcvae_beats_tpp"].verdict == HOLDS
-    assert "europvi joint_beta_cvae 0.5100 < trajectron_pp 0.5400" in claims["jbcvae_beats_tpp"].details
-    assert claims["beta_cvae_beats_cvae"].verdict == FAILS
-    assert claims["pv_gain_larger_on_europvi"].verdict == HOLDS
-    assert any("social_gan" in m for m in claims["pv_gain_larger_on_europvi"].missing)
+def test_claims_hold_fail_inconclusive_and_not_evaluated(long, targets):
+    claims = {c.key: c for c in check_claims(long, targets, CFG)}
+    jb = claims["jbcvae_beats_tpp"]
+    assert jb.verdict == HOLDS and [p.verdict for p in jb.parts] == [HOLDS, HOLDS]
+    europvi = jb.parts[0]
+    assert europvi.label == "europvi: joint_beta_cvae+pp+pv vs trajectron_pp+pp+pv" and europvi.numbers == "0.5100 vs 0.5400"
+    assert europvi.interval.estimate == pytest.approx(-0.03, abs=1e-6)
+    assert europvi.interval.lo < -0.03 < europvi.interval.hi < 0  # the paired interval around -0.03, below 0
+    assert europvi.interval.n_targets == {"europvi": 60} and europvi.interval.n_seeds == {
+        "in_domain:europvi>europvi/jbcvae_pppv": 3, "in_domain:europvi>europvi/tpp_pppv": 3}
+    assert claims["beta_cvae_beats_cvae"].verdict == FAILS  # 0.62 vs 0.60, 0.17 vs 0.15: excluded on the other side
+    pv = claims["pv_gain_larger_on_europvi"]
+    # trajectron_pp: (0.60 - 0.54) / 0.60 = 10 % vs (0.160 - 0.155) / 0.160 = 3.1 %; joint_beta_cvae 8.9 % vs 7.1 %
+    assert {p.label: p.verdict for p in pv.parts}["trajectron_pp"] == HOLDS
+    assert pv.parts[0].interval.estimate == pytest.approx(0.1 - 0.005 / 0.16, abs=1e-6)
+    assert any("social_gan" in m for m in pv.missing) and pv.verdict == NOT_EVALUATED  # missing methods: never "holds"
     assert claims["camera_lidar_helps"].verdict == NOT_EVALUATED
     assert claims["camera_lidar_helps"].missing == ["in_domain:europvi/joint_beta_cvae(pp=true,pv=true,visual=camera+lidar)"]
     tr = claims["transfer_worse"]
-    assert tr.verdict == NOT_EVALUATED and tr.missing == ["transfer/joint_beta_cvae(pp=true,pv=true,visual=none)"]
-    assert "trajectron_pp trained on europvi 0.5400 < trained on nuscenes 0.6300" in tr.details
-    # Euro-PVI: 0.9 at 0-5 m is the maximum; nuScenes: range 0.01 / mean 0.1533 = 0.065 <= 0.25
-    assert claims["error_vs_distance"].verdict == HOLDS
+    assert tr.verdict == NOT_EVALUATED
+    assert tr.missing == [f"transfer:europvi_2hz/joint_beta_cvae(pp=true,pv=true,visual=none) trained on {t}"
+                          for t in ("europvi_2hz", "nuscenes")]
+    assert tr.parts[0].label == "trajectron_pp+pp+pv on europvi_2hz" and tr.parts[0].numbers == "0.5400 vs 0.6300"
+    assert tr.parts[0].verdict == HOLDS
+    # Euro-PVI: 0.81 at 0-5 m is the maximum; nuScenes: range 0.0067 / mean ~0.13 = 0.05 <= 0.25
+    evd = claims["error_vs_distance"]
+    assert evd.verdict == HOLDS and len(evd.parts) == 4
+    assert "0-5m: 0.8100 (n=10)" in evd.parts[0].numbers
+    again = {c.key: c for c in check_claims(long, targets, CFG)}  # seeded: the same intervals
+    assert again["jbcvae_beats_tpp"].parts[0].interval == europvi.interval
 
 
-def test_error_vs_distance_claim_fails_when_not_flat(long):
-    worse = long.copy()
-    worse.loc[(worse["dataset"] == "nuscenes") & (worse["metric"] == "test/ca_0-5m/fde_3s_n20"), "value"] = 0.5
-    c = {c.key: c for c in check_claims(worse, CFG)}["error_vs_distance"]
-    assert c.verdict == FAILS and any("relative range" in d and "> 0.25" in d for d in c.details)
+def test_a_claim_with_a_difference_inside_the_noise_is_inconclusive(long, targets):
+    """cvae and cv_sampled on nuScenes have the same mean (0.150): the interval contains 0."""
+    rows = {r.group: r for r in sanity(long, targets, CFG)}
+    same = rows["in_domain:nuscenes>nuscenes/cvae"]
+    assert same.interval.lo < 0 < same.interval.hi and same.verdict == INCONCLUSIVE
+
+
+def test_sanity_rows_and_marks(long, targets, tmp_path):
+    rows = sanity(long, targets, CFG)
+    by = {r.group: r for r in rows}
+    assert not any(r.run in ("cv", "cv_sampled") for r in rows)  # baselines get no row
+    assert by["in_domain:europvi>europvi/jbcvae_pppv"].verdict == BEATS  # 0.51 vs 0.58
+    assert by["in_domain:europvi>europvi/tpp_pp"].verdict == WORSE  # 0.60 vs 0.58
+    assert by["transfer:nuscenes>europvi_2hz/tpp_pppv"].note == "no cv_sampled evaluation on transfer:europvi_2hz"
+    marks = {g: by[g].verdict for g in flagged(rows)}
+    assert "in_domain:europvi>europvi/tpp_pp" in marks and "in_domain:europvi>europvi/jbcvae_pppv" not in marks
+    t3 = paper_table(long, "table3", marks)
+    tpp = t3[t3["run"] == "tpp_pp"].iloc[0]
+    assert tpp["label"] == "Trajectron++ †" and tpp["sanity"] == WORSE
+    assert t3[t3["run"] == "jbcvae_pppv"].iloc[0]["label"] == "Joint-beta-cVAE"
+    md, tex, _ = write_paper_table(t3, "table3", tmp_path)
+    assert "| Trajectron++ † | tpp_pp |" in md.read_text() and "† = does not beat sampled constant velocity" in md.read_text()
+    assert r"Trajectron++ $^\dagger$ & yes & --" in tex.read_text()
+
+
+def test_paired_comparisons_refuse_other_targets(per_seed, targets):
+    with pytest.raises(ValueError, match="different test data"):
+        targets.paired(["in_domain:europvi>europvi/cvae", "in_domain:nuscenes>nuscenes/cvae"], "fde_3s_n20")
+
+
+def test_error_vs_distance_claim_fails_when_not_flat(long, tmp_path):
+    """nuScenes beta-cVAE with +0.2 m in the 0-5 m bin: range / mean far above 0.25 -> does not hold."""
+    from pvi.train.evaluation import read_targets
+
+    store = TargetStore(long)
+    group = "in_domain:nuscenes>nuscenes/beta_cvae"
+    df, meta = read_targets(store.paths[group])
+    df.loc[df["closest_approach"] < 5, "fde_3s_n20"] += 0.2
+    path = tmp_path / "worse.targets.parquet"
+    write_targets(path, df, meta)
+    store.paths[group] = str(path)
+    c = {c.key: c for c in check_claims(long, store, CFG)}["error_vs_distance"]
+    part = next(p for p in c.parts if p.label == "nuscenes beta_cvae")
+    assert part.verdict == FAILS and part.interval.lo > 0 and c.verdict == FAILS
 
 
 def test_table1_paper_columns(tmp_path):
@@ -216,24 +362,43 @@ def test_table1_paper_columns(tmp_path):
     assert pd.read_csv(csv)["paper:Scenes"].tolist() == [1077, 1000]
 
 
-def test_report_md_and_protocol_gap(long, tmp_path):
-    other = collect_other_protocol(long[long["experiment"] == "in_domain"], ("leak_free", "paper"))
-    assert other["run"].unique().tolist() == ["jbcvae_pppv"]
+def test_report_md_first_screen_and_protocol_gap(per_seed, long, targets, tmp_path):
+    other = collect_other_protocol(per_seed[per_seed["experiment"] == "in_domain"], ("leak_free", "paper"))
+    assert other["run"].unique().tolist() == ["jbcvae_pppv"] and sorted(other["seed"].unique()) == list(SEEDS)
     params = {"datasets": {"europvi": {"source": "simulated", "raw": "data/raw/europvi"},
                            "nuscenes": {"source": "real", "raw": "/data/nuscenes"}},
               "protocol": "leak_free",
-              "evaluate": {"n_samples": [20, 3], "best_of": "agent", "nll_log_pdf_min": -20.0, "horizons_s": [1, 2, 3]}}
-    claims = check_claims(long, CFG)
+              "train": {"max_steps": 600, "batch_size": 64, "val_every_steps": 50, "plateau_patience": 5,
+                        "plateau_min_rel_improvement": 0.01, "seeds": list(SEEDS)},
+              "evaluate": {"n_samples": [20, 3], "best_of": "agent", "nll_log_pdf_min": -20.0, "horizons_s": [1, 2, 3],
+                           "nll_n_samples": 2000, "nll_max_windows": 200},
+              "report": {"claims": {"confidence": 0.95, "bootstrap_samples": 400}}}
+    claims = check_claims(long, targets, CFG)
+    rows = sanity(long, targets, CFG)
+    budget = collect_budget(per_seed)
+    trained = budget[budget["max_steps"] > 0]
+    assert len(trained) == 2 * 6 * 3 and (trained["steps"] == 300).all()
+    assert not trained.loc[(trained["run"] == "tpp_pp") & (trained["seed"] == 2), "plateaued"].iloc[0]
     path = write_report(tmp_path / "reports" / "REPORT.md", params, {"europvi": {"data": "simulated"}}, claims, long,
-                        other, "fde_3s_n20", [tmp_path / "reports" / "tables" / "table3.md"])
+                        other, "fde_3s_n20", [tmp_path / "reports" / "tables" / "table3.md"], budget, rows)
     text = path.read_text()
+    first = text.split("## Sanity")[0]  # the first screen: data, protocol, budget, seeds, intervals, verdicts
+    assert "| Data | europvi: **SIMULATED**; nuscenes: **real** (`/data/nuscenes`) |" in first
+    assert "KDE NLL from 2000 samples per target (Trajectron++: 2000) on the targets of a seeded subset of 200" in first
+    assert "at most 600 optimiser steps of 64 windows, validation every 50 steps" in first
+    assert "**34 of 36** trained seeds stopped on the plateau" in first
+    assert "**NOT plateaued (budget ran out): europvi>europvi/tpp_pp seed 2 (300 steps), nuscenes>nuscenes/tpp_pp seed 2" in first
+    assert "| Seeds | 3 per learned run (0, 1, 2)" in first and "B = 400" in first
+    assert "| Joint-beta-cVAE beats Trajectron++ on both datasets | **holds** | europvi: joint_beta_cvae+pp+pv vs" in first
+    assert "| beta-cVAE beats cVAE on both datasets | **does not hold** |" in first
+    assert "**not evaluated (missing runs: in_domain:europvi/joint_beta_cvae(pp=true,pv=true,visual=camera+lidar))**" in first
+    assert f"**Sanity** (each learned run against sampled constant velocity, same test targets): " in first
     assert "- **nuscenes**: real data at `/data/nuscenes`" in text
-    assert "| Joint-beta-cVAE beats Trajectron++ on both datasets | **holds** |" in text
-    assert "| beta-cVAE beats cVAE on both datasets | **does not hold** |" in text
-    assert "**not evaluated (missing runs: in_domain:europvi/joint_beta_cvae(pp=true,pv=true,visual=camera+lidar))**" in text
     assert "| europvi | jbcvae_pppv | 0.5100 | 0.5000 | -0.0100 |" in text
+    assert "| in_domain:europvi>europvi/tpp_pp | 300/300/300 | yes/yes/NO |" in text.replace("| 0/1/2 ", "")
     assert "- `reports/tables/table3.md`" in text
-    none = write_report(tmp_path / "r2" / "REPORT.md", params, None, claims, long, other.iloc[0:0], "fde_3s_n20", [])
+    none = write_report(tmp_path / "r2" / "REPORT.md", params, None, claims, long, other.iloc[0:0], "fde_3s_n20", [],
+                        budget, rows)
     assert "dvc exp run -S protocol=paper" in none.read_text()
 
 
@@ -243,14 +408,16 @@ def _fig_cfg() -> fig.FigureConfig:
                             spike_accel_mps2=0.5, kin_context_s=2.0, qual_examples=1, qual_n_samples=4)
 
 
-def test_error_vs_distance_and_curves_figures(long, tmp_path):
+def test_error_vs_distance_and_curves_figures(per_seed, long, tmp_path):
     data = fig.error_vs_distance_data(long, "fde_3s_n20", ["europvi", "nuscenes"])
     assert data["distance_m"].tolist() == [0.0, 5.0, 8.0] and data["bin"].tolist() == ["ca_0-5m", "ca_5-8m", "ca_ge8m"]
-    assert data["europvi_joint_beta_cvae"].tolist() == pytest.approx(CA["europvi"])
+    assert data["europvi_joint_beta_cvae"].tolist() == pytest.approx([0.81, 0.51, 0.41])
     png = fig.plot_error_vs_distance(data, "fde_3s_n20", tmp_path / "evd.png", 50)
-    curves = fig.training_curves(long, _fig_cfg())
-    assert curves["europvi_tpp_pppv"]["train_loss"].tolist() == [3.0, 2.0, 1.0]
-    assert curves["europvi_tpp_pppv"]["select_metric"].tolist() == pytest.approx([1.0, 0.9, 0.8])
+    curves = fig.training_curves(per_seed, _fig_cfg())
+    assert sorted(k for k in curves if k.startswith("europvi_tpp_pppv")) == [f"europvi_tpp_pppv_seed{s}" for s in SEEDS]
+    assert curves["europvi_tpp_pppv_seed1"]["train_loss"].tolist() == [3.0, 2.0, 1.0]
+    assert curves["europvi_tpp_pppv_seed1"]["select_metric"].tolist() == pytest.approx([1.0, 0.9, 0.8])
+    assert curves["europvi_tpp_pppv_seed1"].columns.tolist() == ["step", "train_loss", "select_metric"]
     png2 = fig.plot_training_curves(curves, tmp_path / "curves.png", 50)
     again = fig.plot_training_curves(curves, tmp_path / "curves2.png", 50)
     assert png.stat().st_size > 1000 and png2.read_bytes() == again.read_bytes()  # deterministic bytes
@@ -324,13 +491,15 @@ def test_qualitative_figure_samples_models_from_mlflow_artifacts(store, tmp_path
         out.mkdir()
         torch.save(model.state_dict(), out / "model.pt")
         config = {"method": method, "cfg": models[method], "pp": True, "pv": True, "visual": "none",
-                  "protocol": "leak_free", "dataset": "europvi", "run": method, "params_hash": "x", "data_hash": "y"}
+                  "protocol": "leak_free", "dataset": "europvi", "run": method, "seed": 0, "params_hash": "x",
+                  "data_hash": "y"}
         (out / "config.json").write_text(json.dumps(config))
         train = client.create_run(exp, tags={"stage": "train"})
         for name in ("config.json", "model.pt"):
             client.log_artifact(train.info.run_id, str(out / name))
         rows.append(["europvi", method, method, "true", "true", "none", "test/fde_3s_n20", 1.0, f"eval-{method}",
-                     "in_domain", "europvi", "leak_free", train.info.run_id, "y"])
+                     "in_domain", "europvi", "leak_free", train.info.run_id, "y", 0, f"in_domain:europvi>europvi/{method}",
+                     "", math.nan, 1])
     long = pd.DataFrame(rows, columns=RESULT_COLUMNS)
     params = {"protocol": "leak_free", "seed": 1, "evaluate": {"batch_size": 4}}
     ex = fig.qualitative_samples(long, {"europvi": folder, "nuscenes": tmp_path / "none"}, params, _fig_cfg())

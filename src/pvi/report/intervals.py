@@ -172,10 +172,17 @@ class TargetStore:
         if metric not in df.columns:
             raise ValueError(f"{self.paths[group]}: column {metric!r} missing")
         keys = list(TARGET_KEYS)
-        wide = df.pivot_table(index=keys, columns="seed", values=metric, aggfunc="first", dropna=False).sort_index()
-        info = df[df["seed"] == df["seed"].min()].set_index(keys).sort_index()
-        targets = info.loc[wide.index, [c for c in ("cls", "closest_approach") if c in info.columns]].reset_index()
-        return wide.to_numpy(dtype=np.float64).T, targets
+        df = df.sort_values(["seed", *keys], kind="stable")
+        seeds = sorted(df["seed"].unique())
+        first = df[df["seed"] == seeds[0]]
+        info = [c for c in ("cls", "closest_approach") if c in df.columns]
+        rows = []
+        for s in seeds:
+            part = df[df["seed"] == s]
+            if not part[keys].reset_index(drop=True).equals(first[keys].reset_index(drop=True)):
+                raise ValueError(f"{self.paths[group]}: seed {s} has other targets than seed {seeds[0]}")
+            rows.append(part[metric].to_numpy(dtype=np.float64))
+        return np.stack(rows), first[keys + info].reset_index(drop=True)
 
     def paired(self, groups: Sequence[str], metric: str) -> tuple[list[np.ndarray], pd.DataFrame]:
         """The (S_i, T) matrices of evaluations on the SAME test targets (checked: same data hash,

@@ -48,7 +48,7 @@ def metric_name(metric: str, horizon_s: float, n: int) -> str:
 def results_table(long: pd.DataFrame, runs: Sequence[str], horizons_s: Sequence[float], n: int,
                   flags: dict[tuple[str, str], str] | None = None) -> pd.DataFrame:
     """Wide table: one row per run; columns run, method, pp, pv, then ``<dataset>/<metric>_<h>s_n<N>``
-    (mean over seeds), ``sd:<dataset>/<metric>_<h>s_n<N>`` (spread over seeds) and
+    (mean over seeds), then ``sd:<dataset>/<metric>_<h>s_n<N>`` (spread over seeds) and
     ``sanity:<dataset>`` (``flags``: (dataset, run) -> sanity verdict of rows that do not beat
     sampled constant velocity; empty otherwise).  ``long``: the seed-aggregated in-domain table."""
     datasets = sorted(long["dataset"].unique())
@@ -59,6 +59,7 @@ def results_table(long: pd.DataFrame, runs: Sequence[str], horizons_s: Sequence[
     for run in runs:
         row: dict[str, Any] = {"run": run, "method": meta.at[run, "method"], "pp": meta.at[run, "pp"],
                                "pv": meta.at[run, "pv"]}
+        spread: dict[str, Any] = {}
         for ds in datasets:
             for m in METRICS:
                 for h in horizons_s:
@@ -66,9 +67,9 @@ def results_table(long: pd.DataFrame, runs: Sequence[str], horizons_s: Sequence[
                     col = f"{ds}/{key.removeprefix('test/')}"
                     found = (ds, run, key) in values.index
                     row[col] = float(values.at[(ds, run, key), "value"]) if found else math.nan
-                    row[f"sd:{col}"] = float(values.at[(ds, run, key), "spread"]) if found else math.nan
-            row[f"sanity:{ds}"] = flags.get((ds, run), "")
-        rows.append(row)
+                    spread[f"sd:{col}"] = float(values.at[(ds, run, key), "spread"]) if found else math.nan
+        spread.update({f"sanity:{ds}": flags.get((ds, run), "") for ds in datasets})
+        rows.append({**row, **spread})
     return pd.DataFrame(rows)
 
 

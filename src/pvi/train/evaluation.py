@@ -196,7 +196,7 @@ def target_table(w: Windows) -> pd.DataFrame:
     table = pd.DataFrame({
         "sequence": win["sequence"].reindex(agents["window"]).astype(str).to_numpy(),
         "frame": win["frame"].reindex(agents["window"]).to_numpy(dtype=np.int64),
-        "instance": agents["instance"].to_numpy(dtype=np.int64),
+        "instance": agents["instance"].astype(str).to_numpy(),  # nuScenes instances are tokens
         "window": agents["window"].to_numpy(dtype=np.int64),
         SOURCE_ROW: agents[SOURCE_ROW].to_numpy(dtype=np.int64),
         "cls": np.asarray(w.cls)[tgt].astype(np.int64),
