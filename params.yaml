@@ -580,7 +580,10 @@ transfer:
     pred_len: 6                # 3 s at 2 Hz (horizons are in seconds: evaluate.horizons_s)
     min_obs: 2                 # both observed frames
     stride: 1                  # 0.5 s between windows, as Euro-PVI's stride 5 at 10 Hz
-  runs: [tpp_pp, tpp_pppv, jbcvae_pp, jbcvae_pppv]   # keys of `runs` (models/nuscenes/<run>)
+  # keys of `runs`: each is trained on nuScenes (train@nuscenes-<run>) and on the Euro-PVI @ 2 Hz windows
+  # themselves (train_transfer@<run>, the like-with-like reference), both evaluated on those windows;
+  # cv_sampled: the parameter-free reference of the sanity rows on these windows
+  runs: [tpp_pp, tpp_pppv, jbcvae_pp, jbcvae_pppv, cv_sampled]
 
 # Joint training (appendix): Joint-beta-cVAE trained on nuScenes + Euro-PVI @ 2 Hz (and, for the
 # reference row, on nuScenes alone with the same windows), evaluated on the nuScenes test split
@@ -591,7 +594,7 @@ joint:
     pred_len: 6                # 3 s at 2 Hz
     min_obs: 2                 # Euro-PVI tracks with 0.5 s of observation are kept (masked)
     stride: 1
-  runs: [jbcvae_pp, jbcvae_pppv]   # keys of `runs`; trained on each train set of dvc.yaml combine
+  runs: [jbcvae_pp, jbcvae_pppv, cv_sampled]   # keys of `runs`; trained on each train set of dvc.yaml combine (cv_sampled: sanity reference)
 
 # The report stage (pipeline/report.py): tables, figures and REPORT.md from the MLflow evaluate runs.
 report:

@@ -5,10 +5,12 @@ Baseline format (written by ``make baseline``)::
     {"metrics": {"<file under reports/metrics>:<key>": value, ...},   # e.g. "europvi/cv.json:test/fde_3s_n20"
      "stats":   {"<dotted key of reports/dataset_stats.json>": value, ...}}
 
-Rules (tolerances.yaml): a metric is worse when it is HIGHER than the baseline by more than
-max(abs, rel * |baseline|) (every metric is an error or an NLL); counts (``*n_targets``) must be
-equal; a statistic fails when it moves either way by more than its tolerance; a baseline key the
-new run lacks fails; a new key the baseline lacks is listed (not a failure).
+Rules (tolerances.yaml): a metric fails when it moves EITHER way by more than max(abs, rel *
+|baseline|): higher is a regression, lower is just as suspicious (a future-leak bug makes errors
+drop), so an improvement beyond the tolerance must be made the baseline on purpose (``make
+baseline``, ``REBASELINE``); counts (``*n_targets``) must be equal; a statistic fails when it moves
+either way by more than its tolerance; a baseline key the new run lacks fails; a new key the
+baseline lacks is listed (not a failure).
 """
 from __future__ import annotations
 
@@ -21,6 +23,11 @@ import yaml
 HERE = Path(__file__).resolve().parent
 BASELINE = HERE / "mini_baseline.json"
 TOLERANCES = HERE / "tolerances.yaml"
+REBASELINE = ("If the change is meant to move these numbers (a model, budget, simulator or metric change), "
+              "rebaseline on purpose: run `make baseline`, read the diff it prints, and commit "
+              "tests/regression/mini_baseline.json together with the change, saying why each number moved. "
+              "A metric that improved without such a change is as suspicious as one that got worse "
+              "(e.g. a future frame leaking into the inputs).")
 
 
 def load_tolerances(path: Path = TOLERANCES) -> dict[str, Any]:
@@ -32,8 +39,8 @@ def allowed(base: float, tol: dict[str, float]) -> float:
 
 
 def compare(baseline: dict, new: dict, tol: dict) -> tuple[list[str], list[str]]:
-    """(failures, notes): one line per failing metric/statistic naming key, baseline, new value and
-    tolerance; notes list keys the baseline does not have."""
+    """(failures, notes): one line per failing metric/statistic naming key, baseline, new value,
+    direction and tolerance; notes list keys the baseline does not have."""
     failures: list[str] = []
     notes: list[str] = []
     count_suffix = tol["metrics"]["count_suffix"]
@@ -50,8 +57,9 @@ def compare(baseline: dict, new: dict, tol: dict) -> tuple[list[str], list[str]]
                     failures.append(f"metric {key}: baseline {b}, new {v}, tolerance 0 (a count must not change)")
                 continue
             a = allowed(b, t)
-            if section == "metrics" and v - b > a:
-                failures.append(f"metric {key}: baseline {b}, new {v} (worse by {v - b:.6g}), "
+            if section == "metrics" and abs(v - b) > a:
+                how = f"worse by {v - b:.6g}" if v > b else f"better by {b - v:.6g}: an unexplained improvement"
+                failures.append(f"metric {key}: baseline {b}, new {v} ({how}), "
                                 f"tolerance {a:.6g} = max(abs {t['abs']}, rel {t['rel']} x |baseline|)")
             elif section == "stats" and abs(v - b) > a:
                 failures.append(f"statistic {key}: baseline {b}, new {v} (drift {v - b:+.6g}), "

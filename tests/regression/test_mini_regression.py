@@ -1,9 +1,10 @@
 """CI regression check: the session's mini `dvc repro` against tests/regression/mini_baseline.json.
 
-Fails when any metric of reports/metrics/**.json is worse than the baseline by more than the
-tolerance of tolerances.yaml, when a count or a statistic of reports/dataset_stats.json drifts, or
-when a baseline metric is missing; the message names metric, baseline, new value and tolerance.
-`make baseline` regenerates the baseline (README, "Regression check").
+Fails when any metric of reports/metrics/**.json moves either way (worse, or better: a leak makes
+errors drop) beyond the tolerance of tolerances.yaml, when a count or a statistic of
+reports/dataset_stats.json drifts, or when a baseline metric is missing; the message names metric,
+baseline, new value, direction and tolerance, and says how to rebaseline on purpose (`make
+baseline`; README / docs "Regression check").
 """
 from __future__ import annotations
 
@@ -12,18 +13,18 @@ import warnings
 
 import pytest
 
-from regression.compare import BASELINE, compare, diff_lines, load_tolerances
-
-pytestmark = pytest.mark.slow
+from regression.compare import BASELINE, REBASELINE, compare, diff_lines, load_tolerances
 
 
+
+@pytest.mark.slow
 def test_mini_run_matches_baseline(mini_run_session):
     baseline = json.loads(BASELINE.read_text())
     assert baseline["metrics"] and baseline["stats"], f"{BASELINE}: empty baseline (run `make baseline`)"
     failures, notes = compare(baseline, mini_run_session.snapshot, load_tolerances())
     if notes:
         warnings.warn(f"{len(notes)} values not in {BASELINE.name} (run `make baseline`): {notes[:5]}")
-    assert not failures, f"{len(failures)} regressions against {BASELINE}:\n" + "\n".join(failures)
+    assert not failures, f"{len(failures)} moves against {BASELINE}:\n" + "\n".join(failures) + "\n" + REBASELINE
 
 
 def test_compare_flags_a_worse_metric_and_a_drifting_statistic():
@@ -32,17 +33,39 @@ def test_compare_flags_a_worse_metric_and_a_drifting_statistic():
     base = {"metrics": {"a.json:test/fde_3s_n20": 1.0, "a.json:test/ade_1s_n3": 1.0, "a.json:test/n_targets": 5,
                         "a.json:test/nll_2s": 2.0},
             "stats": {"europvi.tracks": 100.0, "nuscenes.speed": 1.0}}
-    new = {"metrics": {"a.json:test/fde_3s_n20": 1.0011, "a.json:test/ade_1s_n3": 0.5, "a.json:test/n_targets": 6,
+    new = {"metrics": {"a.json:test/fde_3s_n20": 1.0011, "a.json:test/ade_1s_n3": 0.9995, "a.json:test/n_targets": 6,
                        "b.json:test/fde_3s_n20": 9.0},
            "stats": {"europvi.tracks": 101.5, "nuscenes.speed": 0.995}}
     failures, notes = compare(base, new, tol)
     text = "\n".join(failures)
-    assert "metric a.json:test/fde_3s_n20: baseline 1.0, new 1.0011" in text and "tolerance 0.001" in text
-    assert "ade_1s_n3" not in text  # better: passes
+    assert "metric a.json:test/fde_3s_n20: baseline 1.0, new 1.0011 (worse by 0.0011)" in text and "tolerance 0.001" in text
+    assert "ade_1s_n3" not in text  # better, but within the tolerance: passes
     assert "n_targets: baseline 5, new 6" in text
     assert "nll_2s: in the baseline (2.0) but missing" in text
     assert "statistic europvi.tracks: baseline 100.0, new 101.5" in text and "tolerance 1 " in text
     assert "nuscenes.speed" not in text  # drift 0.005 < 1 % of 1.0
     assert len(failures) == 4
     assert notes == ["metrics b.json:test/fde_3s_n20: new (9.0), not in the baseline"]
-    assert diff_lines(base, new)[0] == "~ metrics a.json:test/ade_1s_n3: 1.0 -> 0.5"
+    assert diff_lines(base, new)[0] == "~ metrics a.json:test/ade_1s_n3: 1.0 -> 0.9995"
+
+
+def test_an_improvement_beyond_the_tolerance_fails_and_says_how_to_rebaseline():
+    """A future leak makes errors DROP: an improvement beyond the tolerance is a failure too."""
+    tol = {"metrics": {"abs": 2e-4, "rel": 1e-3, "count_suffix": "n_targets"}, "stats": {"abs": 2e-4, "rel": 1e-3}}
+    base = {"metrics": {"europvi/jbcvae_pppv.json:test/fde_3s_n20": 0.7700}, "stats": {}}
+    leak = {"metrics": {"europvi/jbcvae_pppv.json:test/fde_3s_n20": 0.5100}, "stats": {}}
+    failures, _ = compare(base, leak, tol)
+    assert failures == ["metric europvi/jbcvae_pppv.json:test/fde_3s_n20: baseline 0.77, new 0.51 "
+                        "(better by 0.26: an unexplained improvement), tolerance 0.00077 = max(abs 0.0002, rel 0.001 x |baseline|)"]
+    assert "`make baseline`" in REBASELINE and "mini_baseline.json" in REBASELINE
+    within = {"metrics": {"europvi/jbcvae_pppv.json:test/fde_3s_n20": 0.7695}, "stats": {}}
+    assert compare(base, within, tol) == ([], [])  # 0.0005 < 0.00077
+
+
+@pytest.mark.slow
+def test_mini_profile_tells_cvae_from_beta_cvae(mini_run_session):
+    """beta (1.0 vs 0.1) must move the mini numbers beyond the tolerance: losing beta would fail."""
+    snap, tol = mini_run_session.snapshot["metrics"], load_tolerances()["metrics"]
+    for ds in ("europvi", "nuscenes"):
+        a, b = (snap[f"{ds}/{run}.json:test/fde_3s_n20"] for run in ("cvae", "beta_cvae"))
+        assert abs(a - b) > max(tol["abs"], tol["rel"] * abs(a)), (ds, a, b)

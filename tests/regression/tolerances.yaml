@@ -3,8 +3,8 @@
 # byte-identical data), so the only slack needed is for platform float differences below the
 # metrics JSON precision (1e-4) -- tight on purpose.
 metrics:
-  # A metric (ade/fde/nll: lower is better) FAILS when new > baseline + max(abs, rel * |baseline|).
-  # Improvements never fail (regenerate the baseline with `make baseline` to lock them in).
+  # A metric (ade/fde/nll, their spread over seeds) FAILS when |new - baseline| > max(abs, rel * |baseline|):
+  # worse AND better (an unexplained improvement may be a future leak); rebaseline on purpose with `make baseline`.
   abs: 2.0e-4            # twice the metrics JSON rounding (1e-4 m / nats)
   rel: 1.0e-3            # 0.1 %
   # Counts (keys ending in n_targets) are data, not quality: any change fails.
