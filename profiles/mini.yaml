@@ -14,8 +14,8 @@ simulate.nuscenes.sensors.lidar.azimuth_step_deg: 2.0
 # exercises every code path of those stages; the learned runs are covered in-domain).
 transfer.runs: [cv_sampled]
 joint.runs: [cv_sampled]
-train.max_steps: 12            # every run trains, on a tiny budget, validated every 4 steps ...
-train.val_every_steps: 4
+train.max_steps: 4             # every run trains, on a tiny budget, validated every 2 steps ...
+train.val_every_steps: 2
 train.plateau_patience: 1      # ... and stops at the second validation unless it is > 1 % better (the plateau path)
 train.batch_size: 16
 train.seeds: [0, 1]            # two seeds: the across-seeds path (mean, spread, intervals) in the same stages

@@ -24,3 +24,38 @@ def test_kde_matches_scipy_on_correlated_random_sets():
         np.testing.assert_allclose(ours, ref, atol=1e-4)
         # NLL at horizon h: -mean over the first h steps of the clipped log-density
         np.testing.assert_allclose(kde_nll(ours, 4), -ref[:, :4].mean(axis=1), atol=1e-4)
+
+
+def test_kde_at_the_published_2000_samples_matches_scipy():
+    """N = 2000 (Trajectron++'s protocol) on a few correlated cells, to 1e-9."""
+    rng = np.random.default_rng(5)
+    n, a, t = 2000, 2, 3
+    cov = np.array([[0.5, 0.3], [0.3, 0.25]])
+    samples = rng.multivariate_normal([0.0, 0.0], cov, size=(n, a, t)) + rng.normal(size=(a, t, 2))
+    gt = samples.mean(axis=0) + rng.normal(size=(a, t, 2)) * 0.7
+    ours = kde_log_density(samples, gt, log_pdf_min=-1e9)
+    ref = np.array([[gaussian_kde(samples[:, i, j].T).logpdf(gt[i, j])[0] for j in range(t)] for i in range(a)])
+    np.testing.assert_allclose(ours, ref, atol=1e-9)
+
+
+def test_kde_far_ground_truth_uses_the_shifted_log_sum_exp():
+    """Every kernel term underflows (ground truth ~100 kernel widths away): the float64 sum is 0,
+    the max-shifted log-sum-exp still gives scipy's (finite) log-density."""
+    rng = np.random.default_rng(9)
+    samples = rng.normal(size=(50, 1, 1, 2)) * 0.01
+    gt = np.full((1, 1, 2), 1.0)
+    ours = kde_log_density(samples, gt, log_pdf_min=-1e12)
+    ref = gaussian_kde(samples[:, 0, 0].T).logpdf(gt[0, 0])[0]
+    assert np.isfinite(ours[0, 0]) and ours[0, 0] < -745  # below where exp underflows
+    np.testing.assert_allclose(ours[0, 0], ref, rtol=1e-9)
+    assert kde_log_density(samples, gt, log_pdf_min=-20.0)[0, 0] == -20.0
+
+
+def test_kde_chunking_does_not_change_a_bit():
+    """The cell chunks bound memory; each cell's value does not depend on them."""
+    rng = np.random.default_rng(3)
+    samples = rng.normal(size=(40, 6, 5, 2)) * rng.uniform(0.1, 2.0, size=(1, 6, 5, 2))
+    gt = rng.normal(size=(6, 5, 2))
+    whole = kde_log_density(samples, gt, log_pdf_min=-20.0)
+    for chunk in (1, 40, 41, 999):  # 1 and 40: one cell per chunk; 999: 24 cells per chunk
+        assert np.array_equal(kde_log_density(samples, gt, log_pdf_min=-20.0, chunk_elements=chunk), whole)
