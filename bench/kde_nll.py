@@ -11,7 +11,9 @@ agent with its array layout ((1, N, T, 2) samples, (T, 2) ground truth).  Withou
 re-implementation of that procedure (labelled as such in the output) is used: the same scipy call
 per agent and timestep.  Printed per N: seconds per agent of each, the speed-up and the largest
 absolute difference of the per-agent NLL.  The scipy reference is timed on ``--scipy-agents``
-agents (its cost per agent does not depend on how many there are); ours on all ``--agents``.
+agents (its cost per agent does not depend on how many there are); ours on all ``--agents``; the
+two alternate for ``--rounds`` rounds and the fastest round of each counts (the load of a shared
+machine changes between measurements).
 
 ``--bias``: the mean KDE NLL of a perfectly calibrated 2-D Gaussian (ground truth drawn from the
 same distribution as the samples) fitted on the first n of 2000 samples, against the exact
@@ -85,26 +87,24 @@ def problem(rng: np.random.Generator, n: int, agents: int, steps: int) -> tuple[
     return samples, gt
 
 
-def timed(fn, repeat: int = 2):
-    best, out = math.inf, None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
-
-
-def compare(theirs, n: int, agents: int, scipy_agents: int, steps: int, seed: int) -> None:
+def compare(theirs, n: int, agents: int, scipy_agents: int, steps: int, seed: int, rounds: int) -> None:
+    """Ours and theirs timed alternately for ``rounds`` rounds (the machine's load changes: the
+    fastest round of each is compared)."""
     samples, gt = problem(np.random.default_rng(seed), n, agents, steps)
-    t_ours, ll = timed(lambda: kde_log_density(samples, gt, LOG_PDF_MIN))
-    ours = kde_nll(ll, steps)  # (A,)
     k = min(scipy_agents, agents)
-    t_ref, ref = timed(lambda: np.array([theirs(samples[:, a][None], gt[a]) for a in range(k)]), repeat=1)
+    t_ours, t_ref = math.inf, math.inf
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        ours = kde_nll(kde_log_density(samples, gt, LOG_PDF_MIN), steps)  # (A,)
+        t_ours = min(t_ours, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        ref = np.array([theirs(samples[:, a][None], gt[a]) for a in range(k)])
+        t_ref = min(t_ref, time.perf_counter() - t0)
     per_ours, per_ref = t_ours / agents, t_ref / k
     diff = float(np.nanmax(np.abs(ours[:k] - ref)))
     print(f"N={n:5d}  T={steps}  ours {per_ours * 1e3:8.3f} ms/agent ({agents} agents)   "
           f"reference {per_ref * 1e3:9.2f} ms/agent ({k} agents)   speed-up x{per_ref / per_ours:7.1f}   "
-          f"max |NLL diff| {diff:.2e}", flush=True)
+          f"max |NLL diff| {diff:.2e}   (fastest of {rounds} alternating rounds)", flush=True)
 
 
 def bias(seed: int, agents: int, steps: int) -> None:
@@ -129,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=30, help="future timesteps (Euro-PVI: 30 at 10 Hz)")
     ap.add_argument("--samples", type=int, nargs="+", default=[20, 2000])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rounds", type=int, default=3, help="alternating timing rounds (the fastest counts)")
     ap.add_argument("--bias", action="store_true", help="also print the bias of fewer samples (calibrated Gaussian)")
     args = ap.parse_args(argv)
     theirs, label = load_trajectron(args.trajectron_root)
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} on {os.cpu_count()} cores "
           "(shared machine: compare the ratio of one run)", flush=True)
     for n in args.samples:
-        compare(theirs, n, args.agents, args.scipy_agents, args.steps, args.seed)
+        compare(theirs, n, args.agents, args.scipy_agents, args.steps, args.seed, args.rounds)
     if args.bias:
         bias(args.seed, args.agents, args.steps)
     print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f}")

@@ -95,12 +95,14 @@ def test_every_run_is_in_mlflow_with_its_tags(mini_repo):
                 assert tag_keys <= set(tags), (stage, ds, name, sorted(tag_keys - set(tags)))
                 assert (tags["dataset"], tags["run"], tags["method"], tags["visual"]) == (ds, name, spec["method"], spec["visual"])
                 assert (tags["pp"], tags["pv"]) == (str(spec["pp"]).lower(), str(spec["pv"]).lower())
-                assert tags["seed"] == str(params["seed"]) and tags["protocol"] == params["protocol"]
+                seeds = (spec.get("train") or {}).get("seeds", params["train"]["seeds"])
+                assert int(tags["seed"]) in seeds and tags["protocol"] == params["protocol"]
                 assert len(tags["git_commit"]) == 40 and tags["data_hash"] != "unknown"
-            if spec["train"].get("epochs", params["train"]["epochs"]) > 0:  # trained runs log per-epoch terms
+            if spec["train"].get("max_steps", params["train"]["max_steps"]) > 0:  # trained runs log terms per validation
                 train = by_key[("train", f"{ds}/{name}")]
                 assert "train/loss" in train.data.metrics, (ds, name)
-                assert len(client.get_metric_history(train.info.run_id, "train/loss")) == params["train"]["epochs"]
+                validations = len(client.get_metric_history(train.info.run_id, "train/loss"))
+                assert validations * params["train"]["val_every_steps"] >= train.data.metrics["steps"] > 0, (ds, name)
 
 
 def test_second_repro_is_a_noop(mini_repo):

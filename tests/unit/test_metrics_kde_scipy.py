@@ -27,7 +27,8 @@ def test_kde_matches_scipy_on_correlated_random_sets():
 
 
 def test_kde_at_the_published_2000_samples_matches_scipy():
-    """N = 2000 (Trajectron++'s protocol) on a few correlated cells, to 1e-9."""
+    """N = 2000 (Trajectron++'s protocol; the kernel terms in float32) on a few correlated cells, to
+    1e-5 (the metric's JSON precision is 1e-4)."""
     rng = np.random.default_rng(5)
     n, a, t = 2000, 2, 3
     cov = np.array([[0.5, 0.3], [0.3, 0.25]])
@@ -35,7 +36,10 @@ def test_kde_at_the_published_2000_samples_matches_scipy():
     gt = samples.mean(axis=0) + rng.normal(size=(a, t, 2)) * 0.7
     ours = kde_log_density(samples, gt, log_pdf_min=-1e9)
     ref = np.array([[gaussian_kde(samples[:, i, j].T).logpdf(gt[i, j])[0] for j in range(t)] for i in range(a)])
-    np.testing.assert_allclose(ours, ref, atol=1e-9)
+    np.testing.assert_allclose(ours, ref, atol=1e-5)
+    from pvi.metrics import kde
+
+    assert n >= kde.FLOAT32_FROM_SAMPLES  # this test covers the float32 path
 
 
 def test_kde_far_ground_truth_uses_the_shifted_log_sum_exp():

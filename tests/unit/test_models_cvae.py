@@ -295,16 +295,17 @@ def test_fit_trains_through_the_hook(tmp_path):
     splits = splits_for(w, {"s0": "train", "s1": "val", "s2": "test"})
     tr, va = w.split("train", splits), w.split("val", splits)
     model = seeded("beta_cvae", TINY, False, False)
-    res = fit(model, tr, va, _train_cfg(epochs=2), protocol="leak_free", select_split="val", seed=1,
+    res = fit(model, tr, va, _train_cfg(max_steps=2), protocol="leak_free", select_split="val", seed=1,
               out_dir=tmp_path, fingerprint="f")
     assert res.finished and len(res.history) == 2
     lrs = [h["train/lr"] for h in res.history]
-    assert lrs[0] == pytest.approx(0.003) and lrs[1] < lrs[0]  # decayed per step, logged per epoch
+    assert lrs[0] == pytest.approx(0.003) and lrs[1] < lrs[0]  # decayed per step, logged per validation
     assert (tmp_path / "model.pt").exists()
 
 
 def _train_cfg(**kw):
     from pvi.train.loop import TrainConfig
 
-    base = dict(device="cpu", epochs=1, batch_size=2, lr=0.003, grad_clip_norm=None, val_n_samples=3, val_horizons_s=[1.0, 3.0])
+    base = dict(device="cpu", max_steps=1, batch_size=2, lr=0.003, grad_clip_norm=None, val_n_samples=3, val_horizons_s=[1.0, 3.0],
+                val_every_steps=1)
     return TrainConfig(**{**base, **kw})

@@ -34,7 +34,8 @@ TINY = dict(embedding_dim=8, encoder_h_dim=16, decoder_h_dim=16, mlp_dim=16, bot
 
 
 def train_cfg(**kw) -> TrainConfig:
-    base = dict(device="cpu", epochs=2, batch_size=4, lr=1e-3, grad_clip_norm=None, val_n_samples=3, val_horizons_s=[1.0])
+    base = dict(device="cpu", max_steps=2, batch_size=4, lr=1e-3, grad_clip_norm=None, val_n_samples=3, val_horizons_s=[1.0],
+                val_every_steps=1)
     return TrainConfig(**{**base, **kw})
 
 
@@ -188,7 +189,7 @@ def check_loop_resume(method: str, cfg: dict, tmp_path) -> None:
     def run(out, stop_after=None):
         torch.manual_seed(11)
         model = build_model(method, cfg, pp=True, pv=True)
-        res = fit(model, train_w, val_w, train_cfg(epochs=2, batch_size=2), protocol="leak_free", select_split="val",
+        res = fit(model, train_w, val_w, train_cfg(max_steps=2, batch_size=2), protocol="leak_free", select_split="val",
                   seed=3, out_dir=out, fingerprint="fp", stop_after=stop_after)
         return model, res
 

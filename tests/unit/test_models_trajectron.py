@@ -199,8 +199,8 @@ def test_neighbours_beyond_the_attention_radius_are_ignored():
 
 # -- training ---------------------------------------------------------------------------------
 def _cfg(lr: float = 1e-2, grad_clip_norm: float | None = None) -> TrainConfig:
-    return TrainConfig(device="cpu", epochs=1, batch_size=4, lr=lr, grad_clip_norm=grad_clip_norm,
-                       val_n_samples=3, val_horizons_s=[0.6])
+    return TrainConfig(device="cpu", max_steps=1, batch_size=4, lr=lr, grad_clip_norm=grad_clip_norm,
+                       val_n_samples=3, val_horizons_s=[0.6], val_every_steps=1)
 
 
 def _train(model: Trajectron, batch: Batch, steps: int, lr: float = 1e-2) -> list[float]:

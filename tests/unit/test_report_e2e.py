@@ -14,7 +14,7 @@ from pvi.report.paper import table_keys
 
 pytestmark = pytest.mark.slow
 
-VERDICT = re.compile(r"\| \*\*(holds|does not hold|not evaluated(?: \(missing runs: [^*]+\))?)\*\* \|")
+VERDICT = re.compile(r"\| \*\*(holds|does not hold|inconclusive|not evaluated)(?: \(missing runs: [^*]+\))?\*\* \|")
 
 
 def test_report_md_says_data_protocol_and_a_verdict_per_claim(mini_run_session):
@@ -32,6 +32,10 @@ def test_report_md_says_data_protocol_and_a_verdict_per_claim(mini_run_session):
     if not any(v["method"] == "joint_beta_cvae" for v in params["runs"].values()):
         assert "not evaluated (missing runs: in_domain:europvi/joint_beta_cvae(pp=true,pv=true,visual=none)" in jb
     assert "## leak_free vs paper protocol" in text
+    first = text.split("## Sanity")[0]  # the first screen: data, protocol, budget, seeds, intervals, verdicts
+    for row in ("| Data |", "| Protocol |", "| Budget |", "| Seeds |", "| Intervals |", "### Verdicts", "**Sanity**"):
+        assert row in first, row
+    assert "trained seeds stopped on the plateau" in first and f"| Seeds | {len(params['train']['seeds'])} per learned run" in first
 
 
 def test_tables_match_the_mlflow_numbers_of_the_metrics_json(mini_run_session):
@@ -56,7 +60,9 @@ def test_figures_and_dvc_plots(mini_run_session):
     evd = pd.read_csv(work / "reports/plots/error_vs_distance.csv")
     assert evd.columns[:2].tolist() == ["distance_m", "bin"]
     curves = sorted((work / "reports/plots/training").glob("*.csv"))
-    assert curves and all(pd.read_csv(c).columns.tolist() == ["epoch", "train_loss", "select_metric"] for c in curves)
+    assert curves and all(pd.read_csv(c).columns.tolist() == ["step", "train_loss", "select_metric"] for c in curves)
+    seeds = yaml.safe_load((work / "params.yaml").read_text())["train"]["seeds"]
+    assert {c.stem.rsplit("_seed", 1)[1] for c in curves} == {str(s) for s in seeds}  # a curve per seed
     import mini_run  # tests/mini_run.py (on sys.path through tests/conftest.py)
 
     mini_run.run(["dvc", "plots", "show", "-o", str(work / "dvc_plots")], work, mini_run_session.env)

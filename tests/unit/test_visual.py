@@ -189,7 +189,7 @@ def test_train_and_evaluate_scripts_with_features(data, monkeypatch):
 
     root, _, _ = data
     params = yaml.safe_load((REPO / "params.yaml").read_text())
-    params["train"].update(epochs=1, batch_size=4, windows_per_epoch=None, val_max_windows=None)
+    params["train"].update(max_steps=1, batch_size=4, val_max_windows=None, seeds=[0])
     params["evaluate"]["batch_size"] = 4
     model = {k: v for k, v in VTINY.items() if k != "bev_channels"}  # null: taken from the data
     params["visual_runs"] = {"vis": {"method": M, "pp": True, "pv": True, "visual": "camera+lidar", "model": model}}
@@ -201,7 +201,7 @@ def test_train_and_evaluate_scripts_with_features(data, monkeypatch):
     train, evaluate = _script("train"), _script("evaluate")
     assert train.main([*data_args, "--out=models/vis"]) == 1  # no --features: one clear error
     assert train.main([*data_args, "--features=features", "--out=models/vis", "--checkpoints=ckpt"]) == 0
-    config = json.loads((root / "models/vis/config.json").read_text())
+    config = json.loads((root / "models/vis/seed_0/config.json").read_text())
     assert config["cfg"]["bev_channels"] == C and config["visual"] == "camera+lidar"
     assert evaluate.main([*data_args, "--model=models/vis", "--features=features", "--out=m.json"]) == 0
     metrics = json.loads((root / "m.json").read_text())

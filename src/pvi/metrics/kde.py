@@ -7,17 +7,20 @@ clipped below at ``log_pdf_min`` (-20 in Trajectron++), averaged over the timest
 horizon and negated; the reported number is the mean over agents.  Trajectron++ publishes it with
 N = 2000 samples (params ``evaluate.nll_n_samples``).
 
-How it is computed (same values as scipy to ~1e-13, bench/kde_nll.py; at N = 2000 tens of times
-faster than Trajectron++'s scipy loop over agents and timesteps):
+How it is computed (the same values as scipy to ~1e-13 below 256 samples and ~1e-6 from 256 on,
+bench/kde_nll.py; at N = 2000 tens of times faster than Trajectron++'s scipy loop over agents and
+timesteps):
 
 * cells are processed in chunks of about ``chunk_elements`` samples (N x cells per chunk), so the
   temporaries stay small (cache-sized) and memory is bounded whatever the number of agents;
-* per cell (float64 throughout), the offsets d = ground truth - sample give the covariance (centred
-  second moments, a batched 2 x 2 matrix product); d is whitened by the kernel's Cholesky factor
-  (u = L^-1 d, so the quadratic form |u|^2 is a sum of squares, free of the cancellation that
-  elongated, correlated kernels cause in a dx^2 + b dx dy + c dy^2); the log of the plain sum of
-  exp(-|u|^2 / 2) is taken, and only a cell whose sum underflows to 0 (every sample further than
-  ~38 kernel widths) is recomputed with the max-shifted log-sum-exp.
+* per cell, the offsets d = ground truth - sample are written once in float64 in the layout
+  (cells, 2, samples); their mean and second moments (a batched 2 x 2 matrix product) give the
+  covariance; d is whitened by the kernel's Cholesky factor in float64 (u = L^-1 d, so the quadratic
+  form |u|^2 is a sum of squares, free of the cancellation that elongated, correlated kernels cause
+  in a dx^2 + b dx dy + c dy^2); from ``FLOAT32_FROM_SAMPLES`` samples on, u, its squares and the
+  exp are stored in float32 (~1e-6 nats), summed in float64; the log of the plain sum of exp(-|u|^2 / 2)
+  is taken; a cell whose sum underflows to 0 (every sample further than ~38 kernel widths) is
+  recomputed with the max-shifted log-sum-exp only when its log-density could reach the clip.
 
 Departure: Trajectron++ returns NaN when a sample set is degenerate (singular covariance, e.g. a
 deterministic model whose N samples are identical, or samples on a line).  Here a degenerate set
@@ -33,9 +36,15 @@ import numpy as np
 from scipy.special import logsumexp
 
 SINGULAR_RTOL = 1e-10
-# samples x cells per chunk: 2^17 float64 elements = 1 MB per temporary, about a core's L2 cache
-CHUNK_ELEMENTS = 1 << 17
+# samples x cells per chunk: 2^16 elements, temporaries of 0.25-1 MB, inside a core's L2 cache
+CHUNK_ELEMENTS = 1 << 16
+# from this many samples on, the kernel terms (|u|^2 and exp, after the float64 whitening) are
+# evaluated in float32: 2x faster, and exact to ~1e-6 nats (the terms that matter are within a few
+# units of the largest; bench/kde_nll.py measures the difference to scipy); below it, float64 (~1e-13)
+FLOAT32_FROM_SAMPLES = 256
 _DIM = 2
+_HALF_SQRT = math.sqrt(0.5)
+_LOG_SMALLEST = math.log(float(np.finfo(np.float64).smallest_subnormal))  # -744.4: exp of less is 0
 
 
 def kde_log_density(samples: np.ndarray, gt: np.ndarray, log_pdf_min: float,
@@ -61,28 +70,41 @@ def kde_log_density(samples: np.ndarray, gt: np.ndarray, log_pdf_min: float,
 
 def _chunk_log_density(x: np.ndarray, y: np.ndarray, n: int, log_pdf_min: float) -> np.ndarray:
     """(c,) clipped log-density of ``y`` (c, 2) under the KDE of ``x`` (N, c, 2)."""
-    d = np.ascontiguousarray((y[None] - np.asarray(x, dtype=np.float64)).transpose(1, 2, 0))  # (c, 2, N)
-    centred = d - d.mean(axis=-1, keepdims=True)  # (c, 2, N)
-    k = centred @ centred.transpose(0, 2, 1) * (n ** (-2.0 / (_DIM + 4)) / (n - 1))  # (c, 2, 2) kernel covariance
-    kxx, kyy, kxy = k[:, 0, 0], k[:, 1, 1], k[:, 0, 1]  # (c,)
+    c = y.shape[0]
+    d = np.empty((c, _DIM, n))  # (c, 2, N) offsets ground truth - sample, written contiguous in one pass
+    np.subtract(y[:, :, None], np.asarray(x, dtype=np.float64).transpose(1, 2, 0), out=d)
+    mean = d.mean(axis=-1)  # (c, 2)
+    # sample covariance (ddof 1) from the second moments; the offsets are relative to the ground truth,
+    # so the mean is small unless the cell is far off (then the log-density is clipped anyway)
+    k = (d @ d.transpose(0, 2, 1) / n - mean[:, :, None] * mean[:, None, :]) * (n / (n - 1) * n ** (-2.0 / (_DIM + 4)))
+    kxx, kyy, kxy = k[:, 0, 0], k[:, 1, 1], k[:, 0, 1]  # (c,) kernel covariance (Scott's factor squared)
     det = kxx * kyy - kxy * kxy  # (c,)
     singular = ~(det > SINGULAR_RTOL * (kxx + kyy) ** 2)  # (c,), also catches trace == 0 and NaN
-    # Cholesky factor K = L L^T (safe values where singular); u = L^-1 d has |u|^2 = d^T K^-1 d
+    # Cholesky factor K = L L^T (safe values where singular); u = L^-1 d / sqrt(2): |u|^2 = d^T K^-1 d / 2
     l00 = np.sqrt(np.where(singular, 1.0, kxx))  # (c,)
     l10 = np.where(singular, 0.0, kxy) / l00
     l11 = np.sqrt(np.where(singular, 1.0, det) / l00**2)
-    u0 = d[:, 0] / l00[:, None]  # (c, N)
-    u1 = (d[:, 1] - l10[:, None] * u0) / l11[:, None]  # (c, N)
-    e = u0 * u0  # (c, N)
-    e += u1 * u1
-    e *= -0.5
+    work = np.float32 if n >= FLOAT32_FROM_SAMPLES else np.float64
+    u0, u1 = np.empty((c, n), dtype=work), np.empty((c, n), dtype=work)  # whitened in float64, stored in `work`
+    np.multiply(d[:, 0], (_HALF_SQRT / l00)[:, None], out=u0, casting="same_kind")
+    np.copyto(u1, d[:, 1] * (_HALF_SQRT / l11)[:, None] - d[:, 0] * (_HALF_SQRT * l10 / (l00 * l11))[:, None],
+              casting="same_kind")
+    np.square(u0, out=u0)
+    np.square(u1, out=u1)
+    u0 += u1
+    np.negative(u0, out=u0)  # (c, N) log kernel terms -d^T K^-1 d / 2
     log_norm = -math.log(n) - 0.5 * _DIM * math.log(2 * math.pi) - np.log(l00 * l11)  # (c,)
-    total = np.exp(e).sum(axis=-1)  # (c,)
-    under = (total == 0.0) & ~singular  # every term underflowed: the max-shifted log-sum-exp
+    total = np.exp(u0, out=u0).sum(axis=-1, dtype=np.float64)  # (c,) summed in float64
+    # every term underflowed (each below the smallest double): the max-shifted log-sum-exp, unless
+    # even n such terms stay below the clip (then the clip is the exact answer)
+    under = (total == 0.0) & ~singular & (math.log(n) + _LOG_SMALLEST + log_norm >= log_pdf_min)
     with np.errstate(divide="ignore"):
         logpdf = np.log(total) + log_norm  # (c,)
     if under.any():
-        logpdf[under] = logsumexp(e[under], axis=-1) + log_norm[under]
+        du = d[under]  # (u, 2, N)
+        v0 = du[:, 0] / l00[under, None]
+        v1 = (du[:, 1] - l10[under, None] * v0) / l11[under, None]
+        logpdf[under] = logsumexp(-0.5 * (v0**2 + v1**2), axis=-1) + log_norm[under]
     logpdf = np.where(singular, log_pdf_min, logpdf)
     return np.maximum(logpdf, log_pdf_min)  # (c,)
 
