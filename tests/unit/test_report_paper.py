@@ -153,23 +153,20 @@ def store(tmp_path_factory):
            dict(dataset="europvi", run="jbcvae_pppv", method="joint_beta_cvae", pp=True, pv=True, visual="none",
                 protocol="paper", data_hash="deuropvi", params_hash="other"), {})
     # transfer, on the Euro-PVI test windows at 2 Hz: Trajectron++ P-P+P-V trained on nuScenes (0.63) and
-    # on Euro-PVI @ 2 Hz (0.54, the like-with-like reference); no Joint-beta-cVAE
-    for train_set, base in (("nuscenes", 0.63), ("europvi_2hz", 0.54)):
-        _write(client, exp, metrics_dir, metrics_dir / "transfer" / f"{train_set}-tpp_pppv.json",
-               _per_target(("transfer", train_set), base),
-               dict(experiment="transfer", dataset="europvi_2hz", eval_dataset="europvi_2hz", train_dataset=train_set,
-                    run="tpp_pppv", method="trajectron_pp", pp=True, pv=True, visual="none", protocol="leak_free",
-                    data_hash="dt", params_hash="pt"),
-               {"run": "tpp_pppv", "train_dataset": train_set, "eval_dataset": "europvi_2hz", "experiment": "transfer"})
-    # joint: two evaluations of one run trained on different sets share data and params hashes;
-    # the identity fields of their JSONs (and the file names) tell them apart
-    for train_set, base in (("nuscenes", 0.31), ("nuscenes+europvi", 0.30)):
-        _write(client, exp, metrics_dir, metrics_dir / "joint" / f"{train_set}-jbcvae_pp.json",
-               _per_target(("joint", train_set), base),
-               dict(experiment="joint", dataset="nuscenes", eval_dataset="nuscenes", train_dataset=train_set,
-                    run="jbcvae_pp", method="joint_beta_cvae", pp=True, pv=False, visual="none", protocol="leak_free",
-                    data_hash="dj", params_hash="pj"),
-               {"run": "jbcvae_pp", "train_dataset": train_set, "eval_dataset": "nuscenes", "experiment": "joint"})
+    # on Euro-PVI @ 2 Hz (0.54, the like-with-like reference); no Joint-beta-cVAE.  Joint: two evaluations
+    # of one run trained on different sets share data and params hashes; the identity fields of their
+    # JSONs (and the file names) tell them apart
+    experiments = [("transfer", "europvi_2hz", train_set, "tpp_pppv", "trajectron_pp", True, base, "t")
+                   for train_set, base in (("nuscenes", 0.63), ("europvi_2hz", 0.54))]
+    experiments += [("joint", "nuscenes", train_set, "jbcvae_pp", "joint_beta_cvae", False, base, "j")
+                    for train_set, base in (("nuscenes", 0.31), ("nuscenes+europvi", 0.30))]
+    for experiment, eval_ds, train_set, run, method, pv, base, h in experiments:
+        _write(client, exp, metrics_dir, metrics_dir / experiment / f"{train_set}-{run}.json",
+               _per_target((experiment, train_set), base),
+               dict(experiment=experiment, dataset=eval_ds, eval_dataset=eval_ds, train_dataset=train_set, run=run,
+                    method=method, pp=True, pv=pv, visual="none", protocol="leak_free", data_hash=f"d{h}",
+                    params_hash=f"p{h}"),
+               {"run": run, "train_dataset": train_set, "eval_dataset": eval_ds, "experiment": experiment})
     yield metrics_dir, client
     mp.undo()
 
