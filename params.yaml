@@ -562,7 +562,8 @@ evaluate:
   best_of: agent               # agent: per-agent minimum | scene: Social-GAN's scene-joint minimum
   # KDE NLL (docs/results.md "KDE NLL"): a sampling pass of its own, as Trajectron++ publishes it
   nll_n_samples: 2000          # samples the KDE is fitted on per target and timestep (Trajectron++: 2000)
-  nll_max_windows: 200         # on a seeded subset of this many test windows (from `seed`, the same for every run); null: all
+  nll_max_windows: 50          # on a seeded subset of this many test windows (from `seed`, the same for every run); null: all
+                               #   (2000 samples cost ~100x a Best-of-20 draw: docs/results.md "KDE NLL")
   nll_batch_targets: 64        # targets per sampling batch of that pass (bounds memory: 2000 x 64 x 30 x 2 float64 = 61 MB)
   nll_log_pdf_min: -20.0       # KDE log-density clip (Trajectron++)
   distance_bins_m: [0, 5, 8, 12, 20, 30, 50]   # closest-approach bins of the error-vs-distance breakdown
