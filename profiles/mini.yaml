@@ -17,7 +17,7 @@ joint.runs: [cv_sampled]
 train.max_steps: 4             # every run trains, on a tiny budget, validated every 2 steps ...
 train.val_every_steps: 2
 train.plateau_patience: 1      # ... and stops at the second validation unless it is > 1 % better (the plateau path)
-train.batch_size: 16
+train.batch_size: 8             # 4 steps x 8 windows x 2 seeds: the windows the mini run trained on before seeds
 train.seeds: [0, 1]            # two seeds: the across-seeds path (mean, spread, intervals) in the same stages
 train.val_max_windows: 16
 train.val_n_samples: 5
