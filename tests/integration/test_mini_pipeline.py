@@ -96,12 +96,14 @@ def test_every_run_is_in_mlflow_with_its_tags(mini_repo):
                 assert tag_keys <= set(tags), (stage, ds, name, sorted(tag_keys - set(tags)))
                 assert (tags["dataset"], tags["run"], tags["method"], tags["visual"]) == (ds, name, spec["method"], spec["visual"])
                 assert (tags["pp"], tags["pv"]) == (str(spec["pp"]).lower(), str(spec["pv"]).lower())
-                assert tags["seed"] == str(params["seed"]) and tags["protocol"] == params["protocol"]
+                seeds = (spec.get("train") or {}).get("seeds", params["train"]["seeds"])
+                assert int(tags["seed"]) in seeds and tags["protocol"] == params["protocol"]
                 assert len(tags["git_commit"]) == 40 and tags["data_hash"] != "unknown"
-            if spec["train"].get("epochs", params["train"]["epochs"]) > 0:  # trained runs log per-epoch terms
+            if spec["train"].get("max_steps", params["train"]["max_steps"]) > 0:  # trained runs log terms per validation
                 train = by_key[("train", f"{ds}/{name}")]
                 assert "train/loss" in train.data.metrics, (ds, name)
-                assert len(client.get_metric_history(train.info.run_id, "train/loss")) == params["train"]["epochs"]
+                validations = len(client.get_metric_history(train.info.run_id, "train/loss"))
+                assert validations * params["train"]["val_every_steps"] >= train.data.metrics["steps"] > 0, (ds, name)
 
 
 def test_second_repro_is_a_noop(mini_repo):
@@ -124,9 +126,11 @@ def test_one_model_param_reruns_only_its_stages(mini_repo):
     changed = set(status)
     assert changed, "changing a model param changed nothing"
     # its in-domain stages, the experiment stages of that run (train_joint@<set>-cv_sampled,
-    # evaluate_transfer@cv_sampled, ... when the profile lists it there) and the report
+    # train_transfer@cv_sampled, evaluate_transfer@<set>-cv_sampled, ... when the profile lists it there)
+    # and the report
     allowed = {f"{s}@{d}-cv_sampled" for s in ("train", "evaluate") for d in ("europvi", "nuscenes")} | {"report"}
-    experiment_stages = {c for c in changed if c.split("@")[0] in ("train_joint", "evaluate_joint", "evaluate_transfer")
+    experiment_stages = {c for c in changed if c.split("@")[0] in ("train_joint", "evaluate_joint", "train_transfer",
+                                                                   "evaluate_transfer")
                          and (c.endswith("-cv_sampled") or c.endswith("@cv_sampled"))}
     unexpected = changed - allowed - experiment_stages
     assert not unexpected, f"unexpected stages changed: {sorted(unexpected)}"

@@ -229,7 +229,7 @@ def scripts_in(root: Path, monkeypatch, section: str, run: str, spec: dict):
     import yaml
 
     params = yaml.safe_load((REPO / "params.yaml").read_text())
-    params["train"].update(epochs=1, batch_size=4, windows_per_epoch=None, val_max_windows=None)
+    params["train"].update(max_steps=1, batch_size=4, val_max_windows=None, seeds=[0])
     params["evaluate"]["batch_size"] = 4
     params[section] = {run: spec}
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
@@ -247,7 +247,7 @@ def test_train_and_evaluate_scripts_with_features(data, monkeypatch):
     data_args = ["--dataset=europvi", "--run=vis", "--windows=windows", "--splits=splits.parquet"]
     assert train.main([*data_args, "--out=models/vis"]) == 1  # no --features: one clear error
     assert train.main([*data_args, "--features=features", "--out=models/vis", "--checkpoints=ckpt"]) == 0
-    config = json.loads((root / "models/vis/config.json").read_text())
+    config = json.loads((root / "models/vis/seed_0/config.json").read_text())
     assert config["cfg"]["bev_channels"] == C and config["visual"] == "camera+lidar"
     assert evaluate.main([*data_args, "--model=models/vis", "--features=features", "--out=m.json"]) == 0
     metrics = json.loads((root / "m.json").read_text())
