@@ -1,144 +1,325 @@
-"""Training throughput of every run on this machine, and the predicted training time of the profile.
+"""Training throughput of every run, BEFORE (a base commit) and AFTER (this working tree), in one run.
 
-For each run of params.yaml (``runs`` on every dataset, ``visual_runs`` on ``visual_datasets`` or
-the datasets given), at its own config (method, pp/pv, model hparams, train overrides), times
-training steps (the loop's own step: ``training_step`` hook or loss/backward/Adam) on batches of
-``train.batch_size`` windows of the extracted train split, and the validation draw
-(``sample`` of ``train.val_n_samples`` futures) on batches of the selection split.  Prints
-windows/s, agent-steps/s (agent rows x (obs_len + pred_len) per second), and the predicted time of
-the run's training stage from the params budget:
+For each run of params.yaml (``runs`` on every dataset, ``visual_runs`` on ``visual_datasets``) and
+each data set, two worker processes -- one importing the base commit's ``src/`` with its own
+params.yaml, one this tree's -- time the same batches in turn (the order alternates per run, so a
+drift of the machine's load hits both sides alike):
 
-    epochs x (windows_per_epoch / train windows/s + selection windows / validation windows/s)
+* training: the loop's own step (the ``training_step`` hook, or loss / backward / Adam) on batches of
+  ``train.batch_size`` windows of the train split, after one warm-up step on a small batch; printed
+  as s/step, windows/s and agents/s (agent rows per batch / seconds per step), and the process's CPU
+  seconds per step (``cpu s``, all threads: with ``--threads 1`` the figure least affected by other
+  jobs on a shared machine; with 2 threads it includes OpenMP's spin-waiting);
+* ``load ms``: building one ``Batch`` from the memory-mapped windows (what the training loop adds
+  per step; not in s/step);
+* validation: ``sample`` of ``train.val_n_samples`` futures per agent on batches of the selection
+  split (windows/s);
+* ``loss0``: the loss of the fresh model (seeded) on the first batch in eval mode with the global
+  RNG seeded, so BEFORE and AFTER can be compared (an optimisation that keeps the arithmetic gives
+  the same value; a changed model gives another);
+* the predicted training time of the run's train stage from the params budget (AFTER's params):
+  ``epochs x (windows_per_epoch / train windows/s + selection windows / validation windows/s)``.
 
-(the whole split when ``windows_per_epoch`` / ``val_max_windows`` is null), then the total over
-all runs.  Visual runs without the render stage's ``data/features/<dataset>`` are timed on random
-crops / BEV rasters of the configured sizes (``--bev-channels``).  Needs the extract + split
-stages' outputs (``dvc repro split``).
+Data sets (``bench/bench_data.py``, generated once and cached under ``--data-dir``): the default
+profile's Euro-PVI and nuScenes windows (simulated without sensor files), and a synthetic crowded
+ETH/UCY-like scene (40-80 pedestrians per frame; only runs with ``pv: false`` there, as the ETH/UCY
+experiment).  Visual runs get random camera crops / BEV rasters (no render stage here).
 
-    .venv/bin/python bench/train_throughput.py [--datasets europvi nuscenes] [--runs R ...] [--steps 3] [--threads 2]
+    .venv/bin/python bench/train_throughput.py                   # base = merge-base with main
+    .venv/bin/python bench/train_throughput.py --base 1219b80 --datasets europvi crowd --runs tpp_pp sgan_pp
+    .venv/bin/python bench/train_throughput.py --no-base         # AFTER only
+    .venv/bin/python bench/train_throughput.py --also-env OMP_WAIT_POLICY=PASSIVE   # + a third side
+
+The machine's load average is printed with every row: on a shared machine absolute figures vary
+by up to 10x; the before/after ratio of one interleaved run is what counts.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import json
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-import torch
-
-from pvi.data.features import VisualFeatures
-from pvi.models import build_model
-from pvi.models.base import Batch
-from pvi.params import load_params
-from pvi.train.loop import SELECTION_SPLIT, TrainConfig, make_optimizers, resolve_train_config, windows_per_epoch
-from pvi.train.runs import RUN_SECTIONS, load_split, run_spec
+REPO = Path(__file__).resolve().parents[1]
+MARK = "@@bench "  # worker replies on stdout start with this (library output may share stdout)
+CROWD = "crowd"
 
 
-def one_step(model, opt, batch: Batch, step: int, cfg: TrainConfig) -> None:
-    if hasattr(model, "training_step"):
-        model.training_step(batch, opt, step)
-        return
-    terms = model.loss(batch)
-    if opt is not None:
-        opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        opt.step()
+def load_avg() -> str:
+    try:
+        return open("/proc/loadavg").read().split()[0]
+    except OSError:
+        return "?"
 
 
-def random_visual(batch: Batch, model_cfg: dict, bev_channels: int, gen: torch.Generator) -> Batch:
-    """The batch with random camera crops / BEV rasters on its target rows (no features folder)."""
-    a, tgt = batch.n_agents, batch.is_target
-    cam, bev = model_cfg.get("camera_px", 32), model_cfg.get("bev_px", 32)
-    return dataclasses.replace(
-        batch, camera=torch.rand((a, 3, cam, cam), generator=gen), camera_mask=tgt.clone(),
-        lidar=torch.rand((a, bev_channels, bev, bev), generator=gen), lidar_mask=tgt.clone())
+# -- worker: runs inside the tree under test (its src/ first on the path, its params.yaml) ---------
+class Worker:
+    def __init__(self) -> None:
+        import numpy as np
+        import torch
+
+        from pvi.params import load_params
+
+        self.np, self.torch = np, torch
+        self.params = load_params()
+        self.splits: dict[tuple[str, str], Any] = {}
+
+    def split(self, root: str, name: str):
+        from pvi.train.runs import load_split
+
+        key = (root, name)
+        if key not in self.splits:
+            self.splits[key] = load_split(Path(root) / "windows", Path(root) / "splits.parquet", name,
+                                          self.params["protocol"])
+        return self.splits[key]
+
+    def job(self, spec: dict[str, Any]) -> dict[str, Any]:
+        import dataclasses
+
+        from pvi.models import build_model
+        from pvi.models.base import Batch
+        from pvi.train.loop import SELECTION_SPLIT, make_optimizers, resolve_train_config, windows_per_epoch
+        from pvi.train.runs import run_spec
+
+        np, torch = self.np, self.torch
+        torch.set_num_threads(spec["threads"])
+        protocol = self.params["protocol"]
+        run = run_spec(self.params, spec["run"])
+        cfg = resolve_train_config(self.params["train"], run.train)
+        train = self.split(spec["root"], "train")
+        select = self.split(spec["root"], SELECTION_SPLIT[protocol])
+        model_cfg = dict(run.model)
+        if run.visual != "none" and model_cfg.get("bev_channels") is None:
+            model_cfg["bev_channels"] = spec["bev_channels"]
+        torch.manual_seed(0)
+        model = build_model(run.method, model_cfg, run.pp, run.pv, run.visual)
+        opt = make_optimizers(model, cfg)
+        rng = np.random.default_rng(0)
+        gen = torch.Generator().manual_seed(0)
+        load_s: list[float] = []
+
+        def batch(w, ids):
+            t0 = time.perf_counter()
+            b = Batch.from_windows(w, protocol, ids)
+            load_s.append(time.perf_counter() - t0)
+            if run.visual == "none":
+                return b
+            a, tgt = b.n_agents, b.is_target
+            cam, bev = model_cfg.get("camera_px", 32), model_cfg.get("bev_px", 32)
+            return dataclasses.replace(
+                b, camera=torch.rand((a, 3, cam, cam), generator=gen), camera_mask=tgt.clone(),
+                lidar=torch.rand((a, model_cfg["bev_channels"], bev, bev), generator=gen), lidar_mask=tgt.clone())
+
+        def draw(w, k):
+            size = min(cfg.batch_size, w.n_windows)
+            return [batch(w, np.sort(rng.choice(w.n_windows, size=size, replace=False))) for _ in range(k)]
+
+        def step(b, i):
+            if hasattr(model, "training_step"):
+                model.training_step(b, opt, i)
+                return
+            terms = model.loss(b)
+            if opt is not None:
+                opt.zero_grad(set_to_none=True)
+                terms["loss"].backward()
+                if cfg.grad_clip_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+                opt.step()
+
+        tb = draw(train, spec["steps"])
+        vb = draw(select, spec["val_batches"])
+        warm = batch(train, np.sort(rng.choice(train.n_windows, size=min(spec["warmup_windows"], train.n_windows),
+                                               replace=False)))
+        model.eval()
+        with torch.no_grad():
+            torch.manual_seed(0)
+            try:
+                loss0 = float(model.loss(tb[0])["loss"])
+            except Exception:  # a method whose loss needs training mode
+                loss0 = float("nan")
+        model.train()
+        step(warm, 0)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for i, b in enumerate(tb):
+            step(b, i + 1)
+        dt = (time.perf_counter() - t0) / len(tb)
+        cpu = (time.process_time() - c0) / len(tb)
+        model.eval()
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            for b in vb:
+                model.sample(b, cfg.val_n_samples, generator=gen)
+        dv = (time.perf_counter() - t0) / len(vb)
+        n_win = float(np.mean([b.n_windows for b in tb]))
+        n_rows = float(np.mean([b.n_agents for b in tb]))
+        win_s, val_win_s = n_win / dt, float(np.mean([b.n_windows for b in vb])) / dv
+        n_val = select.n_windows if cfg.val_max_windows is None else min(cfg.val_max_windows, select.n_windows)
+        epochs = max(cfg.epochs, 0)
+        minutes = (epochs * (windows_per_epoch(train, cfg) / win_s + n_val / val_win_s)
+                   + (n_val / val_win_s if epochs == 0 else 0.0)) / 60
+        return {"s_step": dt, "cpu_s_step": cpu, "win_s": win_s, "agents_s": n_rows / dt, "rows": n_rows, "val_win_s": val_win_s,
+                "load_ms": 1000 * float(np.mean(load_s)), "loss0": loss0, "minutes": minutes,
+                "train_windows": train.n_windows, "select_windows": select.n_windows, "load": load_avg()}
 
 
-def timed(fn, items) -> float:
-    t0 = time.perf_counter()
-    for k, item in enumerate(items):
-        fn(k, item)
-    return (time.perf_counter() - t0) / max(len(items), 1)
+def worker_main() -> None:
+    w = Worker()
+    print(MARK + json.dumps({"ready": True}), flush=True)
+    for line in sys.stdin:
+        spec = json.loads(line)
+        try:
+            out = w.job(spec)
+        except Exception as exc:  # reported in the table, the other runs go on
+            out = {"error": f"{type(exc).__name__}: {exc}"}
+        print(MARK + json.dumps(out), flush=True)
+
+
+# -- parent -----------------------------------------------------------------------------------------
+class Side:
+    """A worker process over one tree (``src`` first on the path, cwd = the tree for its params.yaml)."""
+
+    def __init__(self, name: str, tree: Path, env_extra: dict[str, str]) -> None:
+        env = {**os.environ, **env_extra, "PYTHONPATH": str(tree / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        self.name = name
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--worker"], cwd=tree, env=env,
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self.read()
+
+    def read(self) -> dict[str, Any]:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            if line.startswith(MARK):
+                return json.loads(line[len(MARK):])
+        raise SystemExit(f"bench worker {self.name} exited ({self.proc.wait()})")
+
+    def ask(self, spec: dict[str, Any]) -> dict[str, Any]:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(json.dumps(spec) + "\n")
+        self.proc.stdin.flush()
+        return self.read()
+
+    def close(self) -> None:
+        if self.proc.stdin:
+            self.proc.stdin.close()
+        self.proc.wait()
+
+
+def base_tree(commit: str, root: Path) -> Path:
+    """``src/`` and ``params.yaml`` of ``commit`` (git archive, cached under ``root``)."""
+    sha = subprocess.run(["git", "rev-parse", commit], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+    tree = root / f"code-{sha[:12]}"
+    if not (tree / "params.yaml").exists():
+        tree.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "archive", sha, "src", "params.yaml"], cwd=REPO, capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, check=True)
+    return tree
+
+
+def default_base() -> str:
+    out = subprocess.run(["git", "merge-base", "HEAD", "main"], cwd=REPO, capture_output=True, text=True)
+    return out.stdout.strip() or "HEAD"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--datasets", nargs="+", default=None, help="default: params datasets")
-    ap.add_argument("--runs", nargs="+", default=None, help="default: every run of runs and visual_runs")
-    ap.add_argument("--steps", type=int, default=3, help="timed steps per run (after 1 warm-up)")
-    ap.add_argument("--threads", type=int, default=torch.get_num_threads())
-    ap.add_argument("--bev-channels", type=int, default=4, help="BEV channels of the random rasters (no features folder)")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--base", default=None, help="commit of BEFORE (default: merge-base of HEAD and main)")
+    ap.add_argument("--no-base", action="store_true", help="time AFTER only")
+    ap.add_argument("--data-dir", default=None, help="bench data cache (bench/bench_data.py)")
+    ap.add_argument("--datasets", nargs="+", default=["europvi", "nuscenes", CROWD])
+    ap.add_argument("--runs", nargs="+", default=None, help="default: every run (crowd: those with pv false)")
+    ap.add_argument("--steps", type=int, default=3, help="timed training steps per run")
+    ap.add_argument("--crowd-steps", type=int, default=1, help="timed training steps per run on the crowd")
+    ap.add_argument("--val-batches", type=int, default=2)
+    ap.add_argument("--warmup-windows", type=int, default=8, help="windows of the warm-up step")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads of both workers")
+    ap.add_argument("--bev-channels", type=int, default=4, help="channels of the random BEV rasters")
+    ap.add_argument("--workers", type=int, default=1, help="simulator processes when the data is generated")
+    ap.add_argument("--also-env", nargs="+", default=None, metavar="KEY=VALUE",
+                    help="a third side, 'after*': this tree with these environment variables (e.g. OMP_WAIT_POLICY=PASSIVE)")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    params = load_params()
-    protocol = params["protocol"]
-    datasets = args.datasets or list(params["datasets"])
+    if args.worker:
+        worker_main()
+        return
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import yaml
+
+    import bench_data
+
+    root = bench_data.data_dir(args.data_dir)
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    data = {}
+    for ds in args.datasets:
+        if ds == CROWD:
+            data[ds] = bench_data.crowd_ethucy(root) / "processed"
+        else:
+            data[ds] = bench_data.default_data(ds, root, args.workers) / "processed"
+    sides = []
+    base = None if args.no_base else (args.base or default_base())
+    if base is not None:
+        sides.append(Side("before", base_tree(base, root), {}))
+    sides.append(Side("after", REPO, {}))
+    if args.also_env:
+        sides.append(Side("after*", REPO, dict(kv.split("=", 1) for kv in args.also_env)))
+        print(f"after*: this tree with {' '.join(args.also_env)}")
+    runs = {s: list(params.get(s) or {}) for s in ("runs", "visual_runs")}
     visual_datasets = params.get("visual_datasets") or ["europvi"]
-    runs = [(section, r) for section in RUN_SECTIONS for r in (params.get(section) or {})]
-    if args.runs:
-        runs = [(s, r) for s, r in runs if r in args.runs]
-    print(f"torch threads: {args.threads}")
-    head = f"{'dataset':<10}{'run':<22}{'s/step':>8}{'win/s':>8}{'agent-steps/s':>15}{'val win/s':>10}{'epochs':>7}{'train (min)':>12}"
-    print(head)
-    total = 0.0
-    per_run: dict[str, float] = {}
-    for ds in datasets:
-        root = Path("data/processed") / ds
-        train = load_split(root / "windows", root / "splits.parquet", "train", protocol)
-        select = load_split(root / "windows", root / "splits.parquet", SELECTION_SPLIT[protocol], protocol)
-        features_dir = Path("data/features") / ds
-        for section, run in runs:
-            if section == "visual_runs" and ds not in visual_datasets:
-                continue
-            spec = run_spec(params, run)
-            cfg = resolve_train_config(params["train"], spec.train)
-            vis = None
-            model_cfg = dict(spec.model)
-            if spec.visual != "none":
-                if features_dir.is_dir():
-                    vis = VisualFeatures.load(features_dir, spec.visual)
-                    model_cfg.setdefault("bev_channels", vis.bev_channels)
-                if model_cfg.get("bev_channels") is None:
-                    model_cfg["bev_channels"] = args.bev_channels
-            torch.manual_seed(0)
-            model = build_model(spec.method, model_cfg, spec.pp, spec.pv, spec.visual)
-            opt = make_optimizers(model, cfg)
-            rng = np.random.default_rng(0)
-            gen = torch.Generator().manual_seed(0)
+    head = git_head()
+    print(f"before: {base or '-'}   after: {head} (working tree{' + changes' if dirty() else ''})")
+    print(f"torch threads: {args.threads}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}; "
+          f"{os.cpu_count()} CPUs; load average at start {load_avg()}")
+    print(f"{'dataset':<9}{'run':<21}{'side':<7}{'s/step':>8}{'cpu s':>8}{'win/s':>8}{'agents/s':>10}{'rows':>7}{'load ms':>8}"
+          f"{'val win/s':>10}{'loss0':>12}{'train min':>10}{'speedup':>8}{'load':>6}")
+    totals: dict[str, float] = {}
+    k = 0
+    for ds in args.datasets:
+        for section, names in runs.items():
+            for run in names:
+                if args.runs and run not in args.runs:
+                    continue
+                if section == "visual_runs" and ds not in visual_datasets:
+                    continue
+                spec_run = params[section][run]
+                if ds == CROWD and (spec_run.get("pv") or spec_run.get("visual", "none") != "none"):
+                    continue  # ETH/UCY: no ego, no sensors
+                spec = {"root": str(data[ds]), "run": run, "threads": args.threads, "val_batches": args.val_batches,
+                        "steps": args.crowd_steps if ds == CROWD else args.steps, "warmup_windows": args.warmup_windows,
+                        "bev_channels": args.bev_channels}
+                order = sides[k % len(sides):] + sides[:k % len(sides)]  # rotate: each side goes first in turn
+                k += 1
+                res = {s.name: s.ask(spec) for s in order}
+                for s in sides:
+                    r = res[s.name]
+                    if "error" in r:
+                        print(f"{ds:<9}{run:<21}{s.name:<7} error: {r['error']}", flush=True)
+                        continue
+                    speed = ""
+                    if s.name != "before" and "before" in res and "win_s" in res["before"]:
+                        speed = f"{r['win_s'] / res['before']['win_s']:.2f}x"
+                    totals[s.name] = totals.get(s.name, 0.0) + (r["minutes"] if ds != CROWD else 0.0)
+                    print(f"{ds:<9}{run:<21}{s.name:<7}{r['s_step']:>8.3f}{r['cpu_s_step']:>8.3f}{r['win_s']:>8.1f}{r['agents_s']:>10.0f}"
+                          f"{r['rows']:>7.0f}{r['load_ms']:>8.1f}{r['val_win_s']:>10.1f}{r['loss0']:>12.6g}"
+                          f"{(r['minutes'] if ds != CROWD else float('nan')):>10.2f}{speed:>8}{r['load']:>6}", flush=True)
+        print(f"{ds}: {data[ds]}", flush=True)
+    for name, minutes in totals.items():
+        print(f"predicted training time of the profile's in-domain train stages ({name}, datasets {args.datasets}): "
+              f"{minutes:.1f} min")
+    print(f"load average at end {load_avg()}")
+    for s in sides:
+        s.close()
 
-            def batches(w, k):
-                out = []
-                for _ in range(k):
-                    ids = np.sort(rng.choice(w.n_windows, size=min(cfg.batch_size, w.n_windows), replace=False))
-                    b = Batch.from_windows(w, protocol, ids, visual=vis)
-                    out.append(random_visual(b, model_cfg, model_cfg["bev_channels"], gen)
-                               if spec.visual != "none" and vis is None else b)
-                return out
 
-            tb, vb = batches(train, args.steps + 1), batches(select, 2)
-            model.train()
-            one_step(model, opt, tb[0], 0, cfg)
-            dt = timed(lambda k, b: one_step(model, opt, b, k + 1, cfg), tb[1:])
-            model.eval()
-            with torch.no_grad():
-                dv = timed(lambda k, b: model.sample(b, cfg.val_n_samples, generator=gen), vb)
-            n_win = np.mean([b.n_windows for b in tb[1:]])
-            n_rows = np.mean([b.n_agents for b in tb[1:]])
-            win_s, val_win_s = n_win / dt, np.mean([b.n_windows for b in vb]) / dv
-            n_val = select.n_windows if cfg.val_max_windows is None else min(cfg.val_max_windows, select.n_windows)
-            epochs = max(cfg.epochs, 0)
-            minutes = (epochs * (windows_per_epoch(train, cfg) / win_s + n_val / val_win_s)
-                       + (n_val / val_win_s if epochs == 0 else 0.0)) / 60
-            total += minutes
-            per_run[run] = per_run.get(run, 0.0) + minutes
-            steps_per_row = train.obs_len + train.pred_len
-            print(f"{ds:<10}{run:<22}{dt:>8.3f}{win_s:>8.1f}{n_rows * steps_per_row / dt:>15.0f}{val_win_s:>10.1f}"
-                  f"{epochs:>7}{minutes:>12.2f}", flush=True)
-        print(f"{ds}: {train.n_windows} train windows, {select.n_windows} selection windows")
-    print(f"predicted training time of the profile (all train stages, sequential): {total:.1f} min")
-    for run, minutes in sorted(per_run.items(), key=lambda kv: -kv[1]):
-        print(f"  {run:<22}{minutes:>7.1f} min ({100 * minutes / max(total, 1e-9):.0f} %)")
+def git_head() -> str:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+
+
+def dirty() -> bool:
+    return bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True,
+                               text=True).stdout.strip())
 
 
 if __name__ == "__main__":

@@ -291,3 +291,58 @@ def test_state_dict_round_trip_weights_only():
     fresh = tiny()
     fresh.load_state_dict(state)
     torch.testing.assert_close(draw(fresh, b), draw(model, b), rtol=0, atol=0)
+
+
+# -- the decoder rollout (hand-written backward) ----------------------------------------------
+def _grucell_rollout(cell: nn.GRUCell, out: nn.Linear, const: torch.Tensor, h0: torch.Tensor, a0: torch.Tensor,
+                     steps: int, gen: torch.Generator) -> torch.Tensor:
+    """Reference: nn.GRUCell on [const, a_{t-1}], the velocity Gaussian's reparameterised draw fed back."""
+    from pvi.models.layers import BivariateGaussian
+
+    h, a, outs = h0, a0, []
+    for _ in range(steps):
+        h = cell(torch.cat([const, a], dim=1), h)
+        raw = out(h)
+        a = BivariateGaussian(mu=raw[:, :2], sigma=torch.exp(raw[:, 2:4]), rho=torch.tanh(raw[:, 4])).sample(gen)
+        outs.append(raw)
+    return torch.stack(outs, dim=1)
+
+
+def test_gru_rollout_matches_autograd_through_grucell():
+    from pvi.models.trajectron import GRURollout
+
+    torch.manual_seed(0)
+    m, c, d, p = 7, 4, 6, 5
+    cell, out = nn.GRUCell(c + 2, d).double(), nn.Linear(d, 5).double()
+    const = torch.randn(m, c, dtype=torch.float64, requires_grad=True)
+    h0 = torch.randn(m, d, dtype=torch.float64, requires_grad=True)
+    a0 = torch.randn(m, 2, dtype=torch.float64, requires_grad=True)
+    upstream = torch.randn(m, p, 5, dtype=torch.float64)  # a generic gradient of the outputs
+
+    ref = _grucell_rollout(cell, out, const, h0, a0, p, torch.Generator().manual_seed(3))
+    leaves = [const, h0, a0, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh, out.weight, out.bias]
+    ref_grads = torch.autograd.grad((ref * upstream).sum(), leaves)
+
+    g_const = const @ cell.weight_ih[:, :c].T + cell.bias_ih  # the constant part of the input projection
+    got = GRURollout.apply(g_const, h0, a0, cell.weight_ih[:, c:], cell.weight_hh, cell.bias_hh, out.weight, out.bias,
+                           p, torch.Generator().manual_seed(3))
+    got_grads = torch.autograd.grad((got * upstream).sum(), leaves)
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+    for name, g, r in zip(["const", "h0", "a0", "w_ih", "w_hh", "b_ih", "b_hh", "w_o", "b_o"], got_grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-10, msg=lambda s, n=name: f"d {n}: {s}")
+
+
+def test_decoder_rows_spread_matches_indexing():
+    from pvi.models.trajectron import DecoderRows
+
+    per_agent, per_latent = torch.randn(3, 4), torch.randn(5, 4)
+    rows = DecoderRows(3, 5)  # agent-major: row r*K + j
+    agent, latent = torch.arange(3).repeat_interleave(5), torch.arange(5).repeat(3)
+    torch.testing.assert_close(rows.spread(per_agent, per_latent), per_agent[agent] + per_latent[latent], rtol=0, atol=0)
+    torch.testing.assert_close(rows.spread(per_agent), per_agent[agent], rtol=0, atol=0)
+    drawn = torch.tensor([[0, 4, 2], [1, 1, 3]])  # (n=2, A=3): sample-major rows s*A + a
+    rows = DecoderRows(3, 5, latent=drawn)
+    agent = torch.arange(3).repeat(2)
+    torch.testing.assert_close(rows.spread(per_agent, per_latent), per_agent[agent] + per_latent[drawn.reshape(-1)],
+                               rtol=0, atol=0)
+    assert rows.n_rows == 6

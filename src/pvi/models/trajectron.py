@@ -45,6 +45,13 @@ StanfordASL/Trajectron-plus-plus; the values live in params ``models.trajectron_
   annealers before each loss.  A ``loss`` call outside the hook uses the last step set (0 for a
   fresh model).
 
+Implementation (no change of the method): the decoder rollout, the training cost (K x P GRU steps
+per target), is ``GRURollout``, an autograd Function with the GRUCell's forward arithmetic (the
+loss and the samples are bit-identical to autograd through ``nn.GRUCell``'s math) and a
+hand-written backward that keeps 5 instead of about 12 (M, 128) tensors per step; its gradients
+match autograd to float rounding (float64: 1e-12).  Measured effect: ``bench/train_throughput.py``
+(docs/throughput.md).
+
 Departures from the released code (also see params ``models.trajectron_pp``):
 
 * Bicyclists (and any other non-ego agent) are PEDESTRIAN nodes: one model, and every non-ego
@@ -169,6 +176,146 @@ def latent_head(in_dim: int, hidden: int, n_latent: int, dropout: float) -> nn.S
     if hidden == 0:
         return nn.Sequential(nn.Linear(in_dim, n_latent))
     return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, n_latent))
+
+
+@dataclass
+class DecoderRows:
+    """Which agent and latent value each decoder row decodes, in one of two layouts:
+    ``enumerate`` (training: row r*K + j is agent r with latent value j, every j) or ``samples``
+    (sampling: row s*A + a is agent a with the latent value ``latent[s, a]`` drawn for sample s)."""
+
+    n_agents: int
+    n_latent: int
+    latent: Tensor | None = None  # (n, A) int64 drawn latent values (``samples`` layout), None: enumerate
+
+    @property
+    def n_rows(self) -> int:
+        return self.n_agents * (self.n_latent if self.latent is None else self.latent.shape[0])
+
+    def spread(self, per_agent: Tensor, per_latent: Tensor | None = None) -> Tensor:
+        """(M, F) rows: ``per_agent`` (A, F) of each row's agent, plus ``per_latent`` (K, F) of its
+        latent value.  Broadcast, not gathered, so the backward is a sum instead of a scatter."""
+        a, f = per_agent.shape
+        if self.latent is None:  # (A, K, F) agent-major
+            rows = per_agent[:, None].expand(a, self.n_latent, f)
+            if per_latent is not None:
+                rows = rows + per_latent[None]
+        else:  # (n, A, F) sample-major
+            rows = per_agent[None].expand(self.latent.shape[0], a, f)
+            if per_latent is not None:
+                rows = rows + per_latent[self.latent]
+        return rows.reshape(self.n_rows, f)
+
+
+def _sample_velocity(raw: Tensor, generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
+    """One reparameterised draw (M, 2) of the velocity Gaussian of ``raw`` (M, 5) and its noise (M, 2):
+    the draw of ``BivariateGaussian.sample`` (same noise, same arithmetic), with the noise returned
+    for ``_sample_velocity_backward``."""
+    g = Trajectron._velocity_gaussian(raw)
+    eps = torch.randn(g.mu.shape, generator=generator, device=raw.device, dtype=raw.dtype)  # (M, 2)
+    e0, e1 = eps[:, 0], eps[:, 1]
+    a_x = g.mu[:, 0] + g.sigma[:, 0] * e0
+    a_y = g.mu[:, 1] + g.sigma[:, 1] * (g.rho * e0 + torch.sqrt(1.0 - g.rho**2) * e1)
+    return torch.stack([a_x, a_y], dim=-1), eps
+
+
+def _sample_velocity_backward(raw: Tensor, eps: Tensor, d_a: Tensor) -> Tensor:
+    """Gradient (M, 5) with respect to ``raw`` of <d_a, a(raw, eps)> for the draw of ``_sample_velocity``:
+    a_x = mu_x + s_x e0, a_y = mu_y + s_y (rho e0 + sqrt(1 - rho^2) e1), s = exp(raw[2:4]), rho = tanh(raw[4])."""
+    s, rho = torch.exp(raw[:, 2:4]), torch.tanh(raw[:, 4])  # (M, 2), (M,)
+    e0, e1 = eps[:, 0], eps[:, 1]
+    sq = torch.sqrt(1.0 - rho**2)
+    d_y_s = d_a[:, 1] * s[:, 1]  # (M,)
+    return torch.stack([d_a[:, 0], d_a[:, 1], d_a[:, 0] * s[:, 0] * e0, d_y_s * (rho * e0 + sq * e1),
+                        d_y_s * (e0 - rho / sq * e1) * (1.0 - rho**2)], dim=1)  # (M, 5)
+
+
+class GRURollout(torch.autograd.Function):
+    """The decoder's autoregressive rollout with a hand-written backward (the training cost of
+    Trajectron++: K = 25 rows per target, a GRU(128) over the horizon).
+
+    Per step t = 1..P, for M rows: the GRUCell on [z, x, a_{t-1}] (``nn.GRUCell`` math: reset and
+    update gates r, u = sigmoid(W_i[r,u] in + b_i + W_h[r,u] h + b_h), candidate
+    c = tanh(W_in in + b_in + r * (W_hn h + b_hn)), h_t = c + u * (h_{t-1} - c)), the output
+    raw_t = W_o h_t + b_o (velocity mu, log sigma, correlation) and a reparameterised draw a_t of that
+    Gaussian, fed back.  The [z, x] part of the input projection is the constant ``g_const``.
+
+    Autograd through the same loop keeps about 12 (M, 128) tensors per step and runs some 40 kernels
+    per step in the backward (split/cat of the gate chunks, zero-filled slice gradients, gradient
+    accumulation); this keeps 5 per step (h_t, r, u, c, W_hn h + b_hn) and computes the gradients with
+    the fused ``sigmoid_backward`` / ``tanh_backward`` kernels autograd itself uses.  The forward is
+    the same arithmetic; gradients match autograd to float rounding (tests/unit/test_models_trajectron.py).
+
+    Inputs: ``g_const`` (M, 3D), ``h0`` (M, D), ``a0`` (M, 2), ``w_a`` (3D, 2) input weights of the
+    fed-back draw, ``w_hh`` (3D, D), ``b_hh`` (3D,), ``w_o`` (5, D), ``b_o`` (5,), ``pred_len`` P,
+    ``generator`` of the draws.  Output: raw (M, P, 5).
+    """
+
+    @staticmethod
+    def forward(ctx, g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, b_hh: Tensor,
+                w_o: Tensor, b_o: Tensor, pred_len: int, generator: torch.Generator | None) -> Tensor:
+        d = h0.shape[1]
+        keep = any(ctx.needs_input_grad[:8])
+        h, a = h0, a0
+        w_a_t, w_hh_t, w_o_t = w_a.T, w_hh.T, w_o.T
+        outs, saved = [], []
+        for _ in range(pred_len):
+            g_in = torch.addmm(g_const, a, w_a_t)  # (M, 3D) input part: [r | u | c]
+            g_h = torch.addmm(b_hh, h, w_hh_t)  # (M, 3D) hidden part
+            ru = g_in[:, : 2 * d].add_(g_h[:, : 2 * d]).sigmoid_()  # (M, 2D) reset | update, in g_in
+            h_n = g_h[:, 2 * d :]  # (M, D)
+            cand = g_in[:, 2 * d :].add_(ru[:, :d] * h_n).tanh_()  # (M, D) candidate, in g_in
+            h_new = cand + ru[:, d:] * (h - cand)  # (M, D)
+            raw = torch.addmm(b_o, h_new, w_o_t)  # (M, 5)
+            a_new, eps = _sample_velocity(raw, generator)
+            if keep:
+                saved.append((h, a, g_in, h_n.clone(), raw, eps))
+            outs.append(raw)
+            h, a = h_new, a_new
+        ctx.saved, ctx.h_last = saved, h
+        ctx.weights = (w_a, w_hh, w_o)
+        return torch.stack(outs, dim=1)  # (M, P, 5)
+
+    @staticmethod
+    def backward(ctx, d_out: Tensor):
+        w_a, w_hh, w_o = ctx.weights
+        saved = ctx.saved
+        d = w_hh.shape[1]
+        m = d_out.shape[0]
+        d_h = d_out.new_zeros((m, d))  # gradient of h_t from the later steps
+        d_a = None  # gradient of the draw a_t (the input of step t + 1)
+        d_g_const = d_out.new_zeros((m, 3 * d))
+        d_w_a, d_w_hh = torch.zeros_like(w_a), torch.zeros_like(w_hh)
+        d_b_hh = d_out.new_zeros(3 * d)
+        d_w_o, d_b_o = torch.zeros_like(w_o), d_out.new_zeros(w_o.shape[0])
+        d_gi = d_out.new_empty((m, 3 * d))  # reused per step: d(input part) = d[r | u | c] pre-activations
+        d_hn = d_out.new_empty((m, d))  # d(W_hn h + b_hn) = d c_pre * r
+        for t in range(len(saved) - 1, -1, -1):
+            h_prev, a_prev, g_in, h_n, raw, eps = saved[t]
+            d_raw = d_out[:, t]  # (M, 5)
+            if d_a is not None:
+                d_raw = d_raw + _sample_velocity_backward(raw, eps, d_a)
+            h_t = saved[t + 1][0] if t + 1 < len(saved) else ctx.h_last  # (M, D)
+            d_h.addmm_(d_raw, w_o)  # (M, D) += d raw_t W_o
+            d_w_o.addmm_(d_raw.T, h_t)
+            d_b_o += d_raw.sum(0)
+            r, u, cand = g_in[:, :d], g_in[:, d : 2 * d], g_in[:, 2 * d :]
+            torch.ops.aten.sigmoid_backward.grad_input(d_h * (h_prev - cand), u, grad_input=d_gi[:, d : 2 * d])
+            d_h_u = d_h * u  # (M, D) the direct path h_{t-1} -> h_t
+            torch.ops.aten.tanh_backward.grad_input(d_h.sub_(d_h_u), cand, grad_input=d_gi[:, 2 * d :])  # d_h now d cand
+            torch.mul(d_gi[:, 2 * d :], r, out=d_hn)
+            torch.ops.aten.sigmoid_backward.grad_input(d_gi[:, 2 * d :] * h_n, r, grad_input=d_gi[:, :d])
+            d_g_const += d_gi
+            d_w_a.addmm_(d_gi.T, a_prev)
+            d_a = d_gi @ w_a  # (M, 2) gradient of a_{t-1}
+            # hidden part: d(g_h) = [d r_pre | d u_pre | d_hn]
+            d_w_hh[: 2 * d].addmm_(d_gi[:, : 2 * d].T, h_prev)
+            d_w_hh[2 * d :].addmm_(d_hn.T, h_prev)
+            d_b_hh[: 2 * d] += d_gi[:, : 2 * d].sum(0)
+            d_b_hh[2 * d :] += d_hn.sum(0)
+            d_h = torch.addmm(d_h_u, d_gi[:, : 2 * d], w_hh[: 2 * d]).addmm_(d_hn, w_hh[2 * d :])  # (M, D) d h_{t-1}
+        ctx.saved = ctx.h_last = None
+        return d_g_const, d_h, d_a, d_w_a, d_w_hh, d_b_hh, d_w_o, d_b_o, None, None
 
 
 class Trajectron(Predictor):
@@ -305,37 +452,25 @@ class Trajectron(Predictor):
         """Per-step velocity Gaussian from the 5 decoder outputs (..., 5)."""
         return BivariateGaussian(mu=raw[..., :2], sigma=torch.exp(raw[..., 2:4]), rho=torch.tanh(raw[..., 4]))
 
-    def _decode(self, x: Tensor, now_st: Tensor, agent: Tensor, latent: Tensor, pred_len: int,
+    def _decode(self, x: Tensor, now_st: Tensor, layout: "DecoderRows", pred_len: int,
                 generator: torch.Generator | None) -> Tensor:
-        """Raw per-step outputs (M, P, 5) of M decoder rows, row m decoding agent ``agent[m]`` of
-        ``x`` (R, 64) / ``now_st`` (R, 6) with latent value ``latent[m]``, feeding back one draw of
-        each step's velocity Gaussian.
+        """Raw per-step outputs (M, P, 5) of the M decoder rows of ``layout`` (agent ``layout.agent[m]``
+        of ``x`` (R, 64) / ``now_st`` (R, 6) with latent value ``layout.latent[m]``), feeding back one
+        draw of each step's velocity Gaussian.
 
-        The cell is ``nn.GRUCell``'s math written out so that the input projection of the constant
-        [z, x] part is computed once per agent and latent value instead of at every step (z is
-        one-hot, so its projection is a column of the weights); numerically it is the GRUCell on
-        [z, x, a_{t-1}]."""
+        The GRUCell(128) over [z, x, a_{t-1}] runs in ``GRURollout`` (its math, with a hand-written
+        backward); the input projection of the constant [z, x] part is computed once per agent and
+        latent value instead of at every step (z is one-hot, so its projection is a column of the
+        weights)."""
         k, x_dim = self.cfg.n_latent, x.shape[-1]
         cell = self.dec_cell
-        w_ih, w_hh, b_ih, b_hh = cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh
+        w_ih = cell.weight_ih
         w0 = self.dec_h0.weight  # (D, K + 64)
-        h = (x @ w0[:, k:].T + self.dec_h0.bias)[agent] + w0[:, :k].T[latent]  # (M, D) = dec_h0([z, x])
-        g_const = (x @ w_ih[:, k : k + x_dim].T + b_ih)[agent] + w_ih[:, :k].T[latent]  # (M, 3D)
-        w_a = w_ih[:, k + x_dim :].T  # (2, 3D) input weights of the fed-back velocity
-        a = self.dec_a0(now_st)[agent]  # (M, 2)
-        outs = []
-        for _ in range(pred_len):  # autoregressive over the horizon
-            g_in = torch.addmm(g_const, a, w_a)  # (M, 3D)
-            g_h = torch.addmm(b_hh, h, w_hh.T)  # (M, 3D)
-            i_r, i_z, i_n = g_in.chunk(3, dim=1)
-            h_r, h_z, h_n = g_h.chunk(3, dim=1)
-            reset, update = torch.sigmoid(i_r + h_r), torch.sigmoid(i_z + h_z)  # (M, D)
-            cand = torch.tanh(i_n + reset * h_n)  # (M, D)
-            h = cand + update * (h - cand)  # (M, D) = (1 - update) * cand + update * h
-            raw = self.dec_out(h)  # (M, 5)
-            a = self._velocity_gaussian(raw).sample(generator)  # (M, 2)
-            outs.append(raw)
-        return torch.stack(outs, dim=1)  # (M, P, 5)
+        h0 = layout.spread(x @ w0[:, k:].T + self.dec_h0.bias, w0[:, :k].T)  # (M, D) = dec_h0([z, x])
+        g_const = layout.spread(x @ w_ih[:, k : k + x_dim].T + cell.bias_ih, w_ih[:, :k].T)  # (M, 3D)
+        a0 = layout.spread(self.dec_a0(now_st))  # (M, 2)
+        return GRURollout.apply(g_const, h0, a0, w_ih[:, k + x_dim :], cell.weight_hh, cell.bias_hh,
+                                self.dec_out.weight, self.dec_out.bias, pred_len, generator)  # (M, P, 5)
 
     @staticmethod
     def _position_gaussian(raw: Tensor, last: Tensor, dt: float) -> BivariateGaussian:
@@ -369,9 +504,8 @@ class Trajectron(Predictor):
         log_p = self._log_probs(self.p_z_x, x, clip)  # (R, K)
 
         k, n_rows = c.n_latent, len(rows)
-        agent = torch.arange(n_rows, device=x.device).repeat_interleave(k)  # (R*K,) row r*K + j: agent r ...
-        latent = torch.arange(k, device=x.device).repeat(n_rows)  # (R*K,) ... with latent value j
-        raw = self._decode(x, now_st, agent, latent, batch.pred_len, None)  # (R*K, P, 5)
+        layout = DecoderRows(n_rows, k)  # row r*K + j: agent r with latent value j
+        raw = self._decode(x, now_st, layout, batch.pred_len, None)  # (R*K, P, 5)
         raw = raw.view(n_rows, k, batch.pred_len, 5)  # (R, K, P, 5)
         pos = self._position_gaussian(raw, batch.hist[rows, -1][:, None], batch.dt)  # (R, K, P)
         log_n = -pos.nll(batch.fut[rows][:, None])  # (R, K, P)
@@ -396,9 +530,8 @@ class Trajectron(Predictor):
         x, now_st = self._encode(batch, rows)  # (A, 64), (A, 6)
         log_p = self._log_probs(self.p_z_x, x, None)  # (A, K)
         draws = torch.multinomial(log_p.exp(), n, replacement=True, generator=generator)  # (A, n) z ~ p(z|x)
-        latent = draws.T.reshape(-1)  # (n*A,) sample-major
-        agent = torch.arange(n_rows, device=x.device).repeat(n)  # (n*A,)
-        raw = self._decode(x, now_st, agent, latent, pred_len, generator)  # (n*A, P, 5)
+        layout = DecoderRows(n_rows, self.cfg.n_latent, latent=draws.T)  # row s*A + a: sample s of agent a
+        raw = self._decode(x, now_st, layout, pred_len, generator)  # (n*A, P, 5)
         vel = self._velocity_gaussian(raw).sample(generator)  # (n*A, P, 2) the returned draw
         last = batch.hist[:, -1].repeat(n, 1)  # (n*A, 2)
         pos = last[:, None] + torch.cumsum(vel, dim=1) * batch.dt  # (n*A, P, 2)
