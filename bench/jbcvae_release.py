@@ -100,31 +100,6 @@ def release_worker(code: str, data: str, n_seq: int, batch_size: int, threads: i
               flush=True)
 
 
-class Proc:
-    def __init__(self, cmd: list[str], cwd: Path, env: dict[str, str], mark: str) -> None:
-        self.mark = mark
-        self.p = subprocess.Popen(cmd, cwd=cwd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        self.first = self.read()
-
-    def read(self) -> dict:
-        assert self.p.stdout is not None
-        for line in self.p.stdout:
-            if line.startswith(self.mark):
-                return json.loads(line[len(self.mark):])
-        raise SystemExit(f"worker exited ({self.p.wait()})")
-
-    def ask(self, obj: dict) -> dict:
-        assert self.p.stdin is not None
-        self.p.stdin.write(json.dumps(obj) + "\n")
-        self.p.stdin.flush()
-        return self.read()
-
-    def close(self) -> None:
-        if self.p.stdin:
-            self.p.stdin.close()
-        self.p.wait()
-
-
 def release_code(path: Path) -> Path:
     """A folder with the release's files: ``path`` itself, or a bare git dir unpacked."""
     if (path / "modules" / "model.py").exists():
@@ -156,16 +131,15 @@ def main() -> None:
         ap.error("give the path of the released jbcvae code (this comparison is optional)")
     sys.path.insert(0, str(HERE))
     import bench_data
-    from train_throughput import MARK as OURS_MARK, load_avg
+    from train_throughput import WorkerProcess, load_avg, tree_worker
 
     folder = bench_data.crowded_europvi(bench_data.data_dir(args.data_dir))
     code = release_code(Path(args.release))
     env = dict(os.environ)
-    rel = Proc([sys.executable, str(Path(__file__).resolve()), "--release-worker", str(code), str(folder / "raw"),
-                "--release-sequences", str(args.release_sequences), "--batch-size", str(args.batch_size),
-                "--threads", str(args.threads)], REPO, env, MARK)
-    env_ours = {**env, "PYTHONPATH": str(REPO / "src") + os.pathsep + env.get("PYTHONPATH", "")}
-    ours = Proc([sys.executable, str(HERE / "train_throughput.py"), "--worker"], REPO, env_ours, OURS_MARK)
+    rel = WorkerProcess("release", [sys.executable, str(Path(__file__).resolve()), "--release-worker", str(code),
+                                    str(folder / "raw"), "--release-sequences", str(args.release_sequences),
+                                    "--batch-size", str(args.batch_size), "--threads", str(args.threads)], REPO, env, MARK)
+    ours = tree_worker("ours", REPO, {})
     print(f"data: {folder} (simulated, crowded); release: {code} ({rel.first['windows']} windows from "
           f"{args.release_sequences} sequences, loader {rel.first['build_s']:.0f} s); ours: run {args.run}")
     print(f"torch threads {args.threads}, batch {args.batch_size} windows; load average at start {load_avg()}")

@@ -179,21 +179,19 @@ def worker_main() -> None:
 
 
 # -- parent -----------------------------------------------------------------------------------------
-class Side:
-    """A worker process over one tree (``src`` first on the path, cwd = the tree for its params.yaml)."""
+class WorkerProcess:
+    """A worker process answering JSON lines (replies on stdout start with ``mark``)."""
 
-    def __init__(self, name: str, tree: Path, env_extra: dict[str, str]) -> None:
-        env = {**os.environ, **env_extra, "PYTHONPATH": str(tree / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
-        self.name = name
-        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--worker"], cwd=tree, env=env,
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        self.read()
+    def __init__(self, name: str, cmd: list[str], cwd: Path, env: dict[str, str], mark: str = MARK) -> None:
+        self.name, self.mark = name, mark
+        self.proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self.first = self.read()
 
     def read(self) -> dict[str, Any]:
         assert self.proc.stdout is not None
         for line in self.proc.stdout:
-            if line.startswith(MARK):
-                return json.loads(line[len(MARK):])
+            if line.startswith(self.mark):
+                return json.loads(line[len(self.mark):])
         raise SystemExit(f"bench worker {self.name} exited ({self.proc.wait()})")
 
     def ask(self, spec: dict[str, Any]) -> dict[str, Any]:
@@ -206,6 +204,12 @@ class Side:
         if self.proc.stdin:
             self.proc.stdin.close()
         self.proc.wait()
+
+
+def tree_worker(name: str, tree: Path, env_extra: dict[str, str]) -> WorkerProcess:
+    """This script's worker over ``tree`` (its ``src`` first on the path, cwd = the tree for its params.yaml)."""
+    env = {**os.environ, **env_extra, "PYTHONPATH": str(tree / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return WorkerProcess(name, [sys.executable, str(Path(__file__).resolve()), "--worker"], tree, env)
 
 
 def base_tree(commit: str, root: Path) -> Path:
@@ -261,10 +265,10 @@ def main() -> None:
     sides = []
     base = None if args.no_base else (args.base or default_base())
     if base is not None:
-        sides.append(Side("before", base_tree(base, root), {}))
-    sides.append(Side("after", REPO, {}))
+        sides.append(tree_worker("before", base_tree(base, root), {}))
+    sides.append(tree_worker("after", REPO, {}))
     if args.also_env:
-        sides.append(Side("after*", REPO, dict(kv.split("=", 1) for kv in args.also_env)))
+        sides.append(tree_worker("after*", REPO, dict(kv.split("=", 1) for kv in args.also_env)))
         print(f"after*: this tree with {' '.join(args.also_env)}")
     runs = {s: list(params.get(s) or {}) for s in ("runs", "visual_runs")}
     visual_datasets = params.get("visual_datasets") or ["europvi"]

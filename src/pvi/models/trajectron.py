@@ -230,6 +230,32 @@ def _sample_velocity_backward(raw: Tensor, eps: Tensor, d_a: Tensor) -> Tensor:
                         d_y_s * (e0 - rho / sq * e1) * (1.0 - rho**2)], dim=1)  # (M, 5)
 
 
+def rollout(g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, b_hh: Tensor, w_o: Tensor,
+            b_o: Tensor, pred_len: int, generator: torch.Generator | None,
+            saved: list[tuple[Tensor, ...]] | None = None) -> tuple[Tensor, Tensor]:
+    """The forward of ``GRURollout`` (arguments there): raw outputs (M, P, 5) and the last hidden
+    state (M, D).  ``saved`` (a list) receives what the backward needs per step; None (sampling,
+    no gradient) keeps nothing."""
+    d = h0.shape[1]
+    h, a = h0, a0
+    w_a_t, w_hh_t, w_o_t = w_a.T, w_hh.T, w_o.T
+    outs = []
+    for _ in range(pred_len):
+        g_in = torch.addmm(g_const, a, w_a_t)  # (M, 3D) input part: [r | u | c]
+        g_h = torch.addmm(b_hh, h, w_hh_t)  # (M, 3D) hidden part
+        ru = g_in[:, : 2 * d].add_(g_h[:, : 2 * d]).sigmoid_()  # (M, 2D) reset | update, in g_in
+        h_n = g_h[:, 2 * d :]  # (M, D)
+        cand = g_in[:, 2 * d :].add_(ru[:, :d] * h_n).tanh_()  # (M, D) candidate, in g_in
+        h_new = cand + ru[:, d:] * (h - cand)  # (M, D)
+        raw = torch.addmm(b_o, h_new, w_o_t)  # (M, 5)
+        a_new, eps = _sample_velocity(raw, generator)
+        if saved is not None:
+            saved.append((h, a, g_in, h_n.clone(), raw, eps))
+        outs.append(raw)
+        h, a = h_new, a_new
+    return torch.stack(outs, dim=1), h  # (M, P, 5), (M, D)
+
+
 class GRURollout(torch.autograd.Function):
     """The decoder's autoregressive rollout with a hand-written backward (the training cost of
     Trajectron++: K = 25 rows per target, a GRU(128) over the horizon).
@@ -254,27 +280,10 @@ class GRURollout(torch.autograd.Function):
     @staticmethod
     def forward(ctx, g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, b_hh: Tensor,
                 w_o: Tensor, b_o: Tensor, pred_len: int, generator: torch.Generator | None) -> Tensor:
-        d = h0.shape[1]
-        keep = any(ctx.needs_input_grad[:8])
-        h, a = h0, a0
-        w_a_t, w_hh_t, w_o_t = w_a.T, w_hh.T, w_o.T
-        outs, saved = [], []
-        for _ in range(pred_len):
-            g_in = torch.addmm(g_const, a, w_a_t)  # (M, 3D) input part: [r | u | c]
-            g_h = torch.addmm(b_hh, h, w_hh_t)  # (M, 3D) hidden part
-            ru = g_in[:, : 2 * d].add_(g_h[:, : 2 * d]).sigmoid_()  # (M, 2D) reset | update, in g_in
-            h_n = g_h[:, 2 * d :]  # (M, D)
-            cand = g_in[:, 2 * d :].add_(ru[:, :d] * h_n).tanh_()  # (M, D) candidate, in g_in
-            h_new = cand + ru[:, d:] * (h - cand)  # (M, D)
-            raw = torch.addmm(b_o, h_new, w_o_t)  # (M, 5)
-            a_new, eps = _sample_velocity(raw, generator)
-            if keep:
-                saved.append((h, a, g_in, h_n.clone(), raw, eps))
-            outs.append(raw)
-            h, a = h_new, a_new
-        ctx.saved, ctx.h_last = saved, h
-        ctx.weights = (w_a, w_hh, w_o)
-        return torch.stack(outs, dim=1)  # (M, P, 5)
+        saved: list[tuple[Tensor, ...]] = []
+        out, ctx.h_last = rollout(g_const, h0, a0, w_a, w_hh, b_hh, w_o, b_o, pred_len, generator, saved)
+        ctx.saved, ctx.weights = saved, (w_a, w_hh, w_o)
+        return out
 
     @staticmethod
     def backward(ctx, d_out: Tensor):
@@ -311,9 +320,9 @@ class GRURollout(torch.autograd.Function):
             # hidden part: d(g_h) = [d r_pre | d u_pre | d_hn]
             d_w_hh[: 2 * d].addmm_(d_gi[:, : 2 * d].T, h_prev)
             d_w_hh[2 * d :].addmm_(d_hn.T, h_prev)
-            d_b_hh[: 2 * d] += d_gi[:, : 2 * d].sum(0)
-            d_b_hh[2 * d :] += d_hn.sum(0)
+            d_b_hh[2 * d :] += d_hn.sum(0)  # (the r, u part: from d_g_const below)
             d_h = torch.addmm(d_h_u, d_gi[:, : 2 * d], w_hh[: 2 * d]).addmm_(d_hn, w_hh[2 * d :])  # (M, D) d h_{t-1}
+        d_b_hh[: 2 * d] = d_g_const[:, : 2 * d].sum(0)  # b_hh's r, u part enters like the input part
         ctx.saved = ctx.h_last = None
         return d_g_const, d_h, d_a, d_w_a, d_w_hh, d_b_hh, d_w_o, d_b_o, None, None
 
@@ -469,8 +478,11 @@ class Trajectron(Predictor):
         h0 = layout.spread(x @ w0[:, k:].T + self.dec_h0.bias, w0[:, :k].T)  # (M, D) = dec_h0([z, x])
         g_const = layout.spread(x @ w_ih[:, k : k + x_dim].T + cell.bias_ih, w_ih[:, :k].T)  # (M, 3D)
         a0 = layout.spread(self.dec_a0(now_st))  # (M, 2)
-        return GRURollout.apply(g_const, h0, a0, w_ih[:, k + x_dim :], cell.weight_hh, cell.bias_hh,
-                                self.dec_out.weight, self.dec_out.bias, pred_len, generator)  # (M, P, 5)
+        args = (g_const, h0, a0, w_ih[:, k + x_dim :], cell.weight_hh, cell.bias_hh, self.dec_out.weight,
+                self.dec_out.bias, pred_len, generator)
+        if torch.is_grad_enabled():
+            return GRURollout.apply(*args)  # (M, P, 5)
+        return rollout(*args)[0]  # sampling: nothing kept for a backward
 
     @staticmethod
     def _position_gaussian(raw: Tensor, last: Tensor, dt: float) -> BivariateGaussian:
