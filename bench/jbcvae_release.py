@@ -8,7 +8,8 @@ output_dim_y=5, embedding_dim=32, hidden_dim=128, noise_dim=32, num_layers=1, cl
 loss ``mean(nll + 0.1 kl)``, Adam (lr 1e-3) with ``ExponentialLR(0.9999)`` stepped per batch.  It
 calls ``.cuda()`` everywhere: the worker process that runs it makes ``Tensor.cuda`` /
 ``Module.cuda`` the identity (a shim in this script; nothing of the release is changed or copied).
-This script times that step (the same calls as main.py's loop body) on CPU, and our
+This script times that step (the same calls as main.py's loop body) on CPU (wall and process
+CPU seconds), and our
 ``jbcvae_pppv`` training step (``bench/train_throughput.py``'s worker, this tree) on the same data
 set, in turns, at the same thread count:
 
@@ -90,13 +91,14 @@ def release_worker(code: str, data: str, n_seq: int, batch_size: int, threads: i
     for line in sys.stdin:
         k = int(json.loads(line)["steps"])
         bs = [next_batch() for _ in range(k)]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for b in bs:
             step(b)
         dt = (time.perf_counter() - t0) / k
+        cpu = (time.process_time() - c0) / k
         rows = float(np.mean([b[0].shape[0] for b in bs]))
         wins = float(np.mean([b[-1].shape[0] for b in bs]))
-        print(MARK + json.dumps({"s_step": dt, "agents_s": rows / dt, "win_s": wins / dt, "rows": rows, "windows": wins}),
+        print(MARK + json.dumps({"s_step": dt, "cpu_s_step": cpu, "agents_s": rows / dt, "win_s": wins / dt, "rows": rows, "windows": wins}),
               flush=True)
 
 
@@ -143,8 +145,10 @@ def main() -> None:
     print(f"data: {folder} (simulated, crowded); release: {code} ({rel.first['windows']} windows from "
           f"{args.release_sequences} sequences, loader {rel.first['build_s']:.0f} s); ours: run {args.run}")
     print(f"torch threads {args.threads}, batch {args.batch_size} windows; load average at start {load_avg()}")
-    print(f"{'round':<6}{'side':<9}{'s/step':>8}{'agents/s':>10}{'win/s':>8}{'agents/batch':>13}{'load':>6}")
+    print(f"{'round':<6}{'side':<9}{'s/step':>8}{'cpu s':>8}{'agents/s':>10}{'agents/cpu s':>13}{'win/s':>8}"
+          f"{'agents/batch':>13}{'load':>6}")
     sums = {"release": [], "ours": []}
+    cpu_rate = {"release": [], "ours": []}
     for r in range(args.rounds):
         order = (("release", rel), ("ours", ours)) if r % 2 == 0 else (("ours", ours), ("release", rel))
         for name, proc in order:
@@ -156,12 +160,15 @@ def main() -> None:
                 if "error" in out:
                     raise SystemExit(f"ours: {out['error']}")
             sums[name].append(out["agents_s"])
-            print(f"{r:<6}{name:<9}{out['s_step']:>8.3f}{out['agents_s']:>10.0f}{out['win_s']:>8.1f}{out['rows']:>13.0f}"
-                  f"{load_avg():>6}", flush=True)
+            cpu_rate[name].append(out["rows"] / out["cpu_s_step"])
+            print(f"{r:<6}{name:<9}{out['s_step']:>8.3f}{out['cpu_s_step']:>8.3f}{out['agents_s']:>10.0f}"
+                  f"{cpu_rate[name][-1]:>13.0f}{out['win_s']:>8.1f}{out['rows']:>13.0f}{load_avg():>6}", flush=True)
     a_rel = sum(sums["release"]) / len(sums["release"])
     a_ours = sum(sums["ours"]) / len(sums["ours"])
     print(f"mean agents/s: release {a_rel:.0f}, ours {a_ours:.0f}: ours / release = {a_ours / a_rel:.2f}x "
           f"(load average at end {load_avg()}; machine shared: compare within this run only)")
+    c_rel, c_ours = (sum(v) / len(v) for v in (cpu_rate["release"], cpu_rate["ours"]))
+    print(f"agents per CPU second (all threads): release {c_rel:.0f}, ours {c_ours:.0f}: {c_ours / c_rel:.2f}x")
     rel.close()
     ours.close()
 
