@@ -41,7 +41,7 @@ def params(monkeypatch, tmp_path):
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
     p = yaml.safe_load(open("params.yaml"))
     p["runs"]["cvae_1ep"] = {"method": "cvae", "pp": False, "pv": False, "visual": "none",
-                             "model": p["models"]["cvae"], "train": {"epochs": 1}}
+                             "model": p["models"]["cvae"], "train": {"max_steps": 2, "val_every_steps": 1, "seeds": [0]}}
     p["ethucy_experiment"]["runs"] = ["cv", "cvae_1ep"]
     return p
 
