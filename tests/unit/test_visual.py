@@ -268,7 +268,7 @@ def test_train_and_evaluate_scripts_with_scene_features(data, monkeypatch):
                                  {"method": "sophie", "pp": True, "pv": True, "visual": "scene", "model": model})
     data_args = ["--dataset=nuscenes", "--run=soph", "--windows=windows", "--splits=splits.parquet"]
     assert train.main([*data_args, "--features=features", "--out=models/soph", "--checkpoints=ckpt"]) == 0
-    config = json.loads((root / "models/soph/config.json").read_text())
+    config = json.loads((root / "models/soph/seed_0/config.json").read_text())
     assert config["cfg"]["scene_channels"] == CS and config["visual"] == "scene"
     assert evaluate.main([*data_args, "--model=models/soph", "--features=features", "--out=m.json"]) == 0
     assert np.isfinite(json.loads((root / "m.json").read_text())["test/fde_3s_n20"])
