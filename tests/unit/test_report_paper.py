@@ -326,6 +326,28 @@ def test_paired_comparisons_refuse_other_targets(per_seed, targets):
         targets.paired(["in_domain:europvi>europvi/cvae", "in_domain:nuscenes>nuscenes/cvae"], "fde_3s_n20")
 
 
+def test_paired_comparisons_pair_a_visual_run_on_the_same_test_data(per_seed, tmp_path):
+    """A camera / lidar run's data_hash also covers its features: pairing checks the test data's
+    own hash (windows + splits, the parquet's test_data_hash), so it pairs with a run without
+    features on the same windows and still refuses other windows."""
+    from pvi.train.evaluation import TEST_HASH, read_targets
+
+    store = TargetStore(per_seed)
+    a, b = "in_domain:europvi>europvi/cvae", "in_domain:europvi>europvi/beta_cvae"
+    df, meta = read_targets(store.paths[b])
+    same, other = tmp_path / "same.targets.parquet", tmp_path / "other.targets.parquet"
+    write_targets(same, df, {**meta, "data_hash": "dfeatures", TEST_HASH: meta["data_hash"]})
+    write_targets(other, df, {**meta, "data_hash": "dfeatures", TEST_HASH: "dother"})
+    store.hashes[b] = "dfeatures"
+    store.paths[b] = str(same)
+    mats, table = store.paired([a, b], "fde_3s_n20")
+    assert mats[0].shape == mats[1].shape == (3, len(table)) and len(table) == 60
+    store = TargetStore(per_seed)
+    store.hashes[b], store.paths[b] = "dfeatures", str(other)
+    with pytest.raises(ValueError, match="different test data"):
+        store.paired([a, b], "fde_3s_n20")
+
+
 def test_error_vs_distance_claim_fails_when_not_flat(long, tmp_path):
     """nuScenes beta-cVAE with +0.2 m in the 0-5 m bin: range / mean far above 0.25 -> does not hold."""
     from pvi.train.evaluation import read_targets

@@ -5,7 +5,9 @@ velocity) is a statistic of a few "arms": the mean error of one evaluation (all 
 set of test targets, optionally restricted to a mask (a closest-approach bin).  Arms are read from
 the per-target parquets (``pvi.train.evaluation``: one row per seed and target) and joined on the
 target identity (``TARGET_KEYS``); arms that are compared paired must hold exactly the same targets
-of the same data (same ``data_hash``), else the comparison is refused with a clear error.
+of the same test data (same ``test_data_hash`` of the windows and splits in the parquet's
+metadata: a camera / lidar run's ``data_hash`` also covers its features), else the comparison is
+refused with a clear error.
 
 The bootstrap (``bootstrap``; B = ``report.claims.bootstrap_samples`` replicates, seeded from params
 ``seed`` and a stable hash of the comparison's name, so every interval is reproducible and does not
@@ -35,7 +37,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from pvi.train.evaluation import TARGET_KEYS, read_targets
+from pvi.train.evaluation import TARGET_KEYS, TEST_HASH, read_targets
 from pvi.train.seeding import PURPOSE_BOOTSTRAP, derive_seed
 
 HOLDS, FAILS, INCONCLUSIVE = "holds", "does not hold", "inconclusive"
@@ -187,7 +189,7 @@ class TargetStore:
     def paired(self, groups: Sequence[str], metric: str) -> tuple[list[np.ndarray], pd.DataFrame]:
         """The (S_i, T) matrices of evaluations on the SAME test targets (checked: same data hash,
         same target keys), and their common target table."""
-        hashes = {g: self.hashes[g] for g in groups}
+        hashes = {g: self.table(g)[1].get(TEST_HASH, self.hashes[g]) for g in groups}
         if len(set(hashes.values())) != 1:
             raise ValueError(f"paired comparison of evaluations on different test data: {hashes}")
         mats, tables = zip(*(self.matrix(g, metric) for g in groups))

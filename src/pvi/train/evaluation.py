@@ -76,6 +76,7 @@ TARGET_KEYS = ("sequence", "frame", "instance")
 TARGET_INFO = ("window", SOURCE_ROW, "cls", "closest_approach")
 SPREAD_KEY = "seed_std"  # metrics JSON: {metric: std over seeds}
 NLL_COUNT = "nll_n_targets"  # targets with a KDE NLL (the NLL subset)
+TEST_HASH = "test_data_hash"  # per-target parquet metadata: data_hash of the test windows + splits only
 
 
 @dataclass
@@ -286,6 +287,9 @@ def evaluate_run(
     models = {seed: load_model(folder, device) for seed, folder in seeds}
     visual = load_visual(spec, run, features_dir)
     data_hash = tracking.data_hash(windows_dir, splits_path, features_dir)
+    # the test targets' identity (windows + splits, without the features a visual run also saw):
+    # what the report's paired comparisons check
+    test_hash = data_hash if features_dir is None else tracking.data_hash(windows_dir, splits_path)
     for seed, folder in seeds:  # the model is the one asked for, trained on this data
         _check_model(models[seed][1], folder, dataset, run, protocol, seed, experiment, data_hash)
     test_w = load_split(windows_dir, splits_path, "test", protocol)
@@ -329,7 +333,7 @@ def evaluate_run(
     result: dict[str, Any] = {**combine_seeds(per_seed), **identity, "seeds": [s for s, _ in seeds],
                               "targets": targets_path(out_json).name}
     write_json(out_json, result)
-    write_targets(targets_path(out_json), pd.concat(tables, ignore_index=True), identity)
+    write_targets(targets_path(out_json), pd.concat(tables, ignore_index=True), {**identity, TEST_HASH: test_hash})
     log.info("wrote %s and %s (%d seeds, %d targets, KDE NLL on %d of %d test windows with %d samples)", out_json,
              targets_path(out_json).name, len(seeds), int(tgt.sum()), len(nll_ids), test_w.n_windows,
              ecfg.nll_n_samples)
