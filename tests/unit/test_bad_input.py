@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -18,6 +19,7 @@ import pandas as pd
 import pytest
 from real_data import REPO, Clock, europvi_release, nuscenes_release
 
+from pvi.data import schema
 from pvi.data.splits import make_splits, split_ethucy
 from pvi.data.tracks import read_interim
 from pvi.formats import build_reader
@@ -116,7 +118,8 @@ def test_boolean_coordinate_is_not_a_number(eu):
     save(w.root, "train", doc)
     t = read("europvi", w.root)
     q = rows(t, "dropped_row")
-    assert list(zip(q["field"], q["record"])) == [(f"ts_anno_dict/{ts}/annotations/pos", f"train/1 @ {ts} #{k}")]
+    assert list(zip(q["file"], q["field"], q["record"])) == [
+        (str(w.root / "train.json"), f"ts_anno_dict/{ts}/annotations/pos", f"train/1 @ {ts} #{k}")]
     assert "malformed annotation" in q["reason"].iloc[0]
     assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 1
 
@@ -135,9 +138,9 @@ def test_implausible_jumps_spike_dropped_teleport_cut(eu):
     q = rows(t)
     spike, cut = q[q["action"] == "dropped_row"].iloc[0], q[q["record"] == "train/2/2 @ frame 30"].iloc[0]
     assert len(q) == 3 and q["reason"].iloc[2].startswith("track gap: 1 missing frame(s) (19 -> 21)")  # info
-    assert (spike["field"], spike["record"]) == ("pos", "train/2/1 @ frame 20")
+    assert (spike["file"], spike["field"], spike["record"]) == (str(w.root / "train.json"), "pos", "train/2/1 @ frame 20")
     assert "implausible jump: 500" in spike["reason"] and "and back" in spike["reason"] and "ped = 15" in spike["reason"]
-    assert (cut["field"], cut["action"]) == ("pos", "kept")
+    assert (cut["file"], cut["field"], cut["action"]) == (str(w.root / "train.json"), "pos", "kept")
     assert "the track is cut" in cut["reason"] and "'2#1'" in cut["reason"]
     a = t.agents[t.agents["sequence"] == "train/2"]
     assert len(a[a["instance"] == "1"]) == 49  # the spike row only
@@ -193,7 +196,8 @@ def test_frame_without_annotations_list_keeps_the_dataset(eu):
     t = read("europvi", w.root)
     q = rows(t)
     bad = q[q["field"] == f"ts_anno_dict/{ts}/annotations"].iloc[0]
-    assert (bad["record"], bad["action"]) == (f"train/4 @ {ts}", "kept") and "annotations is null" in bad["reason"]
+    assert (bad["file"], bad["record"], bad["action"]) == (str(w.root / "train.json"), f"train/4 @ {ts}", "kept")
+    assert "annotations is null" in bad["reason"]
     assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 4  # ego + 3 peds of one frame
 
 
@@ -204,7 +208,7 @@ def test_truncated_pose_file_keeps_the_dataset(eu):
     pose.write_text('{"frame": "world", "poses": {"1": {"translation": [0, 0')  # truncated
     t = read("europvi", w.root)
     q = rows(t)
-    assert list(zip(q["file"], q["record"], q["action"])) == [(str(pose), "train/1", "kept")]
+    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [(str(pose), "-", "train/1", "kept")]  # -: whole file
     assert "unreadable pose file" in q["reason"].iloc[0] and "truncated JSON" in q["reason"].iloc[0]
     assert counts(t) == counts(clean) and t.frames.loc[t.frames["sequence"] == "train/1", "ego_yaw"].isna().all()
 
@@ -218,7 +222,8 @@ def test_null_z_keeps_x_and_y(eu):
     save(w.root, "train", doc)
     t = read("europvi", w.root)
     q = rows(t, "kept")
-    assert list(zip(q["field"], q["record"])) == [("pos", f"train/0 @ {ts} #{k}")] and "unknown z" in q["reason"].iloc[0]
+    assert list(zip(q["file"], q["field"], q["record"])) == [(str(w.root / "train.json"), "pos", f"train/0 @ {ts} #{k}")]
+    assert "unknown z" in q["reason"].iloc[0]
     r = t.agents[(t.agents["sequence"] == "train/0") & (t.agents["instance"] == "3") & (t.agents["frame"] == 3)]
     assert r[["x", "y", "z"]].to_numpy().tolist() == [[x, y, 0.0]]
     assert len(t.agents) == len(clean.agents)
@@ -237,9 +242,11 @@ def test_unrepresentable_and_out_of_range_positions(eu):
     t = read("europvi", w.root)
     q = rows(t, "dropped_row")
     huge = q[q["reason"].str.startswith("unrepresentable")]
-    assert list(huge["record"]) == ["train/1/1 @ frame 5"] and "8.8e+12" in huge["reason"].iloc[0]
+    assert list(zip(huge["file"], huge["field"], huge["record"])) == [(str(w.root / "train.json"), "pos", "train/1/1 @ frame 5")]
+    assert "8.8e+12" in huge["reason"].iloc[0]
     far = q[q["reason"].str.startswith("out of range")]
     assert len(far) == 50 and (far["record"].str.startswith("train/1/3 @ frame")).all()
+    assert (far["file"] == str(w.root / "train.json")).all()
     assert "from the ego" in far["reason"].iloc[0] and "max_range_m = 1000" in far["reason"].iloc[0]
     assert counts(t) == (10, 29, 500) and len(t.agents) == len(clean.agents) - 51
 
@@ -304,8 +311,8 @@ def test_category_outside_the_taxonomy_is_reported_and_can_be_mapped(tmp_path):
     w = nuscenes_release(tmp_path / "nu", NU_CLOCK, seed=6, category="pedestrian.adult")  # renamed
     t = read("nuscenes", w.root)
     q = rows(t, "kept")
-    assert list(zip(q["file"], q["field"], q["record"])) == [(str(w.root / "v1.0-trainval" / "category.json"),
-                                                              "name", "c_ped")]
+    assert list(zip(q["file"], q["field"], q["record"], q["severity"])) == [
+        (str(w.root / "v1.0-trainval" / "category.json"), "name", "c_ped", "defect")]
     assert "'pedestrian.adult' is not in the nuScenes taxonomy; its 288 annotation(s) read as class 'other'" \
         in q["reason"].iloc[0] and "category_map" in q["reason"].iloc[0]
     assert counts(t) == (6, 18, 96) and set(t.agents.loc[t.agents["instance"] != "ego", "cls"]) == {"other"}
@@ -341,7 +348,7 @@ def test_nuscenes_boolean_translation_is_not_a_number(nu):
     path.write_text(json.dumps(recs))
     t = read("nuscenes", w.root)
     q = rows(t, "dropped_row")
-    assert list(zip(q["field"], q["record"])) == [("translation", recs[7]["token"])]
+    assert list(zip(q["file"], q["field"], q["record"])) == [(str(path), "translation", recs[7]["token"])]
     assert "non-finite position: malformed" in q["reason"].iloc[0]
     assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 1
 
