@@ -409,7 +409,7 @@ def test_trajectron_raw_folder_layout(tmp_path, caplog):
     import logging
 
     scenes = ["eth", "hotel", "univ", "zara1", "zara2"]
-    root = tmp_path / "raw"
+    root = tmp_path / "pedestrians"  # (not "raw": the log must name the raw/ folder itself)
     for i, s in enumerate(scenes):
         for sub in ("train", "val", "test"):
             _eth_file(root / s / sub / f"{s}_{sub}.txt", seed=10 * i + len(sub))
@@ -422,12 +422,13 @@ def test_trajectron_raw_folder_layout(tmp_path, caplog):
     assert sorted(set(t.sequences["source_split"])) == sorted(f"{s}/{sub}" for s in scenes for sub in ("train", "val", "test"))
     assert len(t.sequences) == 15 and len(t.agents) == 15 * 48 and len(t.quarantine) == 0
     logged = [r.getMessage() for r in caplog.records if "ignored" in r.getMessage()]
-    assert len(logged) == 1 and "README.md" in logged[0] and "raw" in logged[0]
+    assert len(logged) == 1 and logged[0].startswith(f"{root}: read the scene folders {scenes}")
+    assert sorted(logged[0].split("ignored (not <scene>/{train,val,test}): ")[1].split(", ")) == ["README.md", "raw"]
     for s in scenes:
         table, _ = split_ethucy(t.sequences, s, source=str(root))
         assert sorted(table["split"]) == ["test", "train", "val"]
     everything = reader.read(root)  # without scenes: every .txt, raw/ included
-    with pytest.raises(ValueError, match=r"1 file\(s\) are not in such a folder: \[.*raw/raw/all_data/biwi_eth\.txt"):
+    with pytest.raises(ValueError, match=r"1 file\(s\) are not in such a folder: \[.*pedestrians/raw/all_data/biwi_eth\.txt"):
         split_ethucy(everything.sequences, "eth", source=str(root))
     with pytest.raises(Exception, match=r"zara3: field 'scene': scene folder not found"):
         reader.read(root, scenes=["zara3"])
