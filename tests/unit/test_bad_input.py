@@ -282,6 +282,120 @@ def test_failed_ingest_leaves_no_stale_tables(eu, tmp_path, capsys):
         read_interim(out)  # extract stops instead of running on the old tables
 
 
+def test_atomic_output_is_whole_or_not_at_all(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    with pytest.raises(OSError, match="No space left"):
+        with schema.atomic_output(out) as tmp:
+            tmp.mkdir()
+            (tmp / "half.txt").write_text("half")
+            raise OSError(28, "No space left on device")  # a failure while writing
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no temporary left beside it
+    assert [p.name for p in out.iterdir()] == ["old.txt"] and (out / "old.txt").read_text() == "old"
+    with schema.atomic_output(out) as tmp:
+        tmp.mkdir()
+        (tmp / "new.txt").write_text("new")
+        assert [p.name for p in out.iterdir()] == ["old.txt"]  # nothing of it visible before the end
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]
+    assert [p.name for p in out.iterdir()] == ["new.txt"]  # replaced whole: no mix of old and new
+    with schema.atomic_output(tmp_path / "new" / "splits.parquet") as tmp:  # a file; parent created
+        tmp.write_text("x")
+    assert (tmp_path / "new" / "splits.parquet").read_text() == "x" and len(list((tmp_path / "new").iterdir())) == 1
+
+
+def _ingested(ds: str, root: Path, out: Path) -> None:
+    assert ingest_main(ds, str(root), str(out), PARAMS, strict=False) == 0
+    assert (out / "sequences.parquet").exists()
+
+
+def test_failure_while_writing_the_tables_leaves_no_tables(eu, tmp_path, capsys, monkeypatch):
+    """The OSError branch (disk full): no half-written folder, and the earlier tables removed."""
+    from pvi.formats import common
+
+    w, _ = eu
+    out = tmp_path / "interim"
+    _ingested("europvi", w.root, out)
+    real, written = common.pq.write_table, []
+
+    def disk_full_at_the_third(table, where, **kw):
+        written.append(Path(where).name)
+        if len(written) == 3:
+            raise OSError(28, "No space left on device")
+        real(table, where, **kw)
+
+    monkeypatch.setattr(common.pq, "write_table", disk_full_at_the_third)
+    assert ingest_main("europvi", str(w.root), str(out), PARAMS, strict=False) == 2
+    err = capsys.readouterr().err
+    assert f"ingest europvi: error writing {out}: [Errno 28] No space left on device" in err
+    assert f"the earlier tables in {out} were removed" in err and "Traceback" not in err
+    assert len(written) == 3 and list(tmp_path.iterdir()) == [tmp_path / "eu"]  # nothing half-written left
+    with pytest.raises(FileNotFoundError, match="run the ingest stage"):
+        read_interim(out)
+
+
+def test_params_error_removes_the_earlier_tables(nu, tmp_path, capsys):
+    """The ValueError branch ("params"): the old tables do not describe this run's settings."""
+    w, _ = nu
+    out = tmp_path / "interim"
+    _ingested("nuscenes", w.root, out)
+    p = copy.deepcopy(PARAMS)
+    p["datasets"]["nuscenes"]["category_map"] = {"pedestrian.adult": "human.adult"}
+    assert ingest_main("nuscenes", str(w.root), str(out), p, strict=False) == 2
+    err = capsys.readouterr().err
+    assert "ingest nuscenes: error in params: datasets.nuscenes.category_map: ['human.adult'] are not official" in err
+    assert f"the earlier tables in {out} were removed" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_missing_parents_of_out_are_created(eu, tmp_path):
+    """On purpose (a fresh clone has no data/interim/): the parents are created, the tables written."""
+    w, clean = eu
+    out = tmp_path / "new" / "deeper" / "interim"
+    assert ingest_main("europvi", str(w.root), str(out), PARAMS, strict=False) == 0
+    assert len(read_interim(out)["sequences"]) == len(clean.sequences) == 10
+
+
+def test_unwritable_parent_of_out_is_reported_before_reading(eu, tmp_path, capsys, monkeypatch):
+    w, _ = eu
+    monkeypatch.setattr(EuroPVIReader, "read", lambda self, root: pytest.fail("input read before --out was checked"))
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    real = os.access  # root may write anywhere: report what the mode says
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == ro else real(p, mode))
+    out = ro / "new" / "interim"
+    assert ingest_main("europvi", str(w.root), str(out), PARAMS, strict=False) == 2
+    err = capsys.readouterr().err
+    assert f"{out}: cannot create the output folder: {ro} is not writable" in err and "Traceback" not in err
+    assert list(ro.iterdir()) == []
+
+
+IS_A_FILE = "output folder expected, but a file is there"
+
+
+@pytest.mark.parametrize("stage, args, bad, msg", [
+    ("extract", ["--dataset", "europvi", "--interim", "{none}"], "{file}", IS_A_FILE),
+    ("split", ["--dataset", "europvi", "--interim", "{none}"], "{folder}", "output file expected, but a folder is there"),
+    ("split", ["--dataset", "europvi", "--interim", "{none}"], "{file}/splits.parquet",
+     "cannot create the output file: {file} is a file, not a folder"),
+    ("combine", ["--part", "eu", "{none}/windows", "{none}/splits.parquet"], "{file}", IS_A_FILE),
+    ("resample", ["--interim", "{none}"], "{file}", IS_A_FILE),
+])
+def test_data_stages_check_out_before_reading_input(tmp_path, stage, args, bad, msg):
+    """The input does not exist: an error about it would mean it was read first."""
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "a_folder").mkdir()
+    names = {"none": tmp_path / "no_input", "file": tmp_path / "a_file", "folder": tmp_path / "a_folder"}
+    out = bad.format(**names)
+    r = subprocess.run([sys.executable, f"pipeline/{stage}.py", *(a.format(**names) for a in args), "--out", out],
+                       cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"{stage}: {out}: {msg.format(**names)}" in r.stderr, r.stderr
+    assert "no_input" not in r.stderr  # (the input's own error names it)
+    assert (tmp_path / "a_file").read_text() == "x" and list((tmp_path / "a_folder").iterdir()) == []
+
+
 def test_strict_passes_on_the_simulators_clean_data(tmp_path, capsys):
     from pvi.sim.generate import simulate_dataset
 

@@ -110,7 +110,7 @@ def main(dataset: str, raw: str, out: str, params: dict[str, Any], strict: bool)
         print(f"ingest {dataset}: error writing {out}: {e}{remove_stale(out)}", file=sys.stderr)
         return 2
     except ValueError as e:  # unknown format / reader options: a params problem
-        print(f"ingest {dataset}: error in params: {e}", file=sys.stderr)
+        print(f"ingest {dataset}: error in params: {e}{remove_stale(out)}", file=sys.stderr)
         return 2
     print(format_summary(dataset, tables, written))
     q = tables.quarantine
