@@ -473,16 +473,40 @@ def test_empty_val_or_test_split_is_an_error(eu, nu):
     _, t_nu = nu
     p = copy.deepcopy(PARAMS)
     p["split"]["europvi_require_all_val_ids"] = False
-    no_val = t_eu.sequences[~t_eu.sequences["sequence"].isin(["valtest/" + str(i) for i in range(2000)]
-                                                          ) | t_eu.sequences["sequence"].str.startswith("train")]
     ok, info = make_splits("europvi", t_eu.sequences, p)
     assert info["counts"] == {"train": 6, "val": 2, "test": 2}
     only_test = t_eu.sequences[~t_eu.sequences["sequence"].isin(ok.loc[ok["split"] == "val", "sequence"])]
     with pytest.raises(ValueError, match=r"split\(s\) \['val'\] would be empty.*datasets.europvi.val_ids"):
         make_splits("europvi", only_test, p)
-    assert len(no_val) == 6
     p["split"]["nuscenes_val_fraction"] = 0.1  # 0.1 x 4 train scenes rounds to 0
     with pytest.raises(ValueError, match=r"\['val'\] would be empty.*nuscenes_val_fraction"):
+        make_splits("nuscenes", t_nu.sequences, p)
+
+
+def test_empty_test_split_is_an_error_naming_the_setting(eu, nu, tmp_path):
+    _, t_eu = eu
+    _, t_nu = nu
+    p = copy.deepcopy(PARAMS)
+    p["split"]["europvi_require_all_val_ids"] = False
+    valtest = t_eu.sequences.loc[t_eu.sequences["source_split"] == "valtest", "sequence"]
+    ids = tmp_path / "all_val_ids.json"  # every valtest sequence an official validation id
+    ids.write_text(json.dumps({"val_seq_ids": sorted(int(s.split("/")[1]) for s in valtest)}))
+    p["datasets"]["europvi"]["val_ids"] = str(ids)
+    with pytest.raises(ValueError, match=r"split\(s\) \['test'\] would be empty \(\{'train': 6, 'val': 4, 'test': 0\}\)"
+                                         r": test: every valtest sequence is an official validation id "
+                                         r"\(datasets.europvi.val_ids\)"):
+        make_splits("europvi", t_eu.sequences, p)
+    p["split"]["nuscenes_val_fraction"] = 0.25
+    assert make_splits("nuscenes", t_nu.sequences, p)[1]["counts"] == {"train": 3, "val": 1, "test": 2}
+    no_official_val = t_nu.sequences[t_nu.sequences["source_split"] == "train"]
+    with pytest.raises(ValueError, match=r"\['test'\] would be empty \(\{'train': 3, 'val': 1, 'test': 0\}\)"
+                                         r": test: no scene of the official val list"):
+        make_splits("nuscenes", no_official_val, p)
+    own = tmp_path / "splits.csv"  # the user's split file sends the official val scenes to train
+    own.write_text("sequence,split\nscene-0003,train\nscene-0012,train\n")
+    p["split"]["split_file"] = str(own)
+    with pytest.raises(ValueError, match=r"\['test'\] would be empty.*or assign sequences in split.split_file \("
+                                         + str(own).replace(".", r"\.") + r"\)"):
         make_splits("nuscenes", t_nu.sequences, p)
 
 
