@@ -170,6 +170,27 @@ def test_two_sequences_listing_the_same_timestamps(eu):
     assert len(t.sequences) == 10
 
 
+def test_train_and_valtest_listing_the_same_timestamps(eu):
+    """The same frames in train.json and in a test sequence of valtest.json (a train/test leak):
+    kept in train only, the row names both files."""
+    w, clean = eu
+    train, valtest = load(w.root, "train"), load(w.root, "valtest")
+    test_idx = list(valtest["seq_ts_dict"])[3]
+    leaked = train["seq_ts_dict"]["0"][:20]
+    valtest["seq_ts_dict"][test_idx] = leaked + valtest["seq_ts_dict"][test_idx][20:]
+    valtest["ts_anno_dict"].update({t: train["ts_anno_dict"][t] for t in leaked})
+    save(w.root, "valtest", valtest)
+    t = read("europvi", w.root)
+    q = rows(t, "dropped_row")
+    q = q[q["field"].str.startswith("seq_ts_dict")]  # (+ the 20 unreferenced own timestamps it no longer lists)
+    assert list(zip(q["file"], q["field"], q["record"], q["severity"])) == [
+        (str(w.root / "valtest.json"), f"seq_ts_dict/{test_idx}", f"valtest/{test_idx}", "defect")]
+    assert f"20 of its 50 timestamps are also listed by train/0 of {w.root / 'train.json'}" in q["reason"].iloc[0]
+    n = t.frames.groupby("sequence").size()
+    assert n["train/0"] == 50 and n[f"valtest/{test_idx}"] == 30 and not t.frames.duplicated("timestamp").any()
+    assert len(t.sequences) == 10 and len(t.frames) == len(clean.frames) - 20
+
+
 def test_sequence_on_another_time_unit_is_dropped_and_named(eu):
     w, clean = eu
     doc = load(w.root, "train")

@@ -137,7 +137,8 @@ class EuroPVIReader(Reader):
                              columns=["sequence", "dt", "file"])
         other_clock = set(check_clocks(q, steps, steps["file"].tolist(), "seq_ts_dict", self.sequence_dt_tolerance,
                                        " (datasets.europvi.timestamp_unit is one unit for both files.)"))
-        parts = [self._read_file(root, stem, path, seq_ts, ts_anno, unit, q, other_clock)
+        owner: dict[str, tuple[str, Path]] = {}  # timestamp -> (sequence, file) listing it first, over both files
+        parts = [self._read_file(root, stem, path, seq_ts, ts_anno, unit, q, other_clock, owner)
                  for stem, path, seq_ts, ts_anno in docs]
         seq_rows, frames, agents, sensors, cals = (pd.concat([p[i] for p in parts], ignore_index=True)
                                                    for i in range(5))
@@ -182,15 +183,16 @@ class EuroPVIReader(Reader):
 
     # ------------------------------------------------------------------------------------------
     def _read_file(self, root: Path, stem: str, path: Path, seq_ts: dict[str, Any],
-                   ts_anno: dict[str, Any], unit: str, q: Quarantine, skip: set[str]
+                   ts_anno: dict[str, Any], unit: str, q: Quarantine, skip: set[str],
+                   owner: dict[str, tuple[str, Path]]
                    ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame]:
         """The tables of one file; the sequences in ``skip`` (on another clock, already quarantined)
-        are left out with their annotations."""
+        are left out with their annotations.  ``owner`` (timestamp -> first sequence listing it and
+        its file, updated here) spans the files: a frame of train.json is no val or test frame."""
         seq_rows: list[dict[str, Any]] = []
         frame_parts: list[pd.DataFrame] = []
         rows: list[tuple[Any, ...]] = []  # one per annotation, columns ANN_COLUMNS
         used: set[str] = set()
-        owner: dict[str, str] = {}  # timestamp string -> the first sequence listing it
         for seq_idx in tqdm(sorted(seq_ts, key=_seq_sort_key), desc=f"{path.name} sequences",
                             leave=False, disable=len(seq_ts) < PROGRESS_MIN):
             seq = f"{stem}/{seq_idx}"
@@ -212,17 +214,18 @@ class EuroPVIReader(Reader):
             shared = np.array([t in owner for t in ts_str], bool)
             if shared.any():
                 others = pd.Series([owner[t] for t, s in zip(ts_str, shared) if s])
-                for other, n in others.value_counts().sort_index().items():
+                for (other, other_path), n in others.value_counts().sort_index().items():
+                    where = "" if other_path == path else f" of {other_path}"
                     q.add(path, f"seq_ts_dict/{seq_idx}", seq,
                           f"shared timestamps: {n} of its {len(ts_str)} timestamps are also listed by "
-                          f"{other} (the same frames cannot be in two sequences); dropped here, kept "
+                          f"{other}{where} (the same frames cannot be in two sequences); dropped here, kept "
                           f"in {other}", "dropped_row")
                 raw, ts_str = raw[~shared], [t for t, s in zip(ts_str, shared) if not s]
                 if len(raw) == 0:
                     q.add(path, f"seq_ts_dict/{seq_idx}", seq, "empty sequence: every timestamp is "
                           "listed by an earlier sequence; dropped", "dropped_sequence")
                     continue
-            owner.update(dict.fromkeys(ts_str, seq))
+            owner.update(dict.fromkeys(ts_str, (seq, path)))
             bad = first_unsorted(raw)
             if bad >= 0:
                 q.add(path, f"seq_ts_dict/{seq_idx}", f"{seq} @ {raw[bad]}",
