@@ -606,19 +606,38 @@ def test_zero_byte_eth_file_is_quarantined(tmp_path):
 
 
 # ---- the contact sheet --------------------------------------------------------------------------
-def test_contact_sheet_names_a_corrupt_image(tmp_path):
+def _simulated_keyframes(root: Path) -> None:
+    """A tiny nuScenes release with sensor files, from the simulator (runs on a fresh clone): two
+    3 s scenes with CAM_FRONT and LIDAR_TOP at every key frame."""
+    from pvi.sim.generate import simulate_dataset
+
+    p = copy.deepcopy(PARAMS)
+    p["simulate"]["nuscenes"].update(n_train=1, n_val=1, duration_s=[3.0, 3.0])
+    p["simulate"]["nuscenes"]["sensors"]["scenes_per_split"] = 1
+    p["simulate"]["nuscenes"]["sensors"]["lidar"]["azimuth_step_deg"] = 4.0  # a sparse, quick sweep
+    simulate_dataset("nuscenes", p, root, workers=1)
+
+
+@pytest.mark.parametrize("source", ["simulated", "real"])
+def test_contact_sheet_names_a_corrupt_image(tmp_path, source):
     from pvi.sensors.sheet import real_keyframe_panel
 
-    keyframe = REPO.parent / "shared" / "data" / "real" / "nuscenes-keyframe"
-    if not (keyframe / "expected.json").exists():
-        pytest.skip(f"real nuScenes keyframe fixture not found at {keyframe}")
     root = tmp_path / "kf"
-    shutil.copytree(keyframe, root)
-    front = next((root / "samples" / "CAM_FRONT").glob("*.jpg"))
-    front.write_bytes(front.read_bytes()[:200])  # truncated JPEG
+    if source == "simulated":
+        _simulated_keyframes(root)
+    else:
+        keyframe = REPO.parent / "shared" / "data" / "real" / "nuscenes-keyframe"
+        if not (keyframe / "expected.json").exists():
+            pytest.skip(f"real nuScenes keyframe fixture not found at {keyframe}")
+        shutil.copytree(keyframe, root)
+    assert not isinstance(real_keyframe_panel(root, PARAMS), str)  # intact: a pedestrian in view
+    fronts = sorted((root / "samples" / "CAM_FRONT").glob("*.jpg"))
+    for front in fronts:
+        front.write_bytes(front.read_bytes()[:200])  # truncated JPEG
     msg = real_keyframe_panel(root, PARAMS)
-    assert isinstance(msg, str) and str(front) in msg and "unusable sensor file" in msg
-    assert "no pedestrian" not in msg
+    assert isinstance(msg, str) and "unusable sensor file" in msg and "no pedestrian" not in msg
+    named = msg.split(", e.g. ")[1].split(": ")[0]
+    assert named in map(str, fronts) and msg.endswith(f"{named}: truncated JPEG (no end-of-image marker)")
 
 
 # ---- the pipeline script: no traceback for any of the above --------------------------------------
