@@ -234,6 +234,41 @@ def test_truncated_pose_file_keeps_the_dataset(eu):
     assert counts(t) == counts(clean) and t.frames.loc[t.frames["sequence"] == "train/1", "ego_yaw"].isna().all()
 
 
+def test_malformed_pose_entry_is_nan_at_that_timestamp(eu):
+    w, clean = eu
+    stamps = load(w.root, "train")["seq_ts_dict"]["1"]
+    poses = {t: {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]} for t in stamps}
+    poses[stamps[7]]["rotation"] = [1.0, 0.0]  # not a quaternion
+    pose = w.root / "sensors" / "train" / "1" / "pose.json"
+    pose.parent.mkdir(parents=True)
+    pose.write_text(json.dumps({"frame": "world", "poses": poses}))
+    t = read("europvi", w.root)
+    q = rows(t)
+    assert list(zip(q["file"], q["field"], q["record"], q["action"], q["severity"])) == [
+        (str(pose), f"poses/{stamps[7]}", f"train/1 @ {stamps[7]}", "kept", "defect"),
+        (str(pose), "poses", f"train/1 @ {stamps[7]}", "kept", "defect")]  # (then: no pose at that timestamp)
+    assert "malformed pose: rotation: not a quaternion" in q["reason"].iloc[0]
+    assert q["reason"].iloc[1].startswith("missing ego pose: no pose for this timestamp")
+    yaw = t.frames.loc[t.frames["sequence"] == "train/1", "ego_yaw"].to_numpy()
+    assert np.isnan(yaw[7]) and (np.delete(yaw, 7) == 0.0).all() and counts(t) == counts(clean)
+
+
+def test_irregular_frame_step_is_an_info_row(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    old, after = doc["seq_ts_dict"]["0"][10:12]
+    new = str(int(old) + 45_000)  # 0.45 of the 0.1 s step late (ingest.frame_step_tolerance 0.3)
+    doc["seq_ts_dict"]["0"][10] = new
+    doc["ts_anno_dict"][new] = doc["ts_anno_dict"].pop(old)
+    save(w.root, "train", doc)
+    t = read("europvi", w.root)
+    q = rows(t)
+    assert list(zip(q["file"], q["field"], q["record"], q["action"], q["severity"])) == [
+        (str(w.root / "train.json"), "seq_ts_dict/0", f"train/0 @ {ts}", "kept", "info") for ts in (new, after)]
+    assert "irregular frame step: 1.450 x dt" in q["reason"].iloc[0] and "0.550 x dt" in q["reason"].iloc[1]
+    assert counts(t) == counts(clean) and t.frames.loc[t.frames["sequence"] == "train/0", "frame"].tolist() == list(range(50))
+
+
 def test_null_z_keeps_x_and_y(eu):
     w, clean = eu
     doc = load(w.root, "train")
