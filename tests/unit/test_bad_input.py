@@ -229,7 +229,8 @@ def test_truncated_pose_file_keeps_the_dataset(eu):
     pose.write_text('{"frame": "world", "poses": {"1": {"translation": [0, 0')  # truncated
     t = read("europvi", w.root)
     q = rows(t)
-    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [(str(pose), "-", "train/1", "kept")]  # -: whole file
+    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [
+        (str(pose), "-", "train/1", "kept")]  # field "-": the whole file
     assert "unreadable pose file" in q["reason"].iloc[0] and "truncated JSON" in q["reason"].iloc[0]
     assert counts(t) == counts(clean) and t.frames.loc[t.frames["sequence"] == "train/1", "ego_yaw"].isna().all()
 
@@ -266,7 +267,8 @@ def test_irregular_frame_step_is_an_info_row(eu):
     assert list(zip(q["file"], q["field"], q["record"], q["action"], q["severity"])) == [
         (str(w.root / "train.json"), "seq_ts_dict/0", f"train/0 @ {ts}", "kept", "info") for ts in (new, after)]
     assert "irregular frame step: 1.450 x dt" in q["reason"].iloc[0] and "0.550 x dt" in q["reason"].iloc[1]
-    assert counts(t) == counts(clean) and t.frames.loc[t.frames["sequence"] == "train/0", "frame"].tolist() == list(range(50))
+    assert counts(t) == counts(clean)
+    assert t.frames.loc[t.frames["sequence"] == "train/0", "frame"].tolist() == list(range(50))
 
 
 def test_null_z_keeps_x_and_y(eu):
@@ -298,7 +300,8 @@ def test_unrepresentable_and_out_of_range_positions(eu):
     t = read("europvi", w.root)
     q = rows(t, "dropped_row")
     huge = q[q["reason"].str.startswith("unrepresentable")]
-    assert list(zip(huge["file"], huge["field"], huge["record"])) == [(str(w.root / "train.json"), "pos", "train/1/1 @ frame 5")]
+    assert list(zip(huge["file"], huge["field"], huge["record"])) == [
+        (str(w.root / "train.json"), "pos", "train/1/1 @ frame 5")]
     assert "8.8e+12" in huge["reason"].iloc[0]
     far = q[q["reason"].str.startswith("out of range")]
     assert len(far) == 50 and (far["record"].str.startswith("train/1/3 @ frame")).all()
