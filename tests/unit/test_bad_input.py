@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -18,6 +19,7 @@ import pandas as pd
 import pytest
 from real_data import REPO, Clock, europvi_release, nuscenes_release
 
+from pvi.data import schema
 from pvi.data.splits import make_splits, split_ethucy
 from pvi.data.tracks import read_interim
 from pvi.formats import build_reader
@@ -116,7 +118,8 @@ def test_boolean_coordinate_is_not_a_number(eu):
     save(w.root, "train", doc)
     t = read("europvi", w.root)
     q = rows(t, "dropped_row")
-    assert list(zip(q["field"], q["record"])) == [(f"ts_anno_dict/{ts}/annotations/pos", f"train/1 @ {ts} #{k}")]
+    assert list(zip(q["file"], q["field"], q["record"])) == [
+        (str(w.root / "train.json"), f"ts_anno_dict/{ts}/annotations/pos", f"train/1 @ {ts} #{k}")]
     assert "malformed annotation" in q["reason"].iloc[0]
     assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 1
 
@@ -135,9 +138,9 @@ def test_implausible_jumps_spike_dropped_teleport_cut(eu):
     q = rows(t)
     spike, cut = q[q["action"] == "dropped_row"].iloc[0], q[q["record"] == "train/2/2 @ frame 30"].iloc[0]
     assert len(q) == 3 and q["reason"].iloc[2].startswith("track gap: 1 missing frame(s) (19 -> 21)")  # info
-    assert (spike["field"], spike["record"]) == ("pos", "train/2/1 @ frame 20")
+    assert (spike["file"], spike["field"], spike["record"]) == (str(w.root / "train.json"), "pos", "train/2/1 @ frame 20")
     assert "implausible jump: 500" in spike["reason"] and "and back" in spike["reason"] and "ped = 15" in spike["reason"]
-    assert (cut["field"], cut["action"]) == ("pos", "kept")
+    assert (cut["file"], cut["field"], cut["action"]) == (str(w.root / "train.json"), "pos", "kept")
     assert "the track is cut" in cut["reason"] and "'2#1'" in cut["reason"]
     a = t.agents[t.agents["sequence"] == "train/2"]
     assert len(a[a["instance"] == "1"]) == 49  # the spike row only
@@ -167,6 +170,27 @@ def test_two_sequences_listing_the_same_timestamps(eu):
     assert len(t.sequences) == 10
 
 
+def test_train_and_valtest_listing_the_same_timestamps(eu):
+    """The same frames in train.json and in a test sequence of valtest.json (a train/test leak):
+    kept in train only, the row names both files."""
+    w, clean = eu
+    train, valtest = load(w.root, "train"), load(w.root, "valtest")
+    test_idx = list(valtest["seq_ts_dict"])[3]
+    leaked = train["seq_ts_dict"]["0"][:20]
+    valtest["seq_ts_dict"][test_idx] = leaked + valtest["seq_ts_dict"][test_idx][20:]
+    valtest["ts_anno_dict"].update({t: train["ts_anno_dict"][t] for t in leaked})
+    save(w.root, "valtest", valtest)
+    t = read("europvi", w.root)
+    q = rows(t, "dropped_row")
+    q = q[q["field"].str.startswith("seq_ts_dict")]  # (+ the 20 unreferenced own timestamps it no longer lists)
+    assert list(zip(q["file"], q["field"], q["record"], q["severity"])) == [
+        (str(w.root / "valtest.json"), f"seq_ts_dict/{test_idx}", f"valtest/{test_idx}", "defect")]
+    assert f"20 of its 50 timestamps are also listed by train/0 of {w.root / 'train.json'}" in q["reason"].iloc[0]
+    n = t.frames.groupby("sequence").size()
+    assert n["train/0"] == 50 and n[f"valtest/{test_idx}"] == 30 and not t.frames.duplicated("timestamp").any()
+    assert len(t.sequences) == 10 and len(t.frames) == len(clean.frames) - 20
+
+
 def test_sequence_on_another_time_unit_is_dropped_and_named(eu):
     w, clean = eu
     doc = load(w.root, "train")
@@ -193,7 +217,8 @@ def test_frame_without_annotations_list_keeps_the_dataset(eu):
     t = read("europvi", w.root)
     q = rows(t)
     bad = q[q["field"] == f"ts_anno_dict/{ts}/annotations"].iloc[0]
-    assert (bad["record"], bad["action"]) == (f"train/4 @ {ts}", "kept") and "annotations is null" in bad["reason"]
+    assert (bad["file"], bad["record"], bad["action"]) == (str(w.root / "train.json"), f"train/4 @ {ts}", "kept")
+    assert "annotations is null" in bad["reason"]
     assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 4  # ego + 3 peds of one frame
 
 
@@ -204,9 +229,46 @@ def test_truncated_pose_file_keeps_the_dataset(eu):
     pose.write_text('{"frame": "world", "poses": {"1": {"translation": [0, 0')  # truncated
     t = read("europvi", w.root)
     q = rows(t)
-    assert list(zip(q["file"], q["record"], q["action"])) == [(str(pose), "train/1", "kept")]
+    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [
+        (str(pose), "-", "train/1", "kept")]  # field "-": the whole file
     assert "unreadable pose file" in q["reason"].iloc[0] and "truncated JSON" in q["reason"].iloc[0]
     assert counts(t) == counts(clean) and t.frames.loc[t.frames["sequence"] == "train/1", "ego_yaw"].isna().all()
+
+
+def test_malformed_pose_entry_is_nan_at_that_timestamp(eu):
+    w, clean = eu
+    stamps = load(w.root, "train")["seq_ts_dict"]["1"]
+    poses = {t: {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]} for t in stamps}
+    poses[stamps[7]]["rotation"] = [1.0, 0.0]  # not a quaternion
+    pose = w.root / "sensors" / "train" / "1" / "pose.json"
+    pose.parent.mkdir(parents=True)
+    pose.write_text(json.dumps({"frame": "world", "poses": poses}))
+    t = read("europvi", w.root)
+    q = rows(t)
+    assert list(zip(q["file"], q["field"], q["record"], q["action"], q["severity"])) == [
+        (str(pose), f"poses/{stamps[7]}", f"train/1 @ {stamps[7]}", "kept", "defect"),
+        (str(pose), "poses", f"train/1 @ {stamps[7]}", "kept", "defect")]  # (then: no pose at that timestamp)
+    assert "malformed pose: rotation: not a quaternion" in q["reason"].iloc[0]
+    assert q["reason"].iloc[1].startswith("missing ego pose: no pose for this timestamp")
+    yaw = t.frames.loc[t.frames["sequence"] == "train/1", "ego_yaw"].to_numpy()
+    assert np.isnan(yaw[7]) and (np.delete(yaw, 7) == 0.0).all() and counts(t) == counts(clean)
+
+
+def test_irregular_frame_step_is_an_info_row(eu):
+    w, clean = eu
+    doc = load(w.root, "train")
+    old, after = doc["seq_ts_dict"]["0"][10:12]
+    new = str(int(old) + 45_000)  # 0.45 of the 0.1 s step late (ingest.frame_step_tolerance 0.3)
+    doc["seq_ts_dict"]["0"][10] = new
+    doc["ts_anno_dict"][new] = doc["ts_anno_dict"].pop(old)
+    save(w.root, "train", doc)
+    t = read("europvi", w.root)
+    q = rows(t)
+    assert list(zip(q["file"], q["field"], q["record"], q["action"], q["severity"])) == [
+        (str(w.root / "train.json"), "seq_ts_dict/0", f"train/0 @ {ts}", "kept", "info") for ts in (new, after)]
+    assert "irregular frame step: 1.450 x dt" in q["reason"].iloc[0] and "0.550 x dt" in q["reason"].iloc[1]
+    assert counts(t) == counts(clean)
+    assert t.frames.loc[t.frames["sequence"] == "train/0", "frame"].tolist() == list(range(50))
 
 
 def test_null_z_keeps_x_and_y(eu):
@@ -218,7 +280,8 @@ def test_null_z_keeps_x_and_y(eu):
     save(w.root, "train", doc)
     t = read("europvi", w.root)
     q = rows(t, "kept")
-    assert list(zip(q["field"], q["record"])) == [("pos", f"train/0 @ {ts} #{k}")] and "unknown z" in q["reason"].iloc[0]
+    assert list(zip(q["file"], q["field"], q["record"])) == [(str(w.root / "train.json"), "pos", f"train/0 @ {ts} #{k}")]
+    assert "unknown z" in q["reason"].iloc[0]
     r = t.agents[(t.agents["sequence"] == "train/0") & (t.agents["instance"] == "3") & (t.agents["frame"] == 3)]
     assert r[["x", "y", "z"]].to_numpy().tolist() == [[x, y, 0.0]]
     assert len(t.agents) == len(clean.agents)
@@ -237,9 +300,12 @@ def test_unrepresentable_and_out_of_range_positions(eu):
     t = read("europvi", w.root)
     q = rows(t, "dropped_row")
     huge = q[q["reason"].str.startswith("unrepresentable")]
-    assert list(huge["record"]) == ["train/1/1 @ frame 5"] and "8.8e+12" in huge["reason"].iloc[0]
+    assert list(zip(huge["file"], huge["field"], huge["record"])) == [
+        (str(w.root / "train.json"), "pos", "train/1/1 @ frame 5")]
+    assert "8.8e+12" in huge["reason"].iloc[0]
     far = q[q["reason"].str.startswith("out of range")]
     assert len(far) == 50 and (far["record"].str.startswith("train/1/3 @ frame")).all()
+    assert (far["file"] == str(w.root / "train.json")).all()
     assert "from the ego" in far["reason"].iloc[0] and "max_range_m = 1000" in far["reason"].iloc[0]
     assert counts(t) == (10, 29, 500) and len(t.agents) == len(clean.agents) - 51
 
@@ -275,6 +341,120 @@ def test_failed_ingest_leaves_no_stale_tables(eu, tmp_path, capsys):
         read_interim(out)  # extract stops instead of running on the old tables
 
 
+def test_atomic_output_is_whole_or_not_at_all(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    with pytest.raises(OSError, match="No space left"):
+        with schema.atomic_output(out) as tmp:
+            tmp.mkdir()
+            (tmp / "half.txt").write_text("half")
+            raise OSError(28, "No space left on device")  # a failure while writing
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no temporary left beside it
+    assert [p.name for p in out.iterdir()] == ["old.txt"] and (out / "old.txt").read_text() == "old"
+    with schema.atomic_output(out) as tmp:
+        tmp.mkdir()
+        (tmp / "new.txt").write_text("new")
+        assert [p.name for p in out.iterdir()] == ["old.txt"]  # nothing of it visible before the end
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]
+    assert [p.name for p in out.iterdir()] == ["new.txt"]  # replaced whole: no mix of old and new
+    with schema.atomic_output(tmp_path / "new" / "splits.parquet") as tmp:  # a file; parent created
+        tmp.write_text("x")
+    assert (tmp_path / "new" / "splits.parquet").read_text() == "x" and len(list((tmp_path / "new").iterdir())) == 1
+
+
+def _ingested(ds: str, root: Path, out: Path) -> None:
+    assert ingest_main(ds, str(root), str(out), PARAMS, strict=False) == 0
+    assert (out / "sequences.parquet").exists()
+
+
+def test_failure_while_writing_the_tables_leaves_no_tables(eu, tmp_path, capsys, monkeypatch):
+    """The OSError branch (disk full): no half-written folder, and the earlier tables removed."""
+    from pvi.formats import common
+
+    w, _ = eu
+    out = tmp_path / "interim"
+    _ingested("europvi", w.root, out)
+    real, written = common.pq.write_table, []
+
+    def disk_full_at_the_third(table, where, **kw):
+        written.append(Path(where).name)
+        if len(written) == 3:
+            raise OSError(28, "No space left on device")
+        real(table, where, **kw)
+
+    monkeypatch.setattr(common.pq, "write_table", disk_full_at_the_third)
+    assert ingest_main("europvi", str(w.root), str(out), PARAMS, strict=False) == 2
+    err = capsys.readouterr().err
+    assert f"ingest europvi: error writing {out}: [Errno 28] No space left on device" in err
+    assert f"the earlier tables in {out} were removed" in err and "Traceback" not in err
+    assert len(written) == 3 and list(tmp_path.iterdir()) == [tmp_path / "eu"]  # nothing half-written left
+    with pytest.raises(FileNotFoundError, match="run the ingest stage"):
+        read_interim(out)
+
+
+def test_params_error_removes_the_earlier_tables(nu, tmp_path, capsys):
+    """The ValueError branch ("params"): the old tables do not describe this run's settings."""
+    w, _ = nu
+    out = tmp_path / "interim"
+    _ingested("nuscenes", w.root, out)
+    p = copy.deepcopy(PARAMS)
+    p["datasets"]["nuscenes"]["category_map"] = {"pedestrian.adult": "human.adult"}
+    assert ingest_main("nuscenes", str(w.root), str(out), p, strict=False) == 2
+    err = capsys.readouterr().err
+    assert "ingest nuscenes: error in params: datasets.nuscenes.category_map: ['human.adult'] are not official" in err
+    assert f"the earlier tables in {out} were removed" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_missing_parents_of_out_are_created(eu, tmp_path):
+    """On purpose (a fresh clone has no data/interim/): the parents are created, the tables written."""
+    w, clean = eu
+    out = tmp_path / "new" / "deeper" / "interim"
+    assert ingest_main("europvi", str(w.root), str(out), PARAMS, strict=False) == 0
+    assert len(read_interim(out)["sequences"]) == len(clean.sequences) == 10
+
+
+def test_unwritable_parent_of_out_is_reported_before_reading(eu, tmp_path, capsys, monkeypatch):
+    w, _ = eu
+    monkeypatch.setattr(EuroPVIReader, "read", lambda self, root: pytest.fail("input read before --out was checked"))
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    real = os.access  # root may write anywhere: report what the mode says
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == ro else real(p, mode))
+    out = ro / "new" / "interim"
+    assert ingest_main("europvi", str(w.root), str(out), PARAMS, strict=False) == 2
+    err = capsys.readouterr().err
+    assert f"{out}: cannot create the output folder: {ro} is not writable" in err and "Traceback" not in err
+    assert list(ro.iterdir()) == []
+
+
+IS_A_FILE = "output folder expected, but a file is there"
+
+
+@pytest.mark.parametrize("stage, args, bad, msg", [
+    ("extract", ["--dataset", "europvi", "--interim", "{none}"], "{file}", IS_A_FILE),
+    ("split", ["--dataset", "europvi", "--interim", "{none}"], "{folder}", "output file expected, but a folder is there"),
+    ("split", ["--dataset", "europvi", "--interim", "{none}"], "{file}/splits.parquet",
+     "cannot create the output file: {file} is a file, not a folder"),
+    ("combine", ["--part", "eu", "{none}/windows", "{none}/splits.parquet"], "{file}", IS_A_FILE),
+    ("resample", ["--interim", "{none}"], "{file}", IS_A_FILE),
+])
+def test_data_stages_check_out_before_reading_input(tmp_path, stage, args, bad, msg):
+    """The input does not exist: an error about it would mean it was read first."""
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "a_folder").mkdir()
+    names = {"none": tmp_path / "no_input", "file": tmp_path / "a_file", "folder": tmp_path / "a_folder"}
+    out = bad.format(**names)
+    r = subprocess.run([sys.executable, f"pipeline/{stage}.py", *(a.format(**names) for a in args), "--out", out],
+                       cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"{stage}: {out}: {msg.format(**names)}" in r.stderr, r.stderr
+    assert "no_input" not in r.stderr  # (the input's own error names it)
+    assert (tmp_path / "a_file").read_text() == "x" and list((tmp_path / "a_folder").iterdir()) == []
+
+
 def test_strict_passes_on_the_simulators_clean_data(tmp_path, capsys):
     from pvi.sim.generate import simulate_dataset
 
@@ -304,8 +484,8 @@ def test_category_outside_the_taxonomy_is_reported_and_can_be_mapped(tmp_path):
     w = nuscenes_release(tmp_path / "nu", NU_CLOCK, seed=6, category="pedestrian.adult")  # renamed
     t = read("nuscenes", w.root)
     q = rows(t, "kept")
-    assert list(zip(q["file"], q["field"], q["record"])) == [(str(w.root / "v1.0-trainval" / "category.json"),
-                                                              "name", "c_ped")]
+    assert list(zip(q["file"], q["field"], q["record"], q["severity"])) == [
+        (str(w.root / "v1.0-trainval" / "category.json"), "name", "c_ped", "defect")]
     assert "'pedestrian.adult' is not in the nuScenes taxonomy; its 288 annotation(s) read as class 'other'" \
         in q["reason"].iloc[0] and "category_map" in q["reason"].iloc[0]
     assert counts(t) == (6, 18, 96) and set(t.agents.loc[t.agents["instance"] != "ego", "cls"]) == {"other"}
@@ -341,7 +521,7 @@ def test_nuscenes_boolean_translation_is_not_a_number(nu):
     path.write_text(json.dumps(recs))
     t = read("nuscenes", w.root)
     q = rows(t, "dropped_row")
-    assert list(zip(q["field"], q["record"])) == [("translation", recs[7]["token"])]
+    assert list(zip(q["file"], q["field"], q["record"])) == [(str(path), "translation", recs[7]["token"])]
     assert "non-finite position: malformed" in q["reason"].iloc[0]
     assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 1
 
@@ -352,16 +532,40 @@ def test_empty_val_or_test_split_is_an_error(eu, nu):
     _, t_nu = nu
     p = copy.deepcopy(PARAMS)
     p["split"]["europvi_require_all_val_ids"] = False
-    no_val = t_eu.sequences[~t_eu.sequences["sequence"].isin(["valtest/" + str(i) for i in range(2000)]
-                                                          ) | t_eu.sequences["sequence"].str.startswith("train")]
     ok, info = make_splits("europvi", t_eu.sequences, p)
     assert info["counts"] == {"train": 6, "val": 2, "test": 2}
     only_test = t_eu.sequences[~t_eu.sequences["sequence"].isin(ok.loc[ok["split"] == "val", "sequence"])]
     with pytest.raises(ValueError, match=r"split\(s\) \['val'\] would be empty.*datasets.europvi.val_ids"):
         make_splits("europvi", only_test, p)
-    assert len(no_val) == 6
     p["split"]["nuscenes_val_fraction"] = 0.1  # 0.1 x 4 train scenes rounds to 0
     with pytest.raises(ValueError, match=r"\['val'\] would be empty.*nuscenes_val_fraction"):
+        make_splits("nuscenes", t_nu.sequences, p)
+
+
+def test_empty_test_split_is_an_error_naming_the_setting(eu, nu, tmp_path):
+    _, t_eu = eu
+    _, t_nu = nu
+    p = copy.deepcopy(PARAMS)
+    p["split"]["europvi_require_all_val_ids"] = False
+    valtest = t_eu.sequences.loc[t_eu.sequences["source_split"] == "valtest", "sequence"]
+    ids = tmp_path / "all_val_ids.json"  # every valtest sequence an official validation id
+    ids.write_text(json.dumps({"val_seq_ids": sorted(int(s.split("/")[1]) for s in valtest)}))
+    p["datasets"]["europvi"]["val_ids"] = str(ids)
+    with pytest.raises(ValueError, match=r"split\(s\) \['test'\] would be empty \(\{'train': 6, 'val': 4, 'test': 0\}\)"
+                                         r": test: every valtest sequence is an official validation id "
+                                         r"\(datasets.europvi.val_ids\)"):
+        make_splits("europvi", t_eu.sequences, p)
+    p["split"]["nuscenes_val_fraction"] = 0.25
+    assert make_splits("nuscenes", t_nu.sequences, p)[1]["counts"] == {"train": 3, "val": 1, "test": 2}
+    no_official_val = t_nu.sequences[t_nu.sequences["source_split"] == "train"]
+    with pytest.raises(ValueError, match=r"\['test'\] would be empty \(\{'train': 3, 'val': 1, 'test': 0\}\)"
+                                         r": test: no scene of the official val list"):
+        make_splits("nuscenes", no_official_val, p)
+    own = tmp_path / "splits.csv"  # the user's split file sends the official val scenes to train
+    own.write_text("sequence,split\nscene-0003,train\nscene-0012,train\n")
+    p["split"]["split_file"] = str(own)
+    with pytest.raises(ValueError, match=r"\['test'\] would be empty.*or assign sequences in split.split_file \("
+                                         + str(own).replace(".", r"\.") + r"\)"):
         make_splits("nuscenes", t_nu.sequences, p)
 
 
@@ -402,7 +606,7 @@ def test_trajectron_raw_folder_layout(tmp_path, caplog):
     import logging
 
     scenes = ["eth", "hotel", "univ", "zara1", "zara2"]
-    root = tmp_path / "raw"
+    root = tmp_path / "pedestrians"  # (not "raw": the log must name the raw/ folder itself)
     for i, s in enumerate(scenes):
         for sub in ("train", "val", "test"):
             _eth_file(root / s / sub / f"{s}_{sub}.txt", seed=10 * i + len(sub))
@@ -415,12 +619,13 @@ def test_trajectron_raw_folder_layout(tmp_path, caplog):
     assert sorted(set(t.sequences["source_split"])) == sorted(f"{s}/{sub}" for s in scenes for sub in ("train", "val", "test"))
     assert len(t.sequences) == 15 and len(t.agents) == 15 * 48 and len(t.quarantine) == 0
     logged = [r.getMessage() for r in caplog.records if "ignored" in r.getMessage()]
-    assert len(logged) == 1 and "README.md" in logged[0] and "raw" in logged[0]
+    assert len(logged) == 1 and logged[0].startswith(f"{root}: read the scene folders {scenes}")
+    assert sorted(logged[0].split("ignored (not <scene>/{train,val,test}): ")[1].split(", ")) == ["README.md", "raw"]
     for s in scenes:
         table, _ = split_ethucy(t.sequences, s, source=str(root))
         assert sorted(table["split"]) == ["test", "train", "val"]
     everything = reader.read(root)  # without scenes: every .txt, raw/ included
-    with pytest.raises(ValueError, match=r"1 file\(s\) are not in such a folder: \[.*raw/raw/all_data/biwi_eth\.txt"):
+    with pytest.raises(ValueError, match=r"1 file\(s\) are not in such a folder: \[.*pedestrians/raw/all_data/biwi_eth\.txt"):
         split_ethucy(everything.sequences, "eth", source=str(root))
     with pytest.raises(Exception, match=r"zara3: field 'scene': scene folder not found"):
         reader.read(root, scenes=["zara3"])
@@ -439,19 +644,38 @@ def test_zero_byte_eth_file_is_quarantined(tmp_path):
 
 
 # ---- the contact sheet --------------------------------------------------------------------------
-def test_contact_sheet_names_a_corrupt_image(tmp_path):
+def _simulated_keyframes(root: Path) -> None:
+    """A tiny nuScenes release with sensor files, from the simulator (runs on a fresh clone): two
+    3 s scenes with CAM_FRONT and LIDAR_TOP at every key frame."""
+    from pvi.sim.generate import simulate_dataset
+
+    p = copy.deepcopy(PARAMS)
+    p["simulate"]["nuscenes"].update(n_train=1, n_val=1, duration_s=[3.0, 3.0])
+    p["simulate"]["nuscenes"]["sensors"]["scenes_per_split"] = 1
+    p["simulate"]["nuscenes"]["sensors"]["lidar"]["azimuth_step_deg"] = 4.0  # a sparse, quick sweep
+    simulate_dataset("nuscenes", p, root, workers=1)
+
+
+@pytest.mark.parametrize("source", ["simulated", "real"])
+def test_contact_sheet_names_a_corrupt_image(tmp_path, source):
     from pvi.sensors.sheet import real_keyframe_panel
 
-    keyframe = REPO.parent / "shared" / "data" / "real" / "nuscenes-keyframe"
-    if not (keyframe / "expected.json").exists():
-        pytest.skip(f"real nuScenes keyframe fixture not found at {keyframe}")
     root = tmp_path / "kf"
-    shutil.copytree(keyframe, root)
-    front = next((root / "samples" / "CAM_FRONT").glob("*.jpg"))
-    front.write_bytes(front.read_bytes()[:200])  # truncated JPEG
+    if source == "simulated":
+        _simulated_keyframes(root)
+    else:
+        keyframe = REPO.parent / "shared" / "data" / "real" / "nuscenes-keyframe"
+        if not (keyframe / "expected.json").exists():
+            pytest.skip(f"real nuScenes keyframe fixture not found at {keyframe}")
+        shutil.copytree(keyframe, root)
+    assert not isinstance(real_keyframe_panel(root, PARAMS), str)  # intact: a pedestrian in view
+    fronts = sorted((root / "samples" / "CAM_FRONT").glob("*.jpg"))
+    for front in fronts:
+        front.write_bytes(front.read_bytes()[:200])  # truncated JPEG
     msg = real_keyframe_panel(root, PARAMS)
-    assert isinstance(msg, str) and str(front) in msg and "unusable sensor file" in msg
-    assert "no pedestrian" not in msg
+    assert isinstance(msg, str) and "unusable sensor file" in msg and "no pedestrian" not in msg
+    named = msg.split(", e.g. ")[1].split(": ")[0]
+    assert named in map(str, fronts) and msg.endswith(f"{named}: truncated JPEG (no end-of-image marker)")
 
 
 # ---- the pipeline script: no traceback for any of the above --------------------------------------
