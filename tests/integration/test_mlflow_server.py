@@ -88,19 +88,25 @@ def test_pipeline_over_http_and_report_reads_it_back(mini_run_session, mlflow_se
         for f in [pool.submit(train_and_evaluate, ds, r) for ds in datasets for r in runs]:
             f.result()
 
-    from pvi.report.results import collect_results
+    from pvi.report.results import aggregate_seeds, collect_results
+    from pvi.train.evaluation import ROUND_DIGITS
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_server)
     monkeypatch.chdir(work)
-    table = collect_results(metrics_dir, runs)
+    per_seed = collect_results(metrics_dir, runs)  # one row per seed's MLflow evaluate run and metric
+    table = aggregate_seeds(per_seed)
     assert set(table["dataset"]) == set(datasets) and set(table["run"]) == set(runs)
     for ds in datasets:
         for r in runs:
             data = json.loads((metrics_dir / ds / f"{r}.json").read_text())
             numbers = {k: v for k, v in data.items() if isinstance(v, (int, float))}
+            rows = per_seed[(per_seed["dataset"] == ds) & (per_seed["run"] == r)]
+            assert sorted(rows["seed"].astype(int).unique()) == data["seeds"], (ds, r)
             got = table[(table["dataset"] == ds) & (table["run"] == r)].set_index("metric")["value"]
-            assert set(got.index) == set(numbers), (ds, r)
-            bad = [k for k, v in numbers.items() if not math.isclose(got[k], v, abs_tol=1e-9)]
+            # MLflow also holds each seed's evaluation wall time (not a deterministic number: not in the JSON)
+            assert set(got.index) == set(numbers) | {"eval_wall_time_s"}, (ds, r)
+            # the JSON's means are of the per-seed values MLflow holds, rounded once more
+            bad = [k for k, v in numbers.items() if not math.isclose(got[k], v, abs_tol=10.0 ** -ROUND_DIGITS)]
             assert not bad, f"{ds}/{r}: the report read other numbers than the JSON for {bad[:5]}"
             # the same numbers as the session's DVC run against the local SQLite store (deterministic)
             dvc_run = json.loads((work / "reports/metrics" / ds / f"{r}.json").read_text())

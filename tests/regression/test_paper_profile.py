@@ -64,6 +64,7 @@ def test_paper_profile_smoke_run_end_to_end(mini_run_session, tmp_path, monkeypa
     params = _paper_params(work)
     assert params["train"]["seeds"] == [0, 1, 2, 3, 4] and params["evaluate"]["nll_max_windows"] == 4
     params["runs"] = {r: params["runs"][r] for r in SMOKE_RUNS}  # one run of every kind of training
+    params["scene_runs"] = {}  # SoPhie with its scene raster needs the render stage's features (tests/unit/test_visual.py)
     root = tmp_path / "repo"
     (root / "data/processed").mkdir(parents=True)
     (root / "data/processed/europvi").symlink_to(work / "data/processed/europvi")
