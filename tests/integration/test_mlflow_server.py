@@ -2,9 +2,11 @@
 to it over HTTP, and the report reads the same numbers back as the metrics JSON.
 
 Reuses the session's mini run (tests/conftest.py) for the data: the train / evaluate stage
-commands of every (dataset, run) are run again against the server (two (dataset, run) pairs at a
-time, through the session's fork server), writing their models and metrics JSON under a
-temporary folder (the session copy is not changed).  The server is a
+commands of ``HTTP_RUNS`` on every dataset are run again against the server (two (dataset, run)
+pairs at a time, through the session's fork server), writing their models and metrics JSON under
+a temporary folder (the session copy is not changed).  ``HTTP_RUNS`` are a deterministic run, a
+sampled single-agent run and the joint model with both seeds: the logging path is the same for
+every run (the mini run itself trains and evaluates every run against the local store).  The server is a
 subprocess in its own process group, killed at the end.
 """
 from __future__ import annotations
@@ -28,6 +30,7 @@ pytestmark = pytest.mark.slow
 
 START_TIMEOUT_S = 120  # the server's first start creates its database
 PARALLEL_RUNS = 2  # train + evaluate commands at a time (the machines have 2 cores)
+HTTP_RUNS = ("cv", "beta_cvae", "jbcvae_pppv")  # runs sent through the server (module docstring)
 
 
 def free_port() -> int:
@@ -73,7 +76,8 @@ def test_pipeline_over_http_and_report_reads_it_back(mini_run_session, mlflow_se
     work = mini_run_session.work
     env = {**mini_run_session.env, "MLFLOW_TRACKING_URI": mlflow_server}
     params = yaml.safe_load((work / "params.yaml").read_text())
-    datasets, runs = list(params["datasets"]), list(params["runs"])
+    datasets, runs = list(params["datasets"]), [r for r in params["runs"] if r in HTTP_RUNS]
+    assert len(runs) == len(HTTP_RUNS), f"params runs lack some of {HTTP_RUNS}"
     metrics_dir = tmp_path / "metrics"
 
     def train_and_evaluate(ds: str, r: str) -> None:
@@ -96,12 +100,14 @@ def test_pipeline_over_http_and_report_reads_it_back(mini_run_session, mlflow_se
     per_seed = collect_results(metrics_dir, runs)  # one row per seed's MLflow evaluate run and metric
     table = aggregate_seeds(per_seed)
     assert set(table["dataset"]) == set(datasets) and set(table["run"]) == set(runs)
+    n_seed_runs = 0
     for ds in datasets:
         for r in runs:
             data = json.loads((metrics_dir / ds / f"{r}.json").read_text())
             numbers = {k: v for k, v in data.items() if isinstance(v, (int, float))}
             rows = per_seed[(per_seed["dataset"] == ds) & (per_seed["run"] == r)]
             assert sorted(rows["seed"].astype(int).unique()) == data["seeds"], (ds, r)
+            n_seed_runs += len(data["seeds"])
             got = table[(table["dataset"] == ds) & (table["run"] == r)].set_index("metric")["value"]
             # MLflow also holds each seed's evaluation wall time (not a deterministic number: not in the JSON)
             assert set(got.index) == set(numbers) | {"eval_wall_time_s"}, (ds, r)
@@ -117,7 +123,7 @@ def test_pipeline_over_http_and_report_reads_it_back(mini_run_session, mlflow_se
     client = mlflow.MlflowClient(tracking_uri=mlflow_server)
     exp = client.get_experiment_by_name("pvi")
     found = client.search_runs([exp.experiment_id], "tags.stage = 'evaluate' and tags.experiment = 'in_domain'")
-    assert len(found) == len(datasets) * len(runs)
+    assert len(found) == n_seed_runs  # one evaluate run per seed
     assert all(f.info.run_name.split("/")[0] == f.data.tags["dataset"] for f in found)
     artifacts = {a.path for a in client.list_artifacts(found[0].info.run_id)}
     assert any(p.endswith(".json") for p in artifacts), artifacts

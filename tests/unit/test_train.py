@@ -336,7 +336,9 @@ def test_per_target_parquet_joins_and_matches_the_json(repo):
     root = repo["root"]
     df, meta = read_targets(root / "reports/metrics/europvi/cv_sampled.targets.parquet")
     data = json.loads((root / "reports/metrics/europvi/cv_sampled.json").read_text())
-    assert meta == {k: data[k] for k in ("run", "train_dataset", "eval_dataset", "experiment", "data_hash", "params_hash")}
+    # + the test data's own hash (windows + splits), which is the data_hash of a run without features
+    assert meta == {**{k: data[k] for k in ("run", "train_dataset", "eval_dataset", "experiment", "data_hash", "params_hash")},
+                    "test_data_hash": data["data_hash"]}
     assert sorted(df["seed"].unique()) == data["seeds"] and len(df) == 3 * data["test/n_targets"]
     assert not df.duplicated(["seed", *TARGET_KEYS]).any()
     for seed, g in df.groupby("seed"):  # per seed, the parquet's mean is that seed's MLflow metric

@@ -252,6 +252,13 @@ def test_train_and_evaluate_scripts_with_features(data, monkeypatch):
     assert evaluate.main([*data_args, "--model=models/vis", "--features=features", "--out=m.json"]) == 0
     metrics = json.loads((root / "m.json").read_text())
     assert np.isfinite(metrics["test/fde_3s_n20"])
+    # the per-target parquet names the test data alone (windows + splits, what pairing checks) beside
+    # the data_hash that includes the features
+    from pvi.train import tracking
+    from pvi.train.evaluation import TEST_HASH, read_targets
+
+    _, meta = read_targets(root / "m.targets.parquet")
+    assert meta[TEST_HASH] == tracking.data_hash(root / "windows", root / "splits.parquet") != metrics["data_hash"]
     # the features are part of the data identity: other features -> evaluate refuses the model
     np.save(root / "features/bev.npy", np.zeros((len(pd.read_parquet(root / "features/index.parquet")), C, G, G), np.float16))
     assert evaluate.main([*data_args, "--model=models/vis", "--features=features", "--out=m.json"]) == 1
