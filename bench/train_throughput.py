@@ -80,6 +80,7 @@ class Worker:
     def job(self, spec: dict[str, Any]) -> dict[str, Any]:
         import dataclasses
 
+        from pvi.data.features import MODALITIES
         from pvi.models import build_model
         from pvi.models.base import Batch
         from pvi.train.loop import SELECTION_SPLIT, make_optimizers, resolve_train_config, windows_per_epoch
@@ -93,8 +94,7 @@ class Worker:
         train = self.split(spec["root"], "train")
         select = self.split(spec["root"], SELECTION_SPLIT[protocol])
         model_cfg = dict(run.model)
-        modalities = {"none": (), "camera": ("camera",), "lidar": ("lidar",), "camera+lidar": ("camera", "lidar"),
-                      "scene": ("scene",)}[run.visual]
+        modalities = MODALITIES[run.visual]
         for m, key in (("lidar", "bev_channels"), ("scene", "scene_channels")):
             if m in modalities and model_cfg.get(key) is None:
                 model_cfg[key] = spec[key]

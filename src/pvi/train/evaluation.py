@@ -286,10 +286,9 @@ def evaluate_run(
     seeds = seed_dirs(model_dir)
     models = {seed: load_model(folder, device) for seed, folder in seeds}
     visual = load_visual(spec, run, features_dir)
-    data_hash = tracking.data_hash(windows_dir, splits_path, features_dir)
-    # the test targets' identity (windows + splits, without the features a visual run also saw):
-    # what the report's paired comparisons check
-    test_hash = data_hash if features_dir is None else tracking.data_hash(windows_dir, splits_path)
+    # test_hash: the test targets' identity (windows + splits, without the features a visual run
+    # also saw), what the report's paired comparisons check
+    test_hash, data_hash = tracking.data_hashes(windows_dir, splits_path, features_dir)
     for seed, folder in seeds:  # the model is the one asked for, trained on this data
         _check_model(models[seed][1], folder, dataset, run, protocol, seed, experiment, data_hash)
     test_w = load_split(windows_dir, splits_path, "test", protocol)

@@ -87,6 +87,38 @@ def git_commit(root: Path | None = None) -> str:
     return proc.stdout.strip() if proc.returncode == 0 and proc.stdout.strip() else "unknown"
 
 
+def data_hashes(windows_dir: str | Path, splits_path: str | Path,
+                features_dir: str | Path | None = None) -> tuple[str, str]:
+    """``(test data hash, data_hash)`` in one pass over the files: the first covers the windows and
+    splits only (the test targets' identity), the second continues it over ``features_dir`` when
+    given (``data_hash``); without features the two are equal."""
+    windows_dir, splits_path = Path(windows_dir), Path(splits_path)
+    files = sorted(p for p in windows_dir.rglob("*") if p.is_file())
+    if not files:
+        raise FileNotFoundError(f"{windows_dir}: empty or missing windows folder")
+    feats: list[tuple[str, Path]] = []
+    if features_dir is not None:
+        features_dir = Path(features_dir)
+        found = sorted(p for p in features_dir.rglob("*") if p.is_file())
+        if not found:
+            raise FileNotFoundError(f"{features_dir}: empty or missing features folder")
+        feats = [("features/" + p.relative_to(features_dir).as_posix(), p) for p in found]
+    h = hashlib.sha256()
+
+    def add(named: list[tuple[str, Path]]) -> None:
+        for name, path in named:
+            h.update(name.encode() + b"\0")
+            with open(path, "rb") as f:
+                while chunk := f.read(_CHUNK):
+                    h.update(chunk)
+            h.update(b"\0")
+
+    add([(p.relative_to(windows_dir).as_posix(), p) for p in files] + [("splits", splits_path)])
+    test = h.hexdigest()[:HASH_CHARS]
+    add(feats)
+    return test, h.hexdigest()[:HASH_CHARS]
+
+
 def data_hash(windows_dir: str | Path, splits_path: str | Path, features_dir: str | Path | None = None) -> str:
     """A short sha256 of every file of the windows folder (sorted relative names and bytes), of
     the splits parquet and, for visual runs, of every file of the features folder: the identity of
@@ -95,25 +127,7 @@ def data_hash(windows_dir: str | Path, splits_path: str | Path, features_dir: st
     Departs from hashing only ``meta.json``: that file holds the format version, dt and feature
     names, which would not change when the data does.
     """
-    windows_dir, splits_path = Path(windows_dir), Path(splits_path)
-    h = hashlib.sha256()
-    files = sorted(p for p in windows_dir.rglob("*") if p.is_file())
-    if not files:
-        raise FileNotFoundError(f"{windows_dir}: empty or missing windows folder")
-    named = [(p.relative_to(windows_dir).as_posix(), p) for p in files] + [("splits", splits_path)]
-    if features_dir is not None:
-        features_dir = Path(features_dir)
-        feats = sorted(p for p in features_dir.rglob("*") if p.is_file())
-        if not feats:
-            raise FileNotFoundError(f"{features_dir}: empty or missing features folder")
-        named += [("features/" + p.relative_to(features_dir).as_posix(), p) for p in feats]
-    for name, path in named:
-        h.update(name.encode() + b"\0")
-        with open(path, "rb") as f:
-            while chunk := f.read(_CHUNK):
-                h.update(chunk)
-        h.update(b"\0")
-    return h.hexdigest()[:HASH_CHARS]
+    return data_hashes(windows_dir, splits_path, features_dir)[1]
 
 
 def flatten(obj: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
