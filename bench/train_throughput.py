@@ -17,8 +17,9 @@ drift of the machine's load hits both sides alike):
 * ``loss0``: the loss of the fresh model (seeded) on the first batch in eval mode with the global
   RNG seeded, so BEFORE and AFTER can be compared (an optimisation that keeps the arithmetic gives
   the same value; a changed model gives another);
-* the predicted training time of the run's train stage from the params budget (AFTER's params):
-  ``epochs x (windows_per_epoch / train windows/s + selection windows / validation windows/s)``.
+* the predicted training time of the run's train stage from the params budget (each side's own
+  params): ``seeds x (max_steps x s/step + validations x selection windows / validation windows/s)``
+  (``predicted_minutes``; a base commit of the older epoch budget: epochs x (a pass + a validation)).
 
 Data sets (``bench/bench_data.py``, generated once and cached under ``--data-dir``): the default
 profile's Euro-PVI and nuScenes windows (simulated without sensor files), and a synthetic crowded
@@ -83,7 +84,7 @@ class Worker:
         from pvi.data.features import MODALITIES
         from pvi.models import build_model
         from pvi.models.base import Batch
-        from pvi.train.loop import SELECTION_SPLIT, make_optimizers, resolve_train_config, windows_per_epoch
+        from pvi.train.loop import SELECTION_SPLIT, make_optimizers, resolve_train_config
         from pvi.train.runs import run_spec
 
         np, torch = self.np, self.torch
@@ -165,12 +166,25 @@ class Worker:
         n_rows = float(np.mean([b.n_agents for b in tb]))
         win_s, val_win_s = n_win / dt, float(np.mean([b.n_windows for b in vb])) / dv
         n_val = select.n_windows if cfg.val_max_windows is None else min(cfg.val_max_windows, select.n_windows)
-        epochs = max(cfg.epochs, 0)
-        minutes = (epochs * (windows_per_epoch(train, cfg) / win_s + n_val / val_win_s)
-                   + (n_val / val_win_s if epochs == 0 else 0.0)) / 60
+        minutes = predicted_minutes(cfg, train.n_windows, n_val, dt, val_win_s)
         return {"s_step": dt, "cpu_s_step": cpu, "win_s": win_s, "agents_s": n_rows / dt, "rows": n_rows, "val_win_s": val_win_s,
                 "load_ms": 1000 * float(np.mean(load_s)), "loss0": loss0, "minutes": minutes,
                 "train_windows": train.n_windows, "select_windows": select.n_windows, "load": load_avg()}
+
+
+def predicted_minutes(cfg: Any, n_train: int, n_val: int, s_step: float, val_win_s: float) -> float:
+    """The train stage's predicted minutes from the budget of ``cfg`` (the worker's own tree: the
+    step budget ``seeds x (max_steps steps + a validation every val_every_steps and at the last)``,
+    or, for a base commit of the epoch budget, ``epochs x (one pass + a validation)``)."""
+    val_s = n_val / val_win_s
+    if hasattr(cfg, "max_steps"):
+        from pvi.train.loop import validation_steps
+
+        per_seed = cfg.max_steps * s_step + len(validation_steps(cfg)) * val_s
+        return len(getattr(cfg, "seeds", [0])) * per_seed / 60
+    epochs = max(cfg.epochs, 0)  # the epoch budget of a base commit before the step budget
+    per_epoch = n_train if cfg.windows_per_epoch is None else min(n_train, cfg.windows_per_epoch)
+    return (epochs * (per_epoch * s_step / cfg.batch_size + val_s) + (val_s if epochs == 0 else 0.0)) / 60
 
 
 def worker_main() -> None:

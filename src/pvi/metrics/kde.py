@@ -13,8 +13,9 @@ timesteps):
 
 * cells are processed in chunks of about ``chunk_elements`` samples (N x cells per chunk), so the
   temporaries stay small (cache-sized) and memory is bounded whatever the number of agents;
-* per cell, the offsets d = ground truth - sample are written once in float64 in the layout
-  (cells, 2, samples); their mean and second moments (a batched 2 x 2 matrix product) give the
+* per cell, the offsets d = ground truth - sample are computed once in float64 per coordinate,
+  in the samples' own layout (samples, cells) (no transposed copy: a strided gather cost more than
+  everything else); their means and second moments (reductions over the samples) give the
   covariance; d is whitened by the kernel's Cholesky factor in float64 (u = L^-1 d, so the quadratic
   form |u|^2 is a sum of squares, free of the cancellation that elongated, correlated kernels cause
   in a dx^2 + b dx dy + c dy^2); from ``FLOAT32_FROM_SAMPLES`` samples on, u, its squares and the
@@ -70,14 +71,17 @@ def kde_log_density(samples: np.ndarray, gt: np.ndarray, log_pdf_min: float,
 
 def _chunk_log_density(x: np.ndarray, y: np.ndarray, n: int, log_pdf_min: float) -> np.ndarray:
     """(c,) clipped log-density of ``y`` (c, 2) under the KDE of ``x`` (N, c, 2)."""
-    c = y.shape[0]
-    d = np.empty((c, _DIM, n))  # (c, 2, N) offsets ground truth - sample, written contiguous in one pass
-    np.subtract(y[:, :, None], np.asarray(x, dtype=np.float64).transpose(1, 2, 0), out=d)
-    mean = d.mean(axis=-1)  # (c, 2)
+    # offsets ground truth - sample per coordinate, (N, c) each, in the samples' own layout (the
+    # reductions below run over the leading axis: no transposed copy of the samples)
+    d0 = np.subtract(y[:, 0], x[:, :, 0], dtype=np.float64)
+    d1 = np.subtract(y[:, 1], x[:, :, 1], dtype=np.float64)
+    m0, m1 = d0.mean(axis=0), d1.mean(axis=0)  # (c,)
     # sample covariance (ddof 1) from the second moments; the offsets are relative to the ground truth,
     # so the mean is small unless the cell is far off (then the log-density is clipped anyway)
-    k = (d @ d.transpose(0, 2, 1) / n - mean[:, :, None] * mean[:, None, :]) * (n / (n - 1) * n ** (-2.0 / (_DIM + 4)))
-    kxx, kyy, kxy = k[:, 0, 0], k[:, 1, 1], k[:, 0, 1]  # (c,) kernel covariance (Scott's factor squared)
+    scale = n / (n - 1) * n ** (-2.0 / (_DIM + 4))  # ddof 1 and Scott's factor squared
+    kxx = (np.einsum("nc,nc->c", d0, d0) / n - m0 * m0) * scale  # (c,) kernel covariance
+    kyy = (np.einsum("nc,nc->c", d1, d1) / n - m1 * m1) * scale
+    kxy = (np.einsum("nc,nc->c", d0, d1) / n - m0 * m1) * scale
     det = kxx * kyy - kxy * kxy  # (c,)
     singular = ~(det > SINGULAR_RTOL * (kxx + kyy) ** 2)  # (c,), also catches trace == 0 and NaN
     # Cholesky factor K = L L^T (safe values where singular); u = L^-1 d / sqrt(2): |u|^2 = d^T K^-1 d / 2
@@ -85,26 +89,27 @@ def _chunk_log_density(x: np.ndarray, y: np.ndarray, n: int, log_pdf_min: float)
     l10 = np.where(singular, 0.0, kxy) / l00
     l11 = np.sqrt(np.where(singular, 1.0, det) / l00**2)
     work = np.float32 if n >= FLOAT32_FROM_SAMPLES else np.float64
-    u0, u1 = np.empty((c, n), dtype=work), np.empty((c, n), dtype=work)  # whitened in float64, stored in `work`
-    np.multiply(d[:, 0], (_HALF_SQRT / l00)[:, None], out=u0, casting="same_kind")
-    np.copyto(u1, d[:, 1] * (_HALF_SQRT / l11)[:, None] - d[:, 0] * (_HALF_SQRT * l10 / (l00 * l11))[:, None],
-              casting="same_kind")
+    u0 = np.multiply(d0, _HALF_SQRT / l00, dtype=work, casting="same_kind")  # (N, c) whitened in float64,
+    d1 *= _HALF_SQRT / l11                                                     # stored in `work`
+    d1 -= d0 * (_HALF_SQRT * l10 / (l00 * l11))
+    u1 = d1.astype(work, copy=False)
     np.square(u0, out=u0)
     np.square(u1, out=u1)
     u0 += u1
-    np.negative(u0, out=u0)  # (c, N) log kernel terms -d^T K^-1 d / 2
+    np.negative(u0, out=u0)  # (N, c) log kernel terms -d^T K^-1 d / 2
     log_norm = -math.log(n) - 0.5 * _DIM * math.log(2 * math.pi) - np.log(l00 * l11)  # (c,)
-    total = np.exp(u0, out=u0).sum(axis=-1, dtype=np.float64)  # (c,) summed in float64
+    total = np.exp(u0, out=u0).sum(axis=0, dtype=np.float64)  # (c,) summed in float64
     # every term underflowed (each below the smallest double): the max-shifted log-sum-exp, unless
     # even n such terms stay below the clip (then the clip is the exact answer)
     under = (total == 0.0) & ~singular & (math.log(n) + _LOG_SMALLEST + log_norm >= log_pdf_min)
     with np.errstate(divide="ignore"):
         logpdf = np.log(total) + log_norm  # (c,)
     if under.any():
-        du = d[under]  # (u, 2, N)
-        v0 = du[:, 0] / l00[under, None]
-        v1 = (du[:, 1] - l10[under, None] * v0) / l11[under, None]
-        logpdf[under] = logsumexp(-0.5 * (v0**2 + v1**2), axis=-1) + log_norm[under]
+        du0 = np.subtract(y[under, 0], x[:, under, 0], dtype=np.float64)  # (N, u), recomputed in float64
+        du1 = np.subtract(y[under, 1], x[:, under, 1], dtype=np.float64)
+        v0 = du0 / l00[under]
+        v1 = (du1 - l10[under] * v0) / l11[under]
+        logpdf[under] = logsumexp(-0.5 * (v0**2 + v1**2), axis=0) + log_norm[under]
     logpdf = np.where(singular, log_pdf_min, logpdf)
     return np.maximum(logpdf, log_pdf_min)  # (c,)
 
