@@ -3,7 +3,7 @@
     python pipeline/train.py --dataset D --run R --windows DIR --splits FILE --out models/D/R
 
 Params: protocol, train, runs.R (or visual_runs.R, with --features DIR: the render stage's
-folder).  Trains once per seed of train.seeds (in this process, one after the other): writes
+folder).  Trains once per seed of train.seeds (train.parallel_seeds at a time, one process each): writes
 <out>/seed_<k>/model.pt and <out>/seed_<k>/config.json and logs one MLflow run <D>/<method> per
 seed (stage train, tag seed; metrics steps, wall_time_s, plateaued).  A killed run resumes from
 <checkpoints>/seed_<k>/checkpoint.pt (--checkpoints, default <out>; dvc.yaml passes

@@ -19,6 +19,8 @@ train.val_every_steps: 2
 train.plateau_patience: 1      # ... and stops at the second validation unless it is > 1 % better (the plateau path)
 train.batch_size: 8             # 4 steps x 8 windows x 2 seeds: the windows the mini run trained on before seeds
 train.seeds: [0, 1]            # two seeds: the across-seeds path (mean, spread, intervals) in the same stages
+train.parallel_seeds: 1        # one after the other in the stage's process (the test harness's fork server; the
+train.threads: null            #   parallel-seeds path is tested in tests/unit/test_train.py), torch's default threads
 train.val_max_windows: 16
 train.val_n_samples: 5
 evaluate.nll_n_samples: 50     # the KDE NLL pass on a subset of the test windows

@@ -11,6 +11,8 @@ train.val_every_steps: 500
 train.plateau_patience: 10
 train.plateau_min_rel_improvement: 0.005
 train.seeds: [0, 1, 2, 3, 4]
+train.parallel_seeds: 1                # one GPU: the seeds one after the other, each with the whole device ...
+train.threads: null                    # ... and torch's default CPU threads
 train.val_max_windows: null            # model selection on the whole validation split
 runs.sgan_pp.train.max_steps: 20000    # Social-GAN release (scripts/run_traj.sh): --num_iterations 20000
 runs.sgan_pppv.train.max_steps: 20000

@@ -435,6 +435,43 @@ def test_killed_training_resumes_in_the_same_mlflow_run(repo):
     assert not (ckpt / CHECKPOINT).exists()  # removed when every seed finished
 
 
+def test_parallel_seeds_train_the_same_weights_as_one_after_the_other(repo):
+    """train.parallel_seeds 2 (two spawned worker processes) gives, per seed, the model.pt bytes,
+    history and MLflow metrics of the serial stage at the same thread count."""
+    from pvi.train.runs import train_run
+
+    root = repo["root"]
+    params = json.loads(json.dumps(repo["params"]))
+    params["runs"]["cvae"] = {**yaml.safe_load((REPO / "params.yaml").read_text())["runs"]["cvae"],
+                              "train": {"max_steps": 3, "seeds": [0, 1]}}  # a learned run: the weights move
+    params["train"].update(val_every_steps=1, plateau_patience=None, threads=1)
+    data = (root / "data/processed/nuscenes/windows", root / "data/processed/nuscenes/splits.parquet")
+    out = {}
+    for parallel in (1, 2):
+        params["train"]["parallel_seeds"] = parallel
+        out[parallel] = train_run("nuscenes", "cvae", *data, root / f"models/par{parallel}", params)
+        assert [r.finished for r in out[parallel]] == [True, True]
+    for a, b in zip(out[1], out[2]):
+        assert a.history == b.history and (a.best_step, a.best_value, a.steps_done) == (b.best_step, b.best_value, b.steps_done)
+    assert out[1][0].history != out[1][1].history  # the seeds differ
+    for seed in (0, 1):
+        one, two = (root / f"models/par{p}/seed_{seed}" for p in (1, 2))
+        assert (one / MODEL_FILE).read_bytes() == (two / MODEL_FILE).read_bytes()
+        c1, c2 = (json.loads((d / "config.json").read_text()) for d in (one, two))
+        assert c1["train"].pop("parallel_seeds") == 1 and c2["train"].pop("parallel_seeds") == 2
+        assert c1.pop("params_hash") != c2.pop("params_hash") and c1 == c2  # (the params differ in parallel_seeds)
+    runs = repo["client"].search_runs([repo["exp"]], filter_string="tags.run = 'cvae' and params.`train.parallel_seeds` = '2'")
+    assert sorted(int(r.data.tags["seed"]) for r in runs) == [0, 1]
+    assert all(r.info.status == "FINISHED" and r.data.metrics["steps"] == 3 for r in runs)
+
+
+def test_parallel_seeds_and_threads_are_checked():
+    with pytest.raises(ValueError, match="train.parallel_seeds: must be >= 1"):
+        resolve_train_config({**_cfg().__dict__, "parallel_seeds": 0})
+    with pytest.raises(ValueError, match="train.threads: must be >= 1 or null"):
+        resolve_train_config({**_cfg().__dict__, "threads": 0})
+
+
 def _fingerprint_of(out: Path) -> str:
     return torch.load(out / CHECKPOINT, weights_only=True)["fingerprint"]
 

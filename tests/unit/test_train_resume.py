@@ -79,14 +79,17 @@ def test_killed_stage_resumes_after_dvc_deleted_its_outputs(stage, caplog):
     assert a == json.loads((root / "models/killed/seed_0/config.json").read_text())["selection"]
 
 
-def test_a_kill_during_a_later_seed_restores_the_finished_seeds(stage, caplog):
+@pytest.mark.parametrize("parallel", [1, 2])
+def test_a_kill_during_a_later_seed_restores_the_finished_seeds(stage, caplog, parallel):
     """Seed 0 finished, seed 1 killed, the output folder deleted (as dvc repro does): seed 0 is
     restored from its kept final checkpoint (same weights, its MLflow run untouched, no training),
-    seed 1 resumes; both end with the weights of an uninterrupted run."""
+    seed 1 resumes; both end with the weights of an uninterrupted run.  With parallel_seeds 2 the
+    uninterrupted and the resumed stage train their seeds in worker processes (whose log lines do
+    not reach this process's caplog), the killed one (--stop-after-steps) one after the other."""
     import mlflow
 
     root, params, run = stage
-    params["train"]["seeds"] = [0, 1]
+    params["train"].update(seeds=[0, 1], parallel_seeds=parallel, threads=1)
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     assert run("whole") == 0
     assert run("killed", "--stop-after-steps=4") == 0  # seed 0: its 3 steps; seed 1 stops after its step 1
@@ -99,7 +102,10 @@ def test_a_kill_during_a_later_seed_restores_the_finished_seeds(stage, caplog):
     shutil.rmtree(root / "models/killed")
     with caplog.at_level(logging.INFO):
         assert run("killed") == 0
-    assert "seed 0: restored from its finished checkpoint" in caplog.text and "resuming after step 1 of 3" in caplog.text
+    if parallel == 1:
+        assert "seed 0: restored from its finished checkpoint" in caplog.text and "resuming after step 1 of 3" in caplog.text
+    else:
+        assert "training seeds [0, 1], 2 at a time (one process each, 1 torch thread)" in caplog.text
     for seed in (0, 1):
         whole, resumed = _weights(root, "whole", seed), _weights(root, "killed", seed)
         for k in whole:

@@ -99,6 +99,8 @@ class TrainConfig:
     plateau_min_rel_improvement: float = 0.0  # r: relative improvement of the best that still counts as progress
     min_steps: int = 0  # the plateau rule is not applied before this step
     seeds: list[int] = field(default_factory=lambda: [0])  # one training per seed (pvi.train.runs)
+    parallel_seeds: int = 1  # seeds trained at the same time, one process each (pvi.train.runs)
+    threads: int | None = None  # torch threads per training process; None: torch's default (serial) or cores / parallel
 
 
 def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
@@ -111,6 +113,10 @@ def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None
             raise ValueError(f"train.{name}: must be >= 1, got {getattr(cfg, name)}")
     if cfg.plateau_patience is not None and cfg.plateau_patience < 1:
         raise ValueError(f"train.plateau_patience: must be >= 1 or null, got {cfg.plateau_patience}")
+    if cfg.parallel_seeds < 1:
+        raise ValueError(f"train.parallel_seeds: must be >= 1, got {cfg.parallel_seeds}")
+    if cfg.threads is not None and cfg.threads < 1:
+        raise ValueError(f"train.threads: must be >= 1 or null, got {cfg.threads}")
     if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"train.seeds: expected a non-empty list of distinct integers, got {cfg.seeds}")
     return cfg

@@ -2,8 +2,10 @@
 
 ``train_run`` resolves the run's params (``runs.<run>`` -> method, pp, pv, visual, model hparams,
 optional ``train`` overrides of params ``train``), loads the windows and splits once, and trains
-and selects (``pvi.train.loop.fit``) once per seed of ``train.seeds``, one after the other in
-this process: seed k writes ``<out>/seed_<k>/model.pt`` and ``<out>/seed_<k>/config.json``
+and selects (``pvi.train.loop.fit``) once per seed of ``train.seeds``: ``train.parallel_seeds``
+at a time, each in a spawned worker process with ``train.threads`` torch threads (1: one after
+the other in this process; seeds are independent, so a seed's weights do not depend on how many
+train at once, only on the thread count); seed k writes ``<out>/seed_<k>/model.pt`` and ``<out>/seed_<k>/config.json``
 (``seed_dirs`` lists them).  Each seed is one MLflow run ``<dataset>/<method>[+variant]``
 (``tracking.run_name``; stage ``train``, tag ``seed``) with the budget it used: metrics ``steps``,
 ``wall_time_s``, ``plateaued`` (1/0; also a tag) and ``selected_step``.  Everything random in a
@@ -15,19 +17,24 @@ checkpoint until every seed is done, so a run killed during seed k+1 (and its ou
 deleted by ``dvc repro``) restores seeds 0..k without training them again and resumes seed k+1;
 a resumed seed continues the MLflow run it started (its id is kept in the checkpoint).  Launched
 by ``torchrun`` with several processes, every rank trains its shard and only rank 0 logs to MLflow
-and writes config.json (``pvi.train.distributed``).
+and writes config.json (``pvi.train.distributed``); the seeds then train one after the other, as
+they do under ``stop_after`` (a testing aid counting the steps of the whole stage).
 """
 from __future__ import annotations
 
 import json
 import logging
 import math
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+import torch
 
 from pvi.data.features import SOURCE_ROW, VisualFeatures
 from pvi.data.windows import Windows
@@ -177,6 +184,22 @@ def seed_dirs(model_dir: str | Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+@dataclass
+class SeedJob:
+    """What training one seed of a run needs (picklable: the job a worker process gets when seeds
+    train in parallel, ``train.parallel_seeds``)."""
+
+    spec: RunSpec
+    protocol: str
+    cfg: Any  # TrainConfig
+    base: dict[str, Any]  # the run's config.json without the seed
+    windows_dir: str
+    splits_path: str
+    features_dir: str | None
+    out_dir: Path
+    ckpt_root: Path
+
+
 def train_run(
     dataset: str,
     run: str,
@@ -191,7 +214,7 @@ def train_run(
     """Train run ``run`` on ``dataset`` once per seed of ``train.seeds`` (module docstring); one
     ``FitResult`` per seed trained.  ``stop_after`` simulates a kill at the first validation after
     that many optimiser steps of the whole stage (every seed's steps counted; the results end with
-    the unfinished seed).
+    the unfinished seed; the seeds then train one after the other).
     ``checkpoint_dir`` (default ``out_dir``) holds the resumable checkpoints; ``features_dir``: the
     render stage's folder, for runs whose ``visual`` is not none."""
     out_dir = Path(out_dir)
@@ -210,30 +233,107 @@ def train_run(
         "data_hash": tracking.data_hash(windows_dir, splits_path, features_dir),
         "params_hash": params_hash(stage_params(params, "train", run)),
     }
-    results = []
+    job = SeedJob(spec, protocol, cfg, base, str(windows_dir), str(splits_path),
+                  None if features_dir is None else str(features_dir), out_dir, ckpt_root)
+    results: list[FitResult] = []
     with process_group(cfg.device) as wd:
-        for seed in cfg.seeds:
-            config = {**base, "seed": seed}
-            seed_out, seed_ckpt = out_dir / SEED_DIR.format(seed), ckpt_root / SEED_DIR.format(seed)
-            # the seed's training does not depend on the other seeds: they are not part of its fingerprint
-            fingerprint = params_hash({**config, "train": {k: v for k, v in base["train"].items() if k != "seeds"}})
-            remaining = None if stop_after is None else stop_after - sum(r.steps_done for r in results)
-            seed_everything(derive_seed(seed, PURPOSE_INIT))  # before building: the initial weights are seeded
-            model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual)
-            if not wd.is_main:  # torchrun rank > 0: trains its shard; rank 0 logs and writes (pvi.train.distributed)
-                result = fit(model, train_w, select_w, cfg, protocol=protocol, select_split=select_split, seed=seed,
-                             out_dir=seed_out, fingerprint=fingerprint, stop_after=remaining,
-                             checkpoint_dir=seed_ckpt, visual=visual, keep_checkpoint=True)
-            else:
-                result = _fit_logged(model, train_w, select_w, cfg, config, seed_out, fingerprint, remaining,
-                                     seed_ckpt, visual)
-            results.append(result)
-            if not result.finished:
-                return results
+        parallel = min(cfg.parallel_seeds, len(cfg.seeds))
+        if parallel > 1 and wd.world_size == 1 and stop_after is None:
+            tracking.setup_experiment()  # once, before the workers log to it
+            results = _train_parallel(job, parallel)
+        else:
+            if parallel > 1:
+                log.info("train.parallel_seeds %d: the seeds train one after the other (%s)", parallel,
+                         "torchrun" if wd.world_size > 1 else "--stop-after-steps")
+            threads_before = torch.get_num_threads()
+            if cfg.threads is not None:
+                torch.set_num_threads(cfg.threads)
+            try:
+                for seed in cfg.seeds:
+                    remaining = None if stop_after is None else stop_after - sum(r.steps_done for r in results)
+                    result = train_seed(job, seed, (train_w, select_w, visual), stop_after=remaining, main=wd.is_main)
+                    results.append(result)
+                    if not result.finished:
+                        return results
+            finally:
+                torch.set_num_threads(threads_before)  # the caller's setting (e.g. a test process) is left alone
         if wd.is_main:  # every seed is done: the finished checkpoints are no longer needed
             for seed in cfg.seeds:
                 (ckpt_root / SEED_DIR.format(seed) / CHECKPOINT).unlink(missing_ok=True)
     return results
+
+
+def train_seed(job: SeedJob, seed: int, data: tuple[Windows, Windows, VisualFeatures | None], *,
+               stop_after: int | None = None, main: bool = True) -> FitResult:
+    """Train one seed of the run (``main`` False: a torchrun rank > 0, which trains its shard and
+    neither logs nor writes config.json)."""
+    train_w, select_w, visual = data
+    config = {**job.base, "seed": seed}
+    seed_out, seed_ckpt = job.out_dir / SEED_DIR.format(seed), job.ckpt_root / SEED_DIR.format(seed)
+    # the seed's training does not depend on the other seeds, nor on how many train at once:
+    # neither is part of its fingerprint
+    fingerprint = params_hash({**config, "train": {k: v for k, v in job.base["train"].items()
+                                                   if k not in ("seeds", "parallel_seeds")}})
+    seed_everything(derive_seed(seed, PURPOSE_INIT))  # before building: the initial weights are seeded
+    model = build_model(job.spec.method, job.spec.model, job.spec.pp, job.spec.pv, job.spec.visual)
+    select_split = SELECTION_SPLIT[job.protocol]
+    if not main:  # torchrun rank > 0: trains its shard; rank 0 logs and writes (pvi.train.distributed)
+        return fit(model, train_w, select_w, job.cfg, protocol=job.protocol, select_split=select_split, seed=seed,
+                   out_dir=seed_out, fingerprint=fingerprint, stop_after=stop_after,
+                   checkpoint_dir=seed_ckpt, visual=visual, keep_checkpoint=True)
+    return _fit_logged(model, train_w, select_w, job.cfg, config, seed_out, fingerprint, stop_after, seed_ckpt, visual)
+
+
+def process_threads(cfg: Any, parallel: int) -> int:
+    """torch threads of each of ``parallel`` training processes: ``train.threads``, else this
+    process's CPUs shared out (at least 1)."""
+    if cfg.threads is not None:
+        return cfg.threads
+    return max(1, len(os.sched_getaffinity(0)) // parallel)
+
+
+def _train_parallel(job: SeedJob, parallel: int) -> list[FitResult]:
+    """Every seed of ``job`` in a pool of ``parallel`` worker processes (spawned: a fresh
+    interpreter each, no forked OpenMP state); results in the order of ``train.seeds``.  A worker's
+    error is raised here (the other seeds already running finish or fail on their own)."""
+    threads = process_threads(job.cfg, parallel)
+    log.info("training seeds %s, %d at a time (one process each, %d torch thread%s)", job.cfg.seeds, parallel,
+             threads, "" if threads == 1 else "s")
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=parallel, mp_context=ctx, initializer=_worker_init,
+                             initargs=(threads, logging.getLogger().getEffectiveLevel())) as pool:
+        futures = [pool.submit(_worker_train_seed, job, seed) for seed in job.cfg.seeds]
+        return [f.result() for f in futures]
+
+
+_WORKER_DATA: dict[str, tuple[Windows, Windows, VisualFeatures | None]] = {}
+
+
+def _worker_init(threads: int, level: int) -> None:
+    """A seed worker process: its torch threads, logging like pipeline/train.py, and (Linux) a
+    SIGTERM when the stage process dies, so no orphan keeps writing checkpoints."""
+    torch.set_num_threads(threads)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s[worker]: %(message)s")
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _worker_train_seed(job: SeedJob, seed: int) -> FitResult:
+    """One seed in a worker process; the splits (memory-mapped) and visual features are loaded
+    once per worker."""
+    key = f"{job.windows_dir}|{job.splits_path}|{job.features_dir}"
+    if key not in _WORKER_DATA:
+        train_w = load_split(job.windows_dir, job.splits_path, "train", job.protocol)
+        select_w = load_split(job.windows_dir, job.splits_path, SELECTION_SPLIT[job.protocol], job.protocol)
+        visual = None if job.spec.visual == "none" else VisualFeatures.load(job.features_dir, job.spec.visual)
+        _WORKER_DATA.clear()
+        _WORKER_DATA[key] = (train_w, select_w, visual)
+    return train_seed(job, seed, _WORKER_DATA[key])
 
 
 def _fit_logged(model: Any, train_w: Windows, select_w: Windows, cfg: Any, config: dict[str, Any],
