@@ -596,8 +596,9 @@ train:
   plateau_min_rel_improvement: 0.01   # ... by at most this fraction ("< 1 % better over the last 5"); patience null: never stop early
   min_steps: 0                 # the plateau rule is not applied before this step
   seeds: [0, 1, 2]             # one training per seed (an MLflow run each, tag seed); tables: mean and spread
-  parallel_seeds: 2            # seeds trained at the same time, one process each (1: one after the other in the stage's process);
-                               #   2 one-thread processes train ~1.5x the windows/s of one 2-thread process on 2 cores (docs/performance.md)
+  parallel_seeds: 3            # seeds trained at the same time, one process each (1: one after the other in the stage's process);
+                               #   one-thread processes for all 3 seeds keep both cores busy until the last seed ends
+                               #   (a second torch thread buys 1.0-1.5x: docs/performance.md "Training budget")
   threads: 1                   # torch threads per training process; null: torch's default (all cores) when serial, cores / parallel_seeds
                                #   (the thread count can change the last bits of float sums: part of what "same params" means)
   batch_size: 64               # windows per step

@@ -6,8 +6,8 @@ profile's windows), twice, into a temporary MLflow store:
 
 * serial: ``train.parallel_seeds 1``, ``train.threads`` --serial-threads (default 2: one process
   on both cores, as before the parallel_seeds param);
-* parallel: ``train.parallel_seeds`` = the number of seeds, ``train.threads`` 1 (one process per
-  seed, spawned);
+* parallel: ``train.parallel_seeds`` --parallel (default: the number of seeds), ``train.threads``
+  1 (one process per seed, spawned; more processes than cores time-share them);
 
 and prints the wall seconds of each (start-up of the spawned workers included), the speed-up and
 the load average.  The budget: ``--steps`` optimiser steps, validation at the last only.
@@ -44,13 +44,16 @@ def main() -> None:
     ap.add_argument("--datasets", nargs="+", default=["europvi", "nuscenes"])
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--parallel", type=int, default=None, help="train.parallel_seeds of the parallel side (default: --seeds)")
     ap.add_argument("--serial-threads", type=int, default=2)
     ap.add_argument("--data-dir", default=None)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     params = load_params(REPO / "params.yaml")
     root = bench_data.data_dir(args.data_dir)
-    print(f"{os.cpu_count()} CPUs; seeds {args.seeds}, {args.steps} steps each; load average at start {load_avg()}")
+    parallel = args.parallel or args.seeds
+    print(f"{os.cpu_count()} CPUs; seeds {args.seeds}, {args.steps} steps each; serial: {args.serial_threads} threads, "
+          f"parallel: {parallel} processes x 1 thread; load average at start {load_avg()}")
     print(f"{'dataset':9s}{'run':14s}{'serial s':>10s}{'parallel s':>12s}{'speed-up':>10s}{'load':>6s}")
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tmp}/mlflow.db"
@@ -58,7 +61,7 @@ def main() -> None:
             data = bench_data.default_data(ds, root) / "processed"
             for run in args.runs:
                 wall = {}
-                for side, parallel, threads in (("serial", 1, args.serial_threads), ("parallel", args.seeds, 1)):
+                for side, parallel, threads in (("serial", 1, args.serial_threads), ("parallel", parallel, 1)):
                     p = copy.deepcopy(params)
                     p["train"].update(max_steps=args.steps, val_every_steps=args.steps, plateau_patience=None,
                                       seeds=list(range(args.seeds)), parallel_seeds=parallel, threads=threads)

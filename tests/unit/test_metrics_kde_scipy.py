@@ -61,5 +61,8 @@ def test_kde_chunking_does_not_change_a_bit():
     samples = rng.normal(size=(40, 6, 5, 2)) * rng.uniform(0.1, 2.0, size=(1, 6, 5, 2))
     gt = rng.normal(size=(6, 5, 2))
     whole = kde_log_density(samples, gt, log_pdf_min=-20.0)
-    for chunk in (1, 40, 41, 999):  # 1 and 40: one cell per chunk; 999: 24 cells per chunk
+    for chunk in (1, 40, 41, 999):  # 1, 40, 41: the smallest chunks (2 cells); 999: 24 cells per chunk
         assert np.array_equal(kde_log_density(samples, gt, log_pdf_min=-20.0, chunk_elements=chunk), whole)
+    # a lone cell (padded to a chunk of two), and an odd number of cells (a last chunk of one)
+    assert np.array_equal(kde_log_density(samples[:, :1, :1], gt[:1, :1], log_pdf_min=-20.0), whole[:1, :1])
+    assert np.array_equal(kde_log_density(samples[:, :1], gt[:1], log_pdf_min=-20.0, chunk_elements=80), whole[:1])

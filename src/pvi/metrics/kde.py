@@ -62,10 +62,13 @@ def kde_log_density(samples: np.ndarray, gt: np.ndarray, log_pdf_min: float,
     ys = np.asarray(gt, dtype=np.float64).reshape(-1, _DIM)  # (C, 2)
     n_cells = ys.shape[0]
     out = np.empty(n_cells, dtype=np.float64)
-    step = max(1, int(chunk_elements) // n)
+    step = max(2, int(chunk_elements) // n)
     for start in range(0, n_cells, step):
         sl = slice(start, start + step)
-        out[sl] = _chunk_log_density(xs[:, sl], ys[sl], n, log_pdf_min)
+        xc, yc = xs[:, sl], ys[sl]
+        if yc.shape[0] == 1:  # NumPy sums a lone column pairwise, several columns row by row: pad to two
+            xc, yc = np.repeat(xc, 2, axis=1), np.repeat(yc, 2, axis=0)
+        out[sl] = _chunk_log_density(xc, yc, n, log_pdf_min)[: out[sl].shape[0]]
     return out.reshape(cells_shape)
 
 
@@ -75,13 +78,16 @@ def _chunk_log_density(x: np.ndarray, y: np.ndarray, n: int, log_pdf_min: float)
     # reductions below run over the leading axis: no transposed copy of the samples)
     d0 = np.subtract(y[:, 0], x[:, :, 0], dtype=np.float64)
     d1 = np.subtract(y[:, 1], x[:, :, 1], dtype=np.float64)
-    m0, m1 = d0.mean(axis=0), d1.mean(axis=0)  # (c,)
+    # every sum over the samples runs down the leading axis, one sample row after the other for all
+    # cells at once (chunks of >= 2 cells: kde_log_density), so a cell's value does not depend on the
+    # other cells of its chunk (einsum's summation order does depend on the chunk's width)
+    m0, m1 = d0.sum(axis=0) / n, d1.sum(axis=0) / n  # (c,)
     # sample covariance (ddof 1) from the second moments; the offsets are relative to the ground truth,
     # so the mean is small unless the cell is far off (then the log-density is clipped anyway)
     scale = n / (n - 1) * n ** (-2.0 / (_DIM + 4))  # ddof 1 and Scott's factor squared
-    kxx = (np.einsum("nc,nc->c", d0, d0) / n - m0 * m0) * scale  # (c,) kernel covariance
-    kyy = (np.einsum("nc,nc->c", d1, d1) / n - m1 * m1) * scale
-    kxy = (np.einsum("nc,nc->c", d0, d1) / n - m0 * m1) * scale
+    kxx = ((d0 * d0).sum(axis=0) / n - m0 * m0) * scale  # (c,) kernel covariance
+    kyy = ((d1 * d1).sum(axis=0) / n - m1 * m1) * scale
+    kxy = ((d0 * d1).sum(axis=0) / n - m0 * m1) * scale
     det = kxx * kyy - kxy * kxy  # (c,)
     singular = ~(det > SINGULAR_RTOL * (kxx + kyy) ** 2)  # (c,), also catches trace == 0 and NaN
     # Cholesky factor K = L L^T (safe values where singular); u = L^-1 d / sqrt(2): |u|^2 = d^T K^-1 d / 2
