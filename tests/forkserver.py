@@ -29,6 +29,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 import traceback
 
 # imported before forking: what every train / evaluate / report stage imports anyway
@@ -36,6 +37,11 @@ PRELOAD = ("torch", "mlflow", "mlflow.tracking", "mlflow.store.tracking.sqlalche
            "pyarrow.parquet", "scipy.special", "scipy.stats", "matplotlib", "numpy", "yaml", "orjson", "tqdm")
 ENV_SOCKET = "PVI_FORKSERVER"
 MAX_MSG = 1 << 20
+# where the server appends one JSON line per command (argv, start, wall and CPU seconds, exit
+# status): set in the server's environment by ``mini_run.start_forkserver`` (``times.jsonl`` beside
+# the socket); read by ``mini_run.command_times`` for the per-stage breakdown of the mini run
+ENV_TIMES = "PVI_FORKSERVER_TIMES"
+_TIMES_PATH: str | None = None
 
 # The client: the ``python`` first on PATH in the mini run's environment (written by mini_run with
 # the real interpreter's path).  ``-S``: no site import, so it starts in a few milliseconds.
@@ -88,6 +94,7 @@ def _recv_request(conn: socket.socket) -> tuple[dict, list[int]]:
 def _child(conn: socket.socket, listener: socket.socket) -> None:
     """In the forked child: become the command, run it, report the exit status, never return."""
     code = 1
+    start_wall, start_mono, argv = time.time(), time.monotonic(), None
     try:
         signal.signal(signal.SIGCHLD, signal.SIG_DFL)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -99,8 +106,9 @@ def _child(conn: socket.socket, listener: socket.socket) -> None:
         os.chdir(req["cwd"])
         os.environ.clear()
         os.environ.update(req["env"])
-        script = req["argv"][0]
-        sys.argv = list(req["argv"])
+        argv = list(req["argv"])
+        script = argv[0]
+        sys.argv = list(argv)
         sys.path[0] = os.path.dirname(os.path.abspath(script))
         if os.environ.get("COVERAGE_PROCESS_START"):  # what the coverage .pth does in a new interpreter
             import coverage
@@ -125,12 +133,30 @@ def _child(conn: socket.socket, listener: socket.socket) -> None:
                 stream.flush()
             except (OSError, ValueError):
                 pass
+        _log_times(argv, req["cwd"], start_wall, time.monotonic() - start_mono, code)
         conn.sendall(str(code).encode())
     finally:
         os._exit(code if isinstance(code, int) else 1)
 
 
+def _log_times(argv: list[str] | None, cwd: str, start: float, wall_s: float, code: object) -> None:
+    """Append the command's line to the times file (if any): its CPU is this child's and its
+    waited-for children's (a forked child's counters start at zero)."""
+    if _TIMES_PATH is None:
+        return
+    t = os.times()
+    line = {"argv": argv, "cwd": cwd, "start": round(start, 3), "wall_s": round(wall_s, 3),
+            "cpu_s": round(t.user + t.system + t.children_user + t.children_system, 3), "rc": code}
+    try:
+        with open(_TIMES_PATH, "a") as f:  # one short write per line: O_APPEND keeps lines whole
+            f.write(json.dumps(line) + "\n")
+    except OSError:
+        pass
+
+
 def serve(sock_path: str, preload: tuple[str, ...] = PRELOAD) -> None:
+    global _TIMES_PATH
+    _TIMES_PATH = os.environ.get(ENV_TIMES) or None
     for name in preload:
         __import__(name)
     if threading.active_count() != 1:  # forking a process with threads is unsafe: refuse to serve

@@ -108,6 +108,7 @@ def start_forkserver(work: Path, env: dict[str, str], timeout_s: float = 300.0,
     # the server itself is not measured by coverage: each forked command starts its own (as the
     # coverage .pth would in a new interpreter), else all of them would share one data file
     server_env = {k: v for k, v in env.items() if k != "COVERAGE_PROCESS_START"}
+    server_env[forkserver.ENV_TIMES] = str(side / "times.jsonl")
     proc = subprocess.Popen([sys.executable, forkserver.__file__, str(sock), *preload], cwd=work, env=server_env,
                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     deadline = time.monotonic() + timeout_s
@@ -119,6 +120,16 @@ def start_forkserver(work: Path, env: dict[str, str], timeout_s: float = 300.0,
     routed = {**env, "PATH": f"{shim.parent}{os.pathsep}{env['PATH']}", forkserver.ENV_SOCKET: str(sock),
               "PVI_FORKSERVER_PYTHONPATH": env.get("PYTHONPATH", "")}
     return ForkServer(proc, routed)
+
+
+def command_times(work: Path) -> list[dict[str, Any]]:
+    """The fork server's log of the commands it ran for the copy at ``work``, one dict per command
+    in the order they finished: ``argv``, ``cwd``, ``start`` (epoch seconds), ``wall_s``, ``cpu_s``
+    (the command and the processes it waited for), ``rc``.  Empty without a fork server."""
+    path = work.parent / f"{work.name}-forkserver" / "times.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def repro(work: Path, env: dict[str, str]) -> str:

@@ -59,6 +59,20 @@ def test_a_command_through_the_server_is_the_command(server, tmp_path):
     assert int(out.stdout) == server.proc.pid
 
 
+def test_the_server_logs_each_command_it_ran(server, tmp_path):
+    """One line per command, in order: argv, cwd and exit status (the per-stage breakdown of the
+    mini run); a command given to the real interpreter is not logged."""
+    script = tmp_path / "s.py"
+    script.write_text("import sys; sys.exit(int(sys.argv[1]))")
+    for code in ("0", "4"):
+        subprocess.run(["python", str(script), code], cwd=tmp_path, env=server.env, check=False)
+    subprocess.run(["python", "-c", "pass"], env=server.env, check=True)
+    times = mini_run.command_times(tmp_path / "repo")
+    assert [(t["argv"], t["cwd"], t["rc"]) for t in times] == [
+        ([str(script), "0"], str(tmp_path), 0), ([str(script), "4"], str(tmp_path), 4)]
+    assert all(t["wall_s"] >= 0 and t["cpu_s"] >= 0 and t["start"] > 0 for t in times)
+
+
 def test_other_command_lines_go_to_the_real_interpreter(server, tmp_path):
     out = subprocess.run(["python", "-c", "import os, sys; print(os.getppid() == {}, sys.executable)".format(server.proc.pid)],
                          env=server.env, capture_output=True, text=True, check=True)
