@@ -26,8 +26,11 @@ else
 endif
 	dvc checkout --relink -q
 
+# pytest-xdist, one worker per core (TEST_WORKERS=1: serial); the tests sharing the mini `dvc repro`
+# run as one group on one worker while the others run the rest (tests/conftest.py, docs/test-speed.md).
+TEST_WORKERS ?= auto
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup tests
 
 # MLflow UI on 127.0.0.1 over the local store (or MLFLOW_TRACKING_URI when set).
 ui: $(STAMP)

@@ -1,6 +1,14 @@
-"""Session fixtures shared by the integration and regression tests."""
+"""Session fixtures shared by the integration and regression tests, and the suite's scheduling.
+
+``make test`` runs the suite on pytest-xdist workers (``-n auto --dist loadgroup``): every test that
+uses the ``mini_run_session`` fixture is put in ONE xdist group (``pytest_collection_modifyitems``
+below), so the one mini ``dvc repro`` runs once, on one worker, while the other workers run the
+rest.  Each process -- a worker, the mini run's stage commands -- uses one torch / OpenMP thread
+(``mini_run.ONE_THREAD``): with one worker per core, more threads only compete for the same cores.
+"""
 from __future__ import annotations
 
+import os
 import sys
 from dataclasses import dataclass
 from typing import Iterator
@@ -10,6 +18,21 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mini_run  # noqa: E402  (tests/mini_run.py)
+
+for _name, _value in mini_run.ONE_THREAD.items():  # before torch is first imported by a test module
+    os.environ.setdefault(_name, _value)
+
+MINI_RUN_GROUP = "mini_run"  # the xdist group of the tests that share the mini dvc repro
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tests that use the mini run go into one xdist group (one worker, one ``dvc repro``) and
+    first in the collection, so that under ``--dist loadgroup`` their worker starts the repro at
+    once (xdist hands out its work units in collection order, the largest group first)."""
+    for item in items:
+        if "mini_run_session" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group(MINI_RUN_GROUP))
+    items.sort(key=lambda item: "mini_run_session" not in getattr(item, "fixturenames", ()))  # stable
 
 
 @dataclass

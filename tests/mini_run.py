@@ -22,6 +22,11 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
+# One torch / OpenMP / BLAS thread per process for the mini run's commands (and, through
+# tests/conftest.py, the pytest workers): the suite runs one worker per core, and at batch 8 a
+# train stage took 2.5x the wall time with 2 threads on a loaded 2-core machine (82 s against
+# 32 s, docs/test-speed.md).  Already-set values are kept.
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 METRICS_DIR = "reports/metrics"
 STATS_FILE = "reports/dataset_stats.json"
 
@@ -53,7 +58,7 @@ def make_copy(work: Path, extra: dict[str, Any] | None = None, profile: str = "m
         if src.is_file():
             (work / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, work / rel)
-    env = dict(os.environ)
+    env = {**ONE_THREAD, **os.environ}
     env["PATH"] = f"{VENV_BIN}{os.pathsep}{env['PATH']}"
     env["PYTHONPATH"] = str(work / "src")  # the copy's code, not the editable install's
     env["MLFLOW_TRACKING_URI"] = f"sqlite:///{work / 'mlflow-test.db'}"
