@@ -25,6 +25,11 @@ for _name, _value in mini_run.ONE_THREAD.items():  # before torch is first impor
 MINI_RUN_GROUP = "mini_run"  # the xdist group of the tests that share the mini dvc repro
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    # pytest-xdist registers it too; this keeps a run without xdist (``-p no:xdist``) warning-free
+    config.addinivalue_line("markers", "xdist_group(name): tests that must run on one xdist worker")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """The tests that use the mini run go into one xdist group (one worker, one ``dvc repro``) and
     first in the collection, so that under ``--dist loadgroup`` their worker starts the repro at
