@@ -22,6 +22,11 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
+# One torch / OpenMP / BLAS thread per process for the mini run's commands (and, through
+# tests/conftest.py, the pytest workers): the suite runs one worker per core, and at batch 8 a
+# train stage took 2.5x the wall time with 2 threads on a loaded 2-core machine (82 s against
+# 32 s, docs/test-speed.md).  Already-set values are kept.
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 METRICS_DIR = "reports/metrics"
 STATS_FILE = "reports/dataset_stats.json"
 
@@ -53,7 +58,7 @@ def make_copy(work: Path, extra: dict[str, Any] | None = None, profile: str = "m
         if src.is_file():
             (work / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, work / rel)
-    env = dict(os.environ)
+    env = {**ONE_THREAD, **os.environ}
     env["PATH"] = f"{VENV_BIN}{os.pathsep}{env['PATH']}"
     env["PYTHONPATH"] = str(work / "src")  # the copy's code, not the editable install's
     env["MLFLOW_TRACKING_URI"] = f"sqlite:///{work / 'mlflow-test.db'}"
@@ -108,6 +113,7 @@ def start_forkserver(work: Path, env: dict[str, str], timeout_s: float = 300.0,
     # the server itself is not measured by coverage: each forked command starts its own (as the
     # coverage .pth would in a new interpreter), else all of them would share one data file
     server_env = {k: v for k, v in env.items() if k != "COVERAGE_PROCESS_START"}
+    server_env[forkserver.ENV_TIMES] = str(side / "times.jsonl")
     proc = subprocess.Popen([sys.executable, forkserver.__file__, str(sock), *preload], cwd=work, env=server_env,
                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     deadline = time.monotonic() + timeout_s
@@ -119,6 +125,16 @@ def start_forkserver(work: Path, env: dict[str, str], timeout_s: float = 300.0,
     routed = {**env, "PATH": f"{shim.parent}{os.pathsep}{env['PATH']}", forkserver.ENV_SOCKET: str(sock),
               "PVI_FORKSERVER_PYTHONPATH": env.get("PYTHONPATH", "")}
     return ForkServer(proc, routed)
+
+
+def command_times(work: Path) -> list[dict[str, Any]]:
+    """The fork server's log of the commands it ran for the copy at ``work``, one dict per command
+    in the order they finished: ``argv``, ``cwd``, ``start`` (epoch seconds), ``wall_s``, ``cpu_s``
+    (the command and the processes it waited for), ``rc``.  Empty without a fork server."""
+    path = work.parent / f"{work.name}-forkserver" / "times.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def repro(work: Path, env: dict[str, str]) -> str:
