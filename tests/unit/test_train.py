@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import os
 import random
 import shutil
 from pathlib import Path
@@ -470,6 +471,11 @@ def test_parallel_seeds_and_threads_are_checked():
         resolve_train_config({**_cfg().__dict__, "parallel_seeds": 0})
     with pytest.raises(ValueError, match="train.threads: must be >= 1 or null"):
         resolve_train_config({**_cfg().__dict__, "threads": 0})
+    from pvi.train.runs import process_threads
+
+    cpus = len(os.sched_getaffinity(0))
+    assert process_threads(_cfg(threads=3), 2) == 3  # the param wins
+    assert process_threads(_cfg(), 2) == max(1, cpus // 2) and process_threads(_cfg(), 10 * cpus) == 1
 
 
 def _fingerprint_of(out: Path) -> str:

@@ -289,7 +289,8 @@ def process_threads(cfg: Any, parallel: int) -> int:
     process's CPUs shared out (at least 1)."""
     if cfg.threads is not None:
         return cfg.threads
-    return max(1, len(os.sched_getaffinity(0)) // parallel)
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cpus // parallel)
 
 
 def _train_parallel(job: SeedJob, parallel: int) -> list[FitResult]:
