@@ -32,10 +32,7 @@ sys.path.insert(0, str(REPO / "bench"))
 import bench_data  # noqa: E402
 from pvi.params import load_params  # noqa: E402
 from pvi.train.runs import train_run  # noqa: E402
-
-
-def load_avg() -> str:
-    return open("/proc/loadavg").read().split()[0]
+from train_throughput import load_avg  # noqa: E402
 
 
 def main() -> None:

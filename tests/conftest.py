@@ -35,9 +35,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     first in the collection, so that under ``--dist loadgroup`` their worker starts the repro at
     once (xdist hands out its work units in collection order, the largest group first)."""
     for item in items:
-        if "mini_run_session" in getattr(item, "fixturenames", ()):
+        if _uses_mini_run(item):
             item.add_marker(pytest.mark.xdist_group(MINI_RUN_GROUP))
-    items.sort(key=lambda item: "mini_run_session" not in getattr(item, "fixturenames", ()))  # stable
+    items.sort(key=lambda item: not _uses_mini_run(item))  # stable
+
+
+def _uses_mini_run(item: pytest.Item) -> bool:
+    return "mini_run_session" in getattr(item, "fixturenames", ())
 
 
 @dataclass

@@ -103,7 +103,7 @@ def start_forkserver(work: Path, env: dict[str, str], timeout_s: float = 300.0,
         return ForkServer(None, env)
     import forkserver  # tests/forkserver.py (tests/ is on sys.path for every user of this module)
 
-    side = work.parent / f"{work.name}-forkserver"
+    side = forkserver_dir(work)
     (side / "bin").mkdir(parents=True, exist_ok=True)
     shim = side / "bin" / "python"
     shim.write_text(forkserver.CLIENT.format(python=sys.executable, env=forkserver.ENV_SOCKET))
@@ -127,11 +127,16 @@ def start_forkserver(work: Path, env: dict[str, str], timeout_s: float = 300.0,
     return ForkServer(proc, routed)
 
 
+def forkserver_dir(work: Path) -> Path:
+    """The fork server's folder (socket, log, times.jsonl) beside the copy at ``work``."""
+    return work.parent / f"{work.name}-forkserver"
+
+
 def command_times(work: Path) -> list[dict[str, Any]]:
     """The fork server's log of the commands it ran for the copy at ``work``, one dict per command
     in the order they finished: ``argv``, ``cwd``, ``start`` (epoch seconds), ``wall_s``, ``cpu_s``
     (the command and the processes it waited for), ``rc``.  Empty without a fork server."""
-    path = work.parent / f"{work.name}-forkserver" / "times.jsonl"
+    path = forkserver_dir(work) / "times.jsonl"
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

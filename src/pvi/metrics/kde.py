@@ -111,8 +111,8 @@ def _chunk_log_density(x: np.ndarray, y: np.ndarray, n: int, log_pdf_min: float)
     with np.errstate(divide="ignore"):
         logpdf = np.log(total) + log_norm  # (c,)
     if under.any():
-        du0 = np.subtract(y[under, 0], x[:, under, 0], dtype=np.float64)  # (N, u), recomputed in float64
-        du1 = np.subtract(y[under, 1], x[:, under, 1], dtype=np.float64)
+        du0 = d0[:, under]  # (N, u)
+        du1 = np.subtract(y[under, 1], x[:, under, 1], dtype=np.float64)  # recomputed: d1 was whitened in place
         v0 = du0 / l00[under]
         v1 = (du1 - l10[under] * v0) / l11[under]
         logpdf[under] = logsumexp(-0.5 * (v0**2 + v1**2), axis=0) + log_norm[under]

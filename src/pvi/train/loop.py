@@ -108,15 +108,12 @@ def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None
     for name in ("max_steps", "min_steps"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"train.{name}: must be >= 0, got {getattr(cfg, name)}")
-    for name in ("batch_size", "val_every_steps"):
+    for name in ("batch_size", "val_every_steps", "parallel_seeds"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"train.{name}: must be >= 1, got {getattr(cfg, name)}")
-    if cfg.plateau_patience is not None and cfg.plateau_patience < 1:
-        raise ValueError(f"train.plateau_patience: must be >= 1 or null, got {cfg.plateau_patience}")
-    if cfg.parallel_seeds < 1:
-        raise ValueError(f"train.parallel_seeds: must be >= 1, got {cfg.parallel_seeds}")
-    if cfg.threads is not None and cfg.threads < 1:
-        raise ValueError(f"train.threads: must be >= 1 or null, got {cfg.threads}")
+    for name in ("plateau_patience", "threads"):
+        if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
+            raise ValueError(f"train.{name}: must be >= 1 or null, got {getattr(cfg, name)}")
     if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"train.seeds: expected a non-empty list of distinct integers, got {cfg.seeds}")
     return cfg

@@ -43,7 +43,9 @@ from pvi.models.base import PROTOCOLS, config_from_dict, feature_names
 from pvi.params import params_hash
 from pvi.train import tracking
 from pvi.train.distributed import process_group
-from pvi.train.loop import CHECKPOINT, MODEL_FILE, SELECTION_SPLIT, FitResult, fit, peek_checkpoint, resolve_train_config
+from pvi.train.loop import (
+    CHECKPOINT, MODEL_FILE, SELECTION_SPLIT, FitResult, TrainConfig, fit, peek_checkpoint, resolve_train_config,
+)
 from pvi.train.seeding import PURPOSE_INIT, derive_seed, seed_everything
 
 log = logging.getLogger(__name__)
@@ -191,7 +193,7 @@ class SeedJob:
 
     spec: RunSpec
     protocol: str
-    cfg: Any  # TrainConfig
+    cfg: TrainConfig
     base: dict[str, Any]  # the run's config.json without the seed
     windows_dir: str
     splits_path: str
@@ -284,7 +286,7 @@ def train_seed(job: SeedJob, seed: int, data: tuple[Windows, Windows, VisualFeat
     return _fit_logged(model, train_w, select_w, job.cfg, config, seed_out, fingerprint, stop_after, seed_ckpt, visual)
 
 
-def process_threads(cfg: Any, parallel: int) -> int:
+def process_threads(cfg: TrainConfig, parallel: int) -> int:
     """torch threads of each of ``parallel`` training processes: ``train.threads``, else this
     process's CPUs shared out (at least 1)."""
     if cfg.threads is not None:
@@ -307,7 +309,7 @@ def _train_parallel(job: SeedJob, parallel: int) -> list[FitResult]:
         return [f.result() for f in futures]
 
 
-_WORKER_DATA: dict[str, tuple[Windows, Windows, VisualFeatures | None]] = {}
+_WORKER_DATA: tuple[Windows, Windows, VisualFeatures | None] | None = None  # a worker serves one job
 
 
 def _worker_init(threads: int, level: int) -> None:
@@ -325,16 +327,15 @@ def _worker_init(threads: int, level: int) -> None:
 
 
 def _worker_train_seed(job: SeedJob, seed: int) -> FitResult:
-    """One seed in a worker process; the splits (memory-mapped) and visual features are loaded
-    once per worker."""
-    key = f"{job.windows_dir}|{job.splits_path}|{job.features_dir}"
-    if key not in _WORKER_DATA:
+    """One seed in a worker process (of the pool of one ``train_run``: every seed it gets is of the
+    same job); the splits (memory-mapped) and visual features are loaded once per worker."""
+    global _WORKER_DATA
+    if _WORKER_DATA is None:
         train_w = load_split(job.windows_dir, job.splits_path, "train", job.protocol)
         select_w = load_split(job.windows_dir, job.splits_path, SELECTION_SPLIT[job.protocol], job.protocol)
         visual = None if job.spec.visual == "none" else VisualFeatures.load(job.features_dir, job.spec.visual)
-        _WORKER_DATA.clear()
-        _WORKER_DATA[key] = (train_w, select_w, visual)
-    return train_seed(job, seed, _WORKER_DATA[key])
+        _WORKER_DATA = (train_w, select_w, visual)
+    return train_seed(job, seed, _WORKER_DATA)
 
 
 def _fit_logged(model: Any, train_w: Windows, select_w: Windows, cfg: Any, config: dict[str, Any],
