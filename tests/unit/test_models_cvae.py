@@ -151,6 +151,45 @@ def test_masked_encoder_ignores_masked_steps_and_fast_path_agrees():
     assert not torch.allclose(loop[1], full[1])
 
 
+def _step_by_step(enc: MaskedEncoder, x: torch.Tensor, mask: torch.Tensor, cls: torch.Tensor) -> torch.Tensor:
+    """The masked encoder's definition, one LSTM step at a time: a masked step keeps (h, c)."""
+    e = torch.cat([torch.relu(enc.embed(x)), enc.class_embed(cls)[:, None].expand(-1, x.shape[1], -1)], dim=-1)
+    h = e.new_zeros((1, x.shape[0], enc.hidden))
+    c = torch.zeros_like(h)
+    for t in range(x.shape[1]):
+        _, (h_new, c_new) = enc.lstm(e[:, t : t + 1], (h, c))
+        m = mask[None, :, t, None]
+        h, c = torch.where(m, h_new, h), torch.where(m, c_new, c)
+    return h[0]
+
+
+def test_masked_encoder_equals_stepping_the_lstm_over_every_mask_pattern():
+    """Leading, trailing and interior gaps, rows never observed, rows always observed: the encoder
+    (one fused LSTM call over the observed steps moved to the front) gives the state, and the
+    gradients, of stepping the LSTM one step at a time with masked steps keeping the state."""
+    gen = torch.Generator().manual_seed(3)
+    torch.manual_seed(3)
+    enc = MaskedEncoder(4, 8, 16, 2)
+    a, t = 40, 9
+    x = torch.randn(a, t, 4, generator=gen)
+    cls = torch.randint(0, 2, (a,), generator=gen)
+    mask = torch.rand(a, t, generator=gen) > 0.35  # random gaps anywhere
+    mask[0], mask[1] = True, False  # always / never observed
+    mask[2] = torch.tensor([False, False, True, True, True, False, True, False, False])
+    assert not bool(mask.all())
+    xs = x.clone().requires_grad_(True)
+    got = enc(xs, mask, cls)
+    grad_got = torch.autograd.grad((got * torch.linspace(-1, 1, 16)).sum(), [xs, *enc.parameters()])
+    xr = x.clone().requires_grad_(True)
+    ref = _step_by_step(enc, xr, mask, cls)
+    grad_ref = torch.autograd.grad((ref * torch.linspace(-1, 1, 16)).sum(), [xr, *enc.parameters()])
+    torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
+    assert (got[1] == 0).all() and not (got[2] == 0).all()
+    for g, r in zip(grad_got, grad_ref):
+        torch.testing.assert_close(g, r, atol=1e-6, rtol=1e-5)
+    assert (grad_got[0][~mask] == 0).all()  # masked steps' inputs never reach the encoding
+
+
 def test_future_velocity_hand_computed():
     b = batch_of(1, 1, pred_len=3)
     fut_mask = b.fut_mask.clone()

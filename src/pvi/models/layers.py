@@ -126,16 +126,21 @@ class MaskedEncoder(nn.Module):
         if self.class_embed is not None:
             c = self.class_embed(cls)[:, None].expand(-1, x.shape[1], -1)  # (A, T, class_dim)
             e = torch.cat([e, c], dim=-1)  # (A, T, embed_dim + class_dim)
-        if bool(mask.all()):  # fast path: one fused LSTM call
+        if bool(mask.all()):  # every step observed: the final state of one fused LSTM call
             _, (h, _) = self.lstm(e)  # h (1, A, hidden)
             return h[0]
-        h = e.new_zeros((1, x.shape[0], self.hidden))  # (1, A, hidden)
-        c_state = torch.zeros_like(h)
-        for t in range(x.shape[1]):  # masked steps keep the previous state
-            _, (h_new, c_new) = self.lstm(e[:, t : t + 1], (h, c_state))
-            m = mask[None, :, t, None]  # (1, A, 1)
-            h, c_state = torch.where(m, h_new, h), torch.where(m, c_new, c_state)
-        return h[0]
+        # A masked step keeps the state, so a row's final state is that of the LSTM run over its
+        # observed steps only, in time order: move them to the front of the row (a stable sort on
+        # "masked"), run ONE fused LSTM call over the whole (A, T) block and read each row's output
+        # after its last observed step (the output of a one-layer LSTM is its hidden state; what
+        # follows in the row does not reach it).  The same arithmetic as stepping the LSTM one
+        # masked step at a time (tests: test_models_cvae.py), with one LSTM call instead of T.
+        order = torch.argsort((~mask).to(torch.uint8), dim=1, stable=True)  # (A, T) observed steps first
+        packed = torch.gather(e, 1, order[..., None].expand(-1, -1, e.shape[-1]))  # (A, T, E)
+        out, _ = self.lstm(packed)  # (A, T, hidden)
+        n_obs = mask.sum(dim=1)  # (A,)
+        last = out[torch.arange(x.shape[0], device=x.device), (n_obs - 1).clamp(min=0)]  # (A, hidden)
+        return torch.where((n_obs > 0)[:, None], last, torch.zeros_like(last))  # no observed step: the zero state
 
 
 def kl_diag_gaussian(mu_q: Tensor, logvar_q: Tensor, mu_p: Tensor, logvar_p: Tensor) -> Tensor:
