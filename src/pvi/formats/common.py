@@ -30,15 +30,18 @@ is the kind that ``summarise`` counts (e.g. ``"track gap: 3 missing frames (12 -
 """
 from __future__ import annotations
 
+import codecs
+import functools
 import json
 import os
 import re
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
+import msgspec
 import numpy as np
 import orjson
 import pandas as pd
@@ -622,11 +625,104 @@ def _parse_prefix(buf: bytearray, end: int) -> Any:
     """Parse ``buf[:end]`` without copying (a memoryview)."""
     view = memoryview(buf)[:end]
     try:
-        return orjson.loads(view)
-    except orjson.JSONDecodeError:
-        return json.loads(bytes(view))  # NaN / Infinity literals
+        return _parse_bytes(view)
     finally:
         view.release()
+
+
+def _parse_bytes(data: bytes | memoryview) -> Any:
+    """orjson; the standard library for NaN / Infinity literals (what every chunk parse does)."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(bytes(data))  # NaN / Infinity literals
+
+
+@dataclass(frozen=True)
+class RecordFilter:
+    """Which records of a JSON array ``iter_json_records`` materialises.
+
+    ``select(values, path, offset)`` gets the value of ``field`` in every record of a chunk
+    (``offset``: the file's index of the chunk's first record) and returns one bool per record; it
+    checks the values itself (raising ``IngestError``).  ``kind`` is the type every value has in a
+    well-formed file (``bool``, ``str``): chunks where it holds are probed without building the
+    other records (msgspec); any other chunk is parsed whole and ``select`` sees its values as
+    they are, so a malformed record meets the same checks and messages either way.
+    """
+
+    field: str
+    kind: type
+    select: Callable[[list[Any], Path, int], Any]
+
+    def probe(self, data: memoryview) -> list[Any]:
+        """The ``field`` of each record (msgspec; raises ``msgspec.MsgspecError`` unless every
+        record is an object holding ``field`` of type ``kind``)."""
+        return [getattr(r, self.field) for r in _decoder(self.field, self.kind).decode(data)]
+
+
+@functools.cache
+def _decoder(field: str, kind: type) -> msgspec.json.Decoder:
+    probe = msgspec.defstruct("Probe", [(field, kind)])
+    return msgspec.json.Decoder(list[probe])  # type: ignore[valid-type]
+
+
+_RAW_RECORDS = msgspec.json.Decoder(list[msgspec.Raw])
+
+
+# ``_may_hold_long_int``: digits -> '0', the bytes that can stand before the digits of a JSON integer
+# (':', ',', '[', whitespace, '-') -> ',', anything else -> 'x'
+_NUMBER_SHAPE = bytes(ord("0") if chr(c).isdigit() else ord(",") if chr(c) in ":,[ \t\r\n-" else ord("x")
+                      for c in range(256))
+_LONG_INT_SHAPE = b"," + b"0" * 20
+
+
+def _may_hold_long_int(data: bytes) -> bool:
+    """Whether JSON text may hold an integer literal of 20 or more digits (``_LONG_INT``), in one
+    C-speed pass (that regex scans digit-rich tables at ~10 MB/s); false positives are harmless."""
+    return _LONG_INT_SHAPE in data.translate(_NUMBER_SHAPE)
+
+
+def _select_records(buf: bytearray, end: int, flt: RecordFilter, path: Path, offset: int
+                    ) -> tuple[list[Any], int]:
+    """(the records of ``buf[:end]`` that ``flt`` selects, the number of records there).
+
+    The records are the ones ``_parse_bytes`` of the whole chunk gives.  A chunk is probed (and
+    only the selected records parsed) when the probe can decode it and that parse is sure to give
+    the same values: msgspec skips the records it does not build without checking their UTF-8
+    (orjson and the standard library reject bad UTF-8), and orjson turns integers beyond 64 bits
+    into floats where the standard library (which takes over for a whole chunk orjson rejects, e.g.
+    for 1e400 in a record msgspec skipped) keeps them exact.  Any other chunk is parsed whole.
+    """
+    view = memoryview(buf)[:end]
+    try:
+        values = None
+        if buf.isascii() or _valid_utf8(view):
+            try:
+                values = flt.probe(view)
+            except (msgspec.MsgspecError, RecursionError):
+                pass  # not well-formed in the probe's sense: the exact path decides
+        if values is not None:
+            keep = np.asarray(flt.select(values, path, offset), dtype=bool)
+            if keep.all():
+                return _parse_bytes(view), len(values)
+            raws = _RAW_RECORDS.decode(view)
+            picked = b"[" + b",".join([raws[i] for i in np.flatnonzero(keep)]) + b"]"
+            del raws  # they point into buf, which the caller resizes
+            if not _may_hold_long_int(picked):
+                return _parse_bytes(picked), len(values)
+        recs = _parse_bytes(view)  # JSONDecodeError: the caller reads on
+        keep = flt.select(column(recs, flt.field, path, offset), path, offset)
+        return [r for r, k in zip(recs, keep) if k], len(recs)
+    finally:
+        view.release()
+
+
+def _valid_utf8(data: memoryview) -> bool:
+    try:
+        codecs.utf_8_decode(data, "strict", True)
+    except UnicodeDecodeError:
+        return False
+    return True
 
 
 def iter_json_array(path: str | Path, chunk_bytes: int, progress: bool = True) -> Iterator[list[Any]]:
@@ -638,11 +734,28 @@ def iter_json_array(path: str | Path, chunk_bytes: int, progress: bool = True) -
     equals ``json.load`` of the whole file.  Raises ``IngestError`` for a missing, empty,
     truncated or invalid file (with the line of the problem).
     """
+    for recs, _ in iter_json_records(path, chunk_bytes, None, progress):
+        yield recs
+
+
+def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | None = None,
+                      progress: bool = True) -> Iterator[tuple[list[Any], int]]:
+    """``iter_json_array`` that materialises only the records ``keep`` selects (all without it):
+    yields (selected records, number of records in the chunk) per chunk.  The whole file is
+    still checked to be valid JSON, chunk by chunk, with the same errors."""
     path = Path(path)
     try:
         f = open(path, "rb")
     except FileNotFoundError:
         raise IngestError(path, "-", "file not found") from None
+
+    def parse(buf: bytearray, end: int, offset: int) -> tuple[list[Any], int]:
+        if keep is None:
+            recs = _parse_prefix(buf, end)
+            return recs, len(recs)
+        return _select_records(buf, end, keep, path, offset)
+
+    offset = 0  # records before the pending piece
     with f:
         size = os.fstat(f.fileno()).st_size
         if size == 0:
@@ -658,12 +771,12 @@ def iter_json_array(path: str | Path, chunk_bytes: int, progress: bool = True) -
             if not block:  # the rest: '[' records ']'
                 end = len(pending.rstrip(_WS))
                 try:
-                    recs = _parse_prefix(pending, end)
+                    piece = parse(pending, end, offset)
                 except json.JSONDecodeError as e:
                     raise IngestError(path, "-", f"invalid or truncated JSON near line "
                                                  f"{_line_at(path, base + e.pos)}: {e.msg}") from None
                 bar.close()
-                yield recs
+                yield piece
                 return
             j = len(pending)
             while (j := pending.rfind(b"}", 1, j)) >= 0 and not _BOUNDARY.match(pending, j):
@@ -673,11 +786,13 @@ def iter_json_array(path: str | Path, chunk_bytes: int, progress: bool = True) -
             m = _BOUNDARY.match(pending, j)
             saved, pending[j + 1] = pending[j + 1], ord("]")  # '[' records ']' in place
             try:
-                recs = _parse_prefix(pending, j + 2)
+                piece = parse(pending, j + 2, offset)
             except json.JSONDecodeError:
                 pending[j + 1] = saved
                 continue  # the cut was inside a string (or the data is bad): read on
-            yield recs
+            yield piece
+            offset += piece[1]
+            del piece
             cut = m.end() - 1  # the next record's '{'
             base += cut - 1
             pending[: cut - 1] = b""

@@ -54,6 +54,7 @@ from pvi.formats.common import (
     IngestError,
     Quarantine,
     Reader,
+    RecordFilter,
     Tables,
     check_clocks,
     check_frame_steps,
@@ -65,7 +66,7 @@ from pvi.formats.common import (
     frame_numbers,
     frame_step,
     int_column,
-    iter_json_array,
+    iter_json_records,
     later_duplicates,
     lookup,
     nonfinite_rows,
@@ -203,17 +204,13 @@ class NuScenesReader(Reader):
         return root / self.version / f"{table}.json"
 
     def _load(self, root: Path, table: str, fields: dict[str, Callable[..., Any]],
-              keep: Callable[[list[dict[str, Any]], Path, int], list[bool]] | None = None
-              ) -> dict[str, Any]:
-        """Columns of one table (field -> converted array), records filtered by ``keep``."""
+              keep: RecordFilter | None = None) -> dict[str, Any]:
+        """Columns of one table (field -> converted array), records filtered by ``keep`` (the
+        records it leaves out are not built: ``iter_json_records``)."""
         path = self._path(root, table)
         parts: dict[str, list[Any]] = {f: [] for f in fields}
         offset = 0
-        for recs in iter_json_array(path, int(self.json_chunk_mb * MB)):
-            n = len(recs)
-            if keep is not None:
-                mask = keep(recs, path, offset)
-                recs = [r for r, m in zip(recs, mask) if m]
+        for recs, n in iter_json_records(path, int(self.json_chunk_mb * MB), keep):
             for f, conv in fields.items():
                 parts[f].append(conv(column(recs, f, path, offset), f, path))
             offset += n
@@ -372,8 +369,7 @@ class NuScenesReader(Reader):
                    "dropped", "dropped_row")
         c_channel = _at(_strings(sensor["channel"]), c_sensor, "")
 
-        def key_frames(recs: list[dict[str, Any]], p: Path, offset: int) -> list[bool]:
-            flags = column(recs, "is_key_frame", p, offset)
+        def key_frames(flags: list[Any], p: Path, offset: int) -> list[bool]:
             if not all(isinstance(f, bool) for f in flags):
                 bad = next(i for i, f in enumerate(flags) if not isinstance(f, bool))
                 raise IngestError(p, "is_key_frame", f"record {offset + bad}: expected true/false")
@@ -382,7 +378,7 @@ class NuScenesReader(Reader):
         sd = self._unique_tokens(root, "sample_data", self._load(root, "sample_data", {
             "token": _str, "sample_token": _str, "ego_pose_token": _str,
             "calibrated_sensor_token": _str, "timestamp": _int, "filename": _str,
-            "width": _int, "height": _int}, keep=key_frames), q)
+            "width": _int, "height": _int}, keep=RecordFilter("is_key_frame", bool, key_frames)), q)
         d_tok = _strings(sd["token"])
         d_sample = lookup(sd["sample_token"], tabs["sample"]["token"])  # (D,)
         d_calib = lookup(sd["calibrated_sensor_token"], calib["token"])  # (D,)
@@ -452,12 +448,12 @@ class NuScenesReader(Reader):
         d_tok = sensors.pop("token").to_numpy(dtype=object)
         needed = set(pose_tok[has].tolist()) | set(s_tok.tolist())
 
-        def wanted(recs: list[dict[str, Any]], p: Path, offset: int) -> list[bool]:
-            return [t in needed for t in column(recs, "token", p, offset)]
+        def wanted(tokens: list[Any], p: Path, offset: int) -> list[bool]:
+            return [t in needed for t in tokens]
 
         path = self._path(root, "ego_pose")
         ego = self._unique_tokens(root, "ego_pose", self._load(root, "ego_pose", {
-            "token": _str, "translation": _vec(3), "rotation": _vec(4)}, keep=wanted), q)
+            "token": _str, "translation": _vec(3), "rotation": _vec(4)}, keep=RecordFilter("token", str, wanted)), q)
         ei = lookup(pa.array(pose_tok[has].tolist(), type=pa.string()), ego["token"])
         q.add_many(path, "token", pose_tok[has][ei < 0],
                    "dangling token: ego_pose_token of a LIDAR_TOP sample_data not in ego_pose; ego "
