@@ -31,8 +31,12 @@ is the kind that ``summarise`` counts (e.g. ``"track gap: 3 missing frames (12 -
 from __future__ import annotations
 
 import codecs
+import contextlib
 import functools
+import gc
+import itertools
 import json
+import operator
 import os
 import re
 from abc import ABC, abstractmethod
@@ -528,7 +532,7 @@ def float_matrix(values: list[Any], width: int) -> tuple[np.ndarray, np.ndarray]
 
 def _has_bool(values: list[Any]) -> bool:
     """Whether any entry of the lists ``values`` is a JSON ``true`` / ``false``."""
-    return any(x is True or x is False for v in values for x in v)
+    return bool in set(map(type, itertools.chain.from_iterable(values)))  # bool has no subclasses
 
 
 def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
@@ -657,7 +661,7 @@ class RecordFilter:
     def probe(self, data: memoryview) -> list[Any]:
         """The ``field`` of each record (msgspec; raises ``msgspec.MsgspecError`` unless every
         record is an object holding ``field`` of type ``kind``)."""
-        return [getattr(r, self.field) for r in _decoder(self.field, self.kind).decode(data)]
+        return list(map(operator.attrgetter(self.field), _decoder(self.field, self.kind).decode(data)))
 
 
 @functools.cache
@@ -682,38 +686,81 @@ def _may_hold_long_int(data: bytes) -> bool:
     return _LONG_INT_SHAPE in data.translate(_NUMBER_SHAPE)
 
 
-def _select_records(buf: bytearray, end: int, flt: RecordFilter, path: Path, offset: int
-                    ) -> tuple[list[Any], int]:
-    """(the records of ``buf[:end]`` that ``flt`` selects, the number of records there).
+@dataclass
+class JsonChunk:
+    """One chunk of a JSON array: ``n`` records, of which the selected ones are ``records`` (as
+    parsed) or, where the typed path decoded them, ``columns`` (field -> values of the selected
+    records)."""
 
-    The records are the ones ``_parse_bytes`` of the whole chunk gives.  A chunk is probed (and
-    only the selected records parsed) when the probe can decode it and that parse is sure to give
-    the same values: msgspec skips the records it does not build without checking their UTF-8
-    (orjson and the standard library reject bad UTF-8), and orjson turns integers beyond 64 bits
-    into floats where the standard library (which takes over for a whole chunk orjson rejects, e.g.
-    for 1e400 in a record msgspec skipped) keeps them exact.  Any other chunk is parsed whole.
+    n: int
+    records: list[Any] | None = None
+    columns: dict[str, list[Any]] | None = None
+
+    def column(self, field: str, path: str | Path, offset: int) -> list[Any]:
+        """The values of ``field`` in the selected records (``column`` of the records)."""
+        if self.columns is not None:
+            return self.columns[field]
+        return column(self.records or [], field, path, offset)
+
+
+@functools.cache
+def _typed_decoder(shape: tuple[tuple[str, Any], ...]) -> msgspec.json.Decoder:
+    return msgspec.json.Decoder(list[msgspec.defstruct("Record", list(shape))])  # type: ignore[misc]
+
+
+def _typed_columns(data: bytes | memoryview, shape: tuple[tuple[str, Any], ...]) -> tuple[dict[str, list[Any]], int]:
+    """Columns of the ``shape`` fields (msgspec; raises ``msgspec.MsgspecError`` unless every
+    record holds every field with its type) and the number of records."""
+    recs = _typed_decoder(shape).decode(data)
+    return {f: list(map(operator.attrgetter(f), recs)) for f, _ in shape}, len(recs)
+
+
+def _decode_chunk(buf: bytearray, end: int, keep: RecordFilter | None,
+                  shape: tuple[tuple[str, Any], ...] | None, path: Path, offset: int) -> JsonChunk:
+    """The records of ``buf[:end]`` that ``keep`` selects (all without it).
+
+    They are the ones ``_parse_bytes`` of the whole chunk gives (the exact path).  msgspec takes
+    over where it is sure to give the same values: ``keep`` is probed without building the other
+    records, and with ``shape`` (field -> type, e.g. ``str``, ``list[float]``) only those fields
+    are decoded, straight into columns.  A chunk that does not fit (a record that is not an
+    object, a missing field, a value of another type, NaN literals ...) takes the exact path, so
+    its errors and values stay the same.  Two more cases do: bad UTF-8 (msgspec does not check the
+    fields it skips; orjson and the standard library reject it), and integers beyond 64 bits in
+    the selected records when orjson parses them alone (it makes them floats; the standard
+    library, which parses a whole chunk orjson rejects -- e.g. for a 1e400 in a record msgspec
+    skipped -- keeps them exact).
     """
     view = memoryview(buf)[:end]
+    data: bytes | memoryview = view
     try:
+        sure = buf.isascii() or _valid_utf8(view)
         values = None
-        if buf.isascii() or _valid_utf8(view):
+        if sure and keep is not None:
             try:
-                values = flt.probe(view)
+                values = keep.probe(view)
             except (msgspec.MsgspecError, RecursionError):
-                pass  # not well-formed in the probe's sense: the exact path decides
+                sure = False  # not well-formed in the probe's sense
         if values is not None:
-            keep = np.asarray(flt.select(values, path, offset), dtype=bool)
-            if keep.all():
-                return _parse_bytes(view), len(values)
-            raws = _RAW_RECORDS.decode(view)
-            picked = b"[" + b",".join([raws[i] for i in np.flatnonzero(keep)]) + b"]"
-            del raws  # they point into buf, which the caller resizes
-            if not _may_hold_long_int(picked):
-                return _parse_bytes(picked), len(values)
+            mask = np.asarray(keep.select(values, path, offset), dtype=bool)  # type: ignore[union-attr]
+            if not mask.all():
+                raws = _RAW_RECORDS.decode(view)
+                data = b"[" + b",".join([raws[i] for i in np.flatnonzero(mask)]) + b"]"
+                del raws  # they point into buf, which the caller resizes
+            if shape is None and (data is view or not _may_hold_long_int(data)):
+                return JsonChunk(len(values), records=_parse_bytes(data))
+        if sure and shape is not None:
+            try:
+                cols, n = _typed_columns(data, shape)
+                return JsonChunk(len(values) if values is not None else n, columns=cols)
+            except (msgspec.MsgspecError, RecursionError):
+                pass
         recs = _parse_bytes(view)  # JSONDecodeError: the caller reads on
-        keep = flt.select(column(recs, flt.field, path, offset), path, offset)
-        return [r for r, k in zip(recs, keep) if k], len(recs)
+        if keep is None:
+            return JsonChunk(len(recs), records=recs)
+        mask = keep.select(column(recs, keep.field, path, offset), path, offset)
+        return JsonChunk(len(recs), records=[r for r, k in zip(recs, mask) if k])
     finally:
+        del data
         view.release()
 
 
@@ -734,26 +781,27 @@ def iter_json_array(path: str | Path, chunk_bytes: int, progress: bool = True) -
     equals ``json.load`` of the whole file.  Raises ``IngestError`` for a missing, empty,
     truncated or invalid file (with the line of the problem).
     """
-    for recs, _ in iter_json_records(path, chunk_bytes, None, progress):
-        yield recs
+    for chunk in iter_json_records(path, chunk_bytes, progress=progress):
+        yield chunk.records or []
 
 
 def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | None = None,
-                      progress: bool = True) -> Iterator[tuple[list[Any], int]]:
-    """``iter_json_array`` that materialises only the records ``keep`` selects (all without it):
-    yields (selected records, number of records in the chunk) per chunk.  The whole file is
-    still checked to be valid JSON, chunk by chunk, with the same errors."""
+                      shape: dict[str, Any] | None = None, progress: bool = True) -> Iterator[JsonChunk]:
+    """``iter_json_array`` that builds only the records ``keep`` selects (all without it) and, with
+    ``shape`` (field -> msgspec type), only those fields where every record has them in that type
+    (``_decode_chunk``).  The whole file is still checked to be valid JSON, with the same errors."""
     path = Path(path)
     try:
         f = open(path, "rb")
     except FileNotFoundError:
         raise IngestError(path, "-", "file not found") from None
+    typed = tuple(shape.items()) if shape is not None else None
 
-    def parse(buf: bytearray, end: int, offset: int) -> tuple[list[Any], int]:
-        if keep is None:
+    def parse(buf: bytearray, end: int, offset: int) -> JsonChunk:
+        if keep is None and typed is None:
             recs = _parse_prefix(buf, end)
-            return recs, len(recs)
-        return _select_records(buf, end, keep, path, offset)
+            return JsonChunk(len(recs), records=recs)
+        return _decode_chunk(buf, end, keep, typed, path, offset)
 
     offset = 0  # records before the pending piece
     with f:
@@ -791,12 +839,27 @@ def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | N
                 pending[j + 1] = saved
                 continue  # the cut was inside a string (or the data is bad): read on
             yield piece
-            offset += piece[1]
+            offset += piece.n
             del piece
             cut = m.end() - 1  # the next record's '{'
             base += cut - 1
             pending[: cut - 1] = b""
             pending[0] = ord("[")
+
+
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """Pause Python's cyclic garbage collector (restored after).  Parsing builds millions of lists
+    and dicts, none in a cycle (reference counting frees them); each burst of allocations would
+    start a collection that walks all of them: 40% of the nuScenes reader's CPU time at
+    v1.0-trainval size (docs/speed-data-and-tests.md)."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def column(records: list[Any], field: str, path: str | Path, offset: int = 0) -> list[Any]:

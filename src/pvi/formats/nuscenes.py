@@ -41,7 +41,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
+
+import msgspec
 
 import numpy as np
 import pandas as pd
@@ -65,6 +67,7 @@ from pvi.formats.common import (
     float_matrix,
     frame_numbers,
     frame_step,
+    gc_paused,
     int_column,
     iter_json_records,
     later_duplicates,
@@ -129,15 +132,30 @@ def official_splits(version: str) -> dict[str, str]:
 
 
 # ---- column converters: (values, field, path) -> array ---------------------------------------
+# A converter's ``kind`` is the msgspec type of its values in a well-formed table: a table read with
+# ``typed`` decodes just those fields, in those types, where every record fits (``iter_json_records``)
+INT64 = Annotated[int, msgspec.Meta(ge=-(1 << 63), le=(1 << 63) - 1)]
+
+
+def _kind(kind: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    def mark(conv: Callable[..., Any]) -> Callable[..., Any]:
+        conv.kind = kind  # type: ignore[attr-defined]
+        return conv
+    return mark
+
+
+@_kind(str)
 def _str(v: list[Any], f: str, p: Path) -> pa.Array:
     return str_column(v, f, p)
 
 
+@_kind(INT64)
 def _int(v: list[Any], f: str, p: Path) -> np.ndarray:
     return int_column(v, f, p)
 
 
 def _vec(width: int) -> Callable[[list[Any], str, Path], tuple[np.ndarray, np.ndarray]]:
+    @_kind(list[float])
     def conv(v: list[Any], f: str, p: Path) -> tuple[np.ndarray, np.ndarray]:
         return float_matrix(v, width)  # (N, width), (N,) malformed
     return conv
@@ -204,17 +222,19 @@ class NuScenesReader(Reader):
         return root / self.version / f"{table}.json"
 
     def _load(self, root: Path, table: str, fields: dict[str, Callable[..., Any]],
-              keep: RecordFilter | None = None) -> dict[str, Any]:
+              keep: RecordFilter | None = None, typed: bool = False) -> dict[str, Any]:
         """Columns of one table (field -> converted array), records filtered by ``keep`` (the
-        records it leaves out are not built: ``iter_json_records``)."""
+        records it leaves out are not built) and, with ``typed``, only the fields read decoded
+        (``iter_json_records``; each converter's ``kind``)."""
         path = self._path(root, table)
         parts: dict[str, list[Any]] = {f: [] for f in fields}
+        shape = {f: conv.kind for f, conv in fields.items()} if typed else None  # type: ignore[attr-defined]
         offset = 0
-        for recs, n in iter_json_records(path, int(self.json_chunk_mb * MB), keep):
+        for chunk in iter_json_records(path, int(self.json_chunk_mb * MB), keep, shape):
             for f, conv in fields.items():
-                parts[f].append(conv(column(recs, f, path, offset), f, path))
-            offset += n
-            del recs
+                parts[f].append(conv(chunk.column(f, path, offset), f, path))
+            offset += chunk.n
+            del chunk
         if offset == 0:
             for f, conv in fields.items():
                 parts[f].append(conv([], f, path))
@@ -234,7 +254,10 @@ class NuScenesReader(Reader):
     # ------------------------------------------------------------------------------------------
     def read(self, root: str | Path) -> Tables:
         """All tables; record-level problems become quarantine rows (module docstring)."""
-        root = Path(root)
+        with gc_paused():
+            return self._read(Path(root))
+
+    def _read(self, root: Path) -> Tables:
         self._check_folder(root)
         q = Quarantine()
         tabs = self._small_tables(root, q)
@@ -370,7 +393,7 @@ class NuScenesReader(Reader):
         c_channel = _at(_strings(sensor["channel"]), c_sensor, "")
 
         def key_frames(flags: list[Any], p: Path, offset: int) -> list[bool]:
-            if not all(isinstance(f, bool) for f in flags):
+            if not set(map(type, flags)) <= {bool}:  # bool has no subclasses
                 bad = next(i for i, f in enumerate(flags) if not isinstance(f, bool))
                 raise IngestError(p, "is_key_frame", f"record {offset + bad}: expected true/false")
             return flags
@@ -378,7 +401,7 @@ class NuScenesReader(Reader):
         sd = self._unique_tokens(root, "sample_data", self._load(root, "sample_data", {
             "token": _str, "sample_token": _str, "ego_pose_token": _str,
             "calibrated_sensor_token": _str, "timestamp": _int, "filename": _str,
-            "width": _int, "height": _int}, keep=RecordFilter("is_key_frame", bool, key_frames)), q)
+            "width": _int, "height": _int}, keep=RecordFilter("is_key_frame", bool, key_frames), typed=True), q)
         d_tok = _strings(sd["token"])
         d_sample = lookup(sd["sample_token"], tabs["sample"]["token"])  # (D,)
         d_calib = lookup(sd["calibrated_sensor_token"], calib["token"])  # (D,)
@@ -449,11 +472,12 @@ class NuScenesReader(Reader):
         needed = set(pose_tok[has].tolist()) | set(s_tok.tolist())
 
         def wanted(tokens: list[Any], p: Path, offset: int) -> list[bool]:
-            return [t in needed for t in tokens]
+            return list(map(needed.__contains__, tokens))
 
         path = self._path(root, "ego_pose")
         ego = self._unique_tokens(root, "ego_pose", self._load(root, "ego_pose", {
-            "token": _str, "translation": _vec(3), "rotation": _vec(4)}, keep=RecordFilter("token", str, wanted)), q)
+            "token": _str, "translation": _vec(3), "rotation": _vec(4)}, keep=RecordFilter("token", str, wanted),
+            typed=True), q)
         ei = lookup(pa.array(pose_tok[has].tolist(), type=pa.string()), ego["token"])
         q.add_many(path, "token", pose_tok[has][ei < 0],
                    "dangling token: ego_pose_token of a LIDAR_TOP sample_data not in ego_pose; ego "
@@ -488,8 +512,8 @@ class NuScenesReader(Reader):
                    "dangling token: ego_pose_token not in ego_pose; sensor row kept with NaN ego "
                    "pose", "kept")
         s_xyz, s_rot = _at_rows(xyz, si), _at_rows(rot, si)
-        sensors["ego_translation"] = [r.tolist() for r in s_xyz]
-        sensors["ego_rotation"] = [r.tolist() for r in s_rot]
+        sensors["ego_translation"] = s_xyz.tolist()  # (D,) lists of 3 floats
+        sensors["ego_rotation"] = s_rot.tolist()
         return frames, sensors
 
     # ------------------------------------------------------------------------------------------
@@ -502,6 +526,7 @@ class NuScenesReader(Reader):
         wr = _strings(attribute["token"])[attr_names == WITHOUT_RIDER].tolist()
         wr_tok = wr[0] if wr else None
 
+        @_kind(list[str])
         def without_rider(v: list[Any], f: str, p: Path) -> np.ndarray:
             if wr_tok is None:
                 return np.zeros(len(v), bool)
@@ -512,7 +537,7 @@ class NuScenesReader(Reader):
 
         ann = self._unique_tokens(root, "sample_annotation", self._load(root, "sample_annotation", {
             "token": _str, "sample_token": _str, "instance_token": _str, "translation": _vec(3),
-            "size": _vec(3), "rotation": _vec(4), "attribute_tokens": without_rider}), q)
+            "size": _vec(3), "rotation": _vec(4), "attribute_tokens": without_rider}, typed=True), q)
         tok = _strings(ann["token"])
         n = len(tok)
         keep = np.ones(n, bool)
