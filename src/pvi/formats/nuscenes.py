@@ -23,9 +23,13 @@ Normalisation:
   sample_data's own ``ego_pose`` record; calibrations = ``calibrated_sensor`` rows (+ sensor modality, image size from its
   sample_data).
 
-Speed and memory: each table is parsed in chunks (``iter_json_array``, ``json_chunk_mb``) and
-converted to columns straight away; ``ego_pose`` keeps only the poses it needs; every join is a
-vectorised token lookup.  No Python loop runs per annotation beyond the field extraction.
+Speed and memory: each table is parsed in chunks (``iter_json_records``, ``json_chunk_mb``) and
+converted to columns straight away; every join is a vectorised token lookup.  sample_data is
+probed for ``is_key_frame`` and ego_pose for ``token`` (msgspec, nothing else built), and only the
+key frames / the poses needed are decoded; sample_annotation, sample_data and ego_pose decode only
+the fields read, in their types, where every record of a chunk fits them; any other chunk is
+parsed whole as before (same values, checks and messages).  The cyclic GC is paused while reading
+(``gc_paused``).  No Python loop runs per annotation beyond the field extraction.
 
 Bad input: missing table / folder, corrupt JSON or a missing field of a table: ``IngestError``.
 Record-level problems are quarantined (see ``read``): duplicate tokens, dangling tokens (scene,
