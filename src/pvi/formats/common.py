@@ -851,7 +851,7 @@ def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | N
 def gc_paused() -> Iterator[None]:
     """Pause Python's cyclic garbage collector (restored after).  Parsing builds millions of lists
     and dicts, none in a cycle (reference counting frees them); each burst of allocations would
-    start a collection that walks all of them: 40% of the nuScenes reader's CPU time at
+    start a collection that walks all of them: 29% of the old nuScenes reader's CPU time at
     v1.0-trainval size (docs/speed-data-and-tests.md)."""
     enabled = gc.isenabled()
     gc.disable()
