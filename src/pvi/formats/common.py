@@ -30,15 +30,22 @@ is the kind that ``summarise`` counts (e.g. ``"track gap: 3 missing frames (12 -
 """
 from __future__ import annotations
 
+import codecs
+import contextlib
+import functools
+import gc
+import itertools
 import json
+import operator
 import os
 import re
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
+import msgspec
 import numpy as np
 import orjson
 import pandas as pd
@@ -525,7 +532,7 @@ def float_matrix(values: list[Any], width: int) -> tuple[np.ndarray, np.ndarray]
 
 def _has_bool(values: list[Any]) -> bool:
     """Whether any entry of the lists ``values`` is a JSON ``true`` / ``false``."""
-    return any(x is True or x is False for v in values for x in v)
+    return bool in set(map(type, itertools.chain.from_iterable(values)))  # bool has no subclasses
 
 
 def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
@@ -622,11 +629,147 @@ def _parse_prefix(buf: bytearray, end: int) -> Any:
     """Parse ``buf[:end]`` without copying (a memoryview)."""
     view = memoryview(buf)[:end]
     try:
-        return orjson.loads(view)
-    except orjson.JSONDecodeError:
-        return json.loads(bytes(view))  # NaN / Infinity literals
+        return _parse_bytes(view)
     finally:
         view.release()
+
+
+def _parse_bytes(data: bytes | memoryview) -> Any:
+    """orjson; the standard library for NaN / Infinity literals (what every chunk parse does)."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(bytes(data))  # NaN / Infinity literals
+
+
+@dataclass(frozen=True)
+class RecordFilter:
+    """Which records of a JSON array ``iter_json_records`` materialises.
+
+    ``select(values, path, offset)`` gets the value of ``field`` in every record of a chunk
+    (``offset``: the file's index of the chunk's first record) and returns one bool per record; it
+    checks the values itself (raising ``IngestError``).  ``kind`` is the type every value has in a
+    well-formed file (``bool``, ``str``): chunks where it holds are probed without building the
+    other records (msgspec); any other chunk is parsed whole and ``select`` sees its values as
+    they are, so a malformed record meets the same checks and messages either way.
+    """
+
+    field: str
+    kind: type
+    select: Callable[[list[Any], Path, int], Any]
+
+    def probe(self, data: memoryview) -> list[Any]:
+        """The ``field`` of each record (msgspec; raises ``msgspec.MsgspecError`` unless every
+        record is an object holding ``field`` of type ``kind``)."""
+        return list(map(operator.attrgetter(self.field), _decoder(self.field, self.kind).decode(data)))
+
+
+@functools.cache
+def _decoder(field: str, kind: type) -> msgspec.json.Decoder:
+    probe = msgspec.defstruct("Probe", [(field, kind)])
+    return msgspec.json.Decoder(list[probe])  # type: ignore[valid-type]
+
+
+_RAW_RECORDS = msgspec.json.Decoder(list[msgspec.Raw])
+
+
+# ``_may_hold_long_int``: digits -> '0', the bytes that can stand before the digits of a JSON integer
+# (':', ',', '[', whitespace, '-') -> ',', anything else -> 'x'
+_NUMBER_SHAPE = bytes(ord("0") if chr(c).isdigit() else ord(",") if chr(c) in ":,[ \t\r\n-" else ord("x")
+                      for c in range(256))
+_LONG_INT_SHAPE = b"," + b"0" * 20
+
+
+def _may_hold_long_int(data: bytes) -> bool:
+    """Whether JSON text may hold an integer literal of 20 or more digits (``_LONG_INT``), in one
+    C-speed pass (that regex scans digit-rich tables at ~10 MB/s); false positives are harmless."""
+    return _LONG_INT_SHAPE in data.translate(_NUMBER_SHAPE)
+
+
+@dataclass
+class JsonChunk:
+    """One chunk of a JSON array: ``n`` records, of which the selected ones are ``records`` (as
+    parsed) or, where the typed path decoded them, ``columns`` (field -> values of the selected
+    records)."""
+
+    n: int
+    records: list[Any] | None = None
+    columns: dict[str, list[Any]] | None = None
+
+    def column(self, field: str, path: str | Path, offset: int) -> list[Any]:
+        """The values of ``field`` in the selected records (``column`` of the records)."""
+        if self.columns is not None:
+            return self.columns[field]
+        return column(self.records or [], field, path, offset)
+
+
+@functools.cache
+def _typed_decoder(shape: tuple[tuple[str, Any], ...]) -> msgspec.json.Decoder:
+    return msgspec.json.Decoder(list[msgspec.defstruct("Record", list(shape))])  # type: ignore[misc]
+
+
+def _typed_columns(data: bytes | memoryview, shape: tuple[tuple[str, Any], ...]) -> tuple[dict[str, list[Any]], int]:
+    """Columns of the ``shape`` fields (msgspec; raises ``msgspec.MsgspecError`` unless every
+    record holds every field with its type) and the number of records."""
+    recs = _typed_decoder(shape).decode(data)
+    return {f: list(map(operator.attrgetter(f), recs)) for f, _ in shape}, len(recs)
+
+
+def _decode_chunk(buf: bytearray, end: int, keep: RecordFilter | None,
+                  shape: tuple[tuple[str, Any], ...] | None, path: Path, offset: int) -> JsonChunk:
+    """The records of ``buf[:end]`` that ``keep`` selects (all without it).
+
+    They are the ones ``_parse_bytes`` of the whole chunk gives (the exact path).  msgspec takes
+    over where it is sure to give the same values: ``keep`` is probed without building the other
+    records, and with ``shape`` (field -> type, e.g. ``str``, ``list[float]``) only those fields
+    are decoded, straight into columns.  A chunk that does not fit (a record that is not an
+    object, a missing field, a value of another type, NaN literals ...) takes the exact path, so
+    its errors and values stay the same.  Two more cases do: bad UTF-8 (msgspec does not check the
+    fields it skips; orjson and the standard library reject it), and integers beyond 64 bits in
+    the selected records when orjson parses them alone (it makes them floats; the standard
+    library, which parses a whole chunk orjson rejects -- e.g. for a 1e400 in a record msgspec
+    skipped -- keeps them exact).
+    """
+    view = memoryview(buf)[:end]
+    data: bytes | memoryview = view
+    try:
+        sure = buf.isascii() or _valid_utf8(view)
+        values = None
+        if sure and keep is not None:
+            try:
+                values = keep.probe(view)
+            except (msgspec.MsgspecError, RecursionError):
+                sure = False  # not well-formed in the probe's sense
+        if values is not None:
+            mask = np.asarray(keep.select(values, path, offset), dtype=bool)  # type: ignore[union-attr]
+            if not mask.all():
+                raws = _RAW_RECORDS.decode(view)
+                data = b"[" + b",".join([raws[i] for i in np.flatnonzero(mask)]) + b"]"
+                del raws  # they point into buf, which the caller resizes
+            if shape is None and (data is view or not _may_hold_long_int(data)):
+                return JsonChunk(len(values), records=_parse_bytes(data))
+        if sure and shape is not None:
+            try:
+                cols, n = _typed_columns(data, shape)
+                return JsonChunk(len(values) if values is not None else n, columns=cols)
+            except (msgspec.MsgspecError, RecursionError):
+                pass
+        recs = _parse_bytes(view)  # JSONDecodeError: the caller reads on
+        if keep is None:
+            return JsonChunk(len(recs), records=recs)
+        mask = keep.select(column(recs, keep.field, path, offset), path, offset)
+        return JsonChunk(len(recs), records=[r for r, k in zip(recs, mask) if k])
+    finally:
+        del data
+        view.release()
+
+
+def _valid_utf8(data: memoryview) -> bool:
+    try:
+        codecs.utf_8_decode(data, "strict", True)
+    except UnicodeDecodeError:
+        return False
+    return True
 
 
 def iter_json_array(path: str | Path, chunk_bytes: int, progress: bool = True) -> Iterator[list[Any]]:
@@ -638,11 +781,29 @@ def iter_json_array(path: str | Path, chunk_bytes: int, progress: bool = True) -
     equals ``json.load`` of the whole file.  Raises ``IngestError`` for a missing, empty,
     truncated or invalid file (with the line of the problem).
     """
+    for chunk in iter_json_records(path, chunk_bytes, progress=progress):
+        yield chunk.records or []
+
+
+def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | None = None,
+                      shape: dict[str, Any] | None = None, progress: bool = True) -> Iterator[JsonChunk]:
+    """``iter_json_array`` that builds only the records ``keep`` selects (all without it) and, with
+    ``shape`` (field -> msgspec type), only those fields where every record has them in that type
+    (``_decode_chunk``).  The whole file is still checked to be valid JSON, with the same errors."""
     path = Path(path)
     try:
         f = open(path, "rb")
     except FileNotFoundError:
         raise IngestError(path, "-", "file not found") from None
+    typed = tuple(shape.items()) if shape is not None else None
+
+    def parse(buf: bytearray, end: int, offset: int) -> JsonChunk:
+        if keep is None and typed is None:
+            recs = _parse_prefix(buf, end)
+            return JsonChunk(len(recs), records=recs)
+        return _decode_chunk(buf, end, keep, typed, path, offset)
+
+    offset = 0  # records before the pending piece
     with f:
         size = os.fstat(f.fileno()).st_size
         if size == 0:
@@ -658,12 +819,12 @@ def iter_json_array(path: str | Path, chunk_bytes: int, progress: bool = True) -
             if not block:  # the rest: '[' records ']'
                 end = len(pending.rstrip(_WS))
                 try:
-                    recs = _parse_prefix(pending, end)
+                    piece = parse(pending, end, offset)
                 except json.JSONDecodeError as e:
                     raise IngestError(path, "-", f"invalid or truncated JSON near line "
                                                  f"{_line_at(path, base + e.pos)}: {e.msg}") from None
                 bar.close()
-                yield recs
+                yield piece
                 return
             j = len(pending)
             while (j := pending.rfind(b"}", 1, j)) >= 0 and not _BOUNDARY.match(pending, j):
@@ -673,15 +834,32 @@ def iter_json_array(path: str | Path, chunk_bytes: int, progress: bool = True) -
             m = _BOUNDARY.match(pending, j)
             saved, pending[j + 1] = pending[j + 1], ord("]")  # '[' records ']' in place
             try:
-                recs = _parse_prefix(pending, j + 2)
+                piece = parse(pending, j + 2, offset)
             except json.JSONDecodeError:
                 pending[j + 1] = saved
                 continue  # the cut was inside a string (or the data is bad): read on
-            yield recs
+            yield piece
+            offset += piece.n
+            del piece
             cut = m.end() - 1  # the next record's '{'
             base += cut - 1
             pending[: cut - 1] = b""
             pending[0] = ord("[")
+
+
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """Pause Python's cyclic garbage collector (restored after).  Parsing builds millions of lists
+    and dicts, none in a cycle (reference counting frees them); each burst of allocations would
+    start a collection that walks all of them: 29% of the old nuScenes reader's CPU time at
+    v1.0-trainval size (docs/speed-data-and-tests.md)."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def column(records: list[Any], field: str, path: str | Path, offset: int = 0) -> list[Any]:
