@@ -166,13 +166,22 @@ def test_probe_errors_are_the_exact_paths(tmp_path):
 
 def test_bad_utf8_in_a_skipped_record_is_not_accepted(tmp_path):
     """msgspec does not check UTF-8 in what it skips: such a chunk goes the exact path, which
-    rejects it as before (a ValueError from the standard library)."""
+    rejects it with an IngestError naming the file and the byte's offset and line (not a
+    UnicodeDecodeError traceback), in the last chunk, a middle chunk and a whole-file load."""
     p = tmp_path / "t.json"
-    p.write_bytes(b'[{"k": true}, {"k": false, "s": "\xff"}]')
-    with pytest.raises(ValueError):
+    body = b'[{"k": true},\n {"k": false, "s": "\xff"}]'
+    p.write_bytes(body)
+    bad = body.index(0xFF)
+    where = rf"{p.name}.*offset {bad} \(line 2\).*UTF-8"
+    with pytest.raises(common.IngestError, match=where):
         list(iter_json_records(p, 1 << 20, FLAG, progress=False))
-    with pytest.raises(ValueError):
+    with pytest.raises(common.IngestError, match=where):
         list(common.iter_json_array(p, 1 << 20, progress=False))
+    with pytest.raises(common.IngestError, match=where):
+        common.load_json(p)
+    p.write_bytes(body[:-1] + b',\n' + b',\n'.join([b'{"k": true}'] * 50) + b']')  # bad record in a middle chunk
+    with pytest.raises(common.IngestError, match=where):
+        list(common.iter_json_array(p, 64, progress=False))
 
 
 @pytest.mark.parametrize("body", [

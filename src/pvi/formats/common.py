@@ -605,6 +605,14 @@ def load_json(path: str | Path) -> Any:
     except json.JSONDecodeError as e:
         raise IngestError(path, "-", f"invalid or truncated JSON at line {e.lineno} column "
                                      f"{e.colno}: {e.msg}") from None
+    except UnicodeDecodeError as e:
+        raise _not_utf8(path, e.start) from None
+
+
+def _not_utf8(path: Path, offset: int) -> IngestError:
+    """The error for a byte at file ``offset`` that is not UTF-8 (JSON text is UTF-8: RFC 8259)."""
+    return IngestError(path, "-", f"not UTF-8 text: invalid byte at offset {offset} (line "
+                                  f"{_line_at(path, offset)}); JSON files must be UTF-8")
 
 
 _BOUNDARY = re.compile(rb"\}\s*,\s*\{")
@@ -823,6 +831,8 @@ def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | N
                 except json.JSONDecodeError as e:
                     raise IngestError(path, "-", f"invalid or truncated JSON near line "
                                                  f"{_line_at(path, base + e.pos)}: {e.msg}") from None
+                except UnicodeDecodeError as e:
+                    raise _not_utf8(path, base + e.start) from None
                 bar.close()
                 yield piece
                 return
@@ -838,6 +848,8 @@ def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | N
             except json.JSONDecodeError:
                 pending[j + 1] = saved
                 continue  # the cut was inside a string (or the data is bad): read on
+            except UnicodeDecodeError as e:  # a cut after a '}' never splits a multi-byte character
+                raise _not_utf8(path, base + e.start) from None
             yield piece
             offset += piece.n
             del piece
