@@ -4,11 +4,14 @@
 folder, applies the ``mini`` profile to its params.yaml (plus optional extra overrides), makes it a
 git repository and returns the environment the stages need (the copy's ``src`` first on
 PYTHONPATH, a SQLite MLflow store inside the copy).  ``repro`` runs ``dvc repro`` there.
-``tests/conftest.py`` runs this once per pytest session (fixture ``mini_run``);
+``tests/conftest.py`` runs this once per pytest session (fixture ``mini_run_session``; ``clone`` and
+``file_lock`` share the finished run between the pytest-xdist workers);
 ``tests/regression/make_baseline.py`` runs it for ``make baseline``.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import shutil
@@ -16,7 +19,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import yaml
 
@@ -58,12 +61,7 @@ def make_copy(work: Path, extra: dict[str, Any] | None = None, profile: str = "m
         if src.is_file():
             (work / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, work / rel)
-    env = {**ONE_THREAD, **os.environ}
-    env["PATH"] = f"{VENV_BIN}{os.pathsep}{env['PATH']}"
-    env["PYTHONPATH"] = str(work / "src")  # the copy's code, not the editable install's
-    env["MLFLOW_TRACKING_URI"] = f"sqlite:///{work / 'mlflow-test.db'}"
-    env["GIT_AUTHOR_NAME"] = env["GIT_COMMITTER_NAME"] = "test"
-    env["GIT_AUTHOR_EMAIL"] = env["GIT_COMMITTER_EMAIL"] = "test@example.invalid"
+    env = copy_env(work)
     if profile != "default":
         run([sys.executable, "-m", "pvi.profiles", profile, "--write", "params.yaml"], work, env)
     if extra or overrides:
@@ -77,6 +75,29 @@ def make_copy(work: Path, extra: dict[str, Any] | None = None, profile: str = "m
     run(["git", "add", "-A"], work, env)
     run(["git", "commit", "-qm", "mini"], work, env)
     return env
+
+
+def copy_env(work: Path) -> dict[str, str]:
+    """The environment for commands run in the copy at ``work``: its ``src`` first, its own SQLite
+    MLflow store, one thread per process, a git identity for the copy's commits."""
+    env = {**ONE_THREAD, **os.environ}
+    env["PATH"] = f"{VENV_BIN}{os.pathsep}{env['PATH']}"
+    env["PYTHONPATH"] = str(work / "src")  # the copy's code, not the editable install's
+    env["MLFLOW_TRACKING_URI"] = f"sqlite:///{work / 'mlflow-test.db'}"
+    env["GIT_AUTHOR_NAME"] = env["GIT_COMMITTER_NAME"] = "test"
+    env["GIT_AUTHOR_EMAIL"] = env["GIT_COMMITTER_EMAIL"] = "test@example.invalid"
+    return env
+
+
+def clone(src: Path, dst: Path) -> dict[str, str]:
+    """A private copy at ``dst`` of the finished copy at ``src`` (every file copied, symlinks kept as
+    links: a few MB for the mini run), and the environment for commands run there.  Paths inside a
+    DVC + git repository are relative, so ``dst`` is the same repository: the same ``dvc.lock``, DVC
+    cache, git history and MLflow store (``copy_env`` points at ``dst``'s); DVC rehashes the files
+    once (new paths).  The tests that change their copy (a forced rerun, a temporarily edited
+    params.yaml) can then not disturb those of another worker."""
+    shutil.copytree(src, dst, symlinks=True)
+    return copy_env(dst)
 
 
 class ForkServer:
@@ -125,6 +146,30 @@ def start_forkserver(work: Path, env: dict[str, str], timeout_s: float = 300.0,
     routed = {**env, "PATH": f"{shim.parent}{os.pathsep}{env['PATH']}", forkserver.ENV_SOCKET: str(sock),
               "PVI_FORKSERVER_PYTHONPATH": env.get("PYTHONPATH", "")}
     return ForkServer(proc, routed)
+
+
+@contextlib.contextmanager
+def file_lock(path: Path) -> Iterator[None]:
+    """An exclusive lock on the file ``path`` (created if missing) across processes, e.g. the
+    pytest-xdist workers of one session: waits until the holder releases it or exits."""
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def schedule(items: list, uses_mini_run, first: tuple[str, ...], long: tuple[str, ...]) -> list:
+    """The suite's order (``tests/conftest.py``): the mini-run items (``uses_mini_run``) whose
+    ``originalname`` is in ``first`` -- or, when none is, the first mini-run item -- then every item
+    that does not use the mini run, then the other mini-run items, those named in ``long`` first
+    (in that order), the rest in their order."""
+    mini = [item for item in items if uses_mini_run(item)]
+    head = [item for item in mini if item.originalname in first] or mini[:1]
+    rank = {name: i for i, name in enumerate(long)}
+    rest = sorted((item for item in mini if item not in head), key=lambda item: rank.get(item.originalname, len(rank)))
+    return head + [item for item in items if not uses_mini_run(item)] + rest
 
 
 def forkserver_dir(work: Path) -> Path:

@@ -39,30 +39,47 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+class Server:
+    """A started ``mlflow server``; ``url()`` waits until it answers ``/health``."""
+
+    def __init__(self, proc: subprocess.Popen, port: int, log_path: Path) -> None:
+        self.proc, self.log_path = proc, log_path
+        self.base = f"http://127.0.0.1:{port}"
+
+    def url(self) -> str:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            try:
+                with urllib.request.urlopen(f"{self.base}/health", timeout=2) as r:
+                    if r.status == 200:
+                        return self.base
+            except OSError:
+                pass
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"mlflow server did not answer on {self.base}:\n{self.log_path.read_text()[-3000:]}")
+            time.sleep(0.5)
+
+
 @pytest.fixture
 def mlflow_server(tmp_path):
+    """The server, started (not yet waited for: the test first gets the mini run, so that the
+    server comes up while the mini run may still be running on another worker).  Its job runner
+    (``MLFLOW_SERVER_ENABLE_JOB_EXECUTION``, huey consumers for MLflow's GenAI jobs) is switched
+    off: nothing here submits a job, and it doubled the server's start (bench/mlflow_server_start.py:
+    33.8 against 18.9 CPU-s, 11 against 2 processes); the tracking and artifact endpoints the
+    pipeline uses are the same."""
     port = free_port()
-    log = open(tmp_path / "server.log", "w")
+    log_path = tmp_path / "server.log"
+    log = open(log_path, "w")
     proc = subprocess.Popen(
         [str(VENV_BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
          "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
          "--artifacts-destination", str(tmp_path / "server-artifacts")],
         stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+        env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
     )
-    url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            try:
-                with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"mlflow server did not answer on {url}:\n{(tmp_path / 'server.log').read_text()[-3000:]}")
-            time.sleep(0.5)
-        yield url
+        yield Server(proc, port, log_path)
     finally:
         os.killpg(proc.pid, signal.SIGTERM)  # the server and its workers (own process group)
         try:
@@ -72,9 +89,12 @@ def mlflow_server(tmp_path):
         log.close()
 
 
-def test_pipeline_over_http_and_report_reads_it_back(mini_run_session, mlflow_server, tmp_path, monkeypatch):
+@pytest.mark.mini_run  # gets mini_run_session after the server started (tests/conftest.py)
+def test_pipeline_over_http_and_report_reads_it_back(mlflow_server, request, tmp_path, monkeypatch):
+    mini_run_session = request.getfixturevalue("mini_run_session")
     work = mini_run_session.work
-    env = {**mini_run_session.env, "MLFLOW_TRACKING_URI": mlflow_server}
+    server_url = mlflow_server.url()
+    env = {**mini_run_session.env, "MLFLOW_TRACKING_URI": server_url}
     params = yaml.safe_load((work / "params.yaml").read_text())
     datasets, runs = list(params["datasets"]), [r for r in params["runs"] if r in HTTP_RUNS]
     assert len(runs) == len(HTTP_RUNS), f"params runs lack some of {HTTP_RUNS}"
@@ -95,7 +115,7 @@ def test_pipeline_over_http_and_report_reads_it_back(mini_run_session, mlflow_se
     from pvi.report.results import aggregate_seeds, collect_results
     from pvi.train.evaluation import ROUND_DIGITS
 
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_server)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", server_url)
     monkeypatch.chdir(work)
     per_seed = collect_results(metrics_dir, runs)  # one row per seed's MLflow evaluate run and metric
     table = aggregate_seeds(per_seed)
@@ -120,7 +140,7 @@ def test_pipeline_over_http_and_report_reads_it_back(mini_run_session, mlflow_se
     # the runs are on the server (not in a local store) with the names and tags the UI filters on
     import mlflow
 
-    client = mlflow.MlflowClient(tracking_uri=mlflow_server)
+    client = mlflow.MlflowClient(tracking_uri=server_url)
     exp = client.get_experiment_by_name("pvi")
     found = client.search_runs([exp.experiment_id], "tags.stage = 'evaluate' and tags.experiment = 'in_domain'")
     assert len(found) == n_seed_runs  # one evaluate run per seed
