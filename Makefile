@@ -26,8 +26,8 @@ else
 endif
 	dvc checkout --relink -q
 
-# pytest-xdist, one worker per core (TEST_WORKERS=1: serial); the tests sharing the mini `dvc repro`
-# run as one group on one worker while the others run the rest (tests/conftest.py, docs/test-speed.md).
+# pytest-xdist, one worker per core (TEST_WORKERS=1: serial); one worker runs the mini `dvc repro` while the
+# others run the rest, then every worker runs mini-run tests on its own copy of it (tests/conftest.py, docs/test-speed.md).
 TEST_WORKERS ?= auto
 test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup tests
