@@ -1,12 +1,12 @@
 """Session fixtures shared by the integration and regression tests, and the suite's scheduling.
 
-``make test`` runs the suite on pytest-xdist workers (``-n auto --dist loadgroup``; no test has an
-xdist group, so every test is its own work unit, handed out in collection order, at most two
-ahead per worker).  ``pytest_collection_modifyitems`` below puts one test that uses the mini run
-(fixture ``mini_run_session``) first, so the first worker starts the one mini ``dvc repro`` at
-once, then the tests that do not need it, then the other mini-run tests: by the time a worker
-reaches those, the run is (nearly) done, and every worker runs them on its own copy of it
-(``mini_run_session``).  Each process -- a worker, the mini run's stage commands -- uses one torch
+``make test`` runs the suite on pytest-xdist workers (``-n auto --dist loadgroup``: a work unit is
+an xdist group or one test, handed out the largest first, then in collection order, at most two
+ahead per worker).  ``pytest_collection_modifyitems`` below makes two long mini-run tests
+(``BUILDER_TESTS``) the one group, so its worker starts the one mini ``dvc repro`` at once and
+runs them right after it; then come the tests that do not need the mini run, then the other
+mini-run tests: by the time a worker reaches those, the run is (nearly) done, and every worker
+runs them on its own copy of it (``mini_run_session``).  Each process -- a worker, the mini run's stage commands -- uses one torch
 / OpenMP thread (``mini_run.ONE_THREAD``): with one worker per core, more threads only compete for
 the same cores.  See docs/test-speed.md.
 """
