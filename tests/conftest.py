@@ -6,9 +6,9 @@ ahead per worker).  ``pytest_collection_modifyitems`` below makes two long mini-
 (``BUILDER_TESTS``) the one group, so its worker starts the one mini ``dvc repro`` at once and
 runs them right after it; then come the tests that do not need the mini run, then the other
 mini-run tests: by the time a worker reaches those, the run is (nearly) done, and every worker
-runs them on its own copy of it (``mini_run_session``).  Each process -- a worker, the mini run's stage commands -- uses one torch
-/ OpenMP thread (``mini_run.ONE_THREAD``): with one worker per core, more threads only compete for
-the same cores.  See docs/test-speed.md.
+runs them on its own copy of it (``mini_run_session``).  Each process -- a worker, the mini run's
+stage commands -- uses one torch / OpenMP thread (``mini_run.ONE_THREAD``): with one worker per
+core, more threads only compete for the same cores.  See docs/test-speed.md.
 """
 from __future__ import annotations
 
