@@ -806,10 +806,15 @@ def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | N
     typed = tuple(shape.items()) if shape is not None else None
 
     def parse(buf: bytearray, end: int, offset: int) -> JsonChunk:
-        if keep is None and typed is None:
-            recs = _parse_prefix(buf, end)
-            return JsonChunk(len(recs), records=recs)
-        return _decode_chunk(buf, end, keep, typed, path, offset)
+        """``buf[:end]`` (``buf[0]`` at file offset ``base``) as a chunk; bytes that are not UTF-8
+        are an ``IngestError`` (a cut after a '}' never splits a multi-byte character)."""
+        try:
+            if keep is None and typed is None:
+                recs = _parse_prefix(buf, end)
+                return JsonChunk(len(recs), records=recs)
+            return _decode_chunk(buf, end, keep, typed, path, offset)
+        except UnicodeDecodeError as e:
+            raise _not_utf8(path, base + e.start) from None
 
     offset = 0  # records before the pending piece
     with f:
@@ -831,8 +836,6 @@ def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | N
                 except json.JSONDecodeError as e:
                     raise IngestError(path, "-", f"invalid or truncated JSON near line "
                                                  f"{_line_at(path, base + e.pos)}: {e.msg}") from None
-                except UnicodeDecodeError as e:
-                    raise _not_utf8(path, base + e.start) from None
                 bar.close()
                 yield piece
                 return
@@ -848,8 +851,6 @@ def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | N
             except json.JSONDecodeError:
                 pending[j + 1] = saved
                 continue  # the cut was inside a string (or the data is bad): read on
-            except UnicodeDecodeError as e:  # a cut after a '}' never splits a multi-byte character
-                raise _not_utf8(path, base + e.start) from None
             yield piece
             offset += piece.n
             del piece
