@@ -66,3 +66,42 @@ def test_kde_chunking_does_not_change_a_bit():
     # a lone cell (padded to a chunk of two), and an odd number of cells (a last chunk of one)
     assert np.array_equal(kde_log_density(samples[:, :1, :1], gt[:1, :1], log_pdf_min=-20.0), whole[:1, :1])
     assert np.array_equal(kde_log_density(samples[:, :1], gt[:1], log_pdf_min=-20.0, chunk_elements=80), whole[:1])
+
+
+def test_kde_chunking_does_not_change_a_bit_over_several_sample_blocks():
+    """More samples than one block (kde.ROW_BLOCK) on both paths (float64 below
+    FLOAT32_FROM_SAMPLES, float32 from it): the blocks of cells change, each cell's value does not."""
+    from pvi.metrics import kde
+
+    rng = np.random.default_rng(4)
+    for n in (2 * kde.ROW_BLOCK + 7, kde.FLOAT32_FROM_SAMPLES + 45):
+        samples = rng.normal(size=(n, 7, 5, 2)) * rng.uniform(0.1, 2.0, size=(1, 7, 5, 2))
+        gt = rng.normal(size=(7, 5, 2))
+        whole = kde_log_density(samples, gt, log_pdf_min=-20.0)
+        for chunk in (1, 3 * kde.ROW_BLOCK, 10_000):  # 2 cells, 3 cells, every cell in one block
+            assert np.array_equal(kde_log_density(samples, gt, log_pdf_min=-20.0, chunk_elements=chunk), whole)
+        ref = np.array([[max(gaussian_kde(samples[:, a, t].T).logpdf(gt[a, t])[0], -20.0) for t in range(5)]
+                        for a in range(7)])
+        np.testing.assert_allclose(whole, ref, atol=1e-5)
+
+
+def test_kde_float32_terms_below_the_smallest_normal_float_are_recomputed_exactly():
+    """A narrow kernel (samples spread 1e-21 m) and the ground truth so far out that the largest
+    kernel term is exp(-95), below the smallest normal float32 (exp(-87.3), where float32 keeps few
+    bits or none), yet the log-density is far above the clip (the tiny kernel's normaliser is
+    ~e^91). It must still be scipy's."""
+    from pvi.metrics import kde
+
+    rng = np.random.default_rng(11)
+    n = kde.FLOAT32_FROM_SAMPLES + 44
+    samples = rng.normal(size=(n, 1, 2, 2)) * 1e-21
+    gt = np.empty((1, 2, 2))
+    for t, (axis, q_min) in enumerate(((0, 95.0), (1, 100.0))):
+        cell = samples[:, 0, t]
+        kernel_var = np.cov(cell.T)[axis, axis] * n ** (-1 / 3)  # Scott's factor squared
+        gt[0, t] = cell.mean(axis=0)
+        gt[0, t, axis] = cell[:, axis].max() + np.sqrt(2 * q_min * kernel_var)  # nearest term ~exp(-q_min)
+    ours = kde_log_density(samples, gt, log_pdf_min=-20.0)
+    ref = np.array([gaussian_kde(samples[:, 0, t].T).logpdf(gt[0, t])[0] for t in range(2)])
+    assert (ref > -15).all()  # above the clip
+    np.testing.assert_allclose(ours[0], ref, atol=1e-6)
