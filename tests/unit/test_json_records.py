@@ -209,13 +209,35 @@ def test_typed_columns_equal_the_exact_columns(tmp_path, body):
         assert got["v"] == want
 
 
-def test_may_hold_long_int_known_answers():
-    f = common._may_hold_long_int
-    assert f(b'[1, 123456789012345678901]') and f(b'{"a": -123456789012345678901}')
-    assert f(b'{"a":\n  12345678901234567890}')
-    assert not f(b'[1234567890123456789]')  # 19 digits: 64-bit
-    assert not f(b'["bbe7f64230726400046902070a256ad5"]')  # a hex token's digit run
-    assert not f(b'[1.123456789012345678901]')
+JSON_CASES = [
+    b"[18446744073709551621, -9223372036854775809, 18446744073709551615, -0, -0.0, 1E5]",
+    b"[1e400, -1e400, 0.1e-400, 1.7976931348623157e308]",  # beyond the float range: inf
+    b'[NaN, Infinity, -Infinity]',
+    b'{"a": 1, "a": 2, "b": "\\ud800", "c": "\\u00e9\\n", "d": 123456789012345678901234567890.5}',
+    b"\xef\xbb\xbf[1]",  # a UTF-8 byte order mark
+]
+
+
+@pytest.mark.parametrize("text", JSON_CASES)
+def test_parse_json_reads_what_the_standard_library_reads(text):
+    """Integers of any size stay exact (orjson, the parser before, made 2**64 + 5 a float)."""
+    got, want = common._parse_json(text), json.loads(text)
+    assert repr(got) == repr(want)  # repr: 1 == 1.0, nan != nan and -0.0 == 0.0 would hide a change
+    assert repr(common._parse_json(memoryview(text))) == repr(want)
+
+
+def test_long_int_in_every_record_path_stays_exact(tmp_path):
+    """A 20-digit integer read through each path: load_json, iter_json_records without a filter,
+    with a filter keeping every record of the chunk, and with one dropping some."""
+    big = 2**64 + 5
+    p = tmp_path / "t.json"
+    _write(p, f'[{{"k": true, "v": {big}}}, {{"k": true, "v": -{big}}}, {{"k": false, "v": 1}}]')
+    assert [r["v"] for r in common.load_json(p)] == [big, -big, 1]
+    every = [r["v"] for c in iter_json_records(p, 1 << 20, progress=False) for r in c.records]
+    assert every == [big, -big, 1] and all(type(v) is int for v in every)
+    keep_all = RecordFilter("k", bool, lambda flags, path, offset: [True] * len(flags))
+    assert [r["v"] for c in iter_json_records(p, 1 << 20, keep_all, progress=False) for r in c.records] == [big, -big, 1]
+    assert [r["v"] for c in iter_json_records(p, 1 << 20, FLAG, progress=False) for r in c.records] == [big, -big]
 
 
 def test_gc_paused_restores_the_collector():

@@ -47,7 +47,6 @@ from typing import Any, ClassVar
 
 import msgspec
 import numpy as np
-import orjson
 import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -562,20 +561,18 @@ def files_exist(root: str | Path, rel_paths: Iterable[str]) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # JSON
 # ----------------------------------------------------------------------------------------------
-# an integer literal of 20 or more digits (not part of a float): beyond 64 bits, where orjson
-# returns a float silently (2**64 + 5 -> 1.8446744073709552e19); the standard library keeps it exact
-_LONG_INT = re.compile(rb"(?<![\d.eE+-])-?\d{20,}(?![\d.eE])")
-
-
-def _loads(blob: bytes | bytearray) -> Any:
-    """orjson; the standard library for NaN/Infinity literals (which orjson rejects) and for
-    integers beyond 64 bits (which orjson turns into floats)."""
-    if _LONG_INT.search(blob):
-        return json.loads(bytes(blob))
+def _parse_json(data: bytes | bytearray | memoryview) -> Any:
+    """JSON text -> Python objects, as ``json.loads`` reads it: msgspec, which gives the same
+    values (integers of any size exact, like the standard library; orjson makes integers beyond
+    64 bits floats: 2**64 + 5 -> 1.8446744073709552e19), and the standard library for what
+    msgspec rejects: NaN / Infinity literals, numbers beyond the float range (1e400 -> inf),
+    lone surrogates, and invalid text (whose ``JSONDecodeError`` / ``UnicodeDecodeError`` the
+    callers report or, for a chunk cut inside a string, read on: msgspec's own UnicodeDecodeError
+    gives the byte's offset within its string, the standard library's within the text)."""
     try:
-        return orjson.loads(blob)
-    except orjson.JSONDecodeError:
-        return json.loads(bytes(blob))
+        return msgspec.json.decode(data)
+    except (msgspec.MsgspecError, RecursionError, UnicodeDecodeError):
+        return json.loads(bytes(data))
 
 
 def _line_at(path: Path, offset: int) -> int:
@@ -601,7 +598,7 @@ def load_json(path: str | Path) -> Any:
     except IsADirectoryError:
         raise IngestError(path, "-", "is a folder, expected a JSON file") from None
     try:
-        return _loads(data)
+        return _parse_json(data)
     except json.JSONDecodeError as e:
         raise IngestError(path, "-", f"invalid or truncated JSON at line {e.lineno} column "
                                      f"{e.colno}: {e.msg}") from None
@@ -637,17 +634,9 @@ def _parse_prefix(buf: bytearray, end: int) -> Any:
     """Parse ``buf[:end]`` without copying (a memoryview)."""
     view = memoryview(buf)[:end]
     try:
-        return _parse_bytes(view)
+        return _parse_json(view)
     finally:
         view.release()
-
-
-def _parse_bytes(data: bytes | memoryview) -> Any:
-    """orjson; the standard library for NaN / Infinity literals (what every chunk parse does)."""
-    try:
-        return orjson.loads(data)
-    except orjson.JSONDecodeError:
-        return json.loads(bytes(data))  # NaN / Infinity literals
 
 
 @dataclass(frozen=True)
@@ -679,19 +668,6 @@ def _decoder(field: str, kind: type) -> msgspec.json.Decoder:
 
 
 _RAW_RECORDS = msgspec.json.Decoder(list[msgspec.Raw])
-
-
-# ``_may_hold_long_int``: digits -> '0', the bytes that can stand before the digits of a JSON integer
-# (':', ',', '[', whitespace, '-') -> ',', anything else -> 'x'
-_NUMBER_SHAPE = bytes(ord("0") if chr(c).isdigit() else ord(",") if chr(c) in ":,[ \t\r\n-" else ord("x")
-                      for c in range(256))
-_LONG_INT_SHAPE = b"," + b"0" * 20
-
-
-def _may_hold_long_int(data: bytes) -> bool:
-    """Whether JSON text may hold an integer literal of 20 or more digits (``_LONG_INT``), in one
-    C-speed pass (that regex scans digit-rich tables at ~10 MB/s); false positives are harmless."""
-    return _LONG_INT_SHAPE in data.translate(_NUMBER_SHAPE)
 
 
 @dataclass
@@ -727,16 +703,13 @@ def _decode_chunk(buf: bytearray, end: int, keep: RecordFilter | None,
                   shape: tuple[tuple[str, Any], ...] | None, path: Path, offset: int) -> JsonChunk:
     """The records of ``buf[:end]`` that ``keep`` selects (all without it).
 
-    They are the ones ``_parse_bytes`` of the whole chunk gives (the exact path).  msgspec takes
+    They are the ones ``_parse_json`` of the whole chunk gives (the exact path).  msgspec takes
     over where it is sure to give the same values: ``keep`` is probed without building the other
     records, and with ``shape`` (field -> type, e.g. ``str``, ``list[float]``) only those fields
     are decoded, straight into columns.  A chunk that does not fit (a record that is not an
     object, a missing field, a value of another type, NaN literals ...) takes the exact path, so
-    its errors and values stay the same.  Two more cases do: bad UTF-8 (msgspec does not check the
-    fields it skips; orjson and the standard library reject it), and integers beyond 64 bits in
-    the selected records when orjson parses them alone (it makes them floats; the standard
-    library, which parses a whole chunk orjson rejects -- e.g. for a 1e400 in a record msgspec
-    skipped -- keeps them exact).
+    its errors and values stay the same.  So does a chunk with bad UTF-8 (msgspec does not check
+    the fields it skips; the exact path rejects it).
     """
     view = memoryview(buf)[:end]
     data: bytes | memoryview = view
@@ -754,15 +727,15 @@ def _decode_chunk(buf: bytearray, end: int, keep: RecordFilter | None,
                 raws = _RAW_RECORDS.decode(view)
                 data = b"[" + b",".join([raws[i] for i in np.flatnonzero(mask)]) + b"]"
                 del raws  # they point into buf, which the caller resizes
-            if shape is None and (data is view or not _may_hold_long_int(data)):
-                return JsonChunk(len(values), records=_parse_bytes(data))
+            if shape is None:
+                return JsonChunk(len(values), records=_parse_json(data))
         if sure and shape is not None:
             try:
                 cols, n = _typed_columns(data, shape)
                 return JsonChunk(len(values) if values is not None else n, columns=cols)
             except (msgspec.MsgspecError, RecursionError):
                 pass
-        recs = _parse_bytes(view)  # JSONDecodeError: the caller reads on
+        recs = _parse_json(view)  # JSONDecodeError: the caller reads on
         if keep is None:
             return JsonChunk(len(recs), records=recs)
         mask = keep.select(column(recs, keep.field, path, offset), path, offset)
