@@ -23,6 +23,7 @@ from pvi.data import schema
 from pvi.data.splits import make_splits, split_ethucy
 from pvi.data.tracks import read_interim
 from pvi.formats import build_reader
+from pvi.formats.common import IngestError
 from pvi.formats.europvi import EuroPVIReader
 from pvi.formats.ingest import main as ingest_main
 from pvi.formats.ingest import reader_options
@@ -524,6 +525,20 @@ def test_nuscenes_boolean_translation_is_not_a_number(nu):
     assert list(zip(q["file"], q["field"], q["record"])) == [(str(path), "translation", recs[7]["token"])]
     assert "non-finite position: malformed" in q["reason"].iloc[0]
     assert counts(t) == counts(clean) and len(t.agents) == len(clean.agents) - 1
+
+
+@pytest.mark.parametrize("big", [2**63, 2**64 - 1, 2**64 + 5, -(2**63) - 1])
+def test_nuscenes_timestamp_beyond_64_bits_names_the_file_and_the_integer(nu, big):
+    """2**63 .. 2**64-1 were wrapped to negative int64 timestamps (NumPy reads them as uint64);
+    beyond, a TypeError traceback (or, parsed by orjson, "expected an integer, got 1.8e19")."""
+    w, clean = nu
+    path = w.root / "v1.0-trainval" / "sample.json"
+    recs = json.loads(path.read_text())
+    recs[3]["timestamp"] = big
+    path.write_text(json.dumps(recs))
+    with pytest.raises(IngestError, match=rf"sample.json: field 'timestamp': record 3: integer {big} is outside "
+                                          r"the 64-bit range"):
+        read("nuscenes", w.root)
 
 
 # ---- splits --------------------------------------------------------------------------------------

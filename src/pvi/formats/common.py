@@ -862,17 +862,24 @@ def column(records: list[Any], field: str, path: str | Path, offset: int = 0) ->
         raise
 
 
+_INT64 = np.iinfo(np.int64)
+
+
 def int_column(values: list[Any], field: str, path: str | Path) -> np.ndarray:
-    """Integers (e.g. timestamps) as int64; anything else raises ``IngestError``."""
+    """Integers (e.g. timestamps) as int64; anything else, or an integer outside int64 (which
+    NumPy would hold as uint64 and wrap, or as objects), raises ``IngestError``."""
     try:
         arr = np.asarray(values)
-        if len(arr) and arr.dtype.kind not in "iu":
+        if len(arr) and (arr.dtype.kind not in "iu" or (arr.dtype.kind == "u" and arr.max() > _INT64.max)):
             raise TypeError
         return arr.astype(np.int64)
     except (TypeError, ValueError, OverflowError):
         for i, v in enumerate(values):
             if isinstance(v, bool) or not isinstance(v, int):
                 raise IngestError(path, field, f"record {i}: expected an integer, got {v!r}") from None
+            if not _INT64.min <= v <= _INT64.max:
+                raise IngestError(path, field, f"record {i}: integer {v} is outside the 64-bit range "
+                                               f"[{_INT64.min}, {_INT64.max}]") from None
         raise
 
 
