@@ -530,6 +530,8 @@ models:
     disc_h_dim: 64             # discriminator LSTM (encoder_h_dim_d), d_type local
     best_k: 20                 # variety loss: best of k samples
     l2_weight: 1.0             # variety loss weight (l2_loss_weight)
+    variety_step_s: 0.4        # variety loss on displacements over this step: the release's ETH/UCY frame step, so its
+                               #   weight against the adversarial term is the release's at any frame rate; null: the data's dt
     d_steps: 2                 # discriminator updates per generator update
     d_lr: 1.0e-3               # discriminator Adam lr
     g_clip_norm: 1.5           # generator gradient L2 clip (the run's train.grad_clip_norm must stay null)

@@ -139,8 +139,8 @@ def check_row_order_invariance(method: str, cfg: dict) -> None:
 
 def check_overfits(method: str, cfg: dict, steps: int) -> None:
     """The variety (best-of-k) loss drops by at least half on 8 windows; the total drops too (by
-    less: at 10 Hz the released displacement variety is small next to the adversarial BCE ~0.7,
-    which does not fall while the discriminator trains, so the total no longer halves)."""
+    less: the adversarial BCE ~0.7 does not fall while the discriminator trains, so the total need
+    not halve)."""
     w = straight_windows(n_windows=8, agents_per_window=3, pred_len=12, seed=1)
     b = batch_of(w)
     torch.manual_seed(0)
@@ -241,15 +241,19 @@ def test_fit_through_the_hook_resumes(tmp_path):
     check_loop_resume("social_gan", TINY, tmp_path)
 
 
-@pytest.mark.parametrize("dt, expected", [(0.5, 1.125), (0.1, 0.045)])
-def test_variety_loss_is_the_per_window_best_of_k_on_displacements(dt, expected):
+@pytest.mark.parametrize("dt, step_s, expected", [
+    (0.5, None, 1.125), (0.1, None, 0.045),  # over the data's own step: 4.5 dt^2
+    (0.5, 0.4, 0.72), (0.1, 0.4, 0.72),  # over the release's 0.4 s step (the default): 4.5 x 0.16, any dt
+])
+def test_variety_loss_is_the_per_window_best_of_k_on_displacements(dt, step_s, expected):
     """Hand-computed: per window, the minimum over k of the summed squared DISPLACEMENT errors
     (released ``l2_loss`` on ``pred_traj_gt_rel``: metres per step, not m/s) of its targets, divided
-    by their number of future steps, summed over windows; the ego does not count.  The second decode
-    (with gradient) gets the noise of each window's best sample and the last."""
+    by their number of future steps, summed over windows; the ego does not count.  The displacement
+    is over ``variety_step_s`` (the release's 0.4 s frame step) or, null, the data's dt.  The second
+    decode (with gradient) gets the noise of each window's best sample and the last."""
     w = straight_windows(n_windows=2, agents_per_window=2, pred_len=3, dt=dt, seed=2)  # rows: e p b | e p b
     b = batch_of(w)
-    model = build_model("social_gan", {**TINY, "best_k": 3}, pp=True, pv=True)
+    model = build_model("social_gan", {**TINY, "best_k": 3, "variety_step_s": step_s}, pp=True, pv=True)
     true_v = torch.as_tensor(np.diff(np.concatenate([w.hist[:, -1:], w.fut], 1), axis=1) / w.dt)  # (A, 3, 2)
     e = torch.tensor([[9.0, 1.0, 2.0, 9.0, 0.5, 0.5],  # (k, A) VELOCITY error (m/s) added to every step and coordinate
                       [9.0, 0.0, 3.0, 9.0, 1.0, 1.0],
@@ -268,15 +272,18 @@ def test_variety_loss_is_the_per_window_best_of_k_on_displacements(dt, expected)
 
     model.decode = decode
     terms = model.loss(b)
-    # displacement error = e * dt on 3 steps x 2 coordinates: a target adds 6 e^2 dt^2
-    # window 0 (targets 1, 2): 6 dt^2 (1 + 4) = 30 dt^2, 54 dt^2, 24 dt^2 -> 24 dt^2 (sample 2)
-    # window 1 (targets 4, 5): 6 dt^2 (0.25 + 0.25) = 3 dt^2, 12 dt^2, 24 dt^2 -> 3 dt^2 (sample 0)
-    # variety = 24 dt^2 / 6 + 3 dt^2 / 6 = 4.5 dt^2: 1.125 at 2 Hz, 0.045 at 10 Hz
+    # displacement error = e * s on 3 steps x 2 coordinates (s = step_s or dt): a target adds 6 e^2 s^2
+    # window 0 (targets 1, 2): 6 s^2 (1 + 4) = 30 s^2, 54 s^2, 24 s^2 -> 24 s^2 (sample 2)
+    # window 1 (targets 4, 5): 6 s^2 (0.25 + 0.25) = 3 s^2, 12 s^2, 24 s^2 -> 3 s^2 (sample 0)
+    # variety = 24 s^2 / 6 + 3 s^2 / 6 = 4.5 s^2: 1.125 at s = 0.5, 0.045 at 0.1, 0.72 at 0.4
     assert terms["variety"].item() == pytest.approx(expected, rel=1e-5)
     assert noises[1].tolist() == [[2, 2, 2, 0, 0, 0], [2] * 6]  # [best of the agent's window, last]
 
 
 def test_config_and_train_errors():
+    for bad in (0.0, -0.4):
+        with pytest.raises(ValueError, match="variety_step_s must be a positive number of seconds or null"):
+            build_model("social_gan", {**TINY, "variety_step_s": bad}, pp=True, pv=False)
     with pytest.raises(ValueError, match="noise_mix_type 'ped' unknown"):
         build_model("social_gan", {"noise_mix_type": "ped"}, True, True)
     with pytest.raises(ValueError, match="must exceed noise_dim"):

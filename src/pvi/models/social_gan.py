@@ -25,16 +25,18 @@ Training (``training_step``, called by the training loop per batch; see ``pvi.tr
 ``d_steps`` = 2 discriminator updates (BCE with real labels ~ U(0.7, 1.2), fake labels 0), then one
 generator update on adversarial BCE (labels ~ U(0.7, 1.2)) + ``l2_weight`` x variety loss, with
 the generator's gradient clipped to L2 norm 1.5.  The variety loss is the released best-of-k
-(k = 20) on per-step DISPLACEMENTS (the release's ``l2_loss(pred_traj_fake_rel, pred_traj_gt_rel)``,
-metres per step): per window, the minimum over k samples of the summed squared displacement errors
-of its target agents divided by their number of future steps, summed over the windows of the
-batch.  The generator objective, in one formula::
+(k = 20) on DISPLACEMENTS (the release's ``l2_loss(pred_traj_fake_rel, pred_traj_gt_rel)``, metres
+per frame step of its ETH/UCY data, 0.4 s): per window, the minimum over k samples of the summed
+squared displacement errors of its target agents divided by their number of future steps, summed
+over the windows of the batch.  The displacements are taken over ``variety_step_s`` = 0.4 s, the
+release's frame step, whatever the data's (see the departures).  The generator objective, in one
+formula::
 
-    L_G = BCE(D(x, y_hat), u) + l2_weight * sum_w min_k (sum_{i in w, t} |dt (v_hat^k_it - v_it)|^2) / (T_w)
+    L_G = BCE(D(x, y_hat), u) + l2_weight * sum_w min_k (sum_{i in w, t} |s (v_hat^k_it - v_it)|^2) / (T_w)
 
-(u ~ U(0.7, 1.2) smoothed real labels; v the per-step velocities, so dt v is the displacement;
-T_w the number of (target, future step) pairs of window w); the discriminator minimises
-BCE(D(x, y), u) + BCE(D(x, y_hat), 0).
+(u ~ U(0.7, 1.2) smoothed real labels; v the per-step velocities, so s v is the displacement over
+s = ``variety_step_s`` (0.4 s; ``null``: the data's own step dt); T_w the number of (target,
+future step) pairs of window w); the discriminator minimises BCE(D(x, y), u) + BCE(D(x, y_hat), 0).
 Adam for both, generator lr = ``train.lr`` (released 1e-3), discriminator lr ``d_lr`` (1e-3).
 ``loss(batch)`` returns the generator objective (``loss``, ``variety``, ``g_adv``) without
 stepping; ``training_step`` adds ``d_loss`` (the last discriminator step's BCE).
@@ -42,9 +44,16 @@ stepping; ``training_step`` adds ``d_loss`` (the last discriminator step's BCE).
 Departures from the released code (agrimgupta92/sgan), all deliberate:
 
 * inputs are the protocol's velocity features (m/s) instead of raw displacements (the
-  discriminator reads velocities too): the same model sizes then suit 10 Hz and 2 Hz data.  The
-  variety loss is on displacements as released (it was on velocities before issue 9, which
-  weighted it 1 / dt^2 = 100x (10 Hz) / 4x (2 Hz) more against the adversarial term);
+  discriminator reads velocities too): the same model sizes then suit 10 Hz and 2 Hz data;
+* the variety loss is on displacements over the release's 0.4 s frame step, not over the data's
+  step: a displacement error over dt is dt x the velocity error, so over the data's own step the
+  variety term's weight against the adversarial BCE would scale with dt^2: 1/16 of the release's
+  balance at 10 Hz (Euro-PVI), 0.64 at 2 Hz (nuScenes), exactly it on ETH/UCY (0.4 s).  Measured
+  (Euro-PVI default data, ``sgan_pp``, seed 0, 300 steps, val Best-of-20 FDE@3s on 256 windows,
+  2026-12-18): over the data's 0.1 s step 3.39 m (4.69 / 3.89 / 3.63 / 3.81 / 3.44 / 3.39 at steps
+  50..300), worse than constant velocity (1.19); over 0.4 s 1.06 m (3.42 / 3.32 / 2.42 / 1.83 /
+  1.32 / 1.06), still falling.  ``variety_step_s: null`` gives the data's step (before issue 9 the
+  loss was on velocities, i.e. s = 1 s: 100x / 4x the data-step weight at 10 / 2 Hz);
   missing observed steps leave the encoder state unchanged (``layers.MaskedEncoder``, which also
   puts a ReLU after the input embedding; the release has none) where the release has no gaps;
 * the discriminator's last layer has no ReLU (the release's ``make_mlp`` puts one after the logit,
@@ -84,6 +93,7 @@ class SocialGANConfig:
     disc_h_dim: int = 64  # discriminator LSTM (released encoder_h_dim_d)
     best_k: int = 20  # variety loss: best of k generator samples per window
     l2_weight: float = 1.0  # weight of the variety loss (released l2_loss_weight)
+    variety_step_s: float | None = 0.4  # displacements of the variety loss over this step (released data: 0.4 s); None: dt
     d_steps: int = 2  # discriminator updates per generator update
     d_lr: float = 1.0e-3  # discriminator Adam lr (the generator uses train.lr)
     g_clip_norm: float = 1.5  # generator gradient clip, L2 norm (released clipping_threshold_g)
@@ -134,6 +144,9 @@ class SocialGAN(Predictor):
         if cfg.noise_mix_type not in NOISE_MIX_TYPES:
             raise ValueError(f"{type(self).__name__}: noise_mix_type {cfg.noise_mix_type!r} unknown "
                              f"(known: {', '.join(NOISE_MIX_TYPES)})")
+        if cfg.variety_step_s is not None and not cfg.variety_step_s > 0:
+            raise ValueError(f"{type(self).__name__}: variety_step_s must be a positive number of seconds or null "
+                             f"(the data's frame step), got {cfg.variety_step_s!r}")
         if cfg.decoder_h_dim <= cfg.noise_dim:
             raise ValueError(f"{type(self).__name__}: decoder_h_dim ({cfg.decoder_h_dim}) must exceed noise_dim ({cfg.noise_dim})")
         self.encoder = MaskedEncoder(VEL_DIM, cfg.embedding_dim, cfg.encoder_h_dim, class_dim=0)
@@ -224,8 +237,10 @@ class SocialGAN(Predictor):
         window = batch.agent_window()  # (A,)
         steps = real.new_zeros(batch.n_windows).index_add_(0, window, mask.sum(-1).to(real.dtype))  # (W,)
 
+        step = batch.dt if cfg.variety_step_s is None else cfg.variety_step_s
+
         def window_error(vel: Tensor) -> Tensor:  # (m, A, pred_len, 2) -> (m, W) summed squared DISPLACEMENT errors
-            err = ((((vel - real) * batch.dt) ** 2).sum(-1) * mask).sum(-1)  # (m, A) metres per step, as the release
+            err = ((((vel - real) * step) ** 2).sum(-1) * mask).sum(-1)  # (m, A) metres per release step
             return err.new_zeros((vel.shape[0], batch.n_windows)).index_add_(1, window, err)
 
         with torch.no_grad():

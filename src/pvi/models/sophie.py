@@ -7,7 +7,9 @@ displacements, 2 discriminator steps per generator step), at SoPhie's sizes: hid
 decoder and discriminator LSTMs), embedding 16, noise 8, bottleneck 32, MLP 64.  The generator
 objective (as Social-GAN's, see its module)::
 
-    L_G = BCE(D(x, y_hat), u) + l2_weight * sum_w min_k (sum_{i in w, t} |dt (v_hat^k_it - v_it)|^2) / T_w
+    L_G = BCE(D(x, y_hat), u) + l2_weight * sum_w min_k (sum_{i in w, t} |s (v_hat^k_it - v_it)|^2) / T_w
+
+(s = ``variety_step_s``, 0.4 s: displacements over the released Social-GAN's frame step, see its module)
 
 with y_hat = G(x, C^so, C^ph, z): the decoder's initial state is MLP([h_i, C^so_i, C^ph_i]) ++ z.
 
