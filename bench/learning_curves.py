@@ -16,6 +16,12 @@ plateau value (best val FDE), the best val FDE within the first ``--reference-st
 ``max_steps: 200`` budget selects: the budget before this issue) and its gap to the plateau, and
 the whole curve when ``--csv`` is given (one row per validation).  The load average is printed
 with the figures: on a shared machine the wall times vary; the steps and values do not.
+
+    python bench/learning_curves.py --from-mlflow sqlite:///mlflow.db [--git-commit SHA] [--reference-step 200] [--csv FILE]
+
+trains nothing: the same table (one row per run, dataset and seed) from the finished train runs of
+an MLflow store (e.g. a ``dvc repro`` of the default profile: its budget, its plateau rule), from
+each run's logged validation history, ``steps``, ``plateaued`` and ``wall_time_s``.
 """
 from __future__ import annotations
 
@@ -68,6 +74,59 @@ def curve(params: dict, dataset: str, run: str, data: Path, args: argparse.Names
             "curve": [(s, v, times.get(s, math.nan)) for s, v in values], "metric": res.select_metric}
 
 
+def from_mlflow(uri: str, reference_step: int, commit: str | None = None) -> list[dict]:
+    """The ``curve`` rows of every finished train run of learned methods in the MLflow store ``uri``
+    (of the git commit starting with ``commit`` only, when given)."""
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    mlflow.set_tracking_uri(uri)
+    client = MlflowClient()
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    runs = client.search_runs(experiments, "tags.stage = 'train' and attributes.status = 'FINISHED'",
+                              max_results=50_000, order_by=["attributes.start_time ASC"])
+    rows = []
+    for r in runs:
+        tags, metrics = r.data.tags, r.data.metrics
+        if tags.get("method") in BASELINES or (commit and not tags.get("git_commit", "").startswith(commit)):
+            continue
+        keys = sorted(k for k in metrics if k.startswith("val/fde_") and k.count("/") == 1)
+        if not keys:
+            continue
+        metric = keys[-1]  # the longest horizon: what model selection used (val/fde_3s_n20)
+        values = sorted((m.step, m.value) for m in client.get_metric_history(r.info.run_id, metric))
+        best_step, best = min(values, key=lambda sv: (sv[1], sv[0]))
+        early = [v for st, v in values if st <= reference_step]
+        rows.append({"dataset": tags.get("dataset", "?"), "run": tags.get("run", r.info.run_name),
+                     "seed": tags.get("seed", "?"), "method": tags.get("method"),
+                     "steps": int(metrics.get("steps", values[-1][0])), "wall_s": metrics.get("wall_time_s", math.nan),
+                     "plateaued": tags.get("plateaued") == "true", "plateau": best, "best_step": best_step,
+                     "at_reference": min(early) if early else math.nan,
+                     "curve": [(st, v, math.nan) for st, v in values], "metric": metric})
+    return rows
+
+
+def print_table(rows: list[dict], reference_step: int) -> None:
+    metric = rows[0]["metric"] if rows else "val FDE"
+    seeded = any("seed" in r for r in rows)
+    print(f"\n| dataset | run |{' seed |' if seeded else ''} steps to stop | wall time (s) | plateaued | "
+          f"plateau {metric} | best within {reference_step} steps | gap |")
+    print("|---|---|" + ("---|" if seeded else "") + "---|---|---|---|---|---|")
+    for r in rows:
+        seed = f" {r.get('seed')} |" if seeded else ""
+        print(f"| {r['dataset']} | {r['run']} |{seed} {r['steps']} | {r['wall_s']:.0f} | "
+              f"{'yes' if r['plateaued'] else 'no'} | {r['plateau']:.3f} | {r['at_reference']:.3f} | "
+              f"{100 * (r['at_reference'] / r['plateau'] - 1):+.1f} % |")
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    import pandas as pd
+
+    pd.DataFrame([{"dataset": r["dataset"], "run": r["run"], "seed": r.get("seed"), "step": st, "value": v,
+                   "elapsed_s": t} for r in rows for st, v, t in r["curve"]]).to_csv(path, index=False)
+    print(f"wrote {path}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=Path("data/processed"), help="folder of <dataset>/windows, splits.parquet")
@@ -82,7 +141,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--csv", type=Path, help="write every validation of every curve here")
+    ap.add_argument("--from-mlflow", metavar="URI", help="train nothing: the table of the finished train runs "
+                                                          "of this MLflow store (e.g. sqlite:///mlflow.db)")
+    ap.add_argument("--git-commit", metavar="SHA", help="with --from-mlflow: only the runs of this commit (tag git_commit)")
     args = ap.parse_args(argv)
+    if args.from_mlflow:
+        rows = from_mlflow(args.from_mlflow, args.reference_step, args.git_commit)
+        if not rows:
+            print(f"{args.from_mlflow}: no finished train runs of learned methods", file=sys.stderr)
+            return 1
+        print_table(rows, args.reference_step)
+        if args.csv:
+            write_csv(rows, args.csv)
+        return 0
     torch.set_num_threads(args.threads)
     params = load_params()
     runs = args.runs or [r for r, spec in params["runs"].items() if spec["method"] not in BASELINES]
@@ -98,21 +169,11 @@ def main(argv: list[str] | None = None) -> int:
                       f"  plateau {r['plateau']:.4f} (step {r['best_step']})  best by step {args.reference_step}: "
                       f"{r['at_reference']:.4f} ({100 * (r['at_reference'] / r['plateau'] - 1):+.1f} %)  "
                       f"load {os.getloadavg()[0]:.1f}", flush=True)
-    metric = rows[0]["metric"] if rows else "val FDE"
-    print(f"\n| dataset | run | steps to stop | wall time (s) | plateaued | plateau {metric} | "
-          f"best within {args.reference_step} steps | gap |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['dataset']} | {r['run']} | {r['steps']} | {r['wall_s']:.0f} | {'yes' if r['plateaued'] else 'no'} | "
-              f"{r['plateau']:.3f} | {r['at_reference']:.3f} | {100 * (r['at_reference'] / r['plateau'] - 1):+.1f} % |")
+    print_table(rows, args.reference_step)
     load1 = os.getloadavg()
     print(f"\nload average at end {load1[0]:.2f} {load1[1]:.2f} (machine shared: wall times are upper bounds)")
     if args.csv:
-        import pandas as pd
-
-        pd.DataFrame([{"dataset": r["dataset"], "run": r["run"], "step": s, "value": v, "elapsed_s": t}
-                      for r in rows for s, v, t in r["curve"]]).to_csv(args.csv, index=False)
-        print(f"wrote {args.csv}")
+        write_csv(rows, args.csv)
     return 0
 
 
