@@ -33,7 +33,7 @@ def test_report_md_says_data_protocol_and_a_verdict_per_claim(mini_run_session):
         assert "not evaluated (missing runs: in_domain:europvi/joint_beta_cvae(pp=true,pv=true,visual=none)" in jb
     assert "## leak_free vs paper protocol" in text
     first = text.split("## Sanity")[0]  # the first screen: data, protocol, budget, seeds, intervals, verdicts
-    for row in ("| Data |", "| Protocol |", "| Budget |", "| Seeds |", "| Intervals |", "### Verdicts", "**Sanity**"):
+    for row in ("| Data |", "| Protocol |", "| Budget |", "| Code |", "| Seeds |", "| Intervals |", "### Verdicts", "**Sanity**"):
         assert row in first, row
     assert "trained seeds stopped on the plateau" in first and f"| Seeds | {len(params['train']['seeds'])} per learned run" in first
 

@@ -53,6 +53,9 @@ APPROACH = np.repeat([2.0, 6.0, 20.0], [10, 20, 30])
 BIN_OFFSET = {"europvi": (0.3, 0.0, -0.1), "nuscenes": (0.005, 0.0, -0.005 / 3)}
 
 
+COMMIT, OTHER_COMMIT = "f9d2caa6f00f2936d74233f9250e6309f502cf90", "4be22a4b" + "0" * 32  # the train runs' code
+
+
 def _tags(**kw) -> dict[str, str]:
     return {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in kw.items()}
 
@@ -132,7 +135,8 @@ def store(tmp_path_factory):
             learned = method not in ("cv", "cv_sampled")
             train_ids = {}
             for s in SEEDS:
-                train = client.create_run(exp, tags=_tags(stage="train", dataset=ds, run=run, seed=s))
+                commit = OTHER_COMMIT if (ds, run, s) == ("nuscenes", "tpp_pp", 2) else COMMIT
+                train = client.create_run(exp, tags=_tags(stage="train", dataset=ds, run=run, seed=s, git_commit=commit))
                 client.log_batch(train.info.run_id, metrics=[
                     Metric(k, v, 0, e) for e in range(3) for k, v in (("train/loss", 3.0 - e), ("val/fde_3s_n20", 1.0 - 0.1 * e))]
                     + [Metric("steps", 300.0 if learned else 0.0, 0, 0),
@@ -408,6 +412,9 @@ def test_report_md_first_screen_and_protocol_gap(per_seed, long, targets, tmp_pa
     assert "**34 of 36** trained seeds stopped on the plateau" in first
     assert "**NOT plateaued (budget ran out): europvi>europvi/tpp_pp seed 2 (300 steps), nuscenes>nuscenes/tpp_pp seed 2" in first
     assert "| Seeds | 3 per learned run (0, 1, 2)" in first and "B = 400" in first
+    n = 2 * len(RUNS) * len(SEEDS)  # every in-domain seed's train run; one of them from another commit
+    assert (f"| Code | **the trained seeds come from 2 commits**: `f9d2caa6f00f` ({n - 1} seed runs), "
+            f"`4be22a4b0000` (1 seed runs) -- compare their rows with care |") in first
     assert "| Joint-beta-cVAE beats Trajectron++ on both datasets | **holds** | europvi: joint_beta_cvae+pp+pv vs" in first
     assert "| beta-cVAE beats cVAE on both datasets | **does not hold** |" in first
     assert "**not evaluated (missing runs: in_domain:europvi/joint_beta_cvae(pp=true,pv=true,visual=camera+lidar))**" in first
@@ -533,3 +540,12 @@ def test_qualitative_figure_samples_models_from_mlflow_artifacts(store, tmp_path
     png = fig.plot_qualitative(ex, tmp_path / "q.png", _fig_cfg())
     assert png.stat().st_size > 5000
     assert mlflow.get_tracking_uri().startswith("sqlite:")
+
+
+def test_code_line_names_the_commit_of_every_trained_seed():
+    from pvi.report.document import code_line
+
+    one = pd.DataFrame({"git_commit": [COMMIT] * 3 + [""]})  # "" : an evaluation without a train run
+    assert code_line(one) == "every trained seed of one commit: `f9d2caa6f00f` (3 seed runs)"
+    assert code_line(pd.DataFrame({"git_commit": [""]})) == "no train run found"
+    assert code_line(pd.DataFrame(columns=["git_commit"])) == "no train run found"

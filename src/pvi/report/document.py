@@ -61,6 +61,18 @@ def budget_line(params: Mapping[str, Any], budget: pd.DataFrame) -> str:
     return line + "."
 
 
+def code_line(budget: pd.DataFrame) -> str:
+    """The git commit(s) of the code that trained the runs (their train runs' ``git_commit`` tags)."""
+    commits = budget.loc[budget["git_commit"].fillna("") != "", "git_commit"] if len(budget) else budget
+    if len(commits) == 0:
+        return "no train run found"
+    counts = commits.value_counts()
+    named = ", ".join(f"`{c[:12]}` ({n} seed runs)" for c, n in counts.items())
+    if len(counts) == 1:
+        return f"every trained seed of one commit: {named}"
+    return f"**the trained seeds come from {len(counts)} commits**: {named} -- compare their rows with care"
+
+
 def _nll_line(params: Mapping[str, Any], long: pd.DataFrame) -> str:
     ev = params["evaluate"]
     counts = long[long["metric"].isin([f"{METRIC_PREFIX}n_targets", f"{METRIC_PREFIX}nll_n_targets"])]
@@ -86,6 +98,7 @@ def first_screen(params: Mapping[str, Any], long: pd.DataFrame, budget: pd.DataF
              f"| Protocol | `{params['protocol']}`; test split; claims compare Best-of-{max(ev['n_samples'])} `{metric}` "
              f"(lower is better); {_nll_line(params, long)} |",
              f"| Budget | {budget_line(params, budget)} |",
+             f"| Code | {code_line(budget)} |",
              f"| Seeds | {len(seeds)} per learned run ({', '.join(map(str, seeds))}); tables show the mean ± standard "
              "deviation over seeds |",
              f"| Intervals | {100 * float(c['confidence']):g} % percentile bootstrap of each paired difference: test targets "
