@@ -26,19 +26,21 @@ each run's logged validation history, ``steps``, ``plateaued`` and ``wall_time_s
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 from pvi.models import build_model  # noqa: E402
 from pvi.params import load_params  # noqa: E402
-from pvi.train.loop import SELECTION_SPLIT, fit, resolve_train_config  # noqa: E402
+from pvi.train.loop import SELECTION_SPLIT, fit, resolve_train_config, selection_metric  # noqa: E402
 from pvi.train.runs import load_split, load_visual, run_spec  # noqa: E402
 from pvi.train.seeding import PURPOSE_INIT, derive_seed, seed_everything  # noqa: E402
 
@@ -90,10 +92,14 @@ def from_mlflow(uri: str, reference_step: int, commit: str | None = None) -> lis
         tags, metrics = r.data.tags, r.data.metrics
         if tags.get("method") in BASELINES or (commit and not tags.get("git_commit", "").startswith(commit)):
             continue
-        keys = sorted(k for k in metrics if k.startswith("val/fde_") and k.count("/") == 1)
-        if not keys:
+        params = r.data.params
+        if tags.get("protocol") not in SELECTION_SPLIT or not {"train.val_horizons_s", "train.val_n_samples"} <= set(params):
             continue
-        metric = keys[-1]  # the longest horizon: what model selection used (val/fde_3s_n20)
+        # the metric model selection used, named as the training loop names it (leak_free: val/fde_3s_n20)
+        metric = selection_metric(SELECTION_SPLIT[tags["protocol"]], SimpleNamespace(
+            val_horizons_s=json.loads(params["train.val_horizons_s"]), val_n_samples=int(params["train.val_n_samples"])))
+        if metric not in metrics:
+            continue
         values = sorted((m.step, m.value) for m in client.get_metric_history(r.info.run_id, metric))
         best_step, best = min(values, key=lambda sv: (sv[1], sv[0]))
         early = [v for st, v in values if st <= reference_step]
