@@ -155,7 +155,7 @@ simulate:
       enabled: true
       frame_offset: 4            # sensor frames 4, 9, 14, ...: the last observed frames of extract's
       frame_stride: 5            #   Euro-PVI windows (extract.europvi min_obs - 1, stride)
-      skip_last_frames: 30       # no window ends in the last pred_len frames (extract.europvi.pred_len)
+      skip_last_frames: 30       # no window ends in the last pred_len frames (extract.europvi.pred_len_s at 10 Hz)
       scenes_per_split: null     # (nuScenes only)
       camera:
         jpeg_quality: 85
@@ -374,11 +374,14 @@ ingest:
     frame_period_overrides: {}
 
 extract:
+  # Lengths in frames (obs_len, pred_len, min_obs, stride) or in seconds (obs_len_s, ...: n positions
+  # ending at t last n x dt, turned into frames at the measured step, so a 20 Hz recording gets the same
+  # 0.5 s + 3 s windows as the 10 Hz release; a duration that is not a whole number of steps is an error).
   europvi:
-    obs_len: 5           # observed positions incl. t (0.5 s at 10 Hz)
-    pred_len: 30         # 3 s at 10 Hz
-    min_obs: 5
-    stride: 5            # frames between consecutive windows of a sequence
+    obs_len_s: 0.5       # observed positions incl. t: 5 at 10 Hz (the paper's 0.5 s)
+    pred_len_s: 3.0      # 30 at 10 Hz
+    min_obs_s: 0.5       # a target has the whole observation
+    stride_s: 0.5        # between consecutive windows of a sequence (5 frames at 10 Hz)
   nuscenes:
     obs_len: 10          # up to 5 s at 2 Hz
     pred_len: 6          # 3 s at 2 Hz

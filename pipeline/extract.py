@@ -5,6 +5,7 @@ import argparse
 import json
 import logging
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from pvi.data.extract import ExtractConfig, extract_windows
@@ -33,6 +34,8 @@ def main(argv: list[str] | None = None) -> int:
                 section = section[key]
             params["extract"] = {**params["extract"], args.dataset: section}
         cfg = ExtractConfig.from_params(params, args.dataset)
+        if args.params_section:
+            cfg = replace(cfg, params_key=args.params_section)
         check_output(args.out, "folder", "meta.json")
         tables = read_interim(args.interim)
         windows, summary = extract_windows(

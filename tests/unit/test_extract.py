@@ -206,6 +206,33 @@ def test_bad_input_errors(tmp_path: Path):
         read_interim(tmp_path)
 
 
+def test_lengths_in_seconds_are_frames_at_the_measured_step():
+    """``<length>_s`` params become frames at the data's step; both or neither of a pair is an error."""
+    cfg = ExtractConfig(obs_len_s=0.5, pred_len_s=3.0, min_obs_s=0.2, stride=5, clock_tolerance_steps=0.05)
+    assert not cfg.in_frames
+    f = cfg.at_step(0.1)
+    assert (f.obs_len, f.pred_len, f.min_obs, f.stride, f.in_frames) == (5, 30, 2, 5, True)
+    f = cfg.at_step(0.05 * (1 + 4e-4))  # drifting 20 Hz clock: 60.02 steps is 60
+    assert (f.obs_len, f.pred_len, f.min_obs, f.stride) == (10, 60, 4, 5)
+    with pytest.raises(ValueError, match=r"extract\.obs_len_s: 0\.5 s is 2\.500 steps.*0\.4 s or 0\.6 s"):
+        cfg.at_step(0.2)
+    with pytest.raises(ValueError, match="exactly one of 'pred_len' .* and 'pred_len_s'"):
+        ExtractConfig(obs_len=5, pred_len=30, pred_len_s=3.0, min_obs=5, stride=5)
+    with pytest.raises(ValueError, match="exactly one of 'stride'"):
+        ExtractConfig(obs_len=5, pred_len=30, min_obs=5)
+    with pytest.raises(ValueError, match="min_obs_s"):
+        ExtractConfig(obs_len_s=0.5, pred_len=30, min_obs_s=1.0, stride=5)
+    with pytest.raises(ValueError, match="positive number of seconds"):
+        ExtractConfig(obs_len_s=float("nan"), pred_len=30, min_obs=5, stride=5)
+    params = {"extract": {"europvi": {"obs_len": 5, "obs_len_s": 0.5, "pred_len": 30, "min_obs": 5, "stride": 5},
+                          "clock_tolerance_steps": 0.05, "position_resolution_m": 0.001}}
+    with pytest.raises(ValueError, match=r"extract\.europvi has both 'obs_len' \(frames\) and 'obs_len_s'"):
+        ExtractConfig.from_params(params, "europvi")
+    del params["extract"]["europvi"]["obs_len"], params["extract"]["europvi"]["stride"]
+    with pytest.raises(KeyError, match=r"extract\.europvi\.stride \(frames\) or extract\.europvi\.stride_s"):
+        ExtractConfig.from_params(params, "europvi")
+
+
 def test_pipeline_script(tmp_path: Path, monkeypatch):
     import sys
 

@@ -136,3 +136,37 @@ def test_frame_steps_further_apart_than_the_tolerance_are_still_refused(tmp_path
     parts["b"].dt = 0.5
     with pytest.raises(ValueError, match="windows 'b': dt 0.5 s differs"):
         combine_windows(parts)
+
+
+@pytest.mark.parametrize("period_s", [0.05, 0.025])
+def test_europvi_at_another_frame_rate_gets_the_papers_windows(tmp_path, params, period_s):
+    """Euro-PVI recorded at 20 Hz or 40 Hz: the same 0.5 s observed + 3 s predicted windows as the
+    10 Hz release (extract.europvi lengths in seconds), trained and evaluated at 1, 2, 3 s.  With the
+    lengths in frames, 20 Hz windows held 0.25 s + 1.5 s and evaluation at 3 s stopped with an error."""
+    clock = Clock(period_s=period_s, drift=2e-4, jitter_us=int(3e3 * period_s))
+    eu = europvi_release(tmp_path / "raw", clock, n_frames=int(round(5.0 / period_s)), seed=4)
+    d = _stage_data("europvi", eu.root, tmp_path / "w", params)
+    w = Windows.load(d / "windows")
+    assert w.dt == pytest.approx(period_s * (1 + 2e-4), rel=1e-4)
+    assert (w.obs_len, w.pred_len) == (round(0.5 / period_s), round(3.0 / period_s))
+    assert w.hist_mask[w.is_target].all()  # min_obs_s 0.5 s: a target has the whole observation
+    frames = w.windows.groupby("sequence")["frame"].apply(lambda f: np.diff(f.to_numpy()))
+    assert all((np.asarray(f) == round(0.5 / period_s)).all() for f in frames)  # stride_s 0.5 s
+    train_run("europvi", "cv", d / "windows", d / "splits.parquet", tmp_path / "models" / "cv", params)
+    m = evaluate_run("europvi", "cv", tmp_path / "models" / "cv", d / "windows", d / "splits.parquet",
+                     tmp_path / "metrics" / "cv.json", params)
+    assert m["test/n_targets"] > 0 and m["test/fde_3s_n20"] < 0.01  # straight walks: constant velocity is exact
+
+
+def test_europvi_lengths_in_seconds_off_the_measured_step_are_named(tmp_path, params):
+    """15 Hz: 0.5 s is 7.5 steps (5 Hz: 2.5); the error names the param, the step and the nearest
+    durations, and a duration on the step is accepted."""
+    eu = europvi_release(tmp_path / "raw", Clock(period_s=1 / 15), n_frames=80, seed=5)
+    with pytest.raises(ValueError, match=r"extract\.europvi\.obs_len_s: 0\.5 s is 7\.500 steps of the data's "
+                                         r"measured frame step 0\.066667 s.*0\.466669 s or 0\.533336 s"):  # 66667 us x 7, x 8
+        _stage_data("europvi", eu.root, tmp_path / "w", params)
+    p = copy.deepcopy(params)
+    p["extract"]["europvi"] = {**p["extract"]["europvi"], "obs_len_s": 0.4667, "min_obs_s": 0.4667,
+                               "stride_s": 0.4667}  # 7 steps: accepted within the clock tolerance
+    d = _stage_data("europvi", eu.root, tmp_path / "w2", p)
+    assert (Windows.load(d / "windows").obs_len, Windows.load(d / "windows").pred_len) == (7, 45)

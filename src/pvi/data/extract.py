@@ -7,7 +7,9 @@ ego first, then the others sorted by instance id as strings (so "12" comes befor
 ``obs_len`` observed positions (frames ``t-obs_len+1 .. t``) and ``pred_len`` future positions,
 masked where absent (never interpolated).  Targets are pedestrians / bicyclists with the whole
 future and at least ``min_obs`` contiguous observed steps ending at ``t``.  Windows without a
-target are dropped and counted.
+target are dropped and counted.  The lengths are params in frames (``obs_len``) or in seconds
+(``obs_len_s``, turned into frames at the measured step: Euro-PVI's 0.5 s observed + 3 s predicted
+are 5 + 30 frames at 10 Hz, 10 + 60 at 20 Hz), see ``ExtractConfig``.
 
 Positions are stored as float32 offsets from a per-window origin (float64: the position at ``t``
 of the window's first agent row, the ego when present; see ``pvi.data.windows``), computed in
@@ -28,7 +30,9 @@ see ``pvi.data.tracks``:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -38,28 +42,52 @@ from pvi.data import interaction
 from pvi.data.schema import CLASS_ID, EGO_INSTANCE, TARGET_CLASSES
 from pvi.data.tracks import SequenceTracks, backward_derivative, central_derivative, check_agents, iter_sequence_tracks
 from pvi.data.windows import Windows
+from pvi.metrics.displacement import STEP_TOLERANCE
 
 PROTOCOLS = ("leak_free", "paper")
+
+log = logging.getLogger(__name__)
+
+
+LENGTHS = ("obs_len", "pred_len", "min_obs", "stride")  # in frames; ``<name>_s``: the same in seconds
 
 
 @dataclass(frozen=True)
 class ExtractConfig:
-    obs_len: int  # observed positions incl. t
-    pred_len: int  # future positions
-    min_obs: int  # contiguous observed steps (ending at t) a target needs
-    stride: int  # frames between consecutive windows of a sequence
+    """Window settings.  Each of ``LENGTHS`` is given in frames (``obs_len``) or in seconds
+    (``obs_len_s``): ``n`` positions ending at ``t`` last ``n * dt`` s, so 0.5 s at 10 Hz is 5, at
+    20 Hz 10.  Seconds are turned into frames at the data's measured step by ``at_step`` (a duration
+    that is not a whole number of steps within ``clock_tolerance_steps`` is an error naming it)."""
+
+    obs_len: int | None = None  # observed positions incl. t
+    pred_len: int | None = None  # future positions
+    min_obs: int | None = None  # contiguous observed steps (ending at t) a target needs
+    stride: int | None = None  # frames between consecutive windows of a sequence
     keep_classes: tuple[str, ...] = ("ego", "ped", "bike")
     protocols: tuple[str, ...] = PROTOCOLS
     dt_rel_tolerance: float = 0.0  # allowed relative spread of the sequences' dt around their median
     clock_tolerance_steps: float | None = None  # recorded in the windows (None: float noise only)
     position_resolution_m: float = float("inf")  # float32 offsets must hold to this (inf: unchecked)
+    obs_len_s: float | None = None  # the lengths in seconds (instead of frames)
+    pred_len_s: float | None = None
+    min_obs_s: float | None = None
+    stride_s: float | None = None
+    params_key: str = "extract"  # where the settings come from (for messages)
 
     def __post_init__(self) -> None:
-        for name in ("obs_len", "pred_len", "min_obs", "stride"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"extract param {name!r} must be >= 1, got {getattr(self, name)}")
-        if self.min_obs > self.obs_len:
+        for name in LENGTHS:
+            frames, secs = getattr(self, name), getattr(self, f"{name}_s")
+            if (frames is None) == (secs is None):
+                raise ValueError(f"{self.params_key}: give exactly one of {name!r} (frames) and {name + '_s'!r} "
+                                 f"(seconds), got {name}={frames}, {name}_s={secs}")
+            if frames is not None and int(frames) < 1:
+                raise ValueError(f"extract param {name!r} must be >= 1, got {frames}")
+            if secs is not None and not (math.isfinite(secs) and secs > 0):
+                raise ValueError(f"{self.params_key}.{name}_s must be a positive number of seconds, got {secs}")
+        if self.in_frames and self.min_obs > self.obs_len:
             raise ValueError(f"extract param 'min_obs' ({self.min_obs}) exceeds 'obs_len' ({self.obs_len})")
+        if self.min_obs_s is not None and self.obs_len_s is not None and self.min_obs_s > self.obs_len_s:
+            raise ValueError(f"{self.params_key}: 'min_obs_s' ({self.min_obs_s}) exceeds 'obs_len_s' ({self.obs_len_s})")
         unknown = sorted(set(self.protocols) - set(PROTOCOLS))
         if unknown:
             raise ValueError(f"extract param 'protocols' has unknown entries {unknown} (known: {list(PROTOCOLS)})")
@@ -67,22 +95,61 @@ class ExtractConfig:
         if bad:
             raise ValueError(f"extract param 'keep_classes' has unknown classes {bad}")
 
+    @property
+    def in_frames(self) -> bool:
+        """Every length is in frames (``at_step`` has been applied, or none was in seconds)."""
+        return all(getattr(self, f"{name}_s") is None for name in LENGTHS)
+
+    def at_step(self, dt: float) -> "ExtractConfig":
+        """This config with every length in frames at the frame step ``dt`` (seconds)."""
+        tol = STEP_TOLERANCE if self.clock_tolerance_steps is None else self.clock_tolerance_steps
+        frames = {}
+        for name in LENGTHS:
+            secs = getattr(self, f"{name}_s")
+            if secs is None:
+                continue
+            n = secs / dt
+            k = int(round(n))
+            if k < 1 or abs(n - k) > tol:
+                lo, hi = max(math.floor(n), 1), max(math.ceil(n), 1)
+                raise ValueError(
+                    f"{self.params_key}.{name}_s: {secs:g} s is {n:.3f} steps of the data's measured frame step "
+                    f"{dt:.6g} s, not a whole number (within extract.clock_tolerance_steps={tol:g}); give "
+                    f"{name}_s as a multiple of the step (e.g. {lo * dt:.6g} s or {hi * dt:.6g} s) or {name} "
+                    f"in frames")
+            frames[name], frames[f"{name}_s"] = k, None
+        return replace(self, **frames) if frames else self
+
+    def describe(self, dt: float) -> str:
+        """The lengths in frames and seconds at ``dt`` (for the log)."""
+        return ", ".join(f"{name} {getattr(self, name)} ({getattr(self, name) * dt:.4g} s)" for name in LENGTHS)
+
     @classmethod
     def from_params(cls, params: dict, dataset: str) -> "ExtractConfig":
         ex = params["extract"]
         if dataset not in ex:
             raise KeyError(f"params.yaml: no section extract.{dataset}")
         d = ex[dataset]
+        key = f"extract.{dataset}"
+        lengths = {}
+        for name in LENGTHS:
+            if name in d and f"{name}_s" in d:
+                raise ValueError(f"params.yaml: {key} has both {name!r} (frames) and {name + '_s'!r} (seconds); "
+                                 "keep one")
+            if f"{name}_s" in d:
+                lengths[f"{name}_s"] = float(d[f"{name}_s"])
+            elif name in d:
+                lengths[name] = int(d[name])
+            else:
+                raise KeyError(f"{key}.{name} (frames) or {key}.{name}_s (seconds)")
         return cls(
-            obs_len=int(d["obs_len"]),
-            pred_len=int(d["pred_len"]),
-            min_obs=int(d["min_obs"]),
-            stride=int(d["stride"]),
+            **lengths,
             keep_classes=tuple(ex.get("keep_classes", ("ego", "ped", "bike"))),
             protocols=tuple(ex.get("protocols", PROTOCOLS)),
             dt_rel_tolerance=float(ex.get("dt_rel_tolerance", 0.0)),
             clock_tolerance_steps=float(ex["clock_tolerance_steps"]),
             position_resolution_m=float(ex["position_resolution_m"]),
+            params_key=key,
         )
 
 
@@ -166,6 +233,8 @@ def extract_windows(
             + ("" if off.sum() <= 5 else ", ...")
             + "; one dataset needs one frame step (ingest.sequence_dt_tolerance drops such sequences)"
         )
+    cfg = cfg.at_step(dt)  # lengths given in seconds -> frames at the measured step
+    log.info("windows at the measured step %.6g s: %s", dt, cfg.describe(dt))
     ca = interaction.closest_approach(agents)[["sequence", "instance", "closest_approach_m"]]
 
     parts: list[dict] = []
