@@ -412,9 +412,11 @@ def test_report_md_first_screen_and_protocol_gap(per_seed, long, targets, tmp_pa
     assert "**34 of 36** trained seeds stopped on the plateau" in first
     assert "**NOT plateaued (budget ran out): europvi>europvi/tpp_pp seed 2 (300 steps), nuscenes>nuscenes/tpp_pp seed 2" in first
     assert "| Seeds | 3 per learned run (0, 1, 2)" in first and "B = 400" in first
-    n = 2 * len(RUNS) * len(SEEDS)  # every in-domain seed's train run; one of them from another commit
-    assert (f"| Code | **the trained seeds come from 2 commits**: `f9d2caa6f00f` ({n - 1} seed runs), "
-            f"`4be22a4b0000` (1 seed runs) -- compare their rows with care |") in first
+    n = 2 * len(RUNS) * len(SEEDS)  # every in-domain seed's train run; one learned seed from another commit
+    n_base = 2 * 2 * len(SEEDS)  # cv, cv_sampled on both datasets
+    assert (f"| Code | **the train runs come from 2 commits**: `f9d2caa6f00f` ({n - 1} train runs: "
+            f"{n - 1 - n_base} learned seeds, {n_base} baseline runs), `4be22a4b0000` (1 train runs: 1 learned seeds, "
+            f"0 baseline runs) -- compare their rows with care |") in first
     assert "| Joint-beta-cVAE beats Trajectron++ on both datasets | **holds** | europvi: joint_beta_cvae+pp+pv vs" in first
     assert "| beta-cVAE beats cVAE on both datasets | **does not hold** |" in first
     assert "**not evaluated (missing runs: in_domain:europvi/joint_beta_cvae(pp=true,pv=true,visual=camera+lidar))**" in first
@@ -546,6 +548,8 @@ def test_code_line_names_the_commit_of_every_trained_seed():
     from pvi.report.document import code_line
 
     one = pd.DataFrame({"git_commit": [COMMIT] * 3 + [""]})  # "" : an evaluation without a train run
-    assert code_line(one) == "every trained seed of one commit: `f9d2caa6f00f` (3 seed runs)"
+    assert code_line(one) == "every train run of one commit: `f9d2caa6f00f` (3 train runs: 0 learned seeds, 3 baseline runs)"
+    one["max_steps"] = [600.0, 600.0, 0.0, math.nan]  # two learned seeds and a baseline (as the Budget row counts)
+    assert code_line(one) == "every train run of one commit: `f9d2caa6f00f` (3 train runs: 2 learned seeds, 1 baseline runs)"
     assert code_line(pd.DataFrame({"git_commit": [""]})) == "no train run found"
     assert code_line(pd.DataFrame(columns=["git_commit"])) == "no train run found"

@@ -62,15 +62,21 @@ def budget_line(params: Mapping[str, Any], budget: pd.DataFrame) -> str:
 
 
 def code_line(budget: pd.DataFrame) -> str:
-    """The git commit(s) of the code that trained the runs (their train runs' ``git_commit`` tags)."""
-    commits = budget.loc[budget["git_commit"].fillna("") != "", "git_commit"] if len(budget) else budget
-    if len(commits) == 0:
+    """The git commit(s) of the code that trained the runs (their train runs' ``git_commit`` tags):
+    every train run counts, the learned seeds (``max_steps`` > 0, as in the Budget row) and the
+    parameter-free baselines, and each commit says how many of its runs are learned seeds."""
+    known = budget[budget["git_commit"].fillna("") != ""] if len(budget) else budget
+    if len(known) == 0:
         return "no train run found"
-    counts = commits.value_counts()
-    named = ", ".join(f"`{c[:12]}` ({n} seed runs)" for c, n in counts.items())
-    if len(counts) == 1:
-        return f"every trained seed of one commit: {named}"
-    return f"**the trained seeds come from {len(counts)} commits**: {named} -- compare their rows with care"
+    learned = (known["max_steps"].fillna(0) > 0) if "max_steps" in known else pd.Series(False, index=known.index)
+    parts = []
+    for c, n in known["git_commit"].value_counts().items():
+        k = int(learned[known["git_commit"] == c].sum())
+        parts.append(f"`{c[:12]}` ({n} train runs: {k} learned seeds, {n - k} baseline runs)")
+    named = ", ".join(parts)
+    if len(parts) == 1:
+        return f"every train run of one commit: {named}"
+    return f"**the train runs come from {len(parts)} commits**: {named} -- compare their rows with care"
 
 
 def _nll_line(params: Mapping[str, Any], long: pd.DataFrame) -> str:
