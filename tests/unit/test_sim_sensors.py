@@ -208,8 +208,9 @@ def test_pcd_bytes_are_open3ds(tmp_path):
 
 # ---- sequence files --------------------------------------------------------------------------
 def test_sensor_frames_are_the_window_frames():
-    cfg = jobs_from_params("europvi", tiny_params())[0].cfg.sensors
-    ex = ExtractConfig.from_params(PARAMS, "europvi")
+    sim = jobs_from_params("europvi", tiny_params())[0].cfg
+    cfg = sim.sensors
+    ex = ExtractConfig.from_params(PARAMS, "europvi").at_step(sim.frame_step_s)  # the windows at the sim's frame step
     for n in (10, 34, 35, 36, 80, 111):
         np.testing.assert_array_equal(sensor_frames(n, cfg), _window_frames(n, ex))
 

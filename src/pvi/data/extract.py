@@ -155,6 +155,8 @@ class ExtractConfig:
 
 def _window_frames(n_frames: int, cfg: ExtractConfig) -> np.ndarray:
     """Local frame indices (0 = first frame of the sequence) of the windows' last observed frame."""
+    if not cfg.in_frames:
+        raise ValueError(f"{cfg.params_key}: lengths in seconds need the data's frame step (ExtractConfig.at_step)")
     return np.arange(cfg.min_obs - 1, n_frames - cfg.pred_len, cfg.stride, dtype=np.int64)
 
 
