@@ -383,10 +383,10 @@ extract:
     min_obs_s: 0.5       # a target has the whole observation
     stride_s: 0.5        # between consecutive windows of a sequence (5 frames at 10 Hz)
   nuscenes:
-    obs_len: 10          # up to 5 s at 2 Hz
-    pred_len: 6          # 3 s at 2 Hz
-    min_obs: 2           # at least 1 s observed (0.5 s of motion)
-    stride: 1
+    obs_len_s: 5.0       # up to 10 positions at 2 Hz (25 at 5 Hz: nuScenes-format data on another keyframe rate)
+    pred_len_s: 3.0      # 6 at 2 Hz
+    min_obs_s: 1.0       # at least 2 positions at 2 Hz (0.5 s of motion)
+    stride: 1            # every keyframe (frames)
   ethucy:
     obs_len: 8           # 3.2 s at 2.5 Hz (Social-GAN protocol)
     pred_len: 12         # 4.8 s

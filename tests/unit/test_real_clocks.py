@@ -127,7 +127,9 @@ def test_frame_steps_further_apart_than_the_tolerance_are_still_refused(tmp_path
     from pvi.train.evaluation import check_transfer_data
 
     nu = nuscenes_release(tmp_path / "raw", Clock(period_s=0.4), seed=3)
-    d = _stage_data("nuscenes", nu.root, tmp_path / "w", params)
+    p = copy.deepcopy(params)  # 5 s is 12.5 steps of 0.4 s: the lengths in frames
+    p["extract"]["nuscenes"] = {"obs_len": 10, "pred_len": 6, "min_obs": 2, "stride": 1}
+    d = _stage_data("nuscenes", nu.root, tmp_path / "w", p)
     w = Windows.load(d / "windows")
     with pytest.raises(ValueError, match=r"windows have dt=0\.4.*trained with dt=0\.499896.*clock tolerance"):
         check_transfer_data({"dt": 0.499896, "pred_len": w.pred_len}, w, tmp_path / "config.json", d)
@@ -170,3 +172,17 @@ def test_europvi_lengths_in_seconds_off_the_measured_step_are_named(tmp_path, pa
                                "stride_s": 0.4667}  # 7 steps: accepted within the clock tolerance
     d = _stage_data("europvi", eu.root, tmp_path / "w2", p)
     assert (Windows.load(d / "windows").obs_len, Windows.load(d / "windows").pred_len) == (7, 45)
+
+
+def test_nuscenes_format_at_5_hz_gets_the_same_horizons(tmp_path, params):
+    """nuScenes-format tables with 5 Hz keyframes (as other datasets publish in this format): 5 s
+    observed + 3 s predicted are 25 + 15 keyframes (extract.nuscenes lengths in seconds; in frames,
+    10 + 6 keyframes would be 2 s + 1.2 s and evaluation at 3 s would stop)."""
+    nu = nuscenes_release(tmp_path / "raw", Clock(period_s=0.2, drift=1e-4, jitter_us=200), n_samples=45, seed=6)
+    d = _stage_data("nuscenes", nu.root, tmp_path / "w", params)
+    w = Windows.load(d / "windows")
+    assert w.dt == pytest.approx(0.2 * (1 + 1e-4), rel=1e-4) and (w.obs_len, w.pred_len) == (25, 15)
+    train_run("nuscenes", "cv", d / "windows", d / "splits.parquet", tmp_path / "models" / "cv", params)
+    m = evaluate_run("nuscenes", "cv", tmp_path / "models" / "cv", d / "windows", d / "splits.parquet",
+                     tmp_path / "metrics" / "cv.json", params)
+    assert m["test/n_targets"] > 0 and m["test/fde_3s_n20"] < 0.01
