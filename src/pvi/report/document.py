@@ -42,13 +42,20 @@ def _listed(items: Sequence[str]) -> str:
     return shown + (f" and {len(items) - MAX_LISTED} more" if len(items) > MAX_LISTED else "")
 
 
+def learned(budget: pd.DataFrame) -> pd.Series:
+    """Which train runs are learned seeds (``max_steps`` > 0); the parameter-free baselines are not."""
+    if "max_steps" not in budget:
+        return pd.Series(False, index=budget.index)
+    return budget["max_steps"].fillna(0) > 0
+
+
 def budget_line(params: Mapping[str, Any], budget: pd.DataFrame) -> str:
     t = params["train"]
     rule = (f"stop on the validation plateau (the best val FDE improved by <= {100 * t['plateau_min_rel_improvement']:g} % "
             f"over the last {t['plateau_patience']} validations)" if t.get("plateau_patience") else "no early stopping")
     head = (f"at most {t['max_steps']} optimiser steps of {t['batch_size']} windows, validation every "
             f"{t['val_every_steps']} steps, {rule}")
-    trained = budget[budget["max_steps"].fillna(0) > 0] if len(budget) else budget
+    trained = budget[learned(budget)]
     if trained.empty:
         return head + "; no trained run found."
     plateaued = trained[trained["plateaued"] == True]  # noqa: E712 (None = not logged)
@@ -68,10 +75,10 @@ def code_line(budget: pd.DataFrame) -> str:
     known = budget[budget["git_commit"].fillna("") != ""] if len(budget) else budget
     if len(known) == 0:
         return "no train run found"
-    learned = (known["max_steps"].fillna(0) > 0) if "max_steps" in known else pd.Series(False, index=known.index)
+    is_learned = learned(known)
     parts = []
     for c, n in known["git_commit"].value_counts().items():
-        k = int(learned[known["git_commit"] == c].sum())
+        k = int(is_learned[known["git_commit"] == c].sum())
         parts.append(f"`{c[:12]}` ({n} train runs: {k} learned seeds, {n - k} baseline runs)")
     named = ", ".join(parts)
     if len(parts) == 1:
@@ -140,7 +147,7 @@ def budget_section(budget: pd.DataFrame) -> list[str]:
     lines = ["## Training budget per run", "",
              "From each seed's MLflow train run (metrics `steps`, `plateaued`, `wall_time_s`).", "",
              "| Evaluation | seeds | steps | plateaued | train wall time (s) |", "|---|---|---|---|---|"]
-    trained = budget[budget["max_steps"].fillna(0) > 0] if len(budget) else budget
+    trained = budget[learned(budget)]
     for group, g in trained.groupby("group", sort=False):
         steps = "/".join(f"{s:.0f}" for s in g["steps"])
         plat = "/".join("yes" if p is True else "NO" if p is False else "?" for p in g["plateaued"])
