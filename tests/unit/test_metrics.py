@@ -11,6 +11,7 @@ from pvi.data.schema import CLASS_ID
 from pvi.metrics import (
     ade_fde, approach_bins, best_of_n, distances, horizon_steps, kde_log_density, kde_nll, summarize,
 )
+from pvi.metrics.displacement import whole_steps
 
 PED, BIKE = CLASS_ID["ped"], CLASS_ID["bike"]
 
@@ -20,6 +21,19 @@ def test_horizon_steps_converts_seconds_with_dt():
     assert horizon_steps([1.0, 2.0, 3.0], 0.1, 30) == [10, 20, 30]
     assert horizon_steps([1.0, 2.0, 3.0], 0.5, 6) == [2, 4, 6]
     assert horizon_steps([0.5], 0.5, 6) == [1]
+
+
+def test_whole_steps_known_answers():
+    """The one whole-steps rule of horizons and extract lengths: k >= 1 within the tolerance, else None."""
+    assert whole_steps(3.0, 0.1) == 30
+    assert whole_steps(3.0, 0.499896, 0.01) == 6      # a real nuScenes keyframe period: 6.0012 steps
+    assert whole_steps(3.0, 0.499896) is None         # beyond the default 1e-3 of a step
+    assert whole_steps(0.5, 0.2) is None              # 2.5 steps
+    assert whole_steps(0.04, 0.1, 0.45) is None       # 0.4 steps rounds to 0: not positive
+    with pytest.raises(ValueError, match="dt must be positive"):
+        whole_steps(1.0, 0.0)
+    with pytest.raises(ValueError, match=r"must be in \[0, 0.5\)"):
+        whole_steps(1.0, 0.1, 0.5)
 
 
 @pytest.mark.parametrize("h, dt, pred_len, match", [

@@ -42,7 +42,7 @@ from pvi.data import interaction
 from pvi.data.schema import CLASS_ID, EGO_INSTANCE, TARGET_CLASSES
 from pvi.data.tracks import SequenceTracks, backward_derivative, central_derivative, check_agents, iter_sequence_tracks
 from pvi.data.windows import Windows
-from pvi.metrics.displacement import STEP_TOLERANCE
+from pvi.metrics.displacement import STEP_TOLERANCE, whole_steps
 
 PROTOCOLS = ("leak_free", "paper")
 
@@ -78,8 +78,9 @@ class ExtractConfig:
         for name in LENGTHS:
             frames, secs = getattr(self, name), getattr(self, f"{name}_s")
             if (frames is None) == (secs is None):
-                raise ValueError(f"{self.params_key}: give exactly one of {name!r} (frames) and {name + '_s'!r} "
-                                 f"(seconds), got {name}={frames}, {name}_s={secs}")
+                raise ValueError(f"{self.params_key} has {'neither' if frames is None else 'both'} {name!r} (frames) "
+                                 f"and {name + '_s'!r} (seconds): give exactly one of {name!r} (frames) and "
+                                 f"{name + '_s'!r} (seconds), got {name}={frames}, {name}_s={secs}")
             if frames is not None and int(frames) < 1:
                 raise ValueError(f"extract param {name!r} must be >= 1, got {frames}")
             if secs is not None and not (math.isfinite(secs) and secs > 0):
@@ -108,9 +109,9 @@ class ExtractConfig:
             secs = getattr(self, f"{name}_s")
             if secs is None:
                 continue
-            n = secs / dt
-            k = int(round(n))
-            if k < 1 or abs(n - k) > tol:
+            k = whole_steps(secs, dt, tol)
+            if k is None:
+                n = secs / dt
                 lo, hi = max(math.floor(n), 1), max(math.ceil(n), 1)
                 raise ValueError(
                     f"{self.params_key}.{name}_s: {secs:g} s is {n:.3f} steps of the data's measured frame step "
@@ -133,15 +134,12 @@ class ExtractConfig:
         key = f"extract.{dataset}"
         lengths = {}
         for name in LENGTHS:
-            if name in d and f"{name}_s" in d:
-                raise ValueError(f"params.yaml: {key} has both {name!r} (frames) and {name + '_s'!r} (seconds); "
-                                 "keep one")
+            if name not in d and f"{name}_s" not in d:
+                raise KeyError(f"{key}.{name} (frames) or {key}.{name}_s (seconds)")
             if f"{name}_s" in d:
                 lengths[f"{name}_s"] = float(d[f"{name}_s"])
-            elif name in d:
+            if name in d:
                 lengths[name] = int(d[name])
-            else:
-                raise KeyError(f"{key}.{name} (frames) or {key}.{name}_s (seconds)")
         return cls(
             **lengths,
             keep_classes=tuple(ex.get("keep_classes", ("ego", "ped", "bike"))),

@@ -17,27 +17,37 @@ import numpy as np
 STEP_TOLERANCE = 1e-3
 
 
-def horizon_steps(horizons_s: Sequence[float], dt: float, pred_len: int,
-                  tolerance: float | None = None) -> list[int]:
-    """Each horizon in seconds as a number of future steps of ``dt`` seconds.
+def whole_steps(duration_s: float, dt: float, tolerance: float | None = None) -> int | None:
+    """``duration_s`` as a positive whole number of ``dt``-second steps, or None if it is not one.
 
-    ``dt`` is a measured frame step (real keyframe periods are 0.499896 s, not 0.5 s): a horizon
-    within ``tolerance`` of a step (``None``: ``STEP_TOLERANCE``) of a whole number of steps is that
-    number.  Raises ValueError naming the horizon if it is not a whole number of steps within the
-    tolerance, not positive, or beyond the predicted ``pred_len * dt`` seconds.
+    ``dt`` is a measured frame step (real keyframe periods are 0.499896 s, not 0.5 s): a duration
+    within ``tolerance`` of a step (``None``: ``STEP_TOLERANCE``) of a whole number k >= 1 of steps
+    is k.  Raises ValueError for a non-positive ``dt`` or a tolerance outside [0, 0.5).
     """
     if not dt > 0:
         raise ValueError(f"dt must be positive, got {dt}")
     tol = STEP_TOLERANCE if tolerance is None else float(tolerance)
     if not 0 <= tol < 0.5:
         raise ValueError(f"clock tolerance {tol} steps must be in [0, 0.5) (beyond, the rounding is ambiguous)")
+    k = duration_s / dt
+    kr = int(round(k))
+    return kr if kr >= 1 and abs(k - kr) <= tol else None
+
+
+def horizon_steps(horizons_s: Sequence[float], dt: float, pred_len: int,
+                  tolerance: float | None = None) -> list[int]:
+    """Each horizon in seconds as a number of future steps of ``dt`` seconds (``whole_steps``).
+
+    Raises ValueError naming the horizon if it is not a positive whole number of steps within the
+    tolerance, or beyond the predicted ``pred_len * dt`` seconds.
+    """
+    tol = STEP_TOLERANCE if tolerance is None else float(tolerance)
     steps = []
     for h in horizons_s:
-        k = h / dt
-        kr = int(round(k))
-        if kr < 1 or abs(k - kr) > tol:
+        kr = whole_steps(h, dt, tol)
+        if kr is None:
             raise ValueError(f"horizon {h} s is not a positive whole number of {dt} s steps "
-                             f"({k:.4f} steps; clock tolerance {tol} of a step)")
+                             f"({h / dt:.4f} steps; clock tolerance {tol} of a step)")
         if kr > pred_len:
             raise ValueError(f"horizon {h} s is beyond the predicted {pred_len} steps x {dt} s = {pred_len * dt:g} s")
         steps.append(kr)
