@@ -56,19 +56,14 @@ def sequence_effects(job, horizons_s: list[float], branch_every_s: float, radius
     scn, _ = build_scenario(job)
     eng = Engine(scn, job.cfg)
     dt = scn.dt
-    n_burn = int(round(-scn.t0 / dt))
-    n_steps = n_burn + (scn.n_frames - 1) * scn.steps_per_frame + 1
     h_steps = [int(round(h / dt)) for h in horizons_s]
     every = int(round(branch_every_s / dt))
-    eng._cw_waiting = np.zeros(eng.n, dtype=bool)
-    eng._swerve = np.zeros(eng.n)
     pos_hist: dict[int, np.ndarray] = {}
     branches: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    for k in range(n_steps):
-        t = scn.t0 + k * dt
+    for k in range(eng.n_steps):
         pos_hist[k] = eng.pos.copy()
-        rec = k - n_burn
-        if eng.n and rec >= 0 and rec % every == 0 and k + h_steps[-1] < n_steps:
+        rec = k - eng.n_burn
+        if eng.n and rec >= 0 and rec % every == 0 and k + h_steps[-1] < eng.n_steps:
             ego = np.array([eng.vs[0], eng.vd[0]])
             dist = np.hypot(*(eng.pos - ego).T)
             keep = dist < radius_m
@@ -76,17 +71,12 @@ def sequence_effects(job, horizons_s: list[float], branch_every_s: float, radius
                 cf = copy.deepcopy(eng, memo={id(scn): scn, id(job.cfg): job.cfg})
                 cf_pos = []
                 for j in range(1, h_steps[-1] + 1):
-                    tj = scn.t0 + (k + j - 1) * dt
-                    cf._vehicle_step(tj)
-                    hidden_ego_agent_step(cf, tj) if hide else cf._agent_step(tj)
+                    cf.step(k + j - 1, hidden_ego_agent_step if hide else None)
                     if j in h_steps:
                         cf_pos.append(cf.pos[keep].copy())
                 branches.append((k, keep, dist[keep], eng.vel[keep].copy(), np.stack(cf_pos, 1)))
-        if k == n_steps - 1:
-            break
-        eng._vehicle_step(t)
-        if eng.n:
-            eng._agent_step(t)
+        if k < eng.n_steps - 1:
+            eng.step(k)
     rows = []
     for k, keep, dist, vel, cf_pos in branches:
         fact = np.stack([pos_hist[k + h][keep] for h in h_steps], 1)  # (A, H, 2)

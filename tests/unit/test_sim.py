@@ -377,6 +377,28 @@ def rollouts():
     return out
 
 
+def test_engine_step_reproduces_the_run_and_takes_another_agent_step():
+    """``Engine.step`` (the stepping API of run() and bench/interaction_strength.py's counterfactual):
+    stepping by hand to the last frame ends where run() does; a replaced agent step is the one taken."""
+    p = tiny()
+    p["simulate"]["europvi"].update(n_train=2, n_valtest=0)
+    job = next(j for j in jobs_from_params("europvi", p) if build_scenario(j)[0].agents)
+    scn, _ = build_scenario(job)
+    r = simulate(scn, job.cfg)
+    e = eng.Engine(scn, job.cfg)
+    assert e.n_steps == e.n_burn + (scn.n_frames - 1) * scn.steps_per_frame + 1
+    for k in range(e.n_steps - 1):
+        e.step(k)
+    np.testing.assert_array_equal(e.pos, r.agent_pos[-1])
+    np.testing.assert_array_equal(e.vs, r.veh_s[-1])
+    frozen = eng.Engine(scn, job.cfg)
+    start = frozen.pos.copy()
+    for k in range(frozen.n_steps - 1):
+        frozen.step(k, lambda engine, t: None)
+    np.testing.assert_array_equal(frozen.pos, start)
+    assert not np.array_equal(frozen.pos, e.pos)
+
+
 def test_pedestrians_do_not_overlap(rollouts):
     worst = np.inf
     for scn, r in rollouts:

@@ -27,6 +27,7 @@ Approximations: vehicles never change lane or overtake; only pedestrians/bicycli
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -157,6 +158,8 @@ class Engine:
         self.vacc = np.zeros(len(vs))
         self.vlead = np.full(len(vs), LEAD_NONE)
         self.state = np.zeros(n, dtype=np.int8)
+        self._cw_waiting = np.zeros(n, dtype=bool)
+        self._swerve = np.zeros(n)
         self._self_far = np.eye(n) * 1e6
 
     # ------------------------------------------------------------------------------ vehicles
@@ -471,11 +474,31 @@ class Engine:
         return p, v
 
     # ----------------------------------------------------------------------------------- run
+    @property
+    def n_burn(self) -> int:
+        """Steps of the burn-in before the first recorded frame (at ``scn.t0`` < 0)."""
+        return int(round(-self.scn.t0 / self.scn.dt))
+
+    @property
+    def n_steps(self) -> int:
+        """Steps from ``scn.t0`` to the last recorded frame, both counted."""
+        return self.n_burn + (self.scn.n_frames - 1) * self.scn.steps_per_frame + 1
+
+    def step(self, k: int, agent_step: Callable[["Engine", float], None] | None = None) -> None:
+        """Advance the state from step ``k`` (time ``scn.t0 + k * dt``) to step ``k + 1``: the vehicles,
+        then the pedestrians and bicyclists (``agent_step(engine, t)`` instead of their own step, for a
+        counterfactual such as bench/interaction_strength.py's ego hidden from them)."""
+        t = self.scn.t0 + k * self.scn.dt
+        self._vehicle_step(t)
+        if self.n:
+            (agent_step or Engine._agent_step)(self, t)
+
     def run(self) -> Rollout:
+        """Step from ``scn.t0`` to the last frame, recording every ``steps_per_frame``-th step after the
+        burn-in (call once per Engine)."""
         scn = self.scn
         spf = scn.steps_per_frame
-        n_burn = int(round(-scn.t0 / scn.dt))
-        n_steps = n_burn + (scn.n_frames - 1) * spf + 1
+        n_burn, n_steps = self.n_burn, self.n_steps
         nf, n, nv = scn.n_frames, self.n, len(self.vs)
         out_p = np.zeros((nf, n, 2))
         out_v = np.zeros((nf, n, 2))
@@ -484,20 +507,14 @@ class Engine:
         out_vv = np.zeros((nf, nv))
         out_a = np.zeros((nf, nv))
         out_l = np.full((nf, nv), LEAD_NONE, dtype=np.int8)
-        self._cw_waiting = np.zeros(n, dtype=bool)
-        self._swerve = np.zeros(n)
         for k in range(n_steps):
-            t = scn.t0 + k * scn.dt
             rec = k - n_burn
             if rec >= 0 and rec % spf == 0:
                 fi = rec // spf
                 out_p[fi], out_v[fi], out_st[fi] = self.pos, self.vel, self.state
                 out_s[fi], out_vv[fi], out_a[fi], out_l[fi] = self.vs, self.vv, self.vacc, self.vlead
-            if k == n_steps - 1:
-                break
-            self._vehicle_step(t)
-            if n:
-                self._agent_step(t)
+            if k < n_steps - 1:
+                self.step(k)
         return Rollout(t=np.arange(nf) * scn.dt * spf, agent_pos=out_p, agent_vel=out_v, agent_state=out_st,
                        veh_s=out_s, veh_v=out_vv, veh_acc=out_a, veh_lead=out_l)
 
