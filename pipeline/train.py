@@ -23,7 +23,7 @@ import logging
 import sys
 
 from pvi.params import load_params
-from pvi.train.runs import DATA_ERRORS, train_run
+from pvi.train.runs import DATA_ERRORS, SeedProcessDied, train_run
 
 log = logging.getLogger("train")
 
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         train_run(args.dataset, args.run, args.windows, args.splits, args.out, load_params(),
                   stop_after=args.stop_after_steps, checkpoint_dir=args.checkpoints, features_dir=args.features)
-    except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback
+    except (*DATA_ERRORS, SeedProcessDied) as exc:  # a data / params problem, a killed seed process: one clear line
         log.error("%s", exc)
         return 1
     return 0

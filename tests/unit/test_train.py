@@ -518,3 +518,31 @@ def test_scripts_report_bad_input_as_one_error_line(repo, caplog):
     assert repo["report"].main(["--metrics=reports/none", "--stats=x.json", "--interim=i", "--processed=p", "--tables=t",
                                 "--figures=f", "--plots=pl", "--report=r.md"]) == 1
     assert "metrics folder not found" in caplog.text
+
+
+class _DiesWhenUnpickled:
+    """A seed that kills the worker process receiving it (as the kernel's OOM killer would)."""
+
+    def __reduce__(self):
+        return (os._exit, (137,))
+
+
+def test_a_killed_seed_process_is_one_clear_error(monkeypatch, caplog):
+    """A worker that dies without a Python error (BrokenProcessPool before) is SeedProcessDied naming
+    the remedy; pipeline/train.py prints it as one line, no traceback, exit 1."""
+    from types import SimpleNamespace
+
+    from pvi.train.runs import SeedProcessDied, _train_parallel
+
+    job = SimpleNamespace(cfg=SimpleNamespace(seeds=[_DiesWhenUnpickled()], threads=1))
+    with pytest.raises(SeedProcessDied, match="ended abruptly.*train.parallel_seeds to 1.*resume"):
+        _train_parallel(job, 1)
+    train = _script("train")
+
+    def killed(*args, **kwargs):
+        raise SeedProcessDied("a training process ... ended abruptly")
+
+    monkeypatch.setattr(train, "train_run", killed)
+    args = ["--dataset", "d", "--run", "r", "--windows", "w", "--splits", "s", "--out", "o"]
+    assert train.main(args) == 1
+    assert "ended abruptly" in caplog.text

@@ -28,6 +28,7 @@ import math
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,12 @@ log = logging.getLogger(__name__)
 CONFIG_FILE = "config.json"
 # What a pipeline script reports as one error line (bad input files, params or MLflow state).
 DATA_ERRORS = (FileNotFoundError, ValueError, KeyError, LookupError)
+
+
+class SeedProcessDied(RuntimeError):
+    """A seed's worker process ended without a Python error (killed from outside, e.g. out of memory)."""
+
+
 SPLITS = ("train", "val", "test")
 # The params keys each stage reads (dvc.yaml); a run's ``params_hash`` tag hashes exactly these.
 # (Training draws everything random from the seeds of ``train.seeds``; ``seed`` seeds the data
@@ -306,7 +313,15 @@ def _train_parallel(job: SeedJob, parallel: int) -> list[FitResult]:
     with ProcessPoolExecutor(max_workers=parallel, mp_context=ctx, initializer=_worker_init,
                              initargs=(threads, logging.getLogger().getEffectiveLevel())) as pool:
         futures = [pool.submit(_worker_train_seed, job, seed) for seed in job.cfg.seeds]
-        return [f.result() for f in futures]
+        try:
+            return [f.result() for f in futures]
+        except BrokenProcessPool:
+            raise SeedProcessDied(
+                f"a training process of seeds {list(job.cfg.seeds)} ({parallel} at a time) ended abruptly, without a "
+                "Python error: killed from outside, most often by the system for want of memory (memory grows "
+                "with the agents per window: docs/performance.md 'Memory against the density of the data'). Set "
+                "train.parallel_seeds to 1 (the same weights per seed) or free memory; run the stage again to "
+                "resume from its checkpoints") from None
 
 
 _WORKER_DATA: tuple[Windows, Windows, VisualFeatures | None] | None = None  # a worker serves one job
