@@ -491,7 +491,10 @@ class Engine:
         t = self.scn.t0 + k * self.scn.dt
         self._vehicle_step(t)
         if self.n:
-            (agent_step or Engine._agent_step)(self, t)
+            if agent_step is None:
+                self._agent_step(t)
+            else:
+                agent_step(self, t)
 
     def run(self) -> Rollout:
         """Step from ``scn.t0`` to the last frame, recording every ``steps_per_frame``-th step after the

@@ -55,11 +55,6 @@ CONFIG_FILE = "config.json"
 # What a pipeline script reports as one error line (bad input files, params or MLflow state).
 DATA_ERRORS = (FileNotFoundError, ValueError, KeyError, LookupError)
 
-
-class SeedProcessDied(RuntimeError):
-    """A seed's worker process ended without a Python error (killed from outside, e.g. out of memory)."""
-
-
 SPLITS = ("train", "val", "test")
 # The params keys each stage reads (dvc.yaml); a run's ``params_hash`` tag hashes exactly these.
 # (Training draws everything random from the seeds of ``train.seeds``; ``seed`` seeds the data
@@ -291,6 +286,10 @@ def train_seed(job: SeedJob, seed: int, data: tuple[Windows, Windows, VisualFeat
                    out_dir=seed_out, fingerprint=fingerprint, stop_after=stop_after,
                    checkpoint_dir=seed_ckpt, visual=visual, keep_checkpoint=True)
     return _fit_logged(model, train_w, select_w, job.cfg, config, seed_out, fingerprint, stop_after, seed_ckpt, visual)
+
+
+class SeedProcessDied(RuntimeError):
+    """A seed's worker process ended without a Python error (killed from outside, e.g. out of memory)."""
 
 
 def process_threads(cfg: TrainConfig, parallel: int) -> int:
