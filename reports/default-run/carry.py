@@ -38,14 +38,15 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import yaml
 
+from pvi.train.evaluation import TARGET_KEYS, TARGETS_SUFFIX as TARGETS
+from pvi.train.loop import MODEL_FILE
+
 HERE = Path(__file__).resolve().parent
 RUN_COMMIT = (HERE / "RUN_COMMIT").read_text().split()[0]
 RUN_DIR = "/work/run"  # MLflow stores absolute artifact paths: every part runs in this folder
 KEEP_WEIGHTS = {"tpp_pppv", "jbcvae_pppv"}  # the qualitative figure's runs (pvi.report.figures)
 IN_DOMAIN = {"europvi", "nuscenes"}
-WEIGHTS = ("model.pt",)
-TARGETS = ".targets.parquet"
-KEY_COLUMNS = ("seed", "sequence", "frame", "instance", "cls", "closest_approach")  # + the claims metric
+KEY_COLUMNS = ("seed", *TARGET_KEYS, "cls", "closest_approach")  # + the claims metric: what the report reads
 
 
 def _fail(msg: str) -> None:
@@ -125,7 +126,7 @@ def save(run: Path) -> None:
         kept = _kept_runs(snap, first_seed)
     art = run / "mlartifacts"
     n_art = _copy_tree(art, HERE / "mlartifacts",
-                       skip=lambda f: f.name in WEIGHTS and f.relative_to(art).parts[0] not in kept)
+                       skip=lambda f: f.name == MODEL_FILE and f.relative_to(art).parts[0] not in kept)
     print(f"saved: dvc.lock, {n_metrics} metrics files, mlflow.db.gz, {n_art} artifacts "
           f"(weights of {len(kept)} train runs) -> {HERE}")
 
