@@ -17,7 +17,11 @@ carried here, in git:
   report's qualitative figure samples (in-domain Trajectron++ and Joint-beta-cVAE P-P + P-V,
   first seed),
   so the repository does not grow by ~90 MB of weights;
-* ``stages.tsv``: when each stage started (UTC), per part.
+* ``stages-<part>.tsv``: when each stage started (UTC), per part;
+* ``report/``: once the report stage has run, what it wrote for readers (``REPORT.md``,
+  ``tables/``, ``figures/``, ``dataset_stats.json``; not ``plots/``, the figures' data), so the
+  finished run's results can be read in git; ``restore`` does not put it back (the report stage
+  rewrites it).
 
     python reports/default-run/carry.py save    RUN_DIR   # after a part: RUN_DIR -> here
     python reports/default-run/carry.py restore RUN_DIR   # before the next part: here -> RUN_DIR
@@ -127,8 +131,16 @@ def save(run: Path) -> None:
     art = run / "mlartifacts"
     n_art = _copy_tree(art, HERE / "mlartifacts",
                        skip=lambda f: f.name == MODEL_FILE and f.relative_to(art).parts[0] not in kept)
+    reports = run / "reports"
+    n_report = 0
+    if (reports / "REPORT.md").exists():  # the report stage has run: what it wrote for readers
+        n_report = _copy_tree(reports / "tables", HERE / "report" / "tables")
+        n_report += _copy_tree(reports / "figures", HERE / "report" / "figures")
+        for name in ("REPORT.md", "dataset_stats.json"):
+            shutil.copyfile(reports / name, HERE / "report" / name)
+            n_report += 1
     print(f"saved: dvc.lock, {n_metrics} metrics files, mlflow.db.gz, {n_art} artifacts "
-          f"(weights of {len(kept)} train runs) -> {HERE}")
+          f"(weights of {len(kept)} train runs), {n_report} report files -> {HERE}")
 
 
 def restore(run: Path) -> None:
