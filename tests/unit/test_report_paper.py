@@ -446,6 +446,13 @@ def test_error_vs_distance_and_curves_figures(per_seed, long, tmp_path):
     assert curves["europvi_tpp_pppv_seed1"]["train_loss"].tolist() == [3.0, 2.0, 1.0]
     assert curves["europvi_tpp_pppv_seed1"]["select_metric"].tolist() == pytest.approx([1.0, 0.9, 0.8])
     assert curves["europvi_tpp_pppv_seed1"].columns.tolist() == ["step", "train_loss", "select_metric"]
+    groups = fig.group_curves(curves)  # one figure row per dataset, one colour per run, a line per seed
+    assert sorted(groups) == sorted({k.split("_", 1)[0] for k in curves})
+    assert [d.attrs["seed"] for d in groups["europvi"]["tpp_pppv"]] == list(SEEDS)
+    assert groups["europvi"]["tpp_pppv"][1]["train_loss"].tolist() == [3.0, 2.0, 1.0]
+    assert sum(len(seeds) for runs in groups.values() for seeds in runs.values()) == sum(len(c) > 1 for c in curves.values())
+    with pytest.raises(ValueError, match="no dataset / run / seed"):
+        fig.group_curves({"x": pd.DataFrame({"step": [1, 2]})})
     png2 = fig.plot_training_curves(curves, tmp_path / "curves.png", 50)
     again = fig.plot_training_curves(curves, tmp_path / "curves2.png", 50)
     assert png.stat().st_size > 1000 and png2.read_bytes() == again.read_bytes()  # deterministic bytes

@@ -5,7 +5,10 @@
   datasets; x = the bin's lower edge.  Data: one wide CSV (distance_m, bin, ``<dataset>_<method>``).
 * ``training_curves``: per in-domain run and seed, the MLflow metric history of its train run (the
   evaluate run's ``train_run_id`` tag): the training loss and the selection metric per validation.
-  Data: one CSV per run and seed (step, train_loss, select_metric).
+  Data: one CSV per run and seed (step, train_loss, select_metric).  Figure: one row per dataset,
+  training loss (symlog: the methods' losses differ in scale and sign) and selection metric, one
+  colour per run, one thin line per seed; the selection axis is cut at 2.5x the largest final
+  value so the first validations do not flatten the rest.
 * ``kinematics``: paper Fig. 2, speed and acceleration norms (``pvi.data.interaction.kinematics``,
   smoothed) over time of a pedestrian / bicyclist and the ego, for the tracks with the closest
   approaches to the ego; spikes = local maxima of the acceleration norm above
@@ -149,7 +152,8 @@ def plot_error_vs_distance(data: pd.DataFrame, metric: str, path: Path, dpi: int
 
 def training_curves(long: pd.DataFrame, cfg: FigureConfig) -> dict[str, pd.DataFrame]:
     """``<dataset>_<run>_seed<k>`` -> (step, train_loss, select_metric) from the MLflow history of
-    each seed's train run (``long``: the per-seed table, its ``train_run_id``)."""
+    each seed's train run (``long``: the per-seed table, its ``train_run_id``); each frame's
+    ``attrs`` hold its ``dataset``, ``run`` and ``seed``."""
     import mlflow
     from mlflow.exceptions import MlflowException
 
@@ -170,28 +174,53 @@ def training_curves(long: pd.DataFrame, cfg: FigureConfig) -> dict[str, pd.DataF
         except MlflowException as exc:
             raise LookupError(f"{r.dataset}/{r.run}: train run {r.train_run_id} not readable in MLflow ({exc})") from exc
         steps = sorted(set(loss) | set(select))
-        out[f"{r.dataset}_{r.run}_seed{r.seed}"] = pd.DataFrame({
-            "step": steps, "train_loss": [loss.get(s, math.nan) for s in steps],
-            "select_metric": [select.get(s, math.nan) for s in steps]})
+        frame = pd.DataFrame({"step": steps, "train_loss": [loss.get(s, math.nan) for s in steps],
+                              "select_metric": [select.get(s, math.nan) for s in steps]})
+        frame.attrs.update(dataset=str(r.dataset), run=str(r.run), seed=int(r.seed))
+        out[f"{r.dataset}_{r.run}_seed{r.seed}"] = frame
     return out
+
+
+def group_curves(curves: Mapping[str, pd.DataFrame]) -> dict[str, dict[str, list[pd.DataFrame]]]:
+    """dataset -> run -> the seeds' curves (by seed), of the curves with more than one point."""
+    out: dict[str, dict[str, list[pd.DataFrame]]] = {}
+    for name, d in curves.items():
+        if not {"dataset", "run", "seed"} <= set(d.attrs):
+            raise ValueError(f"training curve {name}: no dataset / run / seed in its attrs (made by training_curves)")
+        if len(d) > 1:
+            out.setdefault(d.attrs["dataset"], {}).setdefault(d.attrs["run"], []).append(d)
+    return {ds: {run: sorted(v, key=lambda d: d.attrs["seed"]) for run, v in sorted(runs.items())}
+            for ds, runs in sorted(out.items())}
 
 
 def plot_training_curves(curves: Mapping[str, pd.DataFrame], path: Path, dpi: int) -> Path:
     plt = _figure_module()
-    drawn = {k: v for k, v in curves.items() if len(v) > 1}
-    if not drawn:
+    groups = group_curves(curves)
+    if not groups:
         return _placeholder(path, "Training curves: no run validated more than once", dpi)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for name in sorted(drawn):
-        d = drawn[name]
-        axes[0].plot(d["step"], d["train_loss"], label=name, lw=0.8)
-        axes[1].plot(d["step"], d["select_metric"], label=name, lw=0.8)
-    for ax, title in zip(axes, ("training loss (mean over the steps since the last validation)",
-                                "selection metric (val FDE)")):
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("optimiser step")
-        ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=5, ncol=2)
+    names = sorted({run for runs in groups.values() for run in runs})
+    cmap = plt.get_cmap("tab20")
+    colour = {run: cmap(i % 20) for i, run in enumerate(names)}
+    fig, axes = plt.subplots(len(groups), 2, figsize=(11, 3.4 * len(groups)), squeeze=False)
+    for (ds, runs), (ax_loss, ax_sel) in zip(groups.items(), axes):
+        finals = []
+        for run, seeds in runs.items():
+            for i, d in enumerate(seeds):
+                label = f"{run} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})" if i == 0 else None
+                ax_loss.plot(d["step"], d["train_loss"], color=colour[run], lw=0.7, label=label)
+                ax_sel.plot(d["step"], d["select_metric"], color=colour[run], lw=0.7, label=label)
+                last = d["select_metric"].dropna()
+                if len(last):
+                    finals.append(float(last.iloc[-1]))
+        ax_loss.set_yscale("symlog")
+        if finals and max(finals) > 0:
+            ax_sel.set_ylim(0, 2.5 * max(finals))
+        for ax, title in ((ax_loss, "training loss (mean since the last validation; symlog)"),
+                          (ax_sel, "selection metric (val Best-of-N FDE, m)")):
+            ax.set_title(f"{ds}: {title}", fontsize=9)
+            ax.set_xlabel("optimiser step")
+            ax.grid(alpha=0.3)
+        ax_sel.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     return _save(fig, path, dpi)
 
 
