@@ -42,7 +42,7 @@ endif
 	dvc checkout --relink -q
 
 # pytest-xdist, one worker per core (TEST_WORKERS=1: serial); one worker runs the mini `dvc repro` while the
-# others run the rest, then every worker runs mini-run tests on its own copy of it (tests/conftest.py, docs/test-speed.md).
+# others run the rest, then every worker runs mini-run tests on its own copy of it (tests/conftest.py, docs/performance.md#tests-make-test).
 TEST_WORKERS ?= auto
 test: sysdeps $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup tests

@@ -603,9 +603,12 @@ train:
   seeds: [0, 1, 2]             # one training per seed (an MLflow run each, tag seed); tables: mean and spread
   parallel_seeds: 3            # seeds trained at the same time, one process each (1: one after the other in the stage's process);
                                #   one-thread processes for all 3 seeds keep both cores busy until the last seed ends
-                               #   (a second torch thread buys 1.0-1.5x: docs/performance.md "Training budget")
+                               #   (a second torch thread buys 1.0-1.5x: docs/performance.md "Threads and parallel seeds")
   threads: 1                   # torch threads per training process; null: torch's default (all cores) when serial, cores / parallel_seeds
                                #   (the thread count can change the last bits of float sums: part of what "same params" means)
+  precision: bf16              # bf16: forward passes under bfloat16 autocast, float32 weights, optimiser, losses and samples
+                               #   (1.1-2.5x faster steps on this CPU, the float32 plateau to 0-1.3 %); fp32: float32 throughout
+                               #   (docs/performance.md "Precision"); a model is evaluated at the precision it was trained with
   batch_size: 64               # windows per step
   lr: 1.0e-3                   # Adam
   grad_clip_norm: null         # max gradient L2 norm; null = no clipping
@@ -625,6 +628,8 @@ evaluate:
   nll_log_pdf_min: -20.0       # KDE log-density clip (Trajectron++)
   distance_bins_m: [0, 5, 8, 12, 20, 30, 50]   # closest-approach bins of the error-vs-distance breakdown
   batch_size: 64               # windows per batch
+  max_sample_rows: 2048        # (sample, agent) rows per model.sample call: the 2000-sample KDE pass draws in chunks of
+                               #   2048 // agents samples (2-4x faster than one call: docs/performance.md "Evaluation")
   device: cpu                  # cpu | cuda
 
 # Transfer experiment (paper Table 4 + appendix; README "Experiments"): runs trained on nuScenes

@@ -229,6 +229,7 @@ def crowd_ethucy(root: Path, params: dict[str, Any] | None = None) -> Path:
         from pvi.data.extract import ExtractConfig, extract_windows
         from pvi.data.splits import split_ethucy
         from pvi.formats import build_reader
+        from pvi.formats.ingest import reader_options
 
         rng = np.random.default_rng(CROWD["seed"])
         counts = {}
@@ -240,8 +241,7 @@ def crowd_ethucy(root: Path, params: dict[str, Any] | None = None) -> Path:
                 for fr, pid, x, y in rows:
                     f.write(f"{fr:.1f}\t{pid:.1f}\t{x:.2f}\t{y:.2f}\n")
             counts[split] = float(np.mean(np.unique(rows[:, 0], return_counts=True)[1]))
-        options = {**params["ingest"]["ethucy"], "frame_step_tolerance": params["ingest"]["frame_step_tolerance"]}
-        tables = build_reader("ethucy", **options).read(out / "ethucy")
+        tables = build_reader("ethucy", **reader_options(params, "ethucy")).read(out / "ethucy")
         windows, summary = extract_windows(tables.sequences, tables.frames, tables.agents,
                                            ExtractConfig.from_params(params, "ethucy"), source=str(out / "ethucy"))
         splits, _ = split_ethucy(tables.sequences, "crowd", source=str(out / "ethucy"))

@@ -2,7 +2,7 @@
 
     python bench/learning_curves.py --data data/processed [--datasets europvi nuscenes] [--runs R ...]
         [--max-steps 5000] [--val-every 50] [--patience 5] [--min-rel 0.01] [--reference-step 200]
-        [--seed 0] [--threads 2] [--csv FILE]
+        [--seed 0] [--threads 2] [--precision fp32|bf16] [--csv FILE]
 
 For every run of params ``runs`` with a trained method (not ``cv`` / ``cv_sampled``; or ``--runs``)
 on every dataset, trains with the training loop of the pipeline (``pvi.train.loop.fit``: the run's
@@ -51,7 +51,8 @@ def curve(params: dict, dataset: str, run: str, data: Path, args: argparse.Names
     spec = run_spec(params, run)
     protocol = params["protocol"]
     budget = {"max_steps": args.max_steps, "val_every_steps": args.val_every, "plateau_patience": args.patience,
-              "plateau_min_rel_improvement": args.min_rel, "min_steps": 0, "seeds": [args.seed]}
+              "plateau_min_rel_improvement": args.min_rel, "min_steps": 0, "seeds": [args.seed],
+              "precision": args.precision}
     cfg = resolve_train_config(params["train"], {**spec.train, **{k: v for k, v in budget.items() if v is not None}})
     windows, splits = data / dataset / "windows", data / dataset / "splits.parquet"
     train_w = load_split(windows, splits, "train", protocol)
@@ -59,7 +60,7 @@ def curve(params: dict, dataset: str, run: str, data: Path, args: argparse.Names
     select_w = load_split(windows, splits, select_split, protocol)
     visual = load_visual(spec, run, args.features / dataset if args.features and spec.visual != "none" else None)
     seed_everything(derive_seed(args.seed, PURPOSE_INIT))
-    model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual)
+    model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual).set_precision(cfg.precision)
     t0 = time.perf_counter()
     times: dict[int, float] = {}
 
@@ -145,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-rel", type=float, default=None, help="default: params train.plateau_min_rel_improvement")
     ap.add_argument("--reference-step", type=int, default=200, help="the budget to compare with (steps)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--precision", default=None, help="fp32 | bf16 (default: params train.precision)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--csv", type=Path, help="write every validation of every curve here")
     ap.add_argument("--from-mlflow", metavar="URI", help="train nothing: the table of the finished train runs "

@@ -30,6 +30,7 @@ experiment).  Visual / scene runs get random camera crops / BEV / scene rasters 
     .venv/bin/python bench/train_throughput.py --base 1219b80 --datasets europvi crowd --runs tpp_pp sgan_pp
     .venv/bin/python bench/train_throughput.py --no-base         # AFTER only
     .venv/bin/python bench/train_throughput.py --also-env OMP_WAIT_POLICY=PASSIVE   # + a third side
+    .venv/bin/python bench/train_throughput.py --also-env PVI_BENCH_PRECISION=bf16  # this tree at train.precision bf16
 
 The machine's load average is printed with every row: on a shared machine absolute figures vary
 by up to 10x; the before/after ratio of one interleaved run is what counts.
@@ -57,6 +58,47 @@ def load_avg() -> str:
         return "?"
 
 
+def rnn_flops(input_shape, w0_shape, w1_shape, *args, out_shape=None, **kwargs) -> int:
+    """One oneDNN RNN layer: 2 x rows x gates x (input + hidden) multiply-adds (rows = steps x batch)."""
+    rows = 1
+    for n in input_shape[:-1]:
+        rows *= n
+    return 2 * rows * w0_shape[0] * (w0_shape[1] + w1_shape[1])
+
+
+def rnn_backward_flops(*shapes, out_shape=None, **kwargs) -> int:
+    """Its backward: the gradients of the inputs and of the weights, twice the forward."""
+    return 2 * rnn_flops(*shapes[:3])
+
+
+def flop_mapping() -> dict:
+    """FLOP formulas the stock torch.utils.flop_counter lacks: in-place addmm_ (Trajectron++'s
+    rollout backward) and the oneDNN LSTM layers (every LSTM of the other methods)."""
+    import torch
+
+    def addmm_flops(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
+        return 2 * a_shape[0] * a_shape[1] * b_shape[1]
+
+    aten = torch.ops.aten
+    return {aten.addmm_: addmm_flops, aten.mkldnn_rnn_layer: rnn_flops, aten.mkldnn_rnn_layer_backward: rnn_backward_flops}
+
+
+def matmul_rate(threads: int, dtype: str, n: int = 2048, repeat: int = 5) -> float:
+    """GFLOP/s of an n x n x n ``a @ b`` in ``dtype`` at ``threads`` torch threads (best of ``repeat``)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    dt = getattr(torch, dtype)
+    a, b = torch.randn(n, n).to(dt), torch.randn(n, n).to(dt)
+    a @ b
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
 # -- worker: runs inside the tree under test (its src/ first on the path, its params.yaml) ---------
 class Worker:
     def __init__(self) -> None:
@@ -78,7 +120,8 @@ class Worker:
                                           self.params["protocol"])
         return self.splits[key]
 
-    def job(self, spec: dict[str, Any]) -> dict[str, Any]:
+    def setup(self, spec: dict[str, Any]) -> dict[str, Any]:
+        """The run's seeded fresh model, its optimisers, the loop's step and the batch draws of ``spec``."""
         import dataclasses
 
         from pvi.data.features import MODALITIES
@@ -101,6 +144,9 @@ class Worker:
                 model_cfg[key] = spec[key]
         torch.manual_seed(0)
         model = build_model(run.method, model_cfg, run.pp, run.pv, run.visual)
+        precision = os.environ.get("PVI_BENCH_PRECISION") or getattr(cfg, "precision", "fp32")
+        if hasattr(model, "set_precision"):  # (a base commit before train.precision runs float32)
+            model.set_precision(precision)
         opt = make_optimizers(model, cfg)
         rng = np.random.default_rng(0)
         gen = torch.Generator().manual_seed(0)
@@ -138,6 +184,20 @@ class Worker:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
                 opt.step()
 
+        return {"model": model, "cfg": cfg, "train": train, "select": select, "rng": rng, "gen": gen, "load_s": load_s,
+                "batch": batch, "draw": draw, "step": step}
+
+    def stepper(self, spec: dict[str, Any]):
+        """(the loop's step(batch, i), ``spec['steps']`` training batches) of the run (bench/profile_step.py)."""
+        s = self.setup(spec)
+        s["model"].train()
+        return s["step"], s["draw"](s["train"], spec["steps"])
+
+    def job(self, spec: dict[str, Any]) -> dict[str, Any]:
+        np, torch = self.np, self.torch
+        s = self.setup(spec)
+        model, cfg, train, select, rng, gen, load_s = (s[k] for k in ("model", "cfg", "train", "select", "rng", "gen", "load_s"))
+        batch, draw, step = s["batch"], s["draw"], s["step"]
         tb = draw(train, spec["steps"])
         vb = draw(select, spec["val_batches"])
         warm = batch(train, np.sort(rng.choice(train.n_windows, size=min(spec["warmup_windows"], train.n_windows),
@@ -162,12 +222,26 @@ class Worker:
             for b in vb:
                 model.sample(b, cfg.val_n_samples, generator=gen)
         dv = (time.perf_counter() - t0) / len(vb)
+        model.train()
+        flops = float("nan")
+        try:
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False, custom_mapping=flop_mapping()) as fc:
+                step(tb[0], len(tb) + 1)
+            flops = float(fc.get_total_flops())
+        except Exception:  # an op the counter cannot follow: no figure rather than a wrong one
+            pass
         n_win = float(np.mean([b.n_windows for b in tb]))
         n_rows = float(np.mean([b.n_agents for b in tb]))
         win_s, val_win_s = n_win / dt, float(np.mean([b.n_windows for b in vb])) / dv
         n_val = select.n_windows if cfg.val_max_windows is None else min(cfg.val_max_windows, select.n_windows)
         minutes = predicted_minutes(cfg, train.n_windows, n_val, dt, val_win_s)
-        return {"s_step": dt, "cpu_s_step": cpu, "win_s": win_s, "agents_s": n_rows / dt, "rows": n_rows, "val_win_s": val_win_s,
+        # the machine's product rates right after this row's timing, in this process (a shared host's
+        # speed drifts between rows: the fraction is taken against the rate of the same moment)
+        rates = {dtype: matmul_rate(spec["threads"], dtype, repeat=3) for dtype in ("float32", "bfloat16")}
+        return {"gflop": flops / 1e9, "gflop_s": flops / 1e9 / dt, "rate_fp32": rates["float32"],
+                "rate_bf16": rates["bfloat16"], "s_step": dt, "cpu_s_step": cpu, "win_s": win_s, "agents_s": n_rows / dt, "rows": n_rows, "val_win_s": val_win_s,
                 "load_ms": 1000 * float(np.mean(load_s)), "loss0": loss0, "minutes": minutes,
                 "train_windows": train.n_windows, "select_windows": select.n_windows, "load": load_avg()}
 
@@ -298,8 +372,14 @@ def main() -> None:
     print(f"before: {base or '-'}   after: {head} (working tree{' + changes' if dirty() else ''})")
     print(f"torch threads: {args.threads}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}; "
           f"{os.cpu_count()} CPUs; load average at start {load_avg()}")
+    rate = {dt: matmul_rate(args.threads, dt) for dt in ("float32", "bfloat16")}
+    print(f"this machine's 2048^3 matrix product at {args.threads} thread(s): float32 {rate['float32']:.0f} GFLOP/s, "
+          f"bfloat16 {rate['bfloat16']:.0f} GFLOP/s (GFLOP: matrix products, convolutions and LSTM layers of one "
+          f"training step, forward + backward; %fp32 / %bf16: the step's GFLOP/s over the rates measured again by the "
+          f"worker right after each row)")
     print(f"{'dataset':<9}{'run':<21}{'side':<7}{'s/step':>8}{'cpu s':>8}{'win/s':>8}{'agents/s':>10}{'rows':>7}{'load ms':>8}"
-          f"{'val win/s':>10}{'loss0':>12}{'train min':>10}{'speedup':>8}{'load':>6}")
+          f"{'val win/s':>10}{'loss0':>12}{'train min':>10}{'GFLOP':>7}{'GFLOP/s':>8}{'%fp32':>6}{'%bf16':>6}"
+          f"{'speedup':>8}{'load':>6}")
     totals: dict[str, float] = {}
     k = 0
     for ds in args.datasets:
@@ -329,7 +409,10 @@ def main() -> None:
                     totals[s.name] = totals.get(s.name, 0.0) + (r["minutes"] if ds != CROWD else 0.0)
                     print(f"{ds:<9}{run:<21}{s.name:<7}{r['s_step']:>8.3f}{r['cpu_s_step']:>8.3f}{r['win_s']:>8.1f}{r['agents_s']:>10.0f}"
                           f"{r['rows']:>7.0f}{r['load_ms']:>8.1f}{r['val_win_s']:>10.1f}{r['loss0']:>12.6g}"
-                          f"{(r['minutes'] if ds != CROWD else float('nan')):>10.2f}{speed:>8}{r['load']:>6}", flush=True)
+                          f"{(r['minutes'] if ds != CROWD else float('nan')):>10.2f}{r['gflop']:>7.1f}{r['gflop_s']:>8.1f}"
+                          f"{r['gflop_s'] / r.get('rate_fp32', rate['float32']):>6.0%}"
+                          f"{r['gflop_s'] / r.get('rate_bf16', rate['bfloat16']):>6.0%}{speed:>8}{r['load']:>6}",
+                          flush=True)
         print(f"{ds}: {data[ds]}", flush=True)
     for name, minutes in totals.items():
         print(f"predicted training time of the profile's in-domain train stages ({name}, datasets {args.datasets}): "

@@ -8,7 +8,7 @@ runs them right after it; then come the tests that do not need the mini run, the
 mini-run tests: by the time a worker reaches those, the run is (nearly) done, and every worker
 runs them on its own copy of it (``mini_run_session``).  Each process -- a worker, the mini run's
 stage commands -- uses one torch / OpenMP thread (``mini_run.ONE_THREAD``): with one worker per
-core, more threads only compete for the same cores.  See docs/test-speed.md.
+core, more threads only compete for the same cores.  See docs/performance.md#tests-make-test.
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ for _name, _value in mini_run.ONE_THREAD.items():  # before torch is first impor
     os.environ.setdefault(_name, _value)
 
 MINI_RUN_GROUP = "mini_run"  # the xdist group of the tests that run right after the repro, on its worker
-# Seconds below: the last profile of the suite (docs/test-speed.md).  Names only order the queue and
+# Seconds below: the last profile of the suite (docs/performance.md#tests-make-test).  Names only order the queue and
 # pick the group: every selected test runs either way.
 # The group: the worker that builds the mini run runs these two right after it (~80 s each).
 BUILDER_TESTS = ("test_data_stages_are_byte_identical_when_forced", "test_paper_profile_smoke_run_end_to_end")

@@ -28,7 +28,7 @@ VENV_BIN = Path(sys.executable).parent
 # One torch / OpenMP / BLAS thread per process for the mini run's commands (and, through
 # tests/conftest.py, the pytest workers): the suite runs one worker per core, and at batch 8 a
 # train stage took 2.5x the wall time with 2 threads on a loaded 2-core machine (82 s against
-# 32 s, docs/test-speed.md).  Already-set values are kept.
+# 32 s, docs/performance.md#tests-make-test).  Already-set values are kept.
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 METRICS_DIR = "reports/metrics"
 STATS_FILE = "reports/dataset_stats.json"

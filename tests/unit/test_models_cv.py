@@ -180,3 +180,23 @@ def test_cv_sampled_noise_model():
     s = still.sample(Batch.from_windows(w, "leak_free"), 4000, torch.Generator().manual_seed(1))
     speed = (s[:, 1, 0] - torch.as_tensor(w.hist[1, -1])).norm(dim=-1) / w.dt  # |N(0, 1)| m/s
     assert speed.mean().item() == pytest.approx(np.sqrt(2 / np.pi), rel=0.05)
+
+
+def test_sample_targets_draws_large_sample_sets_in_chunks_of_max_rows():
+    """max_rows: a batch's n samples come in consecutive chunks of max_rows // agents samples from
+    the same generator -- exactly what consecutive model.sample calls of those sizes draw -- and a
+    bound above n x agents changes nothing."""
+    model = build_model("cv_sampled", CV_SAMPLED, pp=False, pv=False)
+    w = straight_windows(n_windows=2, agents_per_window=3)  # one batch of 8 agent rows (2 egos)
+    whole = sample_targets(model, w, "leak_free", 7, 2, seed=3)
+    assert np.array_equal(sample_targets(model, w, "leak_free", 7, 2, seed=3, max_rows=7 * 8), whole)
+    chunked = sample_targets(model, w, "leak_free", 7, 2, seed=3, max_rows=3 * 8 + 5)  # chunks of 3, 3, 1
+    assert chunked.shape == whole.shape and np.isfinite(chunked).all()
+    assert not np.array_equal(chunked, whole)  # other draws of the same distribution
+    batch = next(iter_batches(w, "leak_free", 2))
+    tgt = batch.is_target
+    with torch.random.fork_rng():
+        torch.manual_seed(3)
+        gen = torch.Generator().manual_seed(3)
+        parts = [model.sample(batch, k, generator=gen)[:, tgt] for k in (3, 3, 1)]
+    np.testing.assert_array_equal(chunked, torch.cat(parts).double().numpy())

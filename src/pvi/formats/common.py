@@ -838,7 +838,7 @@ def gc_paused() -> Iterator[None]:
     """Pause Python's cyclic garbage collector (restored after).  Parsing builds millions of lists
     and dicts, none in a cycle (reference counting frees them); each burst of allocations would
     start a collection that walks all of them: 29% of the old nuScenes reader's CPU time at
-    v1.0-trainval size (docs/speed-data-and-tests.md)."""
+    v1.0-trainval size (docs/performance.md#nuscenes-ingest-at-v10-trainval-size-benchingest_nuscenespy)."""
     enabled = gc.isenabled()
     gc.disable()
     try:

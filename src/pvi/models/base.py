@@ -16,6 +16,12 @@ Interaction flags shared by all methods (the paper's P-P / P-V columns):
 * ``pp=False``: no information may flow between pedestrians/bicyclists; models that pool over
   neighbours use ``Predictor.interaction_mask`` which encodes both flags.
 
+Precision (``Predictor.precision``, set from params ``train.precision``): ``fp32`` runs every
+operation in float32; ``bf16`` runs ``_loss`` and ``_sample`` under ``torch.autocast`` with bfloat16
+(matrix products, convolutions and RNN layers in bfloat16, float32 accumulation) while the
+weights, the optimiser state, the losses and the returned samples stay float32: each method
+casts its distribution heads to float32 before its likelihoods, KL terms and draws.
+
 A batch is flat over agents with per-window offsets ``window_start`` (like Social-GAN's
 ``seq_start_end``): agents of window ``w`` are rows ``window_start[w]:window_start[w+1]``.
 """
@@ -38,6 +44,7 @@ from pvi.data.windows import Windows
 PROTOCOLS = ("leak_free", "paper")  # DESIGN.md, "Evaluation protocol"
 VISUAL_KINDS = ("none", "camera", "lidar", "camera+lidar", "scene")  # scene: SoPhie's top-view raster
 EGO_CLASS = CLASS_ID[EGO_INSTANCE]
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}  # params train.precision -> the autocast dtype (None: off)
 
 
 def feature_names(protocol: str) -> tuple[str, str]:
@@ -268,6 +275,21 @@ class Predictor(nn.Module):
         if visual not in self.visual_kinds:
             raise ValueError(f"{name}: visual {visual!r} not supported (supported: {', '.join(self.visual_kinds)})")
         self.cfg, self.pp, self.pv, self.visual = cfg, bool(pp), bool(pv), visual
+        self.precision = "fp32"
+
+    def set_precision(self, precision: str) -> "Predictor":
+        """``fp32`` or ``bf16`` (module docstring); returns the model."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"train.precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+        self.precision = precision
+        return self
+
+    def autocast(self) -> torch.autocast:
+        """The autocast context of ``precision`` on the model's device (disabled for fp32)."""
+        dtype = PRECISIONS[self.precision]
+        param = next(self.parameters(), None)
+        device = param.device.type if param is not None else "cpu"
+        return torch.autocast(device_type=device, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
 
     # -- what the model may see ------------------------------------------------------------------
     def inputs(self, batch: Batch) -> tuple[Batch, Tensor | None]:
@@ -291,15 +313,17 @@ class Predictor(nn.Module):
     # -- the interface ---------------------------------------------------------------------------
     def loss(self, batch: Batch) -> dict[str, Tensor]:
         inp, _ = self.inputs(batch)
-        terms = self._loss(inp)
+        with self.autocast():
+            terms = self._loss(inp)
         if "loss" not in terms:
             raise KeyError(f"{type(self).__name__}._loss must return the total under key 'loss'")
-        return terms
+        return {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in terms.items()}
 
     def sample(self, batch: Batch, n: int, generator: torch.Generator | None = None) -> Tensor:
         """(n, A, pred_len, 2) absolute positions; NaN for rows removed from the inputs."""
         inp, keep = self.inputs(batch)
-        out = self._sample(inp, n, generator)  # (n, A', pred_len, 2)
+        with self.autocast():
+            out = self._sample(inp, n, generator).float()  # (n, A', pred_len, 2)
         if keep is None:
             return out
         full = out.new_full((n, batch.n_agents, batch.pred_len, 2), float("nan"))  # (n, A, pred_len, 2)
@@ -340,11 +364,15 @@ def sample_targets(
     device: torch.device | str = "cpu",
     desc: str | None = None,
     visual: Any = None,
+    max_rows: int | None = None,
 ) -> np.ndarray:
     """(n, T, pred_len, 2) float64 samples for the T target rows of ``w`` (in row order), drawn
     with a ``torch.Generator`` seeded with ``seed`` and the global torch RNG forked and seeded the
     same way (for models that draw from it), so training RNG streams are untouched.  ``visual``:
-    see ``Batch.from_windows``."""
+    see ``Batch.from_windows``.  ``max_rows``: at most this many (sample, agent) rows per
+    ``model.sample`` call; a batch whose n x agents is larger draws its n samples in consecutive
+    chunks from the same generator (the KDE pass: 2000 samples x ~75 agents would otherwise stream
+    gigabyte-sized decoder temporaries through memory).  None: all n in one call."""
     device = torch.device(device)
     was_training = model.training
     model.eval()
@@ -357,9 +385,14 @@ def sample_targets(
         torch.manual_seed(seed)
         gen = torch.Generator(device=device).manual_seed(seed)
         for batch in iter_batches(w, protocol, batch_size, desc=desc, visual=visual):
-            samples = model.sample(batch.to(device), n, generator=gen)  # (n, A, pred_len, 2)
+            batch = batch.to(device)
             tgt = batch.is_target
-            out[:, where[batch.rows[tgt].numpy()]] = samples[:, tgt.to(device)].double().cpu().numpy()
+            cols = where[batch.rows[tgt].numpy()]
+            step = n if max_rows is None else max(1, min(n, max_rows // max(batch.n_agents, 1)))
+            for first in range(0, n, step):
+                k = min(step, n - first)
+                samples = model.sample(batch, k, generator=gen)  # (k, A, pred_len, 2)
+                out[first : first + k, cols] = samples[:, tgt.to(device)].double().cpu().numpy()
     model.train(was_training)
     bad = ~np.isfinite(out).all(axis=(0, 2, 3))  # (T,)
     if bad.any():

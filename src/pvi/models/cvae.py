@@ -59,6 +59,7 @@ from pvi.models.layers import (
     BIVARIATE_DIM,
     BivariateGaussian,
     MaskedEncoder,
+    float_head,
     future_velocity,
     kl_diag_gaussian,
     mlp,
@@ -101,7 +102,7 @@ class TrajectoryDecoder(nn.Module):
     def forward(self, ctx: Tensor, pred_len: int, dt: float) -> BivariateGaussian:
         """``ctx`` (B, in_dim) -> per-step displacement Gaussians, mu (B, pred_len, 2) in metres."""
         out, _ = self.lstm(ctx[:, None].expand(-1, pred_len, -1))  # (B, pred_len, hidden)
-        raw = self.head(out)  # (B, pred_len, 5)
+        raw = float_head(self.head, out)  # (B, pred_len, 5)
         mu = raw[..., :2] * (self.vel_scale * dt)  # (B, pred_len, 2) a velocity (units of vel_scale) times dt
         return BivariateGaussian.from_raw(raw, mu, self.sigma_min, self.rho_max)
 

@@ -51,6 +51,7 @@ class BivariateGaussian:
         """``raw`` (..., 5) network outputs of which [2:5] give sigma and rho; ``mu`` (..., 2) the mean
         (the caller decides how raw[..., :2] becomes the mean, e.g. integrated displacements).
         sigma = sigma_min + softplus(raw), rho = rho_max * tanh(raw): bounded away from degeneracy."""
+        raw, mu = raw.float(), mu.float()  # float32 likelihoods and draws also under bf16 autocast
         sigma = sigma_min + F.softplus(raw[..., 2:4])  # (..., 2)
         rho = rho_max * torch.tanh(raw[..., 4])  # (...)
         return cls(mu=mu, sigma=sigma, rho=rho)
@@ -73,6 +74,14 @@ class BivariateGaussian:
 
 
 # -- inputs --------------------------------------------------------------------------------------
+def float_head(layer: nn.Module, x: Tensor) -> Tensor:
+    """``layer(x)`` in float32 with autocast off: the output heads whose values become positions,
+    velocities or distribution parameters (cheap: a few outputs per row) keep full precision when
+    the rest of the model runs under bf16 autocast (``Predictor.precision``)."""
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        return layer(x.float())
+
+
 def observation_features(batch, vel_scale: float, acc_scale: float) -> Tensor:
     """(A, obs_len, 4) [velocity / vel_scale, acceleration / acc_scale] (0 where masked).
     ``batch`` is a ``pvi.models.base.Batch``."""
@@ -144,14 +153,16 @@ class MaskedEncoder(nn.Module):
 
 
 def kl_diag_gaussian(mu_q: Tensor, logvar_q: Tensor, mu_p: Tensor, logvar_p: Tensor) -> Tensor:
-    """(...) KL(N(mu_q, exp(logvar_q)) || N(mu_p, exp(logvar_p))) summed over the last dim."""
+    """(...) KL(N(mu_q, exp(logvar_q)) || N(mu_p, exp(logvar_p))) summed over the last dim (float32)."""
+    mu_q, logvar_q, mu_p, logvar_p = (t.float() for t in (mu_q, logvar_q, mu_p, logvar_p))
     var_ratio = torch.exp(logvar_q - logvar_p)  # (..., D)
     maha = (mu_q - mu_p) ** 2 * torch.exp(-logvar_p)  # (..., D)
     return 0.5 * (var_ratio + maha - 1.0 - (logvar_q - logvar_p)).sum(-1)
 
 
 def sample_diag_gaussian(mu: Tensor, logvar: Tensor, generator: torch.Generator | None = None) -> Tensor:
-    """(..., D) reparameterised draw mu + exp(logvar / 2) * eps."""
+    """(..., D) reparameterised draw mu + exp(logvar / 2) * eps (float32: the same draws under bf16 autocast)."""
+    mu, logvar = mu.float(), logvar.float()
     eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
     return mu + torch.exp(0.5 * logvar) * eps
 
@@ -293,4 +304,4 @@ class VisualEncoder(nn.Module):
         idx = torch.nonzero(mask, as_tuple=True)[0]  # (k,)
         if idx.numel() == 0:
             return out
-        return out.index_put((idx,), self.cnn(x[idx]))
+        return out.index_put((idx,), self.cnn(x[idx]).to(out.dtype))

@@ -74,7 +74,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from pvi.models.base import Batch, Predictor
-from pvi.models.layers import MaskedEncoder, WindowPadding, future_velocity, mlp, relative_last_positions
+from pvi.models.layers import MaskedEncoder, WindowPadding, float_head, future_velocity, mlp, relative_last_positions
 
 VEL_DIM = 2  # per-step input/output: velocity (vx, vy)
 NOISE_MIX_TYPES = ("global", "agent")
@@ -199,7 +199,7 @@ class SocialGAN(Predictor):
         out = []
         for _ in range(batch.pred_len):
             h, c = self.dec_lstm(self.dec_embed(v), (h, c))
-            v = self.dec_out(h)  # (n*A, 2)
+            v = float_head(self.dec_out, h)  # (n*A, 2)
             out.append(v)
         return torch.stack(out, dim=1).reshape(n, a, batch.pred_len, VEL_DIM)
 
@@ -220,7 +220,7 @@ class SocialGAN(Predictor):
     def _discriminate(self, batch: Batch, fut_vel: Tensor) -> Tensor:
         """(T,) logits of the target agents with future velocities ``fut_vel`` (A, pred_len, 2)."""
         tgt = batch.is_target
-        return self.discriminator((batch.vel * batch.hist_mask[..., None])[tgt], batch.hist_mask[tgt], fut_vel[tgt])
+        return self.discriminator((batch.vel * batch.hist_mask[..., None])[tgt], batch.hist_mask[tgt], fut_vel[tgt]).float()
 
     def _loss(self, batch: Batch) -> dict[str, Tensor]:
         """The generator objective: adversarial BCE of one sample + l2_weight * best-of-k variety.
@@ -257,7 +257,12 @@ class SocialGAN(Predictor):
         return {"loss": cfg.l2_weight * variety + g_adv, "variety": variety.detach(), "g_adv": g_adv.detach()}
 
     def discriminator_loss(self, batch: Batch) -> Tensor:
-        """BCE of the discriminator on the real futures and one generated future per target."""
+        """BCE of the discriminator on the real futures and one generated future per target (float32;
+        the forward under the model's precision, like ``loss``)."""
+        with self.autocast():
+            return self._discriminator_loss(batch).float()
+
+    def _discriminator_loss(self, batch: Batch) -> Tensor:
         inp, _ = self.inputs(batch)
         if not bool(inp.is_target.any()):
             return sum(p.sum() * 0.0 for p in self.discriminator.parameters())

@@ -136,7 +136,7 @@ class PhysicalAttention(nn.Module):
         rel = self.grid.expand(k, 1, n_cells, GRID_DIM)  # (k, 1, L, 2)
         every = torch.ones((k, 1, n_cells), dtype=torch.bool, device=h.device)
         w = self.attn.weights(h[idx, None], cells, rel, every)  # (k, 1, L)
-        return out.index_put((idx,), (w @ self.value(cells))[:, 0])  # (A, D)
+        return out.index_put((idx,), (w @ self.value(cells))[:, 0].to(out.dtype))  # (A, D)
 
 
 class SoPhie(SocialGAN):

@@ -46,11 +46,15 @@ StanfordASL/Trajectron-plus-plus; the values live in params ``models.trajectron_
   fresh model).
 
 Implementation (no change of the method): the decoder rollout, the training cost (K x P GRU steps
-per target), is ``GRURollout``, an autograd Function with the GRUCell's forward arithmetic (the
-loss and the samples are bit-identical to autograd through ``nn.GRUCell``'s math) and a
-hand-written backward that keeps 5 instead of about 12 (M, 128) tensors per step; its gradients
-match autograd to float rounding (float64: 1e-12).  Measured effect: ``bench/train_throughput.py``
-(docs/throughput.md).
+per target), is ``GRURollout``, an autograd Function with the GRUCell's forward arithmetic (in
+float32 the loss and the samples are bit-identical to autograd through ``nn.GRUCell``'s math) and
+a hand-written backward that keeps 5 instead of about 12 (M, 128) tensors per step; its gradients
+match autograd to float rounding (float64: 1e-12).  Under bfloat16 autocast (``train.precision:
+bf16``) the rollout runs its hidden-state product h W_hh^T (forward and backward) in bfloat16 and
+everything else in float32, with b_hh's reset / update part folded into the constant input part
+and tanh as 2 sigmoid(2x) - 1 (the same function to 1e-7, 5x faster here); the outputs match the
+float32 rollout to bfloat16 rounding (tests/unit/test_bf16.py).  Measured effect:
+``bench/train_throughput.py`` (docs/performance.md).
 
 Departures from the released code (also see params ``models.trajectron_pp``):
 
@@ -83,7 +87,7 @@ from torch import Tensor, nn
 from torch.nn.utils.rnn import pack_padded_sequence
 
 from pvi.models.base import EGO_CLASS, Batch, Predictor
-from pvi.models.layers import BivariateGaussian
+from pvi.models.layers import BivariateGaussian, float_head
 
 STATE_DIM = 6  # [x, y, vx, vy, ax, ay]
 MIN_VARIANCE = 1e-8  # released GMM2D.from_log_pis_mus_cov_mats: variance clamp
@@ -233,27 +237,50 @@ def _sample_velocity_backward(raw: Tensor, eps: Tensor, d_a: Tensor) -> Tensor:
                         d_y_s * (e0 - rho / sq * e1) * (1.0 - rho**2)], dim=1)  # (M, 5)
 
 
+def tanh_(x: Tensor) -> Tensor:
+    """tanh in place as 2 sigmoid(2x) - 1: the same function to float rounding (1e-7 absolute in float32)
+    at a quarter of ``torch.tanh``'s time on this CPU build (measured: bench/profile_step.py notes in docs)."""
+    return x.mul_(2.0).sigmoid_().mul_(2.0).sub_(1.0)
+
+
 def rollout(g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, b_hh: Tensor, w_o: Tensor,
             b_o: Tensor, pred_len: int, generator: torch.Generator | None,
-            saved: list[tuple[Tensor, ...]] | None = None) -> tuple[Tensor, Tensor]:
+            saved: list[tuple[Tensor, ...]] | None = None, mm_dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
     """The forward of ``GRURollout`` (arguments there): raw outputs (M, P, 5) and the last hidden
     state (M, D).  ``saved`` (a list) receives what the backward needs per step; None (sampling,
-    no gradient) keeps nothing."""
+    no gradient) keeps nothing.  ``mm_dtype`` (e.g. bfloat16): the hidden-state product
+    h W_hh^T in that precision (its operands rounded to it, the result in it); everything else,
+    the state included, stays in the inputs' precision.  None: every operation in the inputs' dtype."""
     d = h0.shape[1]
     h, a = h0, a0
-    w_a_t, w_hh_t, w_o_t = w_a.T, w_hh.T, w_o.T
+    w_a_t, w_o_t = w_a.T, w_o.T
+    fast = mm_dtype is not None and mm_dtype != h0.dtype
+    if fast:  # constants of the low-precision path: b_hh's reset / update part folded into the input part
+        w_hh_t = w_hh.T.to(mm_dtype)  # (D, 3D)
+        c_ru = g_const[:, : 2 * d] + b_hh[: 2 * d]  # (M, 2D)
+        c_n, b_hn = g_const[:, 2 * d :].contiguous(), b_hh[2 * d :]  # (M, D), (D,)
+        w_a_ru_t, w_a_n_t = w_a[: 2 * d].T, w_a[2 * d :].T  # (2, 2D), (2, D)
+    else:
+        w_hh_t = w_hh.T
     outs = []
     for _ in range(pred_len):
-        g_in = torch.addmm(g_const, a, w_a_t)  # (M, 3D) input part: [r | u | c]
-        g_h = torch.addmm(b_hh, h, w_hh_t)  # (M, 3D) hidden part
-        ru = g_in[:, : 2 * d].add_(g_h[:, : 2 * d]).sigmoid_()  # (M, 2D) reset | update, in g_in
-        h_n = g_h[:, 2 * d :]  # (M, D)
-        cand = g_in[:, 2 * d :].add_(ru[:, :d] * h_n).tanh_()  # (M, D) candidate, in g_in
+        if fast:
+            g_h = torch.mm(h.to(mm_dtype), w_hh_t)  # (M, 3D) hidden part, in mm_dtype
+            ru = torch.addmm(c_ru, a, w_a_ru_t).add_(g_h[:, : 2 * d]).sigmoid_()  # (M, 2D) reset | update
+            h_n = g_h[:, 2 * d :] + b_hn  # (M, D) W_hn h + b_hn, in h's dtype
+            cand = tanh_(torch.addmm(c_n, a, w_a_n_t).addcmul_(ru[:, :d], h_n))  # (M, D) candidate
+        else:
+            g_in = torch.addmm(g_const, a, w_a_t)  # (M, 3D) input part: [r | u | c]
+            g_h = torch.addmm(b_hh, h, w_hh_t)  # (M, 3D) hidden part
+            ru = g_in[:, : 2 * d].add_(g_h[:, : 2 * d]).sigmoid_()  # (M, 2D) reset | update, in g_in
+            h_n = g_h[:, 2 * d :]  # (M, D)
+            cand = g_in[:, 2 * d :].add_(ru[:, :d] * h_n).tanh_()  # (M, D) candidate, in g_in
+            h_n = h_n.clone() if saved is not None else h_n
         h_new = cand + ru[:, d:] * (h - cand)  # (M, D)
         raw = torch.addmm(b_o, h_new, w_o_t)  # (M, 5)
         a_new, eps = _sample_velocity(raw, generator)
         if saved is not None:
-            saved.append((h, a, g_in, h_n.clone(), raw, eps))
+            saved.append((h, a, ru, cand, h_n, raw, eps))
         outs.append(raw)
         h, a = h_new, a_new
     return torch.stack(outs, dim=1), h  # (M, P, 5), (M, D)
@@ -282,10 +309,11 @@ class GRURollout(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, b_hh: Tensor,
-                w_o: Tensor, b_o: Tensor, pred_len: int, generator: torch.Generator | None) -> Tensor:
+                w_o: Tensor, b_o: Tensor, pred_len: int, generator: torch.Generator | None,
+                mm_dtype: torch.dtype | None = None) -> Tensor:
         saved: list[tuple[Tensor, ...]] = []
-        out, ctx.h_last = rollout(g_const, h0, a0, w_a, w_hh, b_hh, w_o, b_o, pred_len, generator, saved)
-        ctx.saved, ctx.weights = saved, (w_a, w_hh, w_o)
+        out, ctx.h_last = rollout(g_const, h0, a0, w_a, w_hh, b_hh, w_o, b_o, pred_len, generator, saved, mm_dtype)
+        ctx.saved, ctx.weights, ctx.mm_dtype = saved, (w_a, w_hh, w_o), mm_dtype
         return out
 
     @staticmethod
@@ -294,16 +322,19 @@ class GRURollout(torch.autograd.Function):
         saved = ctx.saved
         d = w_hh.shape[1]
         m = d_out.shape[0]
+        mm_dtype = ctx.mm_dtype if ctx.mm_dtype is not None else w_hh.dtype
+        w_hh_mm = w_hh.to(mm_dtype)  # the hidden-state products in the forward's precision
         d_h = d_out.new_zeros((m, d))  # gradient of h_t from the later steps
         d_a = None  # gradient of the draw a_t (the input of step t + 1)
         d_g_const = d_out.new_zeros((m, 3 * d))
-        d_w_a, d_w_hh = torch.zeros_like(w_a), torch.zeros_like(w_hh)
+        d_w_a_t, d_w_hh = w_a.new_zeros(w_a.shape[::-1]), torch.zeros_like(w_hh)  # d_w_a transposed: (2, 3D)
+        w_a_t = w_a.T.contiguous()  # (2, 3D)
         d_b_hh = d_out.new_zeros(3 * d)
         d_w_o, d_b_o = torch.zeros_like(w_o), d_out.new_zeros(w_o.shape[0])
         d_gi = d_out.new_empty((m, 3 * d))  # reused per step: d(input part) = d[r | u | c] pre-activations
-        d_hn = d_out.new_empty((m, d))  # d(W_hn h + b_hn) = d c_pre * r
+        d_gh = d_out.new_empty((m, 3 * d), dtype=mm_dtype)  # reused: d(hidden part) = [d r_pre | d u_pre | d c_pre * r]
         for t in range(len(saved) - 1, -1, -1):
-            h_prev, a_prev, g_in, h_n, raw, eps = saved[t]
+            h_prev, a_prev, ru, cand, h_n, raw, eps = saved[t]
             d_raw = d_out[:, t]  # (M, 5)
             if d_a is not None:
                 d_raw = d_raw + _sample_velocity_backward(raw, eps, d_a)
@@ -311,23 +342,23 @@ class GRURollout(torch.autograd.Function):
             d_h.addmm_(d_raw, w_o)  # (M, D) += d raw_t W_o
             d_w_o.addmm_(d_raw.T, h_t)
             d_b_o += d_raw.sum(0)
-            r, u, cand = g_in[:, :d], g_in[:, d : 2 * d], g_in[:, 2 * d :]
+            r, u = ru[:, :d], ru[:, d:]
             torch.ops.aten.sigmoid_backward.grad_input(d_h * (h_prev - cand), u, grad_input=d_gi[:, d : 2 * d])
             d_h_u = d_h * u  # (M, D) the direct path h_{t-1} -> h_t
             torch.ops.aten.tanh_backward.grad_input(d_h.sub_(d_h_u), cand, grad_input=d_gi[:, 2 * d :])  # d_h now d cand
-            torch.mul(d_gi[:, 2 * d :], r, out=d_hn)
+            d_gh[:, 2 * d :] = d_gi[:, 2 * d :] * r  # d(W_hn h + b_hn)
             torch.ops.aten.sigmoid_backward.grad_input(d_gi[:, 2 * d :] * h_n, r, grad_input=d_gi[:, :d])
             d_g_const += d_gi
-            d_w_a.addmm_(d_gi.T, a_prev)
-            d_a = d_gi @ w_a  # (M, 2) gradient of a_{t-1}
-            # hidden part: d(g_h) = [d r_pre | d u_pre | d_hn]
-            d_w_hh[: 2 * d].addmm_(d_gi[:, : 2 * d].T, h_prev)
-            d_w_hh[2 * d :].addmm_(d_hn.T, h_prev)
-            d_b_hh[2 * d :] += d_hn.sum(0)  # (the r, u part: from d_g_const below)
-            d_h = torch.addmm(d_h_u, d_gi[:, : 2 * d], w_hh[: 2 * d]).addmm_(d_hn, w_hh[2 * d :])  # (M, D) d h_{t-1}
+            d_w_a_t.addmm_(a_prev.T, d_gi)  # (the products with a 2-wide side are an order faster this way round)
+            d_a = (w_a_t @ d_gi.T).T  # (M, 2) gradient of a_{t-1}
+            d_gh[:, : 2 * d] = d_gi[:, : 2 * d]
+            h_mm = h_prev.to(mm_dtype)
+            d_w_hh += d_gh.T @ h_mm  # (3D, D)
+            d_b_hh[2 * d :] += d_gh[:, 2 * d :].sum(0)  # (the r, u part: from d_g_const below)
+            d_h = d_h_u + d_gh @ w_hh_mm  # (M, D) d h_{t-1}
         d_b_hh[: 2 * d] = d_g_const[:, : 2 * d].sum(0)  # b_hh's r, u part enters like the input part
         ctx.saved = ctx.h_last = None
-        return d_g_const, d_h, d_a, d_w_a, d_w_hh, d_b_hh, d_w_o, d_b_o, None, None
+        return d_g_const, d_h, d_a, d_w_a_t.T, d_w_hh, d_b_hh, d_w_o, d_b_o, None, None, None
 
 
 class Trajectron(Predictor):
@@ -452,7 +483,7 @@ class Trajectron(Predictor):
 
     def _log_probs(self, head: nn.Module, h: Tensor, clip: float | None) -> Tensor:
         """(R, K) log-probabilities from zero-mean (and, in training, clipped) logits."""
-        logits = head(h)  # (R, K)
+        logits = float_head(head, h)  # (R, K)
         logits = logits - logits.mean(-1, keepdim=True)
         if clip is not None:
             logits = logits.clamp(-clip, clip)
@@ -476,16 +507,21 @@ class Trajectron(Predictor):
         weights)."""
         k, x_dim = self.cfg.n_latent, x.shape[-1]
         cell = self.dec_cell
-        w_ih = cell.weight_ih
-        w0 = self.dec_h0.weight  # (D, K + 64)
-        h0 = layout.spread(x @ w0[:, k:].T + self.dec_h0.bias, w0[:, :k].T)  # (M, D) = dec_h0([z, x])
-        g_const = layout.spread(x @ w_ih[:, k : k + x_dim].T + cell.bias_ih, w_ih[:, :k].T)  # (M, 3D)
-        a0 = layout.spread(self.dec_a0(now_st))  # (M, 2)
-        args = (g_const, h0, a0, w_ih[:, k + x_dim :], cell.weight_hh, cell.bias_hh, self.dec_out.weight,
-                self.dec_out.bias, pred_len, generator)
-        if torch.is_grad_enabled():
-            return GRURollout.apply(*args)  # (M, P, 5)
-        return rollout(*args)[0]  # sampling: nothing kept for a backward
+        # under bf16 autocast (``precision``) the rollout's hidden-state products run in bfloat16,
+        # everything else of it (state, gates, draws) in float32; autocast is off inside
+        mm_dtype = torch.get_autocast_dtype(x.device.type) if torch.is_autocast_enabled(x.device.type) else None
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            x, now_st = x.float(), now_st.float()
+            w_ih = cell.weight_ih
+            w0 = self.dec_h0.weight  # (D, K + 64)
+            h0 = layout.spread(x @ w0[:, k:].T + self.dec_h0.bias, w0[:, :k].T)  # (M, D) = dec_h0([z, x])
+            g_const = layout.spread(x @ w_ih[:, k : k + x_dim].T + cell.bias_ih, w_ih[:, :k].T)  # (M, 3D)
+            a0 = layout.spread(self.dec_a0(now_st))  # (M, 2)
+            args = (g_const, h0, a0, w_ih[:, k + x_dim :], cell.weight_hh, cell.bias_hh, self.dec_out.weight,
+                    self.dec_out.bias, pred_len, generator)
+            if torch.is_grad_enabled():
+                return GRURollout.apply(*args, mm_dtype)  # (M, P, 5)
+            return rollout(*args, mm_dtype=mm_dtype)[0]  # sampling: nothing kept for a backward
 
     @staticmethod
     def _position_gaussian(raw: Tensor, last: Tensor, dt: float) -> BivariateGaussian:

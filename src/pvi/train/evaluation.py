@@ -93,12 +93,15 @@ class EvaluateConfig:
     distance_bins_m: list[float]  # closest-approach bin edges for the error-vs-distance breakdown
     batch_size: int  # windows per batch
     device: str  # cpu | cuda
+    max_sample_rows: int | None = None  # (sample, agent) rows per model.sample call (models.base.sample_targets); None: no bound
 
 
 def evaluate_config(params: dict[str, Any]) -> EvaluateConfig:
     ecfg = config_from_dict(EvaluateConfig, params["evaluate"], owner="evaluate")
     if ecfg.nll_n_samples < 2:
         raise ValueError(f"evaluate.nll_n_samples: the KDE needs at least 2 samples, got {ecfg.nll_n_samples}")
+    if ecfg.max_sample_rows is not None and ecfg.max_sample_rows < 1:
+        raise ValueError(f"evaluate.max_sample_rows: must be >= 1 or null, got {ecfg.max_sample_rows}")
     if ecfg.nll_batch_targets < 1 or (ecfg.nll_max_windows is not None and ecfg.nll_max_windows < 1):
         raise ValueError("evaluate.nll_batch_targets / nll_max_windows: must be >= 1 (nll_max_windows: or null)")
     return ecfg
@@ -119,6 +122,7 @@ def load_model(model_dir: str | Path, device: torch.device) -> tuple[Any, dict[s
         if key not in config:
             raise ValueError(f"{cfg_path}: field {key!r} missing")
     model = build_model(config["method"], config["cfg"], config["pp"], config["pv"], config["visual"])
+    model.set_precision(config.get("train", {}).get("precision", "fp32"))  # evaluated as trained
     model.load_state_dict(torch.load(weights, weights_only=True, map_location=device))
     return model.to(device), config
 
@@ -169,7 +173,8 @@ def evaluate_targets(model: Any, w: Windows, protocol: str, ecfg: EvaluateConfig
     tgt = np.asarray(w.is_target)
     window = w.agents["window"].to_numpy()
     samples = sample_targets(model, w, protocol, max(ecfg.n_samples), ecfg.batch_size,
-                             derive_seed(seed, PURPOSE_EVALUATE), device, desc=desc, visual=visual)  # (N, T, pred_len, 2)
+                             derive_seed(seed, PURPOSE_EVALUATE), device, desc=desc, visual=visual,
+                             max_rows=ecfg.max_sample_rows)  # (N, T, pred_len, 2)
     out = per_target_errors(samples, w.fut[tgt], window[tgt], dt=w.dt, n_samples=ecfg.n_samples,
                             horizons_s=ecfg.horizons_s, best_of=ecfg.best_of,
                             clock_tolerance_steps=w.clock_tolerance_steps)
@@ -179,7 +184,7 @@ def evaluate_targets(model: Any, w: Windows, protocol: str, ecfg: EvaluateConfig
     for i, ids in enumerate(target_batches(w, nll_ids, ecfg.nll_batch_targets)):
         sub = w.select(ids)
         s = sample_targets(model, sub, protocol, ecfg.nll_n_samples, len(ids), derive_seed(seed, PURPOSE_NLL, i), device,
-                           visual=visual)  # (nll_n, t, pred_len, 2)
+                           visual=visual, max_rows=ecfg.max_sample_rows)  # (nll_n, t, pred_len, 2)
         values = per_target_nll(s, sub.fut[sub.is_target], dt=w.dt, horizons_s=ecfg.horizons_s,
                                 log_pdf_min=ecfg.nll_log_pdf_min, clock_tolerance_steps=w.clock_tolerance_steps)
         where = position.loc[sub.agents[SOURCE_ROW].to_numpy()[sub.is_target]].to_numpy()

@@ -280,6 +280,7 @@ def train_seed(job: SeedJob, seed: int, data: tuple[Windows, Windows, VisualFeat
                                                    if k not in ("seeds", "parallel_seeds")}})
     seed_everything(derive_seed(seed, PURPOSE_INIT))  # before building: the initial weights are seeded
     model = build_model(job.spec.method, job.spec.model, job.spec.pp, job.spec.pv, job.spec.visual)
+    model.set_precision(job.cfg.precision)
     select_split = SELECTION_SPLIT[job.protocol]
     if not main:  # torchrun rank > 0: trains its shard; rank 0 logs and writes (pvi.train.distributed)
         return fit(model, train_w, select_w, job.cfg, protocol=job.protocol, select_split=select_split, seed=seed,

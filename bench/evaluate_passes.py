@@ -1,0 +1,82 @@
+"""The evaluate stage's two sampling passes, timed per seed: Best-of-N over the test split and the
+KDE NLL pass (``evaluate.nll_n_samples`` samples on ``evaluate.nll_max_windows`` windows), for a
+fresh model of each run (the cost does not depend on the weights) at each precision, each pass
+drawn in one ``model.sample`` call per batch (``max_sample_rows`` null, before) and in chunks of
+``evaluate.max_sample_rows`` (after).
+
+    .venv/bin/python bench/evaluate_passes.py [--dataset europvi] [--runs tpp_pppv jbcvae_pppv sgan_pp] [--threads 1]
+
+Data: the default-profile windows of ``bench/bench_data.py``. Prints seconds per seed and pass;
+the KDE itself (numpy) is timed apart.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", default="europvi")
+    ap.add_argument("--runs", nargs="+", default=["tpp_pppv", "jbcvae_pppv", "sgan_pp"])
+    ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--data-dir", default=None)
+    args = ap.parse_args()
+
+    import torch
+
+    import bench_data
+    from pvi.metrics.summary import per_target_nll
+    from pvi.models import build_model, sample_targets
+    from pvi.params import load_params
+    from pvi.train.evaluation import evaluate_config, nll_windows, target_batches
+    from pvi.train.runs import load_split, run_spec
+
+    torch.set_num_threads(args.threads)
+    params = load_params()
+    protocol = params["protocol"]
+    root = bench_data.default_data(args.dataset, bench_data.data_dir(args.data_dir), 1) / "processed"
+    test_w = load_split(root / "windows", root / "splits.parquet", "test", protocol)
+    ecfg = evaluate_config(params)
+    nll_ids = nll_windows(test_w, ecfg, int(params["seed"]))
+    batches = target_batches(test_w, nll_ids, ecfg.nll_batch_targets)
+    print(f"{args.dataset}: {test_w.n_windows} test windows, {int(test_w.is_target.sum())} targets; NLL pass "
+          f"{ecfg.nll_n_samples} samples on {len(nll_ids)} windows in {len(batches)} batches; {args.threads} thread(s); "
+          f"max_sample_rows {ecfg.max_sample_rows}")
+    print(f"{'run':<14}{'precision':<10}{'best-of-N s (one call)':>23}{'(chunked)':>10}{'NLL s (one call)':>17}"
+          f"{'(chunked)':>10}{'KDE s':>7}")
+    n_best = max(ecfg.n_samples)
+    for run in args.runs:
+        spec = run_spec(params, run)
+        for precision in args.precisions:
+            torch.manual_seed(0)
+            model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual).set_precision(precision).eval()
+            best_s = {}
+            for max_rows in (None, ecfg.max_sample_rows):
+                t0 = time.perf_counter()
+                sample_targets(model, test_w, protocol, n_best, ecfg.batch_size, 0, max_rows=max_rows)
+                best_s[max_rows] = time.perf_counter() - t0
+            nll_s, kde_s = {}, 0.0
+            for max_rows in (None, ecfg.max_sample_rows):
+                nll_s[max_rows] = 0.0
+                for i, ids in enumerate(batches):
+                    sub = test_w.select(ids)
+                    t0 = time.perf_counter()
+                    s = sample_targets(model, sub, protocol, ecfg.nll_n_samples, len(ids), i, max_rows=max_rows)
+                    t1 = time.perf_counter()
+                    nll_s[max_rows] += t1 - t0
+                    if max_rows is None:
+                        per_target_nll(s, sub.fut[sub.is_target], dt=test_w.dt, horizons_s=ecfg.horizons_s,
+                                       log_pdf_min=ecfg.nll_log_pdf_min)
+                        kde_s += time.perf_counter() - t1
+            print(f"{run:<14}{precision:<10}{best_s[None]:>23.1f}{best_s[ecfg.max_sample_rows]:>10.1f}{nll_s[None]:>17.1f}"
+                  f"{nll_s[ecfg.max_sample_rows]:>10.1f}{kde_s:>7.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
