@@ -346,3 +346,31 @@ def test_decoder_rows_spread_matches_indexing():
     torch.testing.assert_close(rows.spread(per_agent, per_latent), per_agent[agent] + per_latent[drawn.reshape(-1)],
                                rtol=0, atol=0)
     assert rows.n_rows == 6
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_rollout_in_row_blocks_is_the_whole_rollout(monkeypatch, precision):
+    """The decoder rows are independent: run in blocks of ROLLOUT_CHUNK_ROWS with the noise drawn
+    as the whole rollout draws it, the loss, its gradients and the samples are the unblocked ones."""
+    import pvi.models.trajectron as tpp
+
+    model = tiny().set_precision(precision)
+    batch = Batch.from_windows(windows(n_windows=3), "leak_free")  # 9 targets x 5 latent values = 45 rows
+    results = []
+    for rows in (10**9, 7):  # one block; blocks of 7 rows (the last one shorter)
+        monkeypatch.setattr(tpp, "ROLLOUT_CHUNK_ROWS", rows)
+        model.zero_grad()
+        torch.manual_seed(0)
+        loss = model.loss(batch)["loss"]
+        loss.backward()
+        grads = [p.grad.clone() for p in model.parameters() if p.grad is not None]
+        results.append((loss.detach(), grads, draw(model, batch, n=4, seed=1)))
+        model.train()
+    (l1, g1, s1), (l2, g2, s2) = results
+    assert float(l1) == pytest.approx(float(l2), rel=1e-6, abs=1e-6)
+    torch.testing.assert_close(s1, s2, rtol=1e-5, atol=1e-5, equal_nan=True)
+    for a, b in zip(g1, g2):
+        if precision == "fp32":
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+        else:  # the weight-gradient products are rounded to bfloat16 once per block: bf16-level agreement
+            assert float((a - b).norm()) <= 0.02 * float(a.norm()) + 1e-6

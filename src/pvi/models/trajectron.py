@@ -92,6 +92,10 @@ from pvi.models.layers import BivariateGaussian, float_head
 STATE_DIM = 6  # [x, y, vx, vy, ax, ay]
 MIN_VARIANCE = 1e-8  # released GMM2D.from_log_pis_mus_cov_mats: variance clamp
 MIN_ONE_MINUS_RHO2 = 1e-5  # released GMM2D: 1 - rho^2 clamp ("otherwise log can be nan")
+# the decoder rollout runs over blocks of at most this many rows (its rows are independent): the
+# crowd's 87,000 rows took 3.6x less time in blocks of 4096 (the gates' temporaries stay in cache),
+# Euro-PVI's ~9000 rows 1.15x (bf16, one thread, a rollout micro-benchmark)
+ROLLOUT_CHUNK_ROWS = 4096
 
 
 @dataclass
@@ -214,12 +218,13 @@ class DecoderRows:
         return rows.reshape(self.n_rows, f)
 
 
-def _sample_velocity(raw: Tensor, generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
+def _sample_velocity(raw: Tensor, generator: torch.Generator | None, eps: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """One reparameterised draw (M, 2) of the velocity Gaussian of ``raw`` (M, 5) and its noise (M, 2):
     the draw of ``BivariateGaussian.sample`` (same noise, same arithmetic), with the noise returned
     for ``_sample_velocity_backward``."""
     g = Trajectron._velocity_gaussian(raw)
-    eps = torch.randn(g.mu.shape, generator=generator, device=raw.device, dtype=raw.dtype)  # (M, 2)
+    if eps is None:  # (a chunked rollout passes the noise drawn for all its rows)
+        eps = torch.randn(g.mu.shape, generator=generator, device=raw.device, dtype=raw.dtype)  # (M, 2)
     e0, e1 = eps[:, 0], eps[:, 1]
     a_x = g.mu[:, 0] + g.sigma[:, 0] * e0
     a_y = g.mu[:, 1] + g.sigma[:, 1] * (g.rho * e0 + torch.sqrt(1.0 - g.rho**2) * e1)
@@ -245,12 +250,14 @@ def tanh_(x: Tensor) -> Tensor:
 
 def rollout(g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, b_hh: Tensor, w_o: Tensor,
             b_o: Tensor, pred_len: int, generator: torch.Generator | None,
-            saved: list[tuple[Tensor, ...]] | None = None, mm_dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
+            saved: list[tuple[Tensor, ...]] | None = None, mm_dtype: torch.dtype | None = None,
+            noise: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The forward of ``GRURollout`` (arguments there): raw outputs (M, P, 5) and the last hidden
     state (M, D).  ``saved`` (a list) receives what the backward needs per step; None (sampling,
     no gradient) keeps nothing.  ``mm_dtype`` (e.g. bfloat16): the hidden-state product
     h W_hh^T in that precision (its operands rounded to it, the result in it); everything else,
-    the state included, stays in the inputs' precision.  None: every operation in the inputs' dtype."""
+    the state included, stays in the inputs' precision.  None: every operation in the inputs' dtype.
+    ``noise`` (P, M, 2): the draws' standard normal noise of every step (None: drawn from ``generator`` per step)."""
     d = h0.shape[1]
     h, a = h0, a0
     w_a_t, w_o_t = w_a.T, w_o.T
@@ -263,7 +270,7 @@ def rollout(g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, 
     else:
         w_hh_t = w_hh.T
     outs = []
-    for _ in range(pred_len):
+    for t in range(pred_len):
         if fast:
             g_h = torch.mm(h.to(mm_dtype), w_hh_t)  # (M, 3D) hidden part, in mm_dtype
             ru = torch.addmm(c_ru, a, w_a_ru_t).add_(g_h[:, : 2 * d]).sigmoid_()  # (M, 2D) reset | update
@@ -278,7 +285,7 @@ def rollout(g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, 
             h_n = h_n.clone() if saved is not None else h_n
         h_new = cand + ru[:, d:] * (h - cand)  # (M, D)
         raw = torch.addmm(b_o, h_new, w_o_t)  # (M, 5)
-        a_new, eps = _sample_velocity(raw, generator)
+        a_new, eps = _sample_velocity(raw, generator, None if noise is None else noise[t])
         if saved is not None:
             saved.append((h, a, ru, cand, h_n, raw, eps))
         outs.append(raw)
@@ -310,9 +317,10 @@ class GRURollout(torch.autograd.Function):
     @staticmethod
     def forward(ctx, g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, b_hh: Tensor,
                 w_o: Tensor, b_o: Tensor, pred_len: int, generator: torch.Generator | None,
-                mm_dtype: torch.dtype | None = None) -> Tensor:
+                mm_dtype: torch.dtype | None = None, noise: Tensor | None = None) -> Tensor:
         saved: list[tuple[Tensor, ...]] = []
-        out, ctx.h_last = rollout(g_const, h0, a0, w_a, w_hh, b_hh, w_o, b_o, pred_len, generator, saved, mm_dtype)
+        out, ctx.h_last = rollout(g_const, h0, a0, w_a, w_hh, b_hh, w_o, b_o, pred_len, generator, saved, mm_dtype,
+                                  noise)
         ctx.saved, ctx.weights, ctx.mm_dtype = saved, (w_a, w_hh, w_o), mm_dtype
         return out
 
@@ -358,7 +366,7 @@ class GRURollout(torch.autograd.Function):
             d_h = d_h_u + d_gh @ w_hh_mm  # (M, D) d h_{t-1}
         d_b_hh[: 2 * d] = d_g_const[:, : 2 * d].sum(0)  # b_hh's r, u part enters like the input part
         ctx.saved = ctx.h_last = None
-        return d_g_const, d_h, d_a, d_w_a_t.T, d_w_hh, d_b_hh, d_w_o, d_b_o, None, None, None
+        return d_g_const, d_h, d_a, d_w_a_t.T, d_w_hh, d_b_hh, d_w_o, d_b_o, None, None, None, None
 
 
 class Trajectron(Predictor):
@@ -517,11 +525,22 @@ class Trajectron(Predictor):
             h0 = layout.spread(x @ w0[:, k:].T + self.dec_h0.bias, w0[:, :k].T)  # (M, D) = dec_h0([z, x])
             g_const = layout.spread(x @ w_ih[:, k : k + x_dim].T + cell.bias_ih, w_ih[:, :k].T)  # (M, 3D)
             a0 = layout.spread(self.dec_a0(now_st))  # (M, 2)
-            args = (g_const, h0, a0, w_ih[:, k + x_dim :], cell.weight_hh, cell.bias_hh, self.dec_out.weight,
-                    self.dec_out.bias, pred_len, generator)
-            if torch.is_grad_enabled():
-                return GRURollout.apply(*args, mm_dtype)  # (M, P, 5)
-            return rollout(*args, mm_dtype=mm_dtype)[0]  # sampling: nothing kept for a backward
+            weights = (w_ih[:, k + x_dim :], cell.weight_hh, cell.bias_hh, self.dec_out.weight, self.dec_out.bias)
+            m = g_const.shape[0]
+            noise = None
+            if m > ROLLOUT_CHUNK_ROWS:  # row blocks, the noise drawn as the whole rollout draws it (same stream)
+                noise = torch.stack([torch.randn((m, 2), generator=generator, device=g_const.device, dtype=g_const.dtype)
+                                     for _ in range(pred_len)])  # (P, M, 2)
+            outs = []
+            for i in range(0, m, ROLLOUT_CHUNK_ROWS):
+                rows = slice(i, i + ROLLOUT_CHUNK_ROWS)
+                args = (g_const[rows], h0[rows], a0[rows], *weights, pred_len, generator)
+                block = None if noise is None else noise[:, rows]
+                if torch.is_grad_enabled():
+                    outs.append(GRURollout.apply(*args, mm_dtype, block))  # (rows, P, 5)
+                else:  # sampling: nothing kept for a backward
+                    outs.append(rollout(*args, mm_dtype=mm_dtype, noise=block)[0])
+            return outs[0] if len(outs) == 1 else torch.cat(outs)  # (M, P, 5)
 
     @staticmethod
     def _position_gaussian(raw: Tensor, last: Tensor, dt: float) -> BivariateGaussian:
