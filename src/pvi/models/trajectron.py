@@ -53,7 +53,10 @@ match autograd to float rounding (float64: 1e-12).  Under bfloat16 autocast (``t
 bf16``) the rollout runs its hidden-state product h W_hh^T (forward and backward) in bfloat16 and
 everything else in float32, with b_hh's reset / update part folded into the constant input part
 and tanh as 2 sigmoid(2x) - 1 (the same function to 1e-7, 5x faster here); the outputs match the
-float32 rollout to bfloat16 rounding (tests/unit/test_bf16.py).  Measured effect:
+float32 rollout to bfloat16 rounding (tests/unit/test_bf16.py).  The rollout's rows are
+independent, so it runs over blocks of ``ROLLOUT_CHUNK_ROWS`` with the draws' noise drawn first in
+the whole rollout's order (the same forward; only the weight-gradient sums are grouped by block).
+Measured effect:
 ``bench/train_throughput.py`` (docs/performance.md).
 
 Departures from the released code (also see params ``models.trajectron_pp``):
