@@ -47,6 +47,13 @@ EGO_CLASS = CLASS_ID[EGO_INSTANCE]
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}  # params train.precision -> the autocast dtype (None: off)
 
 
+def check_precision(precision: str) -> str:
+    """``precision`` if it is a key of ``PRECISIONS``, else a ValueError naming params train.precision."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"train.precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return precision
+
+
 def feature_names(protocol: str) -> tuple[str, str]:
     """The Windows.feats keys (velocity, acceleration) of ``protocol``."""
     if protocol not in PROTOCOLS:
@@ -279,9 +286,7 @@ class Predictor(nn.Module):
 
     def set_precision(self, precision: str) -> "Predictor":
         """``fp32`` or ``bf16`` (module docstring); returns the model."""
-        if precision not in PRECISIONS:
-            raise ValueError(f"train.precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
-        self.precision = precision
+        self.precision = check_precision(precision)
         return self
 
     def autocast(self) -> torch.autocast:
@@ -388,11 +393,12 @@ def sample_targets(
             batch = batch.to(device)
             tgt = batch.is_target
             cols = where[batch.rows[tgt].numpy()]
+            tgt = tgt.to(device)
             step = n if max_rows is None else max(1, min(n, max_rows // max(batch.n_agents, 1)))
             for first in range(0, n, step):
                 k = min(step, n - first)
                 samples = model.sample(batch, k, generator=gen)  # (k, A, pred_len, 2)
-                out[first : first + k, cols] = samples[:, tgt.to(device)].double().cpu().numpy()
+                out[first : first + k, cols] = samples[:, tgt].double().cpu().numpy()
     model.train(was_training)
     bad = ~np.isfinite(out).all(axis=(0, 2, 3))  # (T,)
     if bad.any():

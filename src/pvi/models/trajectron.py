@@ -52,12 +52,11 @@ a hand-written backward that keeps 5 instead of about 12 (M, 128) tensors per st
 match autograd to float rounding (float64: 1e-12).  Under bfloat16 autocast (``train.precision:
 bf16``) the rollout runs its hidden-state product h W_hh^T (forward and backward) in bfloat16 and
 everything else in float32, with b_hh's reset / update part folded into the constant input part
-and tanh as 2 sigmoid(2x) - 1 (the same function to 1e-7, 5x faster here); the outputs match the
+and tanh as 2 sigmoid(2x) - 1 (the same function to 1e-7, 2-5x faster here); the outputs match the
 float32 rollout to bfloat16 rounding (tests/unit/test_bf16.py).  The rollout's rows are
 independent, so it runs over blocks of ``ROLLOUT_CHUNK_ROWS`` with the draws' noise drawn first in
 the whole rollout's order (the same forward; only the weight-gradient sums are grouped by block).
-Measured effect:
-``bench/train_throughput.py`` (docs/performance.md).
+Measured effect: ``bench/train_throughput.py`` (docs/performance.md).
 
 Departures from the released code (also see params ``models.trajectron_pp``):
 
@@ -246,8 +245,9 @@ def _sample_velocity_backward(raw: Tensor, eps: Tensor, d_a: Tensor) -> Tensor:
 
 
 def tanh_(x: Tensor) -> Tensor:
-    """tanh in place as 2 sigmoid(2x) - 1: the same function to float rounding (1e-7 absolute in float32)
-    at a quarter of ``torch.tanh``'s time on this CPU build (measured: bench/profile_step.py notes in docs)."""
+    """tanh in place as 2 sigmoid(2x) - 1: the same function to float rounding (1e-7 absolute in float32),
+    2-5x faster than ``torch.tanh`` in this torch CPU build (measured on (8925, 128) float32: 2.35 ms
+    for ``torch.tanh``, 0.46 ms in place, 1.0 ms out of place)."""
     return x.mul_(2.0).sigmoid_().mul_(2.0).sub_(1.0)
 
 
@@ -259,7 +259,9 @@ def rollout(g_const: Tensor, h0: Tensor, a0: Tensor, w_a: Tensor, w_hh: Tensor, 
     state (M, D).  ``saved`` (a list) receives what the backward needs per step; None (sampling,
     no gradient) keeps nothing.  ``mm_dtype`` (e.g. bfloat16): the hidden-state product
     h W_hh^T in that precision (its operands rounded to it, the result in it); everything else,
-    the state included, stays in the inputs' precision.  None: every operation in the inputs' dtype.
+    the state included, stays in the inputs' precision, with b_hh's reset / update part folded into
+    the constant input part and the candidate's tanh as ``tanh_``.  None: every operation in the
+    inputs' dtype, the arithmetic of ``nn.GRUCell``.
     ``noise`` (P, M, 2): the draws' standard normal noise of every step (None: drawn from ``generator`` per step)."""
     d = h0.shape[1]
     h, a = h0, a0
@@ -532,8 +534,9 @@ class Trajectron(Predictor):
             m = g_const.shape[0]
             noise = None
             if m > ROLLOUT_CHUNK_ROWS:  # row blocks, the noise drawn as the whole rollout draws it (same stream)
-                noise = torch.stack([torch.randn((m, 2), generator=generator, device=g_const.device, dtype=g_const.dtype)
-                                     for _ in range(pred_len)])  # (P, M, 2)
+                noise = g_const.new_empty((pred_len, m, 2))  # (P, M, 2)
+                for t in range(pred_len):
+                    torch.randn((m, 2), generator=generator, out=noise[t])
             outs = []
             for i in range(0, m, ROLLOUT_CHUNK_ROWS):
                 rows = slice(i, i + ROLLOUT_CHUNK_ROWS)

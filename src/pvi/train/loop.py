@@ -65,7 +65,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from pvi.data.windows import Windows
 from pvi.metrics import summarize
-from pvi.models.base import PRECISIONS, Batch, Predictor, config_from_dict, sample_targets
+from pvi.models.base import Batch, Predictor, check_precision, config_from_dict, sample_targets
 from pvi.train.distributed import (
     GradSync, LossModule, World, all_reduce_sums, barrier, broadcast_from_main, check_shardable, shard_weight, world,
 )
@@ -115,8 +115,7 @@ def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None
     for name in ("plateau_patience", "threads"):
         if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
             raise ValueError(f"train.{name}: must be >= 1 or null, got {getattr(cfg, name)}")
-    if cfg.precision not in PRECISIONS:
-        raise ValueError(f"train.precision: expected one of {', '.join(PRECISIONS)}, got {cfg.precision!r}")
+    check_precision(cfg.precision)
     if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"train.seeds: expected a non-empty list of distinct integers, got {cfg.seeds}")
     return cfg
