@@ -629,7 +629,7 @@ evaluate:
   distance_bins_m: [0, 5, 8, 12, 20, 30, 50]   # closest-approach bins of the error-vs-distance breakdown
   batch_size: 64               # windows per batch
   max_sample_rows: 2048        # (sample, agent) rows per model.sample call: the 2000-sample KDE pass draws in chunks of
-                               #   2048 // agents samples (2-4x faster than one call: docs/performance.md "Evaluation")
+                               #   2048 // agents samples (its sampling 2.3-5x faster than one call: docs/performance.md "Evaluation")
   device: cpu                  # cpu | cuda
 
 # Transfer experiment (paper Table 4 + appendix; README "Experiments"): runs trained on nuScenes
