@@ -401,6 +401,13 @@ extract:
                                    # drift is 0.012 steps off); < 0.5 keeps the rounding unambiguous
   position_resolution_m: 0.001     # windows hold float32 offsets from a per-window float64 origin; an
                                    # offset float32 cannot hold to this is an error naming the agent
+  max_sequence_frames: 1000000     # a sequence spanning more frames (first .. last) is dropped with a row in
+                                   # <windows>/quarantine.csv: ~28 h at 10 Hz (real: minutes); one timestamp
+                                   # with an extra digit spans ~1e11 frames (a 1 TiB grid)
+  max_sequence_mib: 8192           # a sequence whose dense arrays (instances x frames grid, windows) would
+                                   # need more (estimated) is dropped likewise: 1000 instances x 200,000 frames
+  plausible_step_s: [0.01, 10.0]   # a dataset frame step outside this (100 Hz .. 0.1 Hz) is an error naming the
+                                   # time-unit setting (datasets.europvi.timestamp_unit: ms read as us is 1000x)
 
 split:
   nuscenes_val_fraction: 0.15   # of the official train scenes, held out for model selection

@@ -8,8 +8,11 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import pandas as pd
+
+from pvi.data import schema
 from pvi.data.extract import ExtractConfig, extract_windows
-from pvi.data.schema import atomic_output, check_output
+from pvi.data.schema import OutputError, atomic_output, check_free_space, check_output, write_error_message
 from pvi.data.tracks import read_interim
 from pvi.params import load_params
 
@@ -47,9 +50,26 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as e:
         log.error("%s", e)
         return 1
-    with atomic_output(args.out) as tmp:  # replaces a previous windows folder whole, or leaves it as it was
-        windows.save(tmp)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    except MemoryError as e:  # a safety net: the sizes are bounded by extract.max_sequence_* first
+        log.error("%s: out of memory while extracting (%s); lower extract.max_sequence_mib to drop the "
+                  "largest sequences, or give the stage more memory", args.interim, e)
+        return 1
+    dropped = pd.DataFrame(summary["sequences_dropped_too_large"], columns=list(schema.QUARANTINE))
+    try:
+        check_free_space(args.out, windows.nbytes(), "the windows")
+        with atomic_output(args.out) as tmp:  # replaces a previous windows folder whole, or leaves it as it was
+            windows.save(tmp)
+            dropped.to_csv(tmp / "quarantine.csv", index=False, lineterminator="\n")
+            (tmp / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    except OutputError as e:
+        log.error("%s", e)
+        return 1
+    except OSError as e:
+        log.error("%s", write_error_message(args.out, e))
+        return 1
+    if len(dropped):
+        log.warning("%d sequence(s) dropped as too large to extract (%s/quarantine.csv): %s", len(dropped),
+                    args.out, ", ".join(dropped["record"].head(5)) + (", ..." if len(dropped) > 5 else ""))
     log.info(
         "%s: wrote %d windows, %d agent rows, %d targets (%s) to %s; dropped %d of %d candidate windows without a target",
         args.dataset, summary["n_windows"], summary["n_agent_rows"], summary["n_targets"],

@@ -50,6 +50,18 @@ log = logging.getLogger(__name__)
 
 
 LENGTHS = ("obs_len", "pred_len", "min_obs", "stride")  # in frames; ``<name>_s``: the same in seconds
+# The setting that decides how a dataset's timestamps become seconds (named when the step is implausible).
+STEP_SETTINGS = {
+    "europvi": "datasets.europvi.timestamp_unit",
+    "ethucy": "ingest.ethucy.frame_period_s / frame_period_overrides (seconds per frame id)",
+    "nuscenes": "the nuScenes tables' timestamps (microseconds by the format)",
+    None: "the timestamps' unit",
+}
+# Estimated bytes of one sequence's arrays: per grid cell (instances x frames: float64 positions,
+# a padded copy, masks) and per agent row and window step (the window arrays, features, copies).
+BYTES_PER_GRID_CELL = 40
+BYTES_PER_ROW_STEP = 160
+MIB = 2**20
 
 
 @dataclass(frozen=True)
@@ -73,6 +85,10 @@ class ExtractConfig:
     min_obs_s: float | None = None
     stride_s: float | None = None
     params_key: str = "extract"  # where the settings come from (for messages)
+    max_sequence_frames: float = float("inf")  # a longer frame span (first .. last frame) drops the sequence
+    max_sequence_mib: float = float("inf")  # estimated memory of one sequence's dense arrays; more drops it
+    plausible_step_s: tuple[float, float] | None = None  # [lo, hi] of a real frame step (None: unchecked)
+    step_setting: str = "the timestamps' unit"  # the setting that decides the time unit (for messages)
 
     def __post_init__(self) -> None:
         for name in LENGTHS:
@@ -140,8 +156,13 @@ class ExtractConfig:
                 lengths[f"{name}_s"] = float(d[f"{name}_s"])
             if name in d:
                 lengths[name] = int(d[name])
+        step = ex.get("plausible_step_s")
         return cls(
             **lengths,
+            max_sequence_frames=float(ex.get("max_sequence_frames", float("inf"))),
+            max_sequence_mib=float(ex.get("max_sequence_mib", float("inf"))),
+            plausible_step_s=None if step is None else (float(step[0]), float(step[1])),
+            step_setting=STEP_SETTINGS.get(dataset, STEP_SETTINGS[None]),
             keep_classes=tuple(ex.get("keep_classes", ("ego", "ped", "bike"))),
             protocols=tuple(ex.get("protocols", PROTOCOLS)),
             dt_rel_tolerance=float(ex.get("dt_rel_tolerance", 0.0)),
@@ -233,8 +254,20 @@ def extract_windows(
             + ("" if off.sum() <= 5 else ", ...")
             + "; one dataset needs one frame step (ingest.sequence_dt_tolerance drops such sequences)"
         )
+    _check_step(dt, cfg)
     cfg = cfg.at_step(dt)  # lengths given in seconds -> frames at the measured step
     log.info("windows at the measured step %.6g s: %s", dt, cfg.describe(dt))
+    dropped = _oversized(sequences, frames, agents, cfg, source)
+    if dropped:
+        gone = {r["record"] for r in dropped}
+        for r in dropped:
+            log.warning("%s: %s: %s (dropped)", r["file"], r["record"], r["reason"])
+        if len(gone) == sequences["sequence"].nunique():
+            raise ValueError(f"{source}: every sequence is too large to extract ({len(gone)}); first: "
+                             f"{dropped[0]['record']}: {dropped[0]['reason']}")
+        sequences = sequences[~sequences["sequence"].isin(gone)]
+        frames = frames[~frames["sequence"].isin(gone)]
+        agents = agents[~agents["sequence"].isin(gone)]
     ca = interaction.closest_approach(agents)[["sequence", "instance", "closest_approach_m"]]
 
     parts: list[dict] = []
@@ -321,8 +354,66 @@ def extract_windows(
         "dt_range": [float(dts.min()), float(dts.max())],
         "float32_resolution_m": float(np.spacing(np.float32(max_abs))),  # at the largest offset from an origin
         "clock_tolerance_steps": cfg.clock_tolerance_steps,
+        "sequences_dropped_too_large": dropped,  # quarantine rows (schema.QUARANTINE columns)
     }
     return w, summary
+
+
+def _check_step(dt: float, cfg: ExtractConfig) -> None:
+    """A ``ValueError`` naming the time-unit setting when the dataset's frame step is implausible for
+    trajectory data (a unit read wrong is off by powers of 1000: ms read as us gives 0.0001 s)."""
+    if cfg.plausible_step_s is None:
+        return
+    lo, hi = cfg.plausible_step_s
+    if lo <= dt <= hi:
+        return
+    mid = math.sqrt(lo * hi)
+    k = round(math.log(mid / dt, 1000))
+    hint = (f"; x {1000.0 ** k:g} ({dt * 1000.0 ** k:.6g} s) would be plausible: the timestamps are likely read "
+            f"in the wrong unit" if k and lo <= dt * 1000.0 ** k <= hi else "")
+    raise ValueError(
+        f"sequences: field 'dt': the dataset's measured frame step {dt:.6g} s is implausible for trajectory data "
+        f"(extract.plausible_step_s = [{lo:g}, {hi:g}] s){hint}; check {cfg.step_setting} "
+        f"and re-run ingest (not the window lengths: {cfg.params_key})")
+
+
+def _oversized(sequences: pd.DataFrame, frames: pd.DataFrame, agents: pd.DataFrame, cfg: ExtractConfig,
+               source: str) -> list[dict[str, str]]:
+    """Quarantine rows of the sequences whose dense arrays would be too large to build: a frame span
+    over ``max_sequence_frames`` (one timestamp with an extra digit spans 1e11 frames) or an estimated
+    memory over ``max_sequence_mib``.  Computed from the tables alone, before any grid is allocated."""
+    if not (math.isfinite(cfg.max_sequence_frames) or math.isfinite(cfg.max_sequence_mib)):
+        return []
+    both = pd.concat([frames[["sequence", "frame", "timestamp"]], agents[["sequence", "frame", "timestamp"]]],
+                     ignore_index=True)
+    if both.empty:
+        return []
+    g = both.groupby("sequence", sort=True)["frame"]
+    span = g.agg(["min", "max", "median"])
+    kept = agents[agents["cls"].isin(cfg.keep_classes)]
+    n_inst = kept.groupby("sequence")["instance"].nunique().reindex(span.index, fill_value=0)
+    n_rows = kept.groupby("sequence").size().reindex(span.index, fill_value=0)
+    steps = cfg.obs_len + cfg.pred_len
+    out = []
+    for seq, r in span.iterrows():
+        n_f = int(r["max"]) - int(r["min"]) + 1
+        mib = (float(n_inst[seq]) * n_f * BYTES_PER_GRID_CELL + float(n_rows[seq]) * steps * BYTES_PER_ROW_STEP) / MIB
+        if n_f > cfg.max_sequence_frames:
+            rows = both[both["sequence"] == seq]
+            far = rows.iloc[int(np.argmax(np.abs(rows["frame"].to_numpy(np.float64) - float(r["median"]))))]
+            reason = (f"frame span {n_f} frames ({int(r['min'])} .. {int(r['max'])}) exceeds "
+                      f"extract.max_sequence_frames = {cfg.max_sequence_frames:.0f}: frame "
+                      f"{int(far['frame'])} (timestamp {int(far['timestamp'])}) is far from the sequence's other "
+                      f"frames (median frame {float(r['median']):g}): a timestamp with an extra or missing digit?")
+        elif mib > cfg.max_sequence_mib:
+            reason = (f"its dense arrays would need ~{mib:.3g} MiB ({int(n_inst[seq])} instances x {n_f} frames, "
+                      f"{int(n_rows[seq])} agent rows) > extract.max_sequence_mib = "
+                      f"{cfg.max_sequence_mib:g}")
+        else:
+            continue
+        out.append({"file": source, "field": "frame", "record": str(seq), "reason": reason,
+                    "action": "dropped_sequence", "severity": "defect"})
+    return out
 
 
 def _offsets(hist: np.ndarray, hist_m: np.ndarray, fut: np.ndarray, fut_m: np.ndarray, origin: np.ndarray,

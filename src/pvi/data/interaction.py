@@ -135,7 +135,9 @@ def kinematics(agents: pd.DataFrame, sequences: pd.DataFrame, smooth_s: float) -
     half = np.zeros(n, dtype=np.int64)
     for d in np.unique(dt):
         half[dt == d] = smoothing_window(smooth_s, float(d)) // 2
-    hmax = int(half.max()) if n else 0
+    # rows whose window does not fit in their run end up NaN: no window wider than the longest run
+    # is needed (a wrong dt, 1e-9 s, would otherwise ask for a 1e9-row padding)
+    hmax = int(min(half.max(), room.max() + 1)) if n else 0
     pad = np.pad(pos, ((hmax, hmax), (0, 0)))  # (N + 2h, 2)
     acc = np.zeros_like(pos)
     for k in range(-hmax, hmax + 1):

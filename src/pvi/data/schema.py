@@ -19,6 +19,7 @@ Conventions
 """
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import uuid
@@ -165,6 +166,51 @@ def check_output(path: str | Path, kind: str = "folder", marker: str | None = No
     if not os.access(parent, os.W_OK | os.X_OK):
         raise OutputError(f"{path}: cannot create the output {kind}: {parent} is not writable")
     return path
+
+
+FREE_SPACE_MARGIN = 1.05  # an output's estimated size x this must be free (file-system overhead)
+
+
+def existing_ancestor(path: str | Path) -> Path:
+    """``path`` itself or its nearest existing ancestor (where a new output would be created)."""
+    p = Path(path).absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_free_space(path: str | Path, need_bytes: float, what: str = "the output") -> None:
+    """``OutputError`` naming ``path`` when its file system has less free space than ``need_bytes``
+    (x ``FREE_SPACE_MARGIN``): checked before writing, so a full disk never leaves a half output
+    (and a memory-mapped write never dies of SIGBUS)."""
+    where = existing_ancestor(path)
+    free = shutil.disk_usage(where).free
+    if free < need_bytes * FREE_SPACE_MARGIN:
+        raise OutputError(f"{path}: not enough free space for {what}: needs ~{_size(need_bytes)}, "
+                          f"{_size(free)} free on the file system of {where}; free some space or choose another --out")
+
+
+def _size(n: float) -> str:
+    for unit in ("bytes", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} TiB"
+
+
+WRITE_ERRNOS = {errno.ENOSPC: "the disk is full", errno.EDQUOT: "the disk quota is exceeded",
+                errno.EROFS: "the file system is read-only", errno.EACCES: "permission denied",
+                errno.EPERM: "operation not permitted", errno.ENAMETOOLONG: "a file name is too long",
+                errno.EIO: "input/output error"}
+
+
+def write_error_message(out: str | Path, e: OSError) -> str:
+    """One line for an ``OSError`` while writing the output ``out``: the path that failed, what the
+    error means, and that the earlier output (if any) is left as it was (``atomic_output``)."""
+    what = WRITE_ERRNOS.get(e.errno or -1, e.strerror or str(e))
+    where = e.filename or out
+    return (f"{out}: cannot write the output: {where}: [Errno {e.errno}] {what}; nothing was written "
+            f"(an earlier output at {out}, if any, is left as it was)")
 
 
 @contextmanager

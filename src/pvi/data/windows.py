@@ -115,6 +115,11 @@ class Windows:
     def pred_len(self) -> int:
         return self.fut.shape[1]
 
+    def nbytes(self) -> int:
+        """Bytes of the arrays ``save`` writes (the tables add a little)."""
+        arrays = [getattr(self, n) for n in ARRAYS] + list(self.feats.values())
+        return int(sum(np.asarray(a).nbytes for a in arrays))
+
     def save(self, folder: str | Path) -> None:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
