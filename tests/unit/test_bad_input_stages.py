@@ -139,3 +139,97 @@ def test_every_sequence_too_large_is_a_clear_error(tmp_path):
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert f"{interim / 'agents.parquet'}: every sequence is too large to extract (10)" in r.stderr
     assert "extract.max_sequence_frames = 10" in r.stderr and not (tmp_path / "windows").exists()
+
+
+# ---- 4. causes named right -----------------------------------------------------------------------
+def _in_ms(root: Path) -> None:
+    """Every timestamp in milliseconds (the release's are microseconds)."""
+    for stem in ("train", "valtest"):
+        doc = load(root, stem)
+        doc["ts_anno_dict"] = {str(int(k) // 1000): v for k, v in doc["ts_anno_dict"].items()}
+        doc["seq_ts_dict"] = {k: [str(int(t) // 1000) for t in v] for k, v in doc["seq_ts_dict"].items()}
+        save(root, stem, doc)
+
+
+@pytest.mark.parametrize("unit, edit, step, factor", [
+    ("ms", None, "100 s", "x 0.001 (0.1 s)"),  # us timestamps read as ms: 'obs_len_s ... not a whole number' before
+    ("us", _in_ms, "0.0001 s", "x 1000 (0.1 s)"),  # ms read as us: 'no window has a target; check extract params'
+])
+def test_wrong_timestamp_unit_names_the_unit_setting_not_the_window_lengths(tmp_path, unit, edit, step, factor):
+    params = copy.deepcopy(PARAMS)
+    params["datasets"]["europvi"]["timestamp_unit"] = unit
+    interim = ingested(tmp_path, edit, params)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    r = stage("extract", "--dataset", "europvi", "--interim", interim, "--out", tmp_path / "windows", cwd=tmp_path)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"sequences: field 'dt': the dataset's measured frame step {step} is implausible" in r.stderr, r.stderr
+    assert factor in r.stderr and f"check datasets.europvi.timestamp_unit (now {unit!r})" in r.stderr
+    assert "obs_len_s" not in r.stderr and "no window has a target" not in r.stderr
+    assert not (tmp_path / "windows").exists()
+    params["datasets"]["europvi"]["timestamp_unit"] = "auto"  # the fix it names: the same data extracts
+    ingested(tmp_path / "fixed", edit, params)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    r = stage("extract", "--dataset", "europvi", "--interim", tmp_path / "fixed" / "interim", "--out",
+              tmp_path / "windows", cwd=tmp_path)
+    assert r.returncode == 0 and Windows.load(tmp_path / "windows").windows["sequence"].nunique() == 10
+
+
+# ---- 2. write errors and full disk ---------------------------------------------------------------
+def script(name: str):
+    """``pipeline/<name>.py`` as a module (to monkeypatch what it calls)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"stage_{name}", REPO / "pipeline" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def tree(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def extracted(tmp_path):
+    """An interim folder and a first, good windows folder from it (the 'earlier output')."""
+    interim = ingested(tmp_path)
+    out = tmp_path / "windows"
+    r = stage("extract", "--dataset", "europvi", "--interim", interim, "--out", out)
+    assert r.returncode == 0, r.stderr
+    return interim, out, tree(out)
+
+
+@pytest.mark.parametrize("err, says", [(errno.ENOSPC, "the disk is full"), (errno.EROFS, "the file system is read-only"),
+                                       (errno.EACCES, "permission denied")])
+def test_extract_write_error_is_one_message_and_keeps_the_earlier_windows(extracted, monkeypatch, caplog, err, says):
+    """np.save's OSError reached the user as a traceback before."""
+    interim, out, before = extracted
+    real, calls = np.save, []
+
+    def fails_at_the_third(path, arr, *a, **k):
+        calls.append(path)
+        if len(calls) == 3:
+            raise OSError(err, os.strerror(err), str(path))
+        real(path, arr, *a, **k)
+
+    monkeypatch.setattr(np, "save", fails_at_the_third)
+    monkeypatch.chdir(REPO)
+    assert script("extract").main(["--dataset", "europvi", "--interim", str(interim), "--out", str(out)]) == 1
+    msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
+    assert f"{out}: cannot write the output: {calls[2]}: [Errno {err}] {says}" in msg
+    assert f"an earlier output at {out}, if any, is left as it was" in msg
+    assert tree(out) == before and sorted(p.name for p in out.parent.iterdir()) == ["eu", "interim", "windows"]
+
+
+def test_extract_checks_free_space_before_writing(extracted, monkeypatch, caplog):
+    import shutil
+
+    interim, out, before = extracted
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1000))  # 1000 bytes free
+    monkeypatch.setattr(np, "save", lambda *a, **k: pytest.fail("written without enough free space"))
+    monkeypatch.chdir(REPO)
+    assert script("extract").main(["--dataset", "europvi", "--interim", str(interim), "--out", str(out)]) == 1
+    msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
+    assert f"{out}: not enough free space for the windows: needs ~" in msg and "1000 bytes free" in msg
+    assert tree(out) == before

@@ -162,7 +162,7 @@ class ExtractConfig:
             max_sequence_frames=float(ex.get("max_sequence_frames", float("inf"))),
             max_sequence_mib=float(ex.get("max_sequence_mib", float("inf"))),
             plausible_step_s=None if step is None else (float(step[0]), float(step[1])),
-            step_setting=STEP_SETTINGS.get(dataset, STEP_SETTINGS[None]),
+            step_setting=_step_setting(params, dataset),
             keep_classes=tuple(ex.get("keep_classes", ("ego", "ped", "bike"))),
             protocols=tuple(ex.get("protocols", PROTOCOLS)),
             dt_rel_tolerance=float(ex.get("dt_rel_tolerance", 0.0)),
@@ -170,6 +170,13 @@ class ExtractConfig:
             position_resolution_m=float(ex["position_resolution_m"]),
             params_key=key,
         )
+
+
+def _step_setting(params: dict, dataset: str) -> str:
+    """The setting deciding the dataset's time unit, with its value where params hold it."""
+    name = STEP_SETTINGS.get(dataset, STEP_SETTINGS[None])
+    unit = ((params.get("datasets") or {}).get(dataset) or {}).get("timestamp_unit")
+    return f"{name} (now {unit!r})" if unit is not None and dataset == "europvi" else name
 
 
 def _window_frames(n_frames: int, cfg: ExtractConfig) -> np.ndarray:
