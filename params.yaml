@@ -673,8 +673,8 @@ report:
     metric: fde_3s_n20           # the test/ metric every claim compares (lower is better)
     flat_max_rel_range: 0.25     # nuScenes error vs distance is "flat" when (max - min) / mean over bins <= this
     min_bin_targets: 5           # a closest-approach bin enters the claim / is "populated" with this many targets
-    confidence: 0.95             # bootstrap intervals of every claim and sanity row (docs/results.md "Intervals")
-    bootstrap_samples: 2000      # replicates (targets and seeds resampled; seeded from `seed`)
+    confidence: 0.95             # two-sided intervals of every claim and sanity row: a t interval over seeds with the
+                                 #   test sequences as clusters (docs/results.md "Intervals"; analytic, no RNG)
   curves:                        # training curves from the MLflow train runs' metric history
     train_metric: train/loss
     select_metrics: [val/fde_3s_n20, test/fde_3s_n20]   # the first one the run logged (test/: protocol paper)

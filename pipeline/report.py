@@ -6,9 +6,10 @@
 
 Params: datasets, seed, protocol, train, runs, scene_runs, visual_runs, visual_datasets, evaluate, transfer, joint,
 report.  Reads the per-seed MLflow evaluate / train runs and the per-target parquets beside the metrics
-JSONs (the claims' and sanity rows' bootstrap intervals).  Writes (docs/results.md, README "Report"):
+JSONs (the claims' and sanity rows' intervals).  Writes (docs/results.md, README "Report"):
 <tables>/results.{md,csv,tex} (every run), table1|table2|table3|table4|appendix_*.{md,tex,csv} (the
-paper's layout; markdown cells "ours (paper)"), <figures>/*.png (Fig. 2, Fig. 6, qualitative,
+paper's layout; markdown cells "ours (paper)"), <tables>/claims.json (every verdict, estimate and interval
+bound: the regression check's report section), <figures>/*.png (Fig. 2, Fig. 6, qualitative,
 training curves), <plots>/error_vs_distance.csv and <plots>/training/<dataset>_<run>.csv (dvc plots)
 and REPORT.md (data, protocol, the paper's claims checked, protocol gap).
 """
@@ -24,7 +25,7 @@ import pandas as pd
 
 from pvi.params import load_params
 from pvi.report import figures as fig
-from pvi.report.claims import check_claims, claims_config, flagged, sanity
+from pvi.report.claims import check_claims, claims_config, claims_record, flagged, sanity
 from pvi.report.document import write_report
 from pvi.report.intervals import TargetStore
 from pvi.report.paper import paper_table, table1, table_keys, write_paper_table, write_table1
@@ -112,6 +113,9 @@ def main(argv: list[str] | None = None) -> int:
         claims = check_claims(long, store, ccfg)
         other = collect_other_protocol(in_domain, PROTOCOLS)
         budget = collect_budget(per_seed)
+        record = args.tables / "claims.json"
+        record.write_text(json.dumps(claims_record(claims, checks), indent=1, sort_keys=True) + "\n")
+        written.append(record)
         write_report(args.report, params, stats, claims, long, other, cfg.metric, written, budget, checks)
         for path in [*written, args.report]:
             log.info("wrote %s", path)

@@ -14,4 +14,3 @@ runs.tpp_pp.train.max_steps: 4
 runs.tpp_pppv.train.max_steps: 4
 evaluate.nll_n_samples: 50
 evaluate.nll_max_windows: 4
-report.claims.bootstrap_samples: 200

@@ -21,4 +21,3 @@ scene_runs.sophie_pppv.train.max_steps: 20000
 runs.tpp_pp.train.max_steps: 6200      # Trajectron++ release (nuScenes README): --train_epochs 20
 runs.tpp_pppv.train.max_steps: 6200
 evaluate.nll_max_windows: null         # KDE NLL from 2000 samples on EVERY test target (the published protocol)
-report.claims.bootstrap_samples: 10000

@@ -32,6 +32,7 @@ VENV_BIN = Path(sys.executable).parent
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 METRICS_DIR = "reports/metrics"
 STATS_FILE = "reports/dataset_stats.json"
+CLAIMS_FILE = "reports/tables/claims.json"
 
 
 def run(cmd: list[str], cwd: Path, env: dict[str, str]) -> str:
@@ -205,13 +206,25 @@ def numbers(obj: Any, prefix: str = "") -> dict[str, float]:
     return out
 
 
-def snapshot(work: Path) -> dict[str, dict[str, float]]:
-    """``{"metrics": {<file>:<key>: value}, "stats": {<dotted key>: value}}`` of a finished run:
-    every number of ``reports/metrics/**.json`` and of ``reports/dataset_stats.json``."""
+def values(obj: Any, prefix: str = "") -> dict[str, Any]:
+    """Flat ``{dotted key: value}`` of a nested JSON object, every leaf (strings, booleans and null too)."""
+    if isinstance(obj, dict):
+        return {k: v for key, item in obj.items() for k, v in values(item, f"{prefix}{key}.").items()}
+    if isinstance(obj, list):
+        return {k: v for i, item in enumerate(obj) for k, v in values(item, f"{prefix}{i}.").items()}
+    return {prefix.rstrip("."): obj}
+
+
+def snapshot(work: Path) -> dict[str, dict[str, Any]]:
+    """``{"metrics": {<file>:<key>: value}, "stats": {<dotted key>: value}, "report": {<dotted key>:
+    value}}`` of a finished run: every number of ``reports/metrics/**.json`` and of
+    ``reports/dataset_stats.json``, and every verdict, estimate and bound of the report stage's
+    ``reports/tables/claims.json``."""
     metrics: dict[str, float] = {}
     for path in sorted((work / METRICS_DIR).rglob("*.json")):
         rel = path.relative_to(work / METRICS_DIR).as_posix()
         for key, value in numbers(json.loads(path.read_text())).items():
             metrics[f"{rel}:{key}"] = value
     stats = numbers(json.loads((work / STATS_FILE).read_text()))
-    return {"metrics": metrics, "stats": stats}
+    report = values(json.loads((work / CLAIMS_FILE).read_text()))
+    return {"metrics": metrics, "stats": stats, "report": report}

@@ -20,7 +20,8 @@ from regression.compare import BASELINE, REBASELINE, compare, diff_lines, load_t
 @pytest.mark.slow
 def test_mini_run_matches_baseline(mini_run_session):
     baseline = json.loads(BASELINE.read_text())
-    assert baseline["metrics"] and baseline["stats"], f"{BASELINE}: empty baseline (run `make baseline`)"
+    assert baseline["metrics"] and baseline["stats"] and baseline.get("report"), \
+        f"{BASELINE}: empty baseline or no report section (run `make baseline`)"
     failures, notes = compare(baseline, mini_run_session.snapshot, load_tolerances())
     if notes:
         warnings.warn(f"{len(notes)} values not in {BASELINE.name} (run `make baseline`): {notes[:5]}")
@@ -69,3 +70,25 @@ def test_mini_profile_tells_cvae_from_beta_cvae(mini_run_session):
     for ds in ("europvi", "nuscenes"):
         a, b = (snap[f"{ds}/{run}.json:test/fde_3s_n20"] for run in ("cvae", "beta_cvae"))
         assert abs(a - b) > max(tol["abs"], tol["rel"] * abs(a)), (ds, a, b)
+
+
+def test_nan_and_report_values_fail():
+    """NaN fails (abs(nan - b) > tol is False, so it used to pass), in the baseline too; the report's
+    verdicts must be equal and its bounds move within the tolerance, either way."""
+    tol = {"metrics": {"abs": 1e-3, "rel": 0.0, "count_suffix": "n_targets"}, "stats": {"abs": 1e-3, "rel": 0.0},
+           "report": {"abs": 1e-3, "rel": 0.0}}
+    base = {"metrics": {"a.json:test/nll_1s": 1.0, "a.json:test/nll_2s": float("nan")}, "stats": {"s": 1.0},
+            "report": {"claims.k.verdict": "holds", "claims.k.parts.p.lo": -0.05, "claims.k.parts.p.hi": None,
+                       "sanity.g.estimate": 0.1}}
+    new = {"metrics": {"a.json:test/nll_1s": float("nan"), "a.json:test/nll_2s": 2.0}, "stats": {"s": float("nan")},
+           "report": {"claims.k.verdict": "inconclusive", "claims.k.parts.p.lo": -0.0489, "claims.k.parts.p.hi": 0.3,
+                      "sanity.g.estimate": 0.1005}}
+    failures, _ = compare(base, new, tol)
+    text = "\n".join(failures)
+    assert "metrics a.json:test/nll_1s: baseline 1.0, new nan (not a finite number" in text
+    assert "metrics a.json:test/nll_2s: baseline nan, new 2.0 (not a finite number" in text
+    assert "stats s: baseline 1.0, new nan" in text
+    assert "report claims.k.verdict: baseline 'holds', new 'inconclusive' (must be equal)" in text
+    assert "report claims.k.parts.p.lo: baseline -0.05, new -0.0489 (drift +0.0011)" in text
+    assert "report claims.k.parts.p.hi: baseline None, new 0.3 (must be equal)" in text
+    assert "sanity.g.estimate" not in text and len(failures) == 6

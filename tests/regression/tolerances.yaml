@@ -13,3 +13,8 @@ stats:
   # A data statistic FAILS when |new - baseline| > max(abs, rel * |baseline|) (either direction).
   abs: 2.0e-4            # twice the dataset_stats.json rounding (stats.json_digits: 4)
   rel: 1.0e-3
+report:
+  # The report stage's reports/tables/claims.json: a claim's / sanity row's estimate and interval bounds FAIL
+  # when they move either way by more than max(abs, rel * |baseline|); verdicts and null (unbounded) bounds must be equal.
+  abs: 2.0e-4
+  rel: 1.0e-3

@@ -20,7 +20,7 @@ from pvi.report.claims import (
     BEATS, FAILS, HOLDS, INCONCLUSIVE, NOT_EVALUATED, WORSE, ClaimConfig, check_claims, flagged, sanity,
 )
 from pvi.report.document import write_report
-from pvi.report.intervals import BootstrapConfig, TargetStore
+from pvi.report.intervals import IntervalConfig, TargetStore
 from pvi.report.paper import paper_numbers, paper_table, table1, to_markdown_pairs, write_paper_table, write_table1
 from pvi.report.results import (
     aggregate_seeds, collect_budget, collect_experiments, collect_other_protocol, collect_results, identity_from_name,
@@ -30,7 +30,7 @@ from pvi.train.evaluation import write_targets
 
 BINS = (0.0, 5.0, 8.0)
 CFG = ClaimConfig(metric="fde_3s_n20", flat_max_rel_range=0.25, min_bin_targets=5, distance_bins_m=BINS,
-                  bootstrap=BootstrapConfig(n_boot=400, confidence=0.95, seed=7))
+                  intervals=IntervalConfig(confidence=0.95))
 H = (1, 2, 3)
 SEEDS = (0, 1, 2)
 SEED_OFFSET = (-0.002, 0.0, 0.002)  # added to every target of a seed: the seeds' means differ by this
@@ -395,7 +395,7 @@ def test_report_md_first_screen_and_protocol_gap(per_seed, long, targets, tmp_pa
                         "plateau_min_rel_improvement": 0.01, "seeds": list(SEEDS)},
               "evaluate": {"n_samples": [20, 3], "best_of": "agent", "nll_log_pdf_min": -20.0, "horizons_s": [1, 2, 3],
                            "nll_n_samples": 2000, "nll_max_windows": 200},
-              "report": {"claims": {"confidence": 0.95, "bootstrap_samples": 400}}}
+              "report": {"claims": {"confidence": 0.95}}}
     claims = check_claims(long, targets, CFG)
     rows = sanity(long, targets, CFG)
     budget = collect_budget(per_seed)
@@ -411,7 +411,10 @@ def test_report_md_first_screen_and_protocol_gap(per_seed, long, targets, tmp_pa
     assert "at most 600 optimiser steps of 64 windows, validation every 50 steps" in first
     assert "**34 of 36** trained seeds stopped on the plateau" in first
     assert "**NOT plateaued (budget ran out): europvi>europvi/tpp_pp seed 2 (300 steps), nuscenes>nuscenes/tpp_pp seed 2" in first
-    assert "| Seeds | 3 per learned run (0, 1, 2)" in first and "B = 400" in first
+    assert "| Seeds | 3 per learned run (0, 1, 2)" in first and "Welch-Satterthwaite" in first and "Holm" in first
+    # what each verdict rests on: the runs it compares plateaued / beat sampled CV, or which do not
+    jb_row = next(line for line in first.splitlines() if line.startswith("| Joint-beta-cVAE beats Trajectron++"))
+    assert jb_row.endswith("| plateaued: 4 of 4; beat cv_sampled: 3 of 4 (**not**: nuscenes>nuscenes/tpp_pppv) |")
     n = 2 * len(RUNS) * len(SEEDS)  # every in-domain seed's train run; one learned seed from another commit
     n_base = 2 * 2 * len(SEEDS)  # cv, cv_sampled on both datasets
     assert (f"| Code | **the train runs come from 2 commits**: `f9d2caa6f00f` ({n - 1} train runs: "

@@ -1,13 +1,14 @@
-"""The paper's claims, and a sanity check of every learned row, with bootstrap intervals.
+"""The paper's claims, and a sanity check of every learned row, with 95 % intervals.
 
 Every check reads the seed-aggregated results table (``pvi.report.results.aggregate_seeds``),
 finds its evaluations by tags (``pvi.report.paper.select_run``), and compares PAIRED per-target
-errors of the same test targets (``pvi.report.intervals``: a 95 % bootstrap interval over targets
-and seeds).  A comparison ("part") is **holds** when the interval of its statistic excludes 0 in
-the claimed direction, **does not hold** when it excludes 0 the other way, else **inconclusive**.
-A claim is **does not hold** if any part does not hold, **holds** if every part holds and no run is
-missing, **not evaluated** (naming the missing runs) if runs are missing and no part failed, else
-**inconclusive**.  The compared metric is ``report.claims.metric`` (lower is better).
+errors of the same test targets (``pvi.report.intervals``: a t interval over seeds with the
+sequence-cluster variance of the targets).  A comparison ("part") is **holds** when the interval of
+its statistic excludes 0 in the claimed direction, **does not hold** when it excludes 0 the other
+way, else **inconclusive**.  A claim is **does not hold** if a part does not hold after Holm's
+correction over its parts, **holds** if every part holds and no run is missing, **not evaluated**
+(naming the missing runs) if runs are missing and no part failed, else **inconclusive**.  The
+compared metric is ``report.claims.metric`` (lower is better).
 
 * ``jbcvae_beats_tpp``: FDE(Joint-beta-cVAE P-P+P-V) - FDE(Trajectron++ P-P+P-V) < 0, each dataset.
 * ``pv_gain_larger_on_europvi``: for each of Social-GAN, SoPhie, Trajectron++, Joint-beta-cVAE, the
@@ -41,7 +42,7 @@ import pandas as pd
 
 from pvi.metrics import approach_bins
 from pvi.report.intervals import (
-    FAILS, HOLDS, INCONCLUSIVE, Arm, BootstrapConfig, Interval, TargetStore, bootstrap,
+    FAILS, HOLDS, INCONCLUSIVE, Arm, Interval, IntervalConfig, TargetStore, cluster_codes, holm, interval,
 )
 from pvi.report.paper import METRIC_PREFIX, select_run, source_runs
 from pvi.report.results import IN_DOMAIN
@@ -73,7 +74,7 @@ class ClaimConfig:
     flat_max_rel_range: float  # nuScenes error-vs-distance is "flat" when (max - min) / mean <= this
     min_bin_targets: int  # a closest-approach bin enters the error-vs-distance claim with this many targets
     distance_bins_m: tuple[float, ...]  # closest-approach bin edges (the evaluate stage's)
-    bootstrap: BootstrapConfig
+    intervals: IntervalConfig
 
 
 @dataclass
@@ -85,13 +86,15 @@ class Part:
     numbers: str  # the compared means
     interval: Interval
     claimed: str  # "negative" | "positive": the sign the claim predicts for the statistic
+    groups: tuple[str, ...] = ()  # the evaluations compared (for the conditions a verdict rests on)
 
     @property
     def verdict(self) -> str:
         return self.interval.verdict(self.claimed)
 
-    def line(self) -> str:
-        return f"{self.label}: {self.numbers}; {self.statistic} = {self.interval.text()} -> {self.verdict}"
+    def line(self, rejected: bool | None = None) -> str:
+        after = "" if rejected is None or self.verdict != FAILS or rejected else " (not after Holm over the claim's parts)"
+        return f"{self.label}: {self.numbers}; {self.statistic} = {self.interval.text()} -> {self.verdict}{after}"
 
 
 @dataclass
@@ -103,17 +106,32 @@ class Claim:
     notes: list[str] = field(default_factory=list)  # comparisons that could not be made, and why
 
     @property
+    def rejected(self) -> list[bool]:
+        """Per part: does not hold after Holm's correction over the claim's parts."""
+        if not self.parts:
+            return []
+        return holm([(p.interval, p.claimed) for p in self.parts], self.parts[0].interval.confidence)
+
+    @property
     def verdict(self) -> str:
-        verdicts = [p.verdict for p in self.parts]
-        if FAILS in verdicts:
+        """``does not hold`` when a part does not hold after Holm over the parts (the chance of a
+        false "does not hold" stays at (1 - c) / 2 for the claim, not once per part); ``holds`` when
+        every part holds at (1 - c) / 2 (an intersection: no correction needed) and nothing is
+        missing; ``not evaluated`` when runs are missing; else ``inconclusive``."""
+        if any(self.rejected):
             return FAILS
+        verdicts = [p.verdict for p in self.parts]
         if self.missing or not verdicts:
             return NOT_EVALUATED
         return HOLDS if all(v == HOLDS for v in verdicts) and not self.notes else INCONCLUSIVE
 
     @property
+    def groups(self) -> list[str]:
+        return list(dict.fromkeys(g for p in self.parts for g in p.groups))
+
+    @property
     def details(self) -> list[str]:
-        return [p.line() for p in self.parts] + self.notes
+        return [p.line(r) for p, r in zip(self.parts, self.rejected)] + self.notes
 
     def line(self) -> str:
         miss = f" (missing runs: {', '.join(self.missing)})" if self.missing else ""
@@ -150,11 +168,17 @@ class _Lookup:
 
     def arms(self, population: str, groups: Mapping[str, str]) -> dict[str, Arm]:
         """Paired arms of ``groups`` ({arm name: group}) on the same targets of ``population``."""
-        mats, _ = self.store.paired(list(groups.values()), self.cfg.metric)
-        return {name: Arm(population, gid, m) for (name, gid), m in zip(groups.items(), mats)}
+        mats, table = self.store.paired(list(groups.values()), self.cfg.metric)
+        clusters = cluster_codes(table)
+        return {name: Arm(population, gid, m, clusters, seed_free=self.seed_free(gid))
+                for (name, gid), m in zip(groups.items(), mats)}
 
     def interval(self, arms: Mapping[str, Arm], stat: Callable[[Mapping[str, np.ndarray]], np.ndarray], key: str) -> Interval:
-        return bootstrap(arms, stat, self.cfg.bootstrap, key)
+        return interval(arms, stat, self.cfg.intervals, key)
+
+    def seed_free(self, gid: str) -> bool:
+        rows = self.long[self.long["group"] == gid]
+        return bool(len(rows)) and str(rows["method"].iloc[0]) in BASELINES
 
 
 def _difference(look: _Lookup, key: str, population: str, label: str, a: str, b: str, name_a: str, name_b: str,
@@ -163,7 +187,7 @@ def _difference(look: _Lookup, key: str, population: str, label: str, a: str, b:
     arms = look.arms(population, {"a": a, "b": b})
     iv = look.interval(arms, lambda v: v["a"] - v["b"], f"{key}/{label}")
     m = look.cfg.metric
-    return Part(label, f"{m}({name_a}) - {m}({name_b})", f"{_f(look.mean(a))} vs {_f(look.mean(b))}", iv, claimed)
+    return Part(label, f"{m}({name_a}) - {m}({name_b})", f"{_f(look.mean(a))} vs {_f(look.mean(b))}", iv, claimed, (a, b))
 
 
 def _pairwise(key: str, text: str, long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig,
@@ -206,7 +230,7 @@ def pv_gain(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig) -> Claim:
         means = {ds: (look.mean(groups[(ds, False)]), look.mean(groups[(ds, True)])) for ds in (EUROPVI, NUSCENES)}
         rel = {ds: (pp - pv) / pp for ds, (pp, pv) in means.items()}
         numbers = ", ".join(f"{ds} {_f(pp)} -> {_f(pv)} ({100 * rel[ds]:+.1f} %)" for ds, (pp, pv) in means.items())
-        claim.parts.append(Part(method, "gain(europvi) - gain(nuscenes)", numbers, iv, "positive"))
+        claim.parts.append(Part(method, "gain(europvi) - gain(nuscenes)", numbers, iv, "positive", tuple(groups.values())))
     return claim
 
 
@@ -245,21 +269,22 @@ def error_vs_distance(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig) 
             if len(bins) < 2:
                 claim.notes.append(f"{ds} {sel['method']}: fewer than 2 populated bins")
                 continue
-            arms = {label: Arm(ds, gid, errors, mask) for label, mask in bins}
+            arms = {label: Arm(ds, gid, errors, cluster_codes(targets), mask) for label, mask in bins}
             names = [label for label, _ in bins]
             full = {k: float(a.errors[:, a.mask].mean()) for k, a in arms.items()}
             shown = ", ".join(f"{k.removeprefix('ca_')}: {_f(full[k])} (n={int(arms[k].mask.sum())})" for k in names)
             if ds == EUROPVI:
                 iv = look.interval(arms, lambda v: v[names[0]] - np.max([v[k] for k in names[1:]], axis=0),
                                    f"{claim.key}/{ds}/{sel['method']}")
-                claim.parts.append(Part(f"europvi {sel['method']}", "closest bin - max(other bins)", shown, iv, "positive"))
+                claim.parts.append(Part(f"europvi {sel['method']}", "closest bin - max(other bins)", shown, iv, "positive",
+                                        (gid,)))
             else:
                 def flat(v: Mapping[str, np.ndarray]) -> np.ndarray:
                     stack = np.stack([v[k] for k in names])  # (bins, B)
                     return (stack.max(0) - stack.min(0)) / stack.mean(0) - cfg.flat_max_rel_range
                 iv = look.interval(arms, flat, f"{claim.key}/{ds}/{sel['method']}")
                 claim.parts.append(Part(f"nuscenes {sel['method']}",
-                                        f"(max - min) / mean - {cfg.flat_max_rel_range:g}", shown, iv, "negative"))
+                                        f"(max - min) / mean - {cfg.flat_max_rel_range:g}", shown, iv, "negative", (gid,)))
     claim.missing = look.missing
     return claim
 
@@ -331,7 +356,28 @@ def flagged(rows: Sequence[Sanity]) -> set[str]:
 
 def claims_config(params: Mapping[str, Any]) -> ClaimConfig:
     c = params["report"]["claims"]
-    boot = BootstrapConfig(n_boot=int(c["bootstrap_samples"]), confidence=float(c["confidence"]), seed=int(params["seed"]))
     return ClaimConfig(metric=str(c["metric"]), flat_max_rel_range=float(c["flat_max_rel_range"]),
                        min_bin_targets=int(c["min_bin_targets"]),
-                       distance_bins_m=tuple(float(e) for e in params["evaluate"]["distance_bins_m"]), bootstrap=boot)
+                       distance_bins_m=tuple(float(e) for e in params["evaluate"]["distance_bins_m"]),
+                       intervals=IntervalConfig(confidence=float(c["confidence"])))
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _interval_record(iv: Interval, verdict: str) -> dict[str, Any]:
+    return {"estimate": _finite(iv.estimate), "lo": _finite(iv.lo), "hi": _finite(iv.hi), "verdict": verdict}
+
+
+def claims_record(claims: Sequence[Claim], rows: Sequence[Sanity]) -> dict[str, Any]:
+    """The report's verdicts, estimates and interval bounds as JSON (``reports/tables/claims.json``;
+    the regression check's ``report`` section); an unbounded or non-finite bound is null."""
+    out: dict[str, Any] = {"claims": {}, "sanity": {}}
+    for c in claims:
+        parts = {p.label: {**_interval_record(p.interval, p.verdict), "holm_rejected": r}
+                 for p, r in zip(c.parts, c.rejected)}
+        out["claims"][c.key] = {"verdict": c.verdict, "missing": len(c.missing), "parts": parts}
+    for r in rows:
+        out["sanity"][r.group] = ({"verdict": r.verdict} if r.interval is None else _interval_record(r.interval, r.verdict))
+    return out

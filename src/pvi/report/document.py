@@ -114,22 +114,42 @@ def first_screen(params: Mapping[str, Any], long: pd.DataFrame, budget: pd.DataF
              f"| Code | {code_line(budget)} |",
              f"| Seeds | {len(seeds)} per learned run ({', '.join(map(str, seeds))}); tables show the mean ± standard "
              "deviation over seeds |",
-             f"| Intervals | {100 * float(c['confidence']):g} % percentile bootstrap of each paired difference: test targets "
-             f"resampled (the same for both sides), seeds resampled per run, B = {c['bootstrap_samples']}, seeded from "
-             f"`seed`. **holds** = the interval excludes 0 in the claimed direction, **does not hold** = it excludes 0 "
-             "the other way, **inconclusive** = it contains 0 |",
-             "", "### Verdicts", "", "| Claim | Verdict | Comparisons: estimate [interval] |", "|---|---|---|"]
+             f"| Intervals | {100 * float(c['confidence']):g} % two-sided t interval of each paired comparison: each run's "
+             "seeds as a small sample (Welch-Satterthwaite degrees of freedom) plus the test targets' variance with "
+             "their sequences as clusters (the same targets on both sides); analytic, no random draws "
+             "(docs/results.md \"Intervals\"). **holds** = the interval excludes 0 in the claimed direction, "
+             "**does not hold** = it excludes 0 the other way (a claim of several parts: after Holm's correction "
+             "over its parts), **inconclusive** = it contains 0 |",
+             "", "### Verdicts", "",
+             "| Claim | Verdict | Comparisons: estimate [interval] | Rests on (runs compared) |", "|---|---|---|---|"]
     for cl in claims:
         numbers = "; ".join(f"{p.label}: {p.statistic} = {p.interval.text()}" for p in cl.parts) or "--"
         if cl.notes:
             numbers += "; " + "; ".join(cl.notes)
-        lines.append(f"| {cl.text} | **{cl.line()}** | {numbers} |")
+        lines.append(f"| {cl.text} | **{cl.line()}** | {numbers} | {conditions(cl.groups, budget, sanity)} |")
     flagged = [r for r in sanity if r.verdict != BEATS]
     lines += ["", f"**Sanity** (each learned run against sampled constant velocity, same test targets): "
               f"{len(sanity) - len(flagged)} of {len(sanity)} beat it with the interval"
               + (f"; marked {SANITY_MARK} in every table: {_listed([f'{r.group} ({r.verdict})' for r in flagged])}."
                  if flagged else ".")]
     return lines + [""]
+
+
+def conditions(groups: Sequence[str], budget: pd.DataFrame, sanity: Sequence[Sanity]) -> str:
+    """What a verdict rests on: whether every learned run it compares stopped on the validation
+    plateau (all seeds) and beats sampled constant velocity, naming the runs that do not."""
+    learned_groups = [g for g in groups if not budget[(budget["group"] == g) & learned(budget)].empty]
+    if not learned_groups:
+        return "--"
+    plateau = {g: bool((budget.loc[budget["group"] == g, "plateaued"] == True).all())  # noqa: E712
+               for g in learned_groups}
+    beats = {r.group: r.verdict == BEATS for r in sanity}
+    short = [g.split(":", 1)[-1] for g in learned_groups if not plateau[g]]
+    worse = [g.split(":", 1)[-1] for g in learned_groups if not beats.get(g, False)]
+    n = len(learned_groups)
+    parts = [f"plateaued: {n - len(short)} of {n}" + (f" (**not**: {_listed(short)})" if short else ""),
+             f"beat cv_sampled: {n - len(worse)} of {n}" + (f" (**not**: {_listed(worse)})" if worse else "")]
+    return ("**safe**: " if not short and not worse else "") + "; ".join(parts)
 
 
 def sanity_section(rows: Sequence[Sanity], metric: str) -> list[str]:

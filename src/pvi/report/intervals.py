@@ -1,34 +1,43 @@
-"""95 % bootstrap intervals over test targets and seeds, from the evaluate stage's per-target errors.
+"""95 % intervals of the report's comparisons: a t interval over seeds with the target variance of
+sequence clusters, from the evaluate stage's per-target errors.
 
 Every comparison the report makes (the paper's claims, the sanity rows against sampled constant
-velocity) is a statistic of a few "arms": the mean error of one evaluation (all its seeds) over a
-set of test targets, optionally restricted to a mask (a closest-approach bin).  Arms are read from
+velocity) is a statistic ``f`` of a few "arms": the mean error of one evaluation (all its seeds) over
+a set of test targets, optionally restricted to a mask (a closest-approach bin).  Arms are read from
 the per-target parquets (``pvi.train.evaluation``: one row per seed and target) and joined on the
 target identity (``TARGET_KEYS``); arms that are compared paired must hold exactly the same targets
-of the same test data (same ``test_data_hash`` of the windows and splits in the parquet's
-metadata: a camera / lidar run's ``data_hash`` also covers its features), else the comparison is
-refused with a clear error.
+of the same test data (same ``test_data_hash`` of the windows and splits in the parquet's metadata: a
+camera / lidar run's ``data_hash`` also covers its features), else the comparison is refused with a
+clear error.
 
-The bootstrap (``bootstrap``; B = ``report.claims.bootstrap_samples`` replicates, seeded from params
-``seed`` and a stable hash of the comparison's name, so every interval is reproducible and does not
-depend on which other comparisons exist):
+Two sources of error, estimated separately and added (``interval``; docs/results.md "Intervals"):
 
-* targets: each target population (one dataset's test targets) is resampled with replacement,
-  the SAME resample for every arm on it (paired);
-* seeds: each evaluation's seeds are resampled with replacement, independently between
-  evaluations (they are independent trainings) and jointly for arms of the same evaluation (e.g.
-  its distance bins);
-* an arm's replicate value is the mean over its resampled seeds of the per-seed mean over its
-  resampled targets (inside its mask); the statistic of the replicate arm values gives the
-  replicate statistic; the interval is its (1 - c)/2 and (1 + c)/2 percentiles (percentile
-  bootstrap), the estimate the statistic of the full-sample arm means.
+* **seeds** (training randomness, the targets held fixed).  Evaluation e has S_e seeds; m_{a,s} is arm
+  a's mean over its targets under seed s, m_a = mean_s m_{a,s}.  With g_a = df/dm_a at the estimate
+  (central differences: the delta method; exact for differences), evaluation e's contribution per
+  seed is d_{e,s} = sum_{a in e} g_a m_{a,s} and its variance term v_e = var_s(d_{e,s}) / S_e
+  (ddof 1, S_e - 1 degrees of freedom).  Evaluations are independent trainings; the arms of one
+  evaluation (its distance bins) share its seeds.  A learned evaluation with one seed has no
+  estimate of v_e: its interval is unbounded (inconclusive).  A parameter-free baseline (cv,
+  cv_sampled) with one seed gets v_e = 0: its training does not depend on the seed.
+* **targets** (which test sequences were drawn).  The same agent recurs in many overlapping windows
+  of one sequence, so targets are not independent: sequences (scenes) are the sampling unit.  With
+  xbar_{a,t} the seed-mean error of target t and n_a the targets in arm a's mask, target t's
+  influence is h_t = sum_a g_a mask_{a,t} (xbar_{a,t} - m_a) / n_a (the arms of one population share
+  the targets: paired), U_c = sum_{t in c} h_t the total of sequence c, and the population's term
+  v_p = C_p / (C_p - 1) sum_c U_c^2 (C_p sequences, C_p - 1 degrees of freedom): the
+  cluster-robust (sandwich) variance, which the bootstrap that resamples whole sequences
+  approximates by simulation (tests/unit/test_intervals.py checks the two agree).  Populations
+  (datasets) are independent.
 
-With 3 seeds the seed resampling is coarse (it captures between-seed spread, not a smooth
-distribution); with 1 seed it does nothing.
+V = sum_e v_e + sum_p v_p; the degrees of freedom are Welch-Satterthwaite's,
+nu = V^2 / (sum_e v_e^2 / (S_e - 1) + sum_p v_p^2 / (C_p - 1)); the interval is
+f(m) +- t_{nu, (1 + c) / 2} sqrt(V).  It is analytic: no random draws, so no verdict depends on an
+RNG seed.  With 3 seeds a seed-dominated difference has nu ~ 2-4, t ~ 2.8-4.3: wide, as three
+trainings allow.  tests/unit/test_intervals.py measures the coverage on simulated errors.
 """
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,21 +45,19 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 from pvi.train.evaluation import TARGET_KEYS, TEST_HASH, read_targets
-from pvi.train.seeding import PURPOSE_BOOTSTRAP, derive_seed
 
 HOLDS, FAILS, INCONCLUSIVE = "holds", "does not hold", "inconclusive"
-CHUNK_ELEMENTS = 1 << 22  # replicates x targets per resampling chunk (32 MB of float64)
+CLUSTER_KEY = "sequence"  # the sampling unit of the target term: a test sequence (scene)
 
 
 @dataclass(frozen=True)
-class BootstrapConfig:
-    """params ``report.claims`` (bootstrap part) and the base ``seed``."""
+class IntervalConfig:
+    """params ``report.claims.confidence``."""
 
-    n_boot: int  # replicates
-    confidence: float  # e.g. 0.95
-    seed: int  # params seed
+    confidence: float  # e.g. 0.95 (two-sided; each side's error (1 - c) / 2)
 
 
 @dataclass(frozen=True)
@@ -59,15 +66,19 @@ class Interval:
     lo: float
     hi: float
     confidence: float
+    se: float = math.nan  # sqrt(V)
+    dof: float = math.nan  # Welch-Satterthwaite degrees of freedom
+    seed_share: float = math.nan  # share of V from the seeds (the rest: the test sequences)
     n_targets: dict[str, int] = field(default_factory=dict)  # per population
+    n_clusters: dict[str, int] = field(default_factory=dict)  # test sequences per population
     n_seeds: dict[str, int] = field(default_factory=dict)  # per evaluation
+    note: str = ""  # why the interval is unbounded, when it is
 
     def verdict(self, claimed: str) -> str:
         """``holds`` when the interval excludes 0 on the ``claimed`` side ("negative": the
         statistic is claimed < 0, "positive": > 0), ``does not hold`` when it excludes 0 on the
         other side, else ``inconclusive``."""
-        if claimed not in ("negative", "positive"):
-            raise ValueError(f"claimed: 'negative' or 'positive', got {claimed!r}")
+        _check_side(claimed)
         if not (math.isfinite(self.lo) and math.isfinite(self.hi)):
             return INCONCLUSIVE
         below, above = self.hi < 0, self.lo > 0
@@ -75,69 +86,136 @@ class Interval:
             return HOLDS if below else FAILS if above else INCONCLUSIVE
         return HOLDS if above else FAILS if below else INCONCLUSIVE
 
+    def p_against(self, claimed: str) -> float:
+        """One-sided p-value of "the statistic is 0" against the side opposite to ``claimed``
+        (small: the data say the claim's opposite); ``verdict`` is "does not hold" exactly when
+        this is < (1 - confidence) / 2.  NaN when the interval is unbounded."""
+        _check_side(claimed)
+        if not (math.isfinite(self.lo) and math.isfinite(self.hi)):
+            return math.nan
+        sign = 1.0 if claimed == "negative" else -1.0  # against "negative": evidence that it is > 0
+        if self.se == 0:
+            return 0.0 if sign * self.estimate > 0 else 1.0
+        return float(stats.t.sf(sign * self.estimate / self.se, self.dof))
+
     def text(self, fmt: str = "{:+.3f}") -> str:
         pct = f"{100 * self.confidence:g} %"
+        if not (math.isfinite(self.lo) and math.isfinite(self.hi)):
+            return f"{fmt.format(self.estimate)} [unbounded: {self.note or 'no variance estimate'}] ({pct})"
         return f"{fmt.format(self.estimate)} [{fmt.format(self.lo)}, {fmt.format(self.hi)}] ({pct})"
+
+
+def _check_side(claimed: str) -> None:
+    if claimed not in ("negative", "positive"):
+        raise ValueError(f"claimed: 'negative' or 'positive', got {claimed!r}")
 
 
 @dataclass
 class Arm:
     """One evaluation's per-target errors (S seeds x T targets) on a target population."""
 
-    population: str  # arms on one population are resampled with the same targets
-    evaluation: str  # arms of one evaluation are resampled with the same seeds
+    population: str  # arms on one population hold the same targets (paired)
+    evaluation: str  # arms of one evaluation share its seeds
     errors: np.ndarray  # (S, T)
+    clusters: np.ndarray  # (T,) int: the test sequence of each target (the same for every arm of a population)
     mask: np.ndarray | None = None  # (T,) bool: the targets this arm averages over (None: all)
+    seed_free: bool = False  # a parameter-free baseline: with one seed its seed term is 0, not unknown
 
 
-def _stable_int(text: str) -> int:
-    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little")
-
-
-def bootstrap(arms: Mapping[str, Arm], statistic: Callable[[Mapping[str, np.ndarray]], np.ndarray],
-              cfg: BootstrapConfig, key: str) -> Interval:
-    """The statistic's estimate and percentile interval (module docstring).  ``statistic`` maps
-    ``{arm name: (B,) values}`` to (B,) (it is also called with (1,) arrays for the estimate)."""
-    pops: dict[str, int] = {}
+def interval(arms: Mapping[str, Arm], statistic: Callable[[Mapping[str, np.ndarray]], np.ndarray],
+             cfg: IntervalConfig, key: str) -> Interval:
+    """The statistic's estimate and t interval (module docstring).  ``statistic`` maps
+    ``{arm name: (B,) values}`` to (B,) (called with (1,) arrays for the estimate and with one
+    column per partial derivative for the gradient)."""
+    pops: dict[str, Arm] = {}
     evals: dict[str, int] = {}
     for name, arm in arms.items():
         s, t = arm.errors.shape
-        if pops.setdefault(arm.population, t) != t:
-            raise ValueError(f"{key}: arm {name} has {t} targets, population {arm.population} has {pops[arm.population]}")
+        first = pops.setdefault(arm.population, arm)
+        if first.errors.shape[1] != t or not np.array_equal(first.clusters, arm.clusters):
+            raise ValueError(f"{key}: arm {name} does not hold the targets of population {arm.population}")
         if evals.setdefault(arm.evaluation, s) != s:
             raise ValueError(f"{key}: arm {name} has {s} seeds, evaluation {arm.evaluation} has {evals[arm.evaluation]}")
-    full = {name: np.array([_arm_mean(arm, np.ones((1, pops[arm.population])), np.arange(arm.errors.shape[0])[None])[0]])
-            for name, arm in arms.items()}
-    estimate = float(np.asarray(statistic(full))[0])
-    rng = np.random.default_rng(derive_seed(cfg.seed, PURPOSE_BOOTSTRAP, _stable_int(key)))
-    chunk = max(1, CHUNK_ELEMENTS // max(pops.values()))
-    values = []
-    for start in range(0, cfg.n_boot, chunk):
-        b = min(chunk, cfg.n_boot - start)
-        counts = {p: _resample_counts(rng, b, t) for p, t in sorted(pops.items())}  # (b, T) each
-        seeds = {e: rng.integers(0, s, size=(b, s)) for e, s in sorted(evals.items())}  # (b, S) each
-        reps = {name: _arm_mean(arm, counts[arm.population], seeds[arm.evaluation]) for name, arm in arms.items()}
-        values.append(np.asarray(statistic(reps), dtype=np.float64))
-    v = np.concatenate(values)  # (B,)
-    alpha = (1 - cfg.confidence) / 2
-    finite = v[np.isfinite(v)]
-    lo, hi = (np.percentile(finite, [100 * alpha, 100 * (1 - alpha)]) if len(finite) else (math.nan, math.nan))
-    return Interval(estimate, float(lo), float(hi), cfg.confidence, dict(pops), dict(evals))
+    names = list(arms)
+    per_seed = {n: _seed_means(arms[n]) for n in names}  # (S,) each
+    m = np.array([per_seed[n].mean() for n in names])  # (K,)
+    estimate = float(np.asarray(statistic({n: m[i:i + 1] for i, n in enumerate(names)}))[0])
+    g = _gradient(statistic, names, m)
+    n_targets = {p: int(a.errors.shape[1]) for p, a in pops.items()}
+    n_clusters = {p: int(len(np.unique(a.clusters))) for p, a in pops.items()}
+    terms: list[tuple[float, float]] = []  # (variance term, degrees of freedom)
+    seed_v, unknown = 0.0, []
+    for e, s in evals.items():
+        members = [i for i, n in enumerate(names) if arms[n].evaluation == e and g[i] != 0]
+        if not members:
+            continue
+        if s < 2:
+            if not all(arms[names[i]].seed_free for i in members):
+                unknown.append(e)
+            continue
+        d = sum(g[i] * per_seed[names[i]] for i in members)  # (S,)
+        v = float(np.var(d, ddof=1)) / s
+        terms.append((v, s - 1))
+        seed_v += v
+    for p, first in pops.items():
+        codes, c = np.unique(first.clusters, return_inverse=True)[1], n_clusters[p]
+        h = np.zeros(first.errors.shape[1])
+        for i, n in enumerate(names):
+            arm = arms[n]
+            if arm.population != p or g[i] == 0:
+                continue
+            xbar = arm.errors.mean(axis=0)
+            mask = np.ones(len(xbar), bool) if arm.mask is None else arm.mask
+            h[mask] += g[i] * (xbar[mask] - m[i]) / mask.sum()
+        u = np.bincount(codes, weights=h, minlength=c)
+        if c > 1:
+            terms.append((c / (c - 1) * float(np.sum(u ** 2)), c - 1))
+    total = sum(v for v, _ in terms)
+    common = dict(confidence=cfg.confidence, n_targets=n_targets, n_clusters=n_clusters, n_seeds=dict(evals))
+    if unknown or not math.isfinite(estimate) or not math.isfinite(total):
+        note = (f"one seed of {', '.join(sorted(unknown))}: no seed variance" if unknown else "non-finite errors")
+        return Interval(estimate, -math.inf, math.inf, se=math.inf, note=note, **common)
+    se = math.sqrt(total)
+    denom = sum(v ** 2 / k for v, k in terms if v > 0)
+    dof = total ** 2 / denom if denom > 0 else math.inf
+    half = float(stats.t.ppf((1 + cfg.confidence) / 2, dof)) * se if se > 0 else 0.0
+    return Interval(estimate, estimate - half, estimate + half, se=se, dof=dof,
+                    seed_share=seed_v / total if total > 0 else math.nan, **common)
 
 
-def _resample_counts(rng: np.random.Generator, b: int, t: int) -> np.ndarray:
-    """(b, t) how often each target is drawn in each of b resamples of t targets with replacement."""
-    idx = rng.integers(0, t, size=(b, t))
-    return np.stack([np.bincount(row, minlength=t) for row in idx]).astype(np.float64)
+def _seed_means(arm: Arm) -> np.ndarray:
+    """(S,) the arm's mean over its (masked) targets under each seed."""
+    e = arm.errors if arm.mask is None else arm.errors[:, arm.mask]
+    return e.mean(axis=1) if e.shape[1] else np.full(e.shape[0], math.nan)
 
 
-def _arm_mean(arm: Arm, counts: np.ndarray, seeds: np.ndarray) -> np.ndarray:
-    """(b,) the arm's value per replicate: mean over the drawn seeds (b, S) of the count-weighted
-    mean over the masked targets (b, T)."""
-    w = counts if arm.mask is None else counts * arm.mask[None]  # (b, T)
+def _gradient(statistic: Callable[[Mapping[str, np.ndarray]], np.ndarray], names: Sequence[str],
+              m: np.ndarray) -> np.ndarray:
+    """(K,) df/dm at m by central differences (one call of the statistic on 2K columns); a
+    difference's gradient is exact, a ratio's to ~1e-10 relative."""
+    k = len(m)
+    step = 1e-6 * np.maximum(1.0, np.abs(m))
+    cols = np.repeat(m[:, None], 2 * k, axis=1)  # (K, 2K)
+    cols[np.arange(k), np.arange(k)] += step
+    cols[np.arange(k), k + np.arange(k)] -= step
     with np.errstate(invalid="ignore", divide="ignore"):
-        per_seed = (w @ arm.errors.T) / w.sum(axis=1, keepdims=True)  # (b, S)
-    return np.take_along_axis(per_seed, seeds, axis=1).mean(axis=1)  # (b,)
+        f = np.asarray(statistic({n: cols[i] for i, n in enumerate(names)}), dtype=np.float64)
+    return (f[:k] - f[k:]) / (2 * step)
+
+
+def holm(parts: Sequence[tuple[Interval, str]], confidence: float) -> list[bool]:
+    """Holm's step-down over the parts' ``p_against`` at level (1 - confidence) / 2: which parts
+    are rejected in the direction against their claim, with the family-wise error of "any part
+    does not hold" kept at that level (unbounded parts are never rejected)."""
+    alpha = (1 - confidence) / 2
+    p = np.array([iv.p_against(side) for iv, side in parts], dtype=np.float64)
+    order = [i for i in np.argsort(np.where(np.isnan(p), np.inf, p), kind="stable") if not np.isnan(p[i])]
+    out = [False] * len(parts)
+    for rank, i in enumerate(order):
+        if p[i] > alpha / (len(parts) - rank):
+            break
+        out[i] = True
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -199,6 +277,13 @@ class TargetStore:
                 raise ValueError(f"{g} and {groups[0]}: not the same test targets (cannot pair per-target errors)")
         keep = np.logical_and.reduce([np.isfinite(m).all(axis=0) for m in mats])  # (T,) e.g. the NLL subset
         return [m[:, keep] for m in mats], tables[0][keep].reset_index(drop=True)
+
+
+def cluster_codes(targets: pd.DataFrame) -> np.ndarray:
+    """(T,) int: the test sequence (``CLUSTER_KEY``) of each target of a target table, as codes."""
+    if CLUSTER_KEY not in targets.columns:
+        raise ValueError(f"target table has no {CLUSTER_KEY!r} column (the clusters of the intervals)")
+    return pd.factorize(targets[CLUSTER_KEY], sort=True)[0]
 
 
 def interval_text(iv: Interval | None, fmt: str = "{:+.3f}") -> str:

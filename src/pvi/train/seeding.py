@@ -18,7 +18,6 @@ PURPOSE_EVALUATE = 2  # sampling of the test split in the evaluate stage
 PURPOSE_VAL_SUBSET = 3  # the fixed subset of selection windows (train.val_max_windows)
 PURPOSE_NLL = 4  # sampling of the KDE NLL pass of the evaluate stage (evaluate.nll_n_samples)
 PURPOSE_NLL_SUBSET = 5  # the test windows the KDE NLL is computed on (evaluate.nll_max_windows)
-PURPOSE_BOOTSTRAP = 6  # the report's bootstrap intervals (report.claims)
 
 
 def derive_seed(seed: int, *keys: int) -> int:
