@@ -429,6 +429,12 @@ stats:
 
 render:                         # camera crops + lidar BEVs of every prediction target (pvi.sensors)
   workers: 2                    # processes over sequences (the bytes written do not depend on it)
+  max_task_targets: 2000        # targets per worker task (a sequence or frame with more is split): bounds a
+                                # task's arrays at ~56 MB (28 KB a target); the bytes do not depend on it
+  frame_check:                  # a sequence whose targets are implausibly placed for its sensors gets a defect
+    min_targets: 5              #   row in quarantine.csv (annotations and ego poses in different frames?):
+    range_m: 200.0              #   >= far_share of its targets farther than range_m from the sensor record's
+    far_share: 0.5              #   ego position (lidar ~100 m), or every one out of view and with an empty BEV
   crop_px: 256                  # square crop of the full image centred at the target (paper: 256)
   out_px: 64                    # the crop is area-resized to this side before storing (12 KB/target)
   bev_size_m: 5.0               # BEV side, centred at the target (paper: 5 m x 5 m)

@@ -6,12 +6,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import shutil
 import sys
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import pandas as pd
 
+from pvi.data.schema import atomic_output, check_output, write_error_message
 from pvi.params import load_params
 from pvi.sensors.render import RenderConfig, render_dataset
 
@@ -35,11 +36,29 @@ def main(argv: list[str] | None = None) -> int:
         if args.sheet:
             return _sheet(args, params)
         cfg = RenderConfig.from_params(params, args.dataset)
-        if args.out.exists() and (args.out / "meta.json").exists():
-            shutil.rmtree(args.out)  # a previous render output: replace it whole
-        s = render_dataset(args.windows, args.interim, args.raw, args.out, cfg)
-    except (FileNotFoundError, KeyError, ValueError) as e:
+        check_output(args.out, "folder", "meta.json")  # before any input is read
+        for path in (args.windows / "windows.parquet", args.interim / "agents.parquet", args.raw):
+            if not path.exists():
+                raise FileNotFoundError(f"{path}: not found (run the {'ingest' if path.parent == args.interim else 'extract'}"
+                                        f" stage{'' if path != args.raw else ', or check datasets.' + args.dataset + '.raw'})")
+        # the inputs are read first, then written under a temporary name: a previous render output is
+        # replaced whole on success and left as it was on any error
+        with atomic_output(args.out) as tmp:
+            s = render_dataset(args.windows, args.interim, args.raw, tmp, cfg)
+    except (FileNotFoundError, KeyError, ValueError) as e:  # (OutputError is a ValueError)
         log.error("%s", e)
+        return 1
+    except BrokenProcessPool as e:
+        log.error("%s: a render worker process died (%s; killed for memory? lower render.workers or "
+                  "render.max_task_targets); nothing was written (an earlier output, if any, is left as it was)",
+                  args.out, e)
+        return 1
+    except MemoryError as e:
+        log.error("%s: out of memory while rendering (%s); lower render.workers or render.max_task_targets",
+                  args.out, e)
+        return 1
+    except OSError as e:
+        log.error("%s", write_error_message(args.out, e))
         return 1
     log.info("%s: %d targets -> %s (crops %dx%d from %d px, BEV %d x %d cells of %.3f m, channels %s); "
              "camera %d (in view %d), lidar %d; scene rasters (%s, %d x %d cells of %.3f m) %d; ground fits %s; "

@@ -233,3 +233,195 @@ def test_extract_checks_free_space_before_writing(extracted, monkeypatch, caplog
     msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
     assert f"{out}: not enough free space for the windows: needs ~" in msg and "1000 bytes free" in msg
     assert tree(out) == before
+
+
+# ---- render --------------------------------------------------------------------------------------
+@pytest.fixture
+def sensors(tmp_path):
+    """The synthetic sensor dataset of test_sensors_render (3 sequences x 2 frames, one pedestrian
+    in view of camera and lidar), its interim and windows folders, and a first good render output."""
+    from test_sensors_render import synthetic, write_windows
+
+    from pvi.formats.common import write_tables
+
+    raw = tmp_path / "raw"
+    tables, rows = synthetic(raw)
+    write_tables(tables, tmp_path / "interim")
+    windows = write_windows(tmp_path / "windows", rows)
+    args = ["--dataset", "europvi", "--windows", windows, "--interim", tmp_path / "interim", "--raw", raw]
+    out = tmp_path / "features"
+    r = stage("render", *args, "--out", out)
+    assert r.returncode == 0, r.stderr
+    idx = pd.read_parquet(out / "index.parquet")
+    assert len(idx) == 6 and idx["in_view"].all() and idx["has_lidar"].all()
+    return tmp_path, tables, rows, [str(a) for a in args], out
+
+
+def test_render_checks_its_inputs_before_touching_the_earlier_output(sensors):
+    """It deleted the earlier output first before, then failed on the missing windows."""
+    tmp, _, _, args, out = sensors
+    before = tree(out)
+    (tmp / "windows" / "windows.parquet").unlink()
+    r = stage("render", *args, "--out", out)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"{tmp / 'windows' / 'windows.parquet'}: not found (run the extract stage)" in r.stderr, r.stderr
+    assert tree(out) == before and sorted(p.name for p in tmp.iterdir() if p.name.startswith(".")) == []
+
+
+def test_render_out_is_a_file_or_a_foreign_folder(sensors):
+    tmp, _, _, args, _ = sensors
+    (tmp / "a_file").write_text("x")
+    mine = tmp / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    for out, msg in ((tmp / "a_file", "output folder expected, but a file is there"),
+                     (tmp / "a_file" / "sub", "is a file, not a folder"),
+                     (mine, "no earlier output of this stage")):
+        r = stage("render", *args, "--out", out)
+        assert r.returncode == 1 and "Traceback" not in r.stderr and f"render: {out}: " in r.stderr and msg in r.stderr
+    assert (tmp / "a_file").read_text() == "x" and (mine / "notes.txt").read_text() == "keep me"
+
+
+def test_render_out_with_unusual_characters(sensors):
+    tmp, _, _, args, out = sensors
+    odd = tmp / "fé atures 'x' $HOME;[1]"
+    r = stage("render", *args, "--out", odd)
+    assert r.returncode == 0, r.stderr
+    assert tree(odd) == tree(out)
+
+
+@pytest.mark.parametrize("err, says", [(errno.ENOSPC, "the disk is full"), (errno.EROFS, "the file system is read-only")])
+def test_render_write_error_is_one_message_and_keeps_the_earlier_output(sensors, monkeypatch, caplog, err, says):
+    """The memory-mapped arrays died of SIGBUS on a full disk before (exit 135, no message)."""
+    tmp, _, _, args, out = sensors
+    before = tree(out)
+    real, calls = os.pwrite, []
+
+    def fails_at_the_third(fd, data, offset):
+        calls.append(fd)
+        if len(calls) == 3:
+            raise OSError(err, os.strerror(err))
+        return real(fd, data, offset)
+
+    monkeypatch.setattr(os, "pwrite", fails_at_the_third)
+    monkeypatch.chdir(REPO)
+    assert script("render").main([*args, "--out", str(out)]) == 1
+    msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
+    assert f"{out}: cannot write the output: {out}: [Errno {err}] {says}" in msg, msg
+    assert tree(out) == before and sorted(p.name for p in tmp.iterdir() if p.name.startswith(".")) == []
+
+
+def test_render_checks_free_space_before_writing(sensors, monkeypatch, caplog):
+    import shutil
+
+    tmp, _, _, args, out = sensors
+    before = tree(out)
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=100_000))  # < 6 x 28 KB
+    monkeypatch.chdir(REPO)
+    assert script("render").main([*args, "--out", str(out)]) == 1
+    msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
+    assert "not enough free space for the render outputs: needs ~" in msg and "97.7 KiB free" in msg, msg
+    assert tree(out) == before
+
+
+SLOW_RENDER = """
+import runpy, sys, time
+import pvi.sensors.render as r
+def slow(args):
+    time.sleep(60)
+slow.__module__, slow.__qualname__ = r.__name__, "_render_sequence"
+r._render_sequence = slow
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_render_workers_die_with_the_stage_process(sensors):
+    """Render killed (SIGBUS, OOM killer) left its two worker processes running before."""
+    tmp, _, _, args, out = sensors
+    before = tree(out)
+    p = subprocess.Popen([sys.executable, "-c", SLOW_RENDER, str(REPO / "pipeline" / "render.py"), *args,
+                          "--out", str(out)], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            workers = _children(p.pid)
+        assert len(workers) == 2, "the render workers did not start"
+        time.sleep(1.0)  # (the initializer has run)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        deadline = time.monotonic() + 10
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers), "render workers outlived the stage process"
+    finally:
+        for w in workers:  # (only the processes this test started)
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+        if p.poll() is None:
+            p.kill()
+    assert tree(out) == before  # the earlier output whole; the killed run's temporary folder beside it ...
+    r = stage("render", *args, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in tmp.iterdir() if p.name.startswith(".")) == []  # ... removed by the next run
+
+
+def test_annotations_and_poses_in_different_frames_is_a_defect_row(sensors):
+    """UTM-scale annotations with local ego poses: every target out of view with an all-zero BEV,
+    and no row anywhere before."""
+    from test_sensors_render import write_windows
+
+    from pvi.formats.common import write_tables
+
+    tmp, tables, rows, _, _ = sensors
+    ag = tables.agents.copy()
+    shifted = ag["sequence"] == "train/1"
+    ag.loc[shifted, "x"] += 650_000.0  # this sequence's annotations in UTM, its poses local
+    ag.loc[shifted, "y"] += 5_640_000.0
+    import dataclasses
+    write_tables(dataclasses.replace(tables, agents=ag), tmp / "utm" / "interim")
+    windows = write_windows(tmp / "utm" / "windows", rows)
+    params = copy.deepcopy(PARAMS)
+    params["render"]["frame_check"] = {"min_targets": 2, "range_m": 200.0, "far_share": 0.5}  # (2 targets a sequence)
+    (tmp / "params.yaml").write_text(yaml.safe_dump(params))
+    out = tmp / "utm" / "features"
+    r = stage("render", "--dataset", "europvi", "--windows", windows, "--interim", tmp / "utm" / "interim",
+              "--raw", tmp / "raw", "--out", out, cwd=tmp)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    q = pd.read_csv(out / "quarantine.csv")
+    sensors_pq = str(tmp / "utm" / "interim" / "sensors.parquet")
+    assert list(zip(q["file"], q["field"], q["record"], q["action"], q["severity"])) == [
+        (sensors_pq, "ego_translation", "train/1", "kept", "defect")]
+    reason = q["reason"].iloc[0]
+    assert reason.startswith("2 of its 2 targets with a sensor record are farther than render.frame_check.range_m = 200 m")
+    assert "2 of 2 with a camera image are out of its view, 2 of 2 with a sweep have an empty BEV" in reason
+    assert "annotations and the ego poses are likely not in the same frame" in reason
+    assert "train/1" in r.stderr and "not in the same frame" in r.stderr  # also said on the terminal
+    idx = pd.read_parquet(out / "index.parquet")
+    good = idx[idx["sequence"] != "train/1"]
+    assert len(idx) == 6 and good["in_view"].all() and (good["bev_points"] > 0).all()  # the others intact
+    assert not idx.loc[idx["sequence"] == "train/1", "in_view"].any()

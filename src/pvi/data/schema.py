@@ -223,10 +223,11 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    _remove_stale(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     try:
         yield tmp
-        old = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+        old = path.with_name(f".{path.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}")
         if path.exists():
             os.replace(path, old)
         try:
@@ -238,6 +239,29 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
         _remove(old)
     finally:
         _remove(tmp)
+
+
+def _remove_stale(path: Path) -> None:
+    """Remove the temporaries beside ``path`` that a killed run of a stage left (SIGKILL, power loss:
+    no ``finally`` ran); named ``.<name>.tmp-<pid>-<hex>``, only those whose process is gone."""
+    for kind in ("tmp", "old"):
+        for p in path.parent.glob(f".{path.name}.{kind}-*-*"):
+            pid = p.name[len(f".{path.name}.{kind}-"):].split("-", 1)[0]
+            if pid.isdigit() and not _pid_alive(int(pid)):
+                if kind == "old" and not path.exists() and not path.is_symlink():
+                    os.replace(p, path)  # killed between the two renames: the earlier output back
+                else:
+                    _remove(p)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _remove(p: Path) -> None:

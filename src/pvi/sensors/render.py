@@ -24,13 +24,20 @@ Outputs (``out_dir``): ``index.parquet`` (one row per target, columns ``INDEX_CO
 ``crops.npy`` uint8 (N, out_px, out_px, 3) RGB, ``bev.npy`` float16 (N, C, G, G), ``scene.npy``
 float16 (N, C_s, G_s, G_s), ``meta.json``, ``quarantine.csv``.  Rows of the arrays that stay zero
 are never written, so the ``.npy`` files are sparse on disk where few targets have sensors
-(nuScenes crops / BEVs).
+(nuScenes crops / BEVs).  They are written with ``os.pwrite`` (not memory maps: a full disk is an
+``OSError``, never a SIGBUS), after a free-space check against an upper bound of the bytes written.
+Workers die with the stage process (``_die_with_parent``).  A sequence whose targets lie implausibly
+far from its sensors' ego poses, or all come out empty, gets a ``defect`` row (``_frame_check``).
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import multiprocessing as mp
+import os
+import signal
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -71,6 +78,8 @@ class RenderConfig:
     scene_res_m: float = 0.625
     map_res_m: float = 1.0  # metres per map pixel (source map)
     map_version: str | None = None  # the nuScenes tables folder holding map.json / log.json (source map)
+    max_task_targets: int = 2000  # targets per worker task (bounds a task's arrays: ~28 KB a target)
+    frame_check: dict[str, float] | None = None  # render.frame_check (annotation vs pose frames); None: off
 
     @classmethod
     def from_params(cls, params: dict[str, Any], dataset: str) -> "RenderConfig":
@@ -92,7 +101,9 @@ class RenderConfig:
                    workers=int(r["workers"]), camera_sensor=names["camera"], lidar_sensor=names["lidar"],
                    ground=lidar.GroundConfig(**r["ground"], seed=int(params["seed"])),
                    scene_source=str(source), scene_size_m=float(sc["size_m"]), scene_res_m=float(sc["res_m"]),
-                   map_res_m=float(sc["map_res_m"]), map_version=ds.get("version"))
+                   map_res_m=float(sc["map_res_m"]), map_version=ds.get("version"),
+                   max_task_targets=int(r.get("max_task_targets", 2000)),
+                   frame_check={k: float(v) for k, v in r["frame_check"].items()} if r.get("frame_check") else None)
 
     @property
     def grid(self) -> int:
@@ -160,6 +171,7 @@ class _Result:
     has_lidar: np.ndarray
     bev_points: np.ndarray
     has_scene: np.ndarray  # (n,) bool: a lidar scene raster (source lidar; the map source is rendered apart)
+    ego_dist: np.ndarray  # (n,) m from the sensor record's ego position (NaN: no usable record)
     crops: np.ndarray  # (n, out, out, 3) uint8 (zeros where nothing)
     bev: np.ndarray  # (n, C, G, G) float16
     scene: np.ndarray  # (n, C_s, G_s, G_s) float16
@@ -195,10 +207,12 @@ def _render_frame(f: _Frame, raw_root: Path, cfg: RenderConfig, q: list[dict[str
            "in_view": np.zeros(n, bool), "has_camera": np.zeros(n, bool), "has_lidar": np.zeros(n, bool),
            "bev_points": np.zeros(n, np.int64), "crops": np.zeros((n, out, out, 3), np.uint8),
            "bev": np.zeros((n, len(lidar.BEV_CHANNELS), g, g), np.float16), "has_scene": np.zeros(n, bool),
-           "scene": np.zeros((n, len(cfg.scene_channels), cfg.scene_grid, cfg.scene_grid), np.float16)}
+           "scene": np.zeros((n, len(cfg.scene_channels), cfg.scene_grid, cfg.scene_grid), np.float16),
+           "ego_dist": np.full(n, np.nan)}
     if _has_file(f.cam):
         poses = _pose(f.cam, raw_root, q)
         if poses is not None:
+            res["ego_dist"] = np.hypot(*(f.centres[:, :2] - poses[0].trans[:2]).T)
             w, h = int(f.cam["width"]), int(f.cam["height"])
             u, v, depth = project(f.centres, sensor_to_world(*poses), np.asarray(f.cam["intrinsic"]))
             res["u"], res["v"], res["depth"] = u, v, depth
@@ -215,6 +229,7 @@ def _render_frame(f: _Frame, raw_root: Path, cfg: RenderConfig, q: list[dict[str
         poses = _pose(f.lid, raw_root, q)
         if poses is not None:
             ego, cal = poses
+            res["ego_dist"] = np.hypot(*(f.centres[:, :2] - ego.trans[:2]).T)
             try:
                 pts = lidar.load_points(raw_root / f.lid["path"])
             except SensorFileError as e:
@@ -246,25 +261,34 @@ def _render_sequence(args: tuple[list[_Frame], Path, RenderConfig]) -> _Result:
     return _Result(idx=np.concatenate([f.targets for f in frames]), u=cat["u"], v=cat["v"],
                    depth=cat["depth"], in_view=cat["in_view"], has_camera=cat["has_camera"],
                    has_lidar=cat["has_lidar"], bev_points=cat["bev_points"], has_scene=cat["has_scene"],
+                   ego_dist=cat["ego_dist"],
                    crops=cat["crops"], bev=cat["bev"], scene=cat["scene"], quarantine=q, ground=ground,
                    n_frames=len(frames))
 
 
-def _tasks(targets: pd.DataFrame, cams: pd.DataFrame, lids: pd.DataFrame
+def _tasks(targets: pd.DataFrame, cams: pd.DataFrame, lids: pd.DataFrame, max_targets: int = 2**62
            ) -> Iterator[list[_Frame]]:
-    """Per sequence (sorted), its frames with their targets and sensor records."""
+    """Per sequence (sorted), its frames with their targets and sensor records, in tasks of at most
+    ``max_targets`` targets (a frame with more is split: its files are decoded once per part)."""
     key = ["sequence", "frame"]
     cam_of = {k: r for k, r in zip(map(tuple, cams[key].to_numpy()), cams.to_dict("records"))}
     lid_of = {k: r for k, r in zip(map(tuple, lids[key].to_numpy()), lids.to_dict("records"))}
     order = targets.sort_values(key + ["row"], kind="stable")
     xyz = targets[["x", "y", "z"]].to_numpy(np.float64)
     for _, seq in order.groupby("sequence", sort=True):
-        frames = []
+        frames, n = [], 0
         for fr, grp in seq.groupby("frame", sort=True):
-            idx = grp.index.to_numpy()
             k = (grp["sequence"].iloc[0], int(fr))
-            frames.append(_Frame(int(fr), idx, xyz[idx], cam_of.get(k), lid_of.get(k)))
-        yield frames
+            all_idx = grp.index.to_numpy()
+            for a in range(0, len(all_idx), max_targets):
+                idx = all_idx[a:a + max_targets]
+                if frames and n + len(idx) > max_targets:
+                    yield frames
+                    frames, n = [], 0
+                frames.append(_Frame(int(fr), idx, xyz[idx], cam_of.get(k), lid_of.get(k)))
+                n += len(idx)
+        if frames:
+            yield frames
 
 
 # ---- the stage ---------------------------------------------------------------------------------
@@ -278,7 +302,7 @@ def _render_all(targets: pd.DataFrame, sensors: pd.DataFrame, calibrations: pd.D
     """Results per sequence (in sequence order) of every target with a sensor file at its frame."""
     cams = _sensor_records(sensors, calibrations, cfg.camera_sensor)
     lids = _sensor_records(sensors, calibrations, cfg.lidar_sensor)
-    tasks = [(frames, raw_root, cfg) for frames in _tasks(targets, cams, lids)
+    tasks = [(frames, raw_root, cfg) for frames in _tasks(targets, cams, lids, cfg.max_task_targets)
              if any(_has_file(f.cam) or _has_file(f.lid) for f in frames)]
     with tqdm(total=sum(len(t[0]) for t in tasks), desc=desc, unit="frame", disable=not progress) as bar:
         for r in _map(_render_sequence, tasks, cfg.workers):
@@ -296,6 +320,7 @@ class _Collector:
                      "in_view": np.zeros(n, bool), "has_camera": np.zeros(n, bool),
                      "has_lidar": np.zeros(n, bool), "bev_points": np.zeros(n, np.int64),
                      "has_scene": np.zeros(n, bool)}
+        self.ego_dist = np.full(n, np.nan)  # (not an index column: the frame check's evidence)
         self.quarantine: list[dict[str, str]] = []
         self.ground: dict[str, int] = {}
         self.n_frames = 0
@@ -304,6 +329,7 @@ class _Collector:
         """Store ``r``; returns the target rows whose crop / BEV (and lidar scene) hold data."""
         for name, field in RESULT_FIELD.items():
             self.cols[name][r.idx] = getattr(r, field)
+        self.ego_dist[r.idx] = r.ego_dist
         self.quarantine += r.quarantine
         for k, v in r.ground.items():
             self.ground[k] = self.ground.get(k, 0) + v
@@ -357,29 +383,31 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
             raise KeyError(f"{interim_dir / (t + '.parquet')}: lacks columns {missing} (re-run ingest)")
     targets = targets_table(windows_dir, tabs["agents"])
     n, g, c = len(targets), cfg.grid, len(lidar.BEV_CHANNELS)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    crops = np.lib.format.open_memmap(out_dir / "crops.npy", "w+", np.uint8, (n, cfg.out_px, cfg.out_px, 3))
-    bev = np.lib.format.open_memmap(out_dir / "bev.npy", "w+", np.float16, (n, c, g, g))
     gs = cfg.scene_grid
-    scenes = np.lib.format.open_memmap(out_dir / "scene.npy", "w+", np.float16, (n, len(cfg.scene_channels), gs, gs))
+    shapes = {"crops": (np.uint8, (n, cfg.out_px, cfg.out_px, 3)), "bev": (np.float16, (n, c, g, g)),
+              "scene": (np.float16, (n, len(cfg.scene_channels), gs, gs))}
+    schema.check_free_space(out_dir, _estimated_bytes(targets, tabs["sensors"], cfg, shapes), "the render outputs")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    crops, bev, scenes = (_NpyRows(out_dir / f"{name}.npy", *shapes[name]) for name in ("crops", "bev", "scene"))
     col = _Collector(targets)
-    for r in _render_all(targets, tabs["sensors"], tabs["calibrations"], raw_root, cfg,
-                         f"render {windows_dir.parent.name}", progress):
-        cam_rows, lid_rows = col.add(r)
-        crops[r.idx[cam_rows]] = r.crops[cam_rows]  # only rows with data: the rest stays sparse zeros
-        bev[r.idx[lid_rows]] = r.bev[lid_rows]
-        if cfg.scene_source == "lidar":
-            scenes[r.idx[lid_rows]] = r.scene[lid_rows]
-    if files is not None:
-        raster, has, mq = scene.render_map_scenes(targets, pd.read_parquet(interim_dir / "sequences.parquet"), files,
-                                                  cfg.map_res_m, cfg.scene_size_m, cfg.scene_res_m)
-        scenes[:] = raster.astype(np.float16)
-        col.cols["has_scene"][:] = has
-        col.quarantine += mq
-    crops.flush()
-    bev.flush()
-    scenes.flush()
-    del crops, bev, scenes
+    try:
+        for r in _render_all(targets, tabs["sensors"], tabs["calibrations"], raw_root, cfg,
+                             f"render {windows_dir.parent.name}", progress):
+            cam_rows, lid_rows = col.add(r)
+            crops.write(r.idx[cam_rows], r.crops[cam_rows])  # only rows with data: the rest stays sparse zeros
+            bev.write(r.idx[lid_rows], r.bev[lid_rows])
+            if cfg.scene_source == "lidar":
+                scenes.write(r.idx[lid_rows], r.scene[lid_rows])
+        if files is not None:
+            raster, has, mq = scene.render_map_scenes(targets, pd.read_parquet(interim_dir / "sequences.parquet"),
+                                                      files, cfg.map_res_m, cfg.scene_size_m, cfg.scene_res_m)
+            scenes.write(np.arange(n), raster.astype(np.float16))
+            col.cols["has_scene"][:] = has
+            col.quarantine += mq
+    finally:
+        for f in (crops, bev, scenes):
+            f.close()
+    col.quarantine += _frame_check(col, interim_dir / "sensors.parquet", cfg)
     index, q = col.index(), col.quarantine_frame()
     index.to_parquet(out_dir / "index.parquet", index=False)
     q.to_csv(out_dir / "quarantine.csv", index=False)
@@ -387,6 +415,83 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
     summary = _summary(index, q, col.ground, cfg, sizes, col.n_frames)
     (out_dir / "meta.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     return summary
+
+
+class _NpyRows:
+    """A ``.npy`` file of ``shape`` whose rows are written one by one with ``os.pwrite``; rows never
+    written stay sparse zeros (the file is truncated to its full size, not filled).  Unlike a
+    memory map, a write to a full disk is an ``OSError`` (ENOSPC) naming the file, never a SIGBUS."""
+
+    def __init__(self, path: Path, dtype: Any, shape: tuple[int, ...]):
+        self.path, self.dtype, self.shape = path, np.dtype(dtype), shape
+        self.row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * self.dtype.itemsize
+        with open(path, "wb") as f:
+            np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(self.dtype),
+                                                     "fortran_order": False, "shape": shape})
+            self.offset = f.tell()
+            f.truncate(self.offset + shape[0] * self.row_bytes)
+        self.fd: int | None = os.open(path, os.O_WRONLY)
+
+    def write(self, rows: np.ndarray, values: np.ndarray) -> None:
+        values = np.ascontiguousarray(values, self.dtype)
+        for i, v in zip(rows, values):
+            data, at = memoryview(v.reshape(-1)).cast("B"), self.offset + int(i) * self.row_bytes
+            while len(data):
+                k = os.pwrite(self.fd, data, at)
+                data, at = data[k:], at + k
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def _estimated_bytes(targets: pd.DataFrame, sensors: pd.DataFrame, cfg: RenderConfig,
+                     shapes: dict[str, tuple[Any, tuple[int, ...]]]) -> int:
+    """An upper bound of the bytes ``render_dataset`` writes: a crop per target with a camera file
+    at its frame, a BEV (and lidar scene raster) per target with a sweep, every scene raster with
+    the map source, and the tables (~200 bytes a target)."""
+    row = {k: int(np.prod(sh[1:], dtype=np.int64)) * np.dtype(dt).itemsize for k, (dt, sh) in shapes.items()}
+    have = sensors.loc[sensors["exists"].astype(bool), ["sequence", "frame", "sensor"]].drop_duplicates()
+    key = targets[["sequence", "frame"]]
+    n_cam, n_lid = (int(key.merge(have[have["sensor"] == name][["sequence", "frame"]], how="inner").shape[0])
+                    for name in (cfg.camera_sensor, cfg.lidar_sensor))
+    n_scene = len(targets) if cfg.scene_source == "map" else n_lid
+    return n_cam * row["crops"] + n_lid * row["bev"] + n_scene * row["scene"] + 200 * len(targets) + 3 * 4096
+
+
+def _frame_check(col: _Collector, sensors_path: Path, cfg: RenderConfig) -> list[dict[str, str]]:
+    """A ``defect`` row per sequence whose targets are implausibly placed for its sensors: at least
+    ``min_targets`` with a usable sensor record and either a share of ``far_share`` or more of them
+    farther than ``range_m`` from the record's ego position, or every one of them out of the camera
+    view (or no camera) and with an empty BEV (or no sweep).  Both say the annotations and the ego
+    poses are not in the same frame (e.g. UTM-scale annotations with local poses)."""
+    fc = cfg.frame_check
+    if not fc or not len(col.targets):
+        return []
+    c = col.cols
+    t = pd.DataFrame({"sequence": col.targets["sequence"].astype(str).to_numpy(), "dist": col.ego_dist,
+                      "cam": c["has_camera"], "lid": c["has_lidar"],
+                      "empty": ~(c["has_camera"] & c["in_view"]) & ~(c["has_lidar"] & (c["bev_points"] > 0))})
+    t = t[np.isfinite(t["dist"]) & (t["cam"] | t["lid"])]
+    rows = []
+    for seq, g in t.groupby("sequence", sort=True):
+        n = len(g)
+        if n < fc["min_targets"]:
+            continue
+        far, empty = int((g["dist"] > fc["range_m"]).sum()), int(g["empty"].sum())
+        if far < fc["far_share"] * n and empty < n:
+            continue
+        n_cam, n_lid = int(g["cam"].sum()), int(g["lid"].sum())
+        reason = (f"{far} of its {n} targets with a sensor record are farther than render.frame_check.range_m = "
+                  f"{fc['range_m']:g} m from the record's ego position (median {np.median(g['dist']):.4g} m); "
+                  f"{int((g['cam'] & g['empty']).sum())} of {n_cam} with a camera image are out of its view, "
+                  f"{int((g['lid'] & g['empty']).sum())} of {n_lid} with a sweep have an empty BEV: the annotations "
+                  f"and the ego poses are likely not in the same frame (e.g. UTM-scale annotations with local poses)")
+        rows.append({"file": str(sensors_path), "field": "ego_translation", "record": str(seq), "reason": reason,
+                     "action": "kept", "severity": "defect"})
+        log.warning("%s: %s: %s", sensors_path, seq, reason)
+    return rows
 
 
 def _has_file(rec: dict[str, Any] | None) -> bool:
@@ -398,8 +503,25 @@ def _map(fn: Any, tasks: list[Any], workers: int) -> Iterator[Any]:
     if workers <= 1 or len(tasks) <= 1:
         yield from map(fn, tasks)
         return
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as ex:
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_die_with_parent,
+                             initargs=(os.getpid(),)) as ex:
         yield from ex.map(fn, tasks, chunksize=1)
+
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent: int) -> None:
+    """Worker initializer: the worker is killed when the stage process dies (SIGKILL, SIGBUS, out of
+    memory: no worker is left behind), on Linux by ``prctl(PR_SET_PDEATHSIG)``; elsewhere, and if the
+    parent died before this ran, the parent-pid check ends it."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:
+        os._exit(1)
 
 
 def _summary(index: pd.DataFrame, q: pd.DataFrame, ground: dict[str, int], cfg: RenderConfig,
@@ -407,8 +529,8 @@ def _summary(index: pd.DataFrame, q: pd.DataFrame, ground: dict[str, int], cfg: 
     sizes = cams[["width", "height"]].dropna().drop_duplicates().astype(int).to_numpy().tolist()
     return {
         "format_version": FORMAT_VERSION,
-        # every param that shapes the output (workers does not: same bytes for any count)
-        "params": {k: v for k, v in asdict(cfg).items() if k not in ("ground", "workers")}
+        # every param that shapes the output (workers, max_task_targets do not: same bytes for any count)
+        "params": {k: v for k, v in asdict(cfg).items() if k not in ("ground", "workers", "max_task_targets")}
         | {"ground": asdict(cfg.ground)},
         "grid": cfg.grid,
         "bev_channels": list(lidar.BEV_CHANNELS),
