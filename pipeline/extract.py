@@ -41,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
             cfg = replace(cfg, params_key=args.params_section)
         check_output(args.out, "folder", "meta.json")
         tables = read_interim(args.interim)
+        if tables["sequences"].empty:
+            raise ValueError(f"{args.interim / 'sequences.parquet'}: no sequences (ingest kept none: see "
+                             f"{args.interim / 'quarantine.csv'}); nothing to extract")
         windows, summary = extract_windows(
             tables["sequences"], tables["frames"], tables["agents"], cfg, source=str(args.interim / "agents.parquet")
         )

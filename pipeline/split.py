@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from pvi.data.schema import atomic_output, check_output
+from pvi.data.schema import atomic_output, check_output, write_error_message
 from pvi.data.splits import make_splits
 from pvi.params import load_params
 
@@ -27,12 +27,20 @@ def main(argv: list[str] | None = None) -> int:
         check_output(args.out, "file")
         if not src.exists():
             raise FileNotFoundError(f"{src}: interim table missing (run the ingest stage)")
-        table, info = make_splits(args.dataset, pd.read_parquet(src), load_params(), source=str(src))
+        sequences = pd.read_parquet(src)
+        if sequences.empty:
+            raise ValueError(f"{src}: no sequences (ingest kept none: see {args.interim / 'quarantine.csv'}); "
+                             f"nothing to split")
+        table, info = make_splits(args.dataset, sequences, load_params(), source=str(src))
     except (FileNotFoundError, KeyError, ValueError) as e:
         log.error("%s", e)
         return 1
-    with atomic_output(args.out) as tmp:
-        table.to_parquet(tmp, index=False)
+    try:
+        with atomic_output(args.out) as tmp:
+            table.to_parquet(tmp, index=False)
+    except OSError as e:
+        log.error("%s", write_error_message(args.out, e))
+        return 1
     log.info("%s: wrote %s (%d sequences): %s", args.dataset, args.out, len(table), info)
     return 0
 

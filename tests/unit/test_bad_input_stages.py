@@ -425,3 +425,96 @@ def test_annotations_and_poses_in_different_frames_is_a_defect_row(sensors):
     good = idx[idx["sequence"] != "train/1"]
     assert len(idx) == 6 and good["in_view"].all() and (good["bev_points"] > 0).all()  # the others intact
     assert not idx.loc[idx["sequence"] == "train/1", "in_view"].any()
+
+
+# ---- 6. empty inputs, write errors of split and stats ----------------------------------------------
+@pytest.fixture
+def no_sequences(tmp_path):
+    """Interim tables with zero rows (every sequence dropped at ingest) under <tmp>/interim/europvi."""
+    from pvi.data import schema
+
+    d = tmp_path / "interim" / "europvi"
+    d.mkdir(parents=True)
+    for t in ("sequences", "frames", "agents", "sensors", "calibrations", "quarantine"):
+        schema.empty(t).to_parquet(d / f"{t}.parquet", index=False)
+    return d
+
+
+@pytest.mark.parametrize("name, out, says", [
+    ("extract", "windows", "nothing to extract"),  # named no file before
+    ("split", "splits.parquet", "nothing to split"),  # 'No objects to concatenate' before
+    ("stats", "stats.json", "no statistics of europvi"),  # wrote all-None statistics, exit 0, before
+])
+def test_zero_sequences_after_ingest_is_an_error_naming_the_table(no_sequences, tmp_path, name, out, says):
+    args = (["--interim", no_sequences.parent, "--processed", tmp_path / "processed", "--figures", tmp_path / "fig"]
+            if name == "stats" else ["--dataset", "europvi", "--interim", no_sequences])
+    r = stage(name, *args, "--out", tmp_path / out)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert (f"{no_sequences / 'sequences.parquet'}: no sequences (ingest kept none: see "
+            f"{no_sequences / 'quarantine.csv'}); {says}") in r.stderr, r.stderr
+    assert not (tmp_path / out).exists()
+
+
+def test_split_write_error_is_one_message_and_keeps_the_earlier_file(tmp_path, monkeypatch, caplog):
+    interim = ingested(tmp_path)
+    params = copy.deepcopy(PARAMS)
+    params["split"]["europvi_require_all_val_ids"] = False  # (a small release: 2 of the 100 val ids)
+    params["datasets"]["europvi"]["val_ids"] = str(REPO / params["datasets"]["europvi"]["val_ids"])
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    out = tmp_path / "splits.parquet"
+    r = stage("split", "--dataset", "europvi", "--interim", interim, "--out", out, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    before = out.read_bytes()
+
+    def full(self, path, *a, **k):
+        Path(path).write_bytes(b"PAR1 half")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    monkeypatch.setattr(pd.DataFrame, "to_parquet", full)
+    monkeypatch.chdir(tmp_path)
+    assert script("split").main(["--dataset", "europvi", "--interim", str(interim), "--out", str(out)]) == 1
+    msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
+    assert f"{out}: cannot write the output: " in msg and "[Errno 28] the disk is full" in msg, msg
+    assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["eu", "interim", "params.yaml", "splits.parquet"]
+
+
+@pytest.fixture
+def stats_inputs(tmp_path):
+    interim = tmp_path / "interim"
+    ingested(tmp_path / "x")
+    (tmp_path / "x" / "interim").rename(tmp_path / "europvi")
+    interim.mkdir()
+    (tmp_path / "europvi").rename(interim / "europvi")
+    return interim
+
+
+def test_stats_figure_write_error_keeps_the_earlier_figures(stats_inputs, tmp_path, monkeypatch, caplog):
+    """The figures were written in place: a failure left a half PNG and a traceback before."""
+    from pvi.data import stats
+
+    fig, out = tmp_path / "figures", tmp_path / "stats.json"
+    args = ["--interim", stats_inputs, "--processed", tmp_path / "processed", "--figures", fig, "--out", out]
+    r = stage("stats", *args)
+    assert r.returncode == 0, r.stderr
+    (fig / "sensor_samples.png").write_bytes(b"another stage's figure")
+    before, json_before = tree(fig), out.read_bytes()
+
+    def full(*a, **k):
+        path = a[1]
+        Path(path).write_bytes(b"\x89PNG half")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    monkeypatch.setattr(stats, "plot_accel_vs_distance", full)
+    monkeypatch.chdir(REPO)
+    assert script("stats").main([str(a) for a in args]) == 1
+    msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
+    assert "cannot write the output: " in msg and "[Errno 28] the disk is full" in msg and str(fig) in msg, msg
+    assert tree(fig) == before and out.read_bytes() == json_before  # no half PNG, the JSON not half-new
+
+
+def test_stats_out_is_a_folder(stats_inputs, tmp_path):
+    (tmp_path / "a_folder").mkdir()
+    r = stage("stats", "--interim", stats_inputs, "--processed", tmp_path / "p", "--figures", tmp_path / "f",
+              "--out", tmp_path / "a_folder")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"stats: {tmp_path / 'a_folder'}: output file expected, but a folder is there" in r.stderr, r.stderr

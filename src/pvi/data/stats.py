@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from pvi.data import interaction
-from pvi.data.schema import TARGET_CLASSES
+from pvi.data.schema import TARGET_CLASSES, atomic_output
 from pvi.data.tracks import read_interim
 from pvi.data.windows import Windows
 
@@ -162,6 +162,9 @@ def dataset_stats(interim: Path, processed: Path | None, cfg: StatsConfig) -> tu
     """All statistics of one dataset, and the raw series the figures need."""
     t = read_interim(interim, ("sequences", "frames", "agents", "sensors", "calibrations"))
     seqs, agents = t["sequences"], t["agents"]
+    if seqs.empty:
+        raise ValueError(f"{interim / 'sequences.parquet'}: no sequences (ingest kept none: see "
+                         f"{interim / 'quarantine.csv'}); no statistics of {interim.name}")
     ca = interaction.closest_approach(agents)
     avd = interaction.accel_vs_distance(agents, seqs, cfg.accel_smooth_s)
     accel, accel_long = accel_summary(avd, cfg.distance_bins_m)
@@ -176,6 +179,10 @@ def dataset_stats(interim: Path, processed: Path | None, cfg: StatsConfig) -> tu
     }
     if processed is not None and (processed / "windows" / "meta.json").exists() and (processed / "splits.parquet").exists():
         out["splits"] = split_counts(Windows.load(processed / "windows", mmap=True), pd.read_parquet(processed / "splits.parquet"))
+        empty = sorted(k for k, v in out["splits"].items() if isinstance(v, dict) and v["targets"] == 0)
+        if empty:  # (training / evaluation on it would fail or mean nothing)
+            log.warning("%s: split(s) %s hold no prediction target (%s); check the split and extract params",
+                        processed / "splits.parquet", empty, {k: out["splits"][k] for k in empty})
     else:
         log.warning("%s: no windows / splits.parquet under %s; split counts left out", interim.name, processed)
     return out, {"closest": ca["closest_approach_m"].to_numpy(dtype=np.float64), "accel": accel_long}
@@ -226,7 +233,7 @@ def plot_closest_approach_cdf(closest: dict[str, np.ndarray], path: Path, dpi: i
     if ax.get_legend_handles_labels()[0]:
         ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi, metadata={"Software": None})
+    fig.savefig(path, dpi=dpi, format="png", metadata={"Software": None})
     plt.close(fig)
 
 
@@ -258,7 +265,7 @@ def plot_accel_vs_distance(accel: pd.DataFrame, path: Path, dpi: int) -> None:
     if axes[0][0].get_legend_handles_labels()[0]:
         axes[0][0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi, metadata={"Software": None})
+    fig.savefig(path, dpi=dpi, format="png", metadata={"Software": None})
     plt.close(fig)
 
 
@@ -285,9 +292,13 @@ def run_stats(interim_root: Path, processed_root: Path, figures: Path, cfg: Stat
         accel_parts.append(series["accel"].assign(dataset=name))
     figures.mkdir(parents=True, exist_ok=True)
     accel = pd.concat(accel_parts, ignore_index=True)[["dataset", "group", "lo", "hi", "count", "mean", "max", "median"]]
-    accel.round(cfg.json_digits).to_csv(figures / "accel_vs_distance.csv", index=False, lineterminator="\n")
-    plot_closest_approach_cdf(closest, figures / "closest_approach_cdf.png", cfg.figure_dpi, max(cfg.distance_bins_m))
-    plot_accel_vs_distance(accel, figures / "accel_vs_distance.png", cfg.figure_dpi)
+    # each file under a temporary name, renamed when whole (the folder holds other stages' figures too)
+    with atomic_output(figures / "accel_vs_distance.csv") as tmp:
+        accel.round(cfg.json_digits).to_csv(tmp, index=False, lineterminator="\n")
+    with atomic_output(figures / "closest_approach_cdf.png") as tmp:
+        plot_closest_approach_cdf(closest, tmp, cfg.figure_dpi, max(cfg.distance_bins_m))
+    with atomic_output(figures / "accel_vs_distance.png") as tmp:
+        plot_accel_vs_distance(accel, tmp, cfg.figure_dpi)
     return rounded(result, cfg.json_digits)
 
 
