@@ -4,7 +4,11 @@
 
 Reads params `datasets.D` and `ingest`; checks --out before reading anything, writes one parquet per
 table plus quarantine.csv (into a temporary folder renamed over --out when complete) and prints a
-summary.  `--strict` (or ingest.strict) makes any quarantine row of severity `defect` a non-zero exit.
+summary.  `--strict` (or ingest.strict) makes any quarantine row of severity `defect` a non-zero exit;
+so does a loss beyond `ingest.max_drop_share` (annotation rows or tracks kept vs read: the message
+names the main causes and their fixes).  Either way no tables are written, and an earlier run's
+tables in --out are removed, so extract cannot run on them.  Exit codes: 0 ok, 1 strict / loss
+budget, 2 an unreadable input, an output or a params error (the message names the file and field).
 """
 from __future__ import annotations
 

@@ -244,7 +244,7 @@ def test_malformed_pose_entry_is_nan_at_that_timestamp(eu):
     pose = w.root / "sensors" / "train" / "1" / "pose.json"
     pose.parent.mkdir(parents=True)
     pose.write_text(json.dumps({"frame": "world", "poses": poses}))
-    t = read("europvi", w.root)
+    t = read("europvi", w.root, pose_tolerance_m=1e9)  # poses at the origin: not the annotations' frame
     q = rows(t)
     assert list(zip(q["file"], q["field"], q["record"], q["action"], q["severity"])) == [
         (str(pose), f"poses/{stamps[7]}", f"train/1 @ {stamps[7]}", "kept", "defect"),

@@ -31,6 +31,7 @@ is the kind that ``summarise`` counts (e.g. ``"track gap: 3 missing frames (12 -
 from __future__ import annotations
 
 import codecs
+import errno
 import contextlib
 import functools
 import gc
@@ -39,6 +40,7 @@ import json
 import operator
 import os
 import re
+import sys
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, fields
@@ -110,6 +112,7 @@ class Tables:
     def __post_init__(self) -> None:
         for f in fields(self):
             setattr(self, f.name, schema.conform(getattr(self, f.name), f.name))
+        self.read: ReadCounts | None = None  # what the raw files held (``finish``; the loss budget)
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
@@ -571,8 +574,23 @@ def _parse_json(data: bytes | bytearray | memoryview) -> Any:
     gives the byte's offset within its string, the standard library's within the text)."""
     try:
         return msgspec.json.decode(data)
-    except (msgspec.MsgspecError, RecursionError, UnicodeDecodeError):
+    except RecursionError:
+        raise JsonTooDeep from None
+    except (msgspec.MsgspecError, UnicodeDecodeError):
+        pass
+    try:
         return json.loads(bytes(data))
+    except RecursionError:  # the standard library recurses per level too
+        raise JsonTooDeep from None
+
+
+class JsonTooDeep(Exception):
+    """JSON nested deeper than the parsers can follow (Python's recursion limit, about 1000
+    levels; the formats read here nest at most 5).  Raised instead of a ``RecursionError``."""
+
+
+TOO_DEEP = (f"JSON nested deeper than {sys.getrecursionlimit()} levels (arrays / objects inside "
+            f"each other; these formats nest at most 5): not a file of this format, or a damaged one")
 
 
 def _line_at(path: Path, offset: int) -> int:
@@ -588,22 +606,127 @@ def _line_at(path: Path, offset: int) -> int:
     return lines
 
 
-def load_json(path: str | Path) -> Any:
-    """Parse one JSON file; a missing or corrupt file raises ``IngestError`` with the line."""
+def load_json(path: str | Path, q: "Quarantine | None" = None) -> Any:
+    """Parse one JSON file; a missing, unreadable or corrupt file raises ``IngestError`` with the
+    cause (``read_error``) or the line.  A UTF-8 byte order mark is ignored (RFC 8259 allows a
+    parser to); UTF-16 / UTF-32 text is an ``IngestError`` saying so.  With ``q``, a key that
+    appears twice in one object (whose earlier value the parsers drop without a word) is one
+    ``kept`` defect row per key naming it (``duplicate_keys``)."""
     path = Path(path)
     try:
         data = path.read_bytes()
-    except FileNotFoundError:
-        raise IngestError(path, "-", "file not found") from None
-    except IsADirectoryError:
-        raise IngestError(path, "-", "is a folder, expected a JSON file") from None
+    except OSError as e:
+        raise read_error(path, e) from None
+    start = _text_start(data, path)
+    view = memoryview(data)[start:]
     try:
-        return _parse_json(data)
+        doc = _parse_json(view)
     except json.JSONDecodeError as e:
         raise IngestError(path, "-", f"invalid or truncated JSON at line {e.lineno} column "
                                      f"{e.colno}: {e.msg}") from None
     except UnicodeDecodeError as e:
-        raise _not_utf8(path, e.start) from None
+        raise _not_utf8(path, start + e.start) from None
+    except JsonTooDeep:
+        raise IngestError(path, "-", TOO_DEEP) from None
+    if q is not None:
+        for key, n in duplicate_keys(view, doc).items():
+            q.add(path, str(key), f"{key} x{n}", f"duplicate key: {key!r} appears {n} times in one JSON "
+                  f"object; only its last value is read (the parsers drop the earlier ones): fix the file",
+                  "kept")
+    return doc
+
+
+_BOMS = ((b"\x00\x00\xfe\xff", "UTF-32-BE"), (b"\xff\xfe\x00\x00", "UTF-32-LE"),
+         (b"\xfe\xff", "UTF-16-BE"), (b"\xff\xfe", "UTF-16-LE"))
+UTF8_BOM = codecs.BOM_UTF8
+
+
+def _text_start(data: bytes | bytearray, path: Path) -> int:
+    """Offset of the JSON text: 3 after a UTF-8 byte order mark, else 0; ``IngestError`` for
+    UTF-16 / UTF-32 text (a byte order mark, or NUL bytes among the first characters)."""
+    if data[:3] == UTF8_BOM:
+        return 3
+    head = bytes(data[:4])
+    enc = next((name for bom, name in _BOMS if head.startswith(bom)), None)
+    if enc is None and len(head) >= 2 and b"\x00" in head:
+        enc = "UTF-16 or UTF-32 (NUL bytes at the start)"
+    if enc is not None:
+        raise IngestError(path, "-", f"{enc} text; JSON files must be UTF-8 (RFC 8259): convert it, "
+                                     f"e.g. iconv -f UTF-16 -t UTF-8 {path.name} > utf8_{path.name}")
+    return 0
+
+
+def read_error(path: str | Path, e: OSError) -> IngestError:
+    """The ``IngestError`` for a file that cannot be read, naming the cause: a symbolic link loop,
+    a broken link, a folder where a file is expected, a permission, or the system's message."""
+    path = Path(getattr(e, "filename", None) or path)
+    if e.errno == errno.ELOOP:
+        why = "symbolic link loop (the link points back at itself): cannot be read"
+    elif isinstance(e, FileNotFoundError):
+        why = f"broken symbolic link (-> {os.readlink(path)})" if path.is_symlink() else "file not found"
+    elif isinstance(e, IsADirectoryError):
+        why = "is a folder, expected a file"
+    elif isinstance(e, PermissionError):
+        why = "permission denied: the file cannot be read (check its mode and owner)"
+    else:
+        why = f"cannot be read: {e.strerror or e}"
+    return IngestError(path, "-", why)
+
+
+def absent(path: str | Path) -> str:
+    """Why ``path`` is not an existing file or folder ('' when it is one): 'file not found', a
+    broken symbolic link, a symbolic link loop (``Path.exists`` is False for both)."""
+    path = Path(path)
+    try:
+        os.stat(path)
+        return ""
+    except OSError as e:
+        return str(read_error(path, e)).split(": ", 2)[-1]
+
+
+def duplicate_keys(data: bytes | memoryview, doc: Any) -> dict[str, int]:
+    """``{key: times}`` of the keys that appear more than once in one object of the JSON text
+    ``data`` (``doc``: its parsed value).  Fast path: the number of ':' in the text (pairs, plus
+    any inside strings) equals the number of pairs ``doc`` holds only when no key was repeated;
+    only otherwise is the text parsed again keeping every pair (no recursion of ours)."""
+    if bytes(data).count(b":") == _count_pairs(doc):
+        return {}
+    found: dict[str, int] = {}
+
+    def pairs(kv: list[tuple[str, Any]]) -> dict[str, Any]:
+        d = dict(kv)
+        if len(d) != len(kv):
+            seen: dict[str, int] = {}
+            for k, _ in kv:
+                seen[k] = seen.get(k, 0) + 1
+            for k, n in seen.items():
+                if n > 1:
+                    found[k] = max(found.get(k, 0), n)
+        return d
+
+    try:
+        json.loads(bytes(data), object_pairs_hook=pairs)
+    except (ValueError, RecursionError):  # (parsed once already: cannot happen)
+        return found
+    return found
+
+
+def _count_pairs(doc: Any) -> int:
+    """Key-value pairs of all objects in ``doc``, level by level (no recursion)."""
+    n, level = 0, [doc]
+    while level:
+        dicts = [o for o in level if type(o) is dict]
+        # a list is looked into when its first item is a container: lists of numbers are skipped
+        # at one look (a container after a number there is not counted: the slow path, still exact)
+        lists = [o for o in level if type(o) is list and o and type(o[0]) in _CONTAINERS]
+        n += sum(map(len, dicts))
+        level = [v for v in itertools.chain(itertools.chain.from_iterable(map(dict.values, dicts)),
+                                            itertools.chain.from_iterable(lists))
+                 if type(v) in _CONTAINERS]
+    return n
+
+
+_CONTAINERS = frozenset((dict, list))
 
 
 def _not_utf8(path: Path, offset: int) -> IngestError:
@@ -620,7 +743,8 @@ _EDGE = 4096  # bytes read at each end of a file to check its brackets
 def _check_array_edges(f: Any, size: int, path: Path) -> int:
     """Offset of the opening '['; ``IngestError`` unless the file is ``[ ... ]``."""
     head = f.read(min(size, _EDGE))
-    start = len(head) - len(head.lstrip(_WS))
+    bom = _text_start(head, path)  # a UTF-8 byte order mark is skipped, UTF-16 / 32 an error
+    start = bom + len(head[bom:]) - len(head[bom:].lstrip(_WS))
     if start >= len(head) or head[start] != ord("["):
         raise IngestError(path, "-", "expected a JSON array of records (file does not start with '[')")
     f.seek(max(0, size - _EDGE))
@@ -773,9 +897,9 @@ def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | N
     (``_decode_chunk``).  The whole file is still checked to be valid JSON, with the same errors."""
     path = Path(path)
     try:
-        f = open(path, "rb")
-    except FileNotFoundError:
-        raise IngestError(path, "-", "file not found") from None
+        f = open(path, "rb")  # a folder: IsADirectoryError
+    except OSError as e:
+        raise read_error(path, e) from None
     typed = tuple(shape.items()) if shape is not None else None
 
     def parse(buf: bytearray, end: int, offset: int) -> JsonChunk:
@@ -788,6 +912,8 @@ def iter_json_records(path: str | Path, chunk_bytes: int, keep: RecordFilter | N
             return _decode_chunk(buf, end, keep, typed, path, offset)
         except UnicodeDecodeError as e:
             raise _not_utf8(path, base + e.start) from None
+        except JsonTooDeep:
+            raise IngestError(path, "-", f"record {offset} or after: {TOO_DEEP}") from None
 
     offset = 0  # records before the pending piece
     with f:
@@ -928,7 +1054,103 @@ def sort_table(df: pd.DataFrame, keys: Sequence[str]) -> pd.DataFrame:
     return df.iloc[order].reset_index(drop=True)
 
 
-def finish(q: Quarantine, **tables: pd.DataFrame) -> Tables:
-    """Conform and sort the five data tables and attach the quarantine (kept in finding order)."""
+def finish(q: Quarantine, read: ReadCounts | None = None, **tables: pd.DataFrame) -> Tables:
+    """Conform and sort the five data tables and attach the quarantine (kept in finding order) and
+    what the raw files held (``read``, for ``loss_budget``)."""
     out = {name: sort_table(schema.conform(df, name), SORT_KEYS[name]) for name, df in tables.items()}
-    return Tables(quarantine=q.to_frame(), **out)
+    t = Tables(quarantine=q.to_frame(), **out)
+    t.read = read
+    return t
+
+
+def normalise_names(q: Quarantine, file: str | Path, field: str, names: np.ndarray,
+                    known: Sequence[str], mask: np.ndarray | None = None) -> np.ndarray:
+    """``names`` with each one that is not in ``known`` but is after stripping white space and
+    case-folding (``' ped'``, ``'PED'``, ``'bike\\n'``) replaced by that name; one ``kept`` info row
+    per spelling read that way, with its count.  ``mask``: the rows to look at (default all)."""
+    names = np.asarray(names, dtype=object)
+    look = np.ones(len(names), bool) if mask is None else np.asarray(mask, bool)
+    odd = look & ~np.isin(names, list(known))
+    if not odd.any():
+        return names
+    out = names.copy()
+    spellings, counts = np.unique(names[odd].astype(str), return_counts=True)
+    known_set = set(known)
+    for raw, n in zip(spellings.tolist(), counts.tolist()):
+        norm = raw.strip().casefold()
+        if norm in known_set:
+            out[odd & (names == raw)] = norm
+            q.add(file, field, repr(raw), f"normalised name: {raw!r} read as {norm!r} (white space / "
+                  f"case) in {n} record(s)", "kept", INFO)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The loss budget
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ReadCounts:
+    """What a reader found in the raw files, before anything was dropped (``Tables.read``):
+    non-ego annotation records and tracks, and of those kept the ones whose class is only a guess
+    (an unknown nuScenes category read by its prefix: not what they are, e.g. no pedestrian)."""
+
+    rows: int
+    tracks: int
+    unclassified_rows: int = 0
+    unclassified_tracks: int = 0
+
+
+# The fix of each common cause of loss (quarantine reason kind), for the budget's message.
+FIXES = {
+    "unknown category": "a renamed or misspelt category: map it to its official name in "
+                        "datasets.nuscenes.category_map",
+    "unknown class": "class names must be ego|ped|bike: fix the spelling in the file",
+    "non-finite position": "positions are NaN / inf / not numbers: re-export the annotations",
+    "malformed annotation": "annotations lack fields or hold the wrong types: check the export",
+    "other clock": "sequences on another time unit or frame rate: set datasets.<dataset>.timestamp_unit "
+                   "(ETH/UCY: ingest.ethucy.frame_period_overrides)",
+    "out of range": "positions far from the ego: annotations in another frame or unit? "
+                    "(bound: ingest.max_range_m)",
+    "implausible jump": "positions jump faster than ingest.max_speed_mps: another unit, or lost tracks",
+    "unreferenced timestamp": "ts_anno_dict holds frames seq_ts_dict does not list: an incomplete file?",
+    "dangling token": "the tables do not belong together (tables of another version or export?)",
+    "duplicate annotation": "instances listed twice per frame: check the export",
+    "duplicate key": "a key appears twice in one JSON object: remove the repeat",
+    "shared timestamps": "sequences list the same frames: check seq_ts_dict",
+    "empty file": "files without data: re-export them",
+}
+
+
+def loss_budget(tables: Tables, max_share: float) -> str:
+    """'' when what ``tables`` keep is within ``max_share`` of what the reader read (non-ego
+    annotation rows and tracks, ``Tables.read``); else the message: both shares, and the main
+    causes (defect quarantine kinds with their counts, an example and the fix)."""
+    r = getattr(tables, "read", None)
+    if r is None or (r.rows == 0 and r.tracks == 0):
+        return ""
+    a = tables.agents[tables.agents["instance"] != schema.EGO_INSTANCE]
+    base = a["instance"].astype(str).str.split(TRACK_CUT, n=1).str[0]  # a cut track is one track read
+    kept_rows = len(a) - r.unclassified_rows
+    kept_tracks = len(pd.DataFrame({"s": a["sequence"].to_numpy(), "i": base.to_numpy()}).drop_duplicates()) \
+        - r.unclassified_tracks
+    lost = {"annotation rows": (r.rows, kept_rows), "tracks": (r.tracks, kept_tracks)}
+    over = {k: (n, kept) for k, (n, kept) in lost.items() if n and (n - kept) / n > max_share}
+    if not over:
+        return ""
+    lines = [f"loss budget exceeded: kept " + ", ".join(
+        f"{max(kept, 0)} of {n} {k} ({(n - kept) / n:.1%} lost)" for k, (n, kept) in lost.items() if n)
+        + f"; allowed: ingest.max_drop_share = {max_share:g}"]
+    q = tables.quarantine
+    d = q[q["severity"] == DEFECT]
+    if len(d):
+        d = d.assign(kind=reason_kind(d["reason"]))
+        lines.append("  main causes (quarantine rows of severity defect, by kind):")
+        for kind, g in sorted(d.groupby("kind", sort=True), key=lambda kg: -len(kg[1]))[:6]:
+            ex = g.iloc[0]
+            lines.append(f"    {len(g):8d}  {kind} ({', '.join(sorted(set(g['action'])))}), e.g. {ex['file']} | "
+                         f"{ex['field']} | {ex['record']}: {ex['reason']}")
+            lines.append(f"              fix: {FIXES.get(kind, 'see these rows in the quarantine')}")
+    else:
+        lines.append("  no quarantine row of severity defect explains it")
+    lines.append(f"  no tables were written; fix the input, or raise ingest.max_drop_share to accept the loss")
+    return "\n".join(lines)

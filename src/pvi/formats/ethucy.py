@@ -45,6 +45,7 @@ from pvi.formats.common import (
     US_PER_S,
     IngestError,
     Quarantine,
+    ReadCounts,
     Reader,
     Tables,
     check_clocks,
@@ -57,6 +58,8 @@ from pvi.formats.common import (
     later_duplicates,
     nonfinite_rows,
     quarantine_track_gaps,
+    read_error,
+    UTF8_BOM,
 )
 
 SUFFIX = ".txt"
@@ -92,9 +95,10 @@ class EthUcyReader(Reader):
             raise IngestError(root, "raw", f"no {SUFFIX} files found")
         q = Quarantine()
         seqs, frames, agents, paths = [], [], [], []
+        counts = [0, 0]  # rows, tracks read (the loss budget)
         for path in files:
             rel = path.relative_to(base).with_suffix("")
-            part = self._read_file(path, rel.as_posix(), q)
+            part = self._read_file(path, rel.as_posix(), q, counts)
             if part is None:
                 continue
             seqs.append(part[0])
@@ -114,7 +118,7 @@ class EthUcyReader(Reader):
                 quarantine_track_gaps(q, path, a)
                 kept.append(a)
         keep = lambda df: df[~df["sequence"].isin(dropped)]  # noqa: E731
-        return finish(q, sequences=keep(seq_table), frames=keep(pd.concat(frames, ignore_index=True)),
+        return finish(q, read=ReadCounts(rows=counts[0], tracks=counts[1]), sequences=keep(seq_table), frames=keep(pd.concat(frames, ignore_index=True)),
                       agents=pd.concat(kept, ignore_index=True) if kept else schema.empty("agents"),
                       sensors=schema.empty("sensors"), calibrations=schema.empty("calibrations"))
 
@@ -123,10 +127,13 @@ class EthUcyReader(Reader):
         hits = [k for k in self.frame_period_overrides if stem == k or stem.startswith(f"{k}_")]
         return float(self.frame_period_overrides[max(hits, key=len)]) if hits else float(self.frame_period_s)
 
-    def _read_file(self, path: Path, seq: str, q: Quarantine
+    def _read_file(self, path: Path, seq: str, q: Quarantine, counts: list[int]
                    ) -> tuple[dict[str, Any], pd.DataFrame, pd.DataFrame] | None:
-        """(sequence row, frames, agents) of one file; None for an empty file (quarantined)."""
+        """(sequence row, frames, agents) of one file; None for an empty file (quarantined).
+        ``counts`` (rows, tracks read) grows by the file's data lines and pedestrian ids."""
         data = _parse(path)  # (N, 5) frame, ped, x, y, line
+        counts[0] += len(data)
+        counts[1] += len(pd.unique(data[:, 1]))
         if len(data) == 0:
             q.add(path, "-", seq, f"empty file: {path.stat().st_size} bytes and no data line; no sequence",
                   "dropped_sequence")
@@ -212,11 +219,21 @@ def _scene_files(root: Path, scenes: Sequence[str]) -> list[Path]:
 def _parse(path: Path) -> np.ndarray:
     """(N, 5) float64: frame, ped_id, x, y, line number; blank lines skipped."""
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise IngestError(path, "-", "file not found") from None
-    except UnicodeDecodeError:
-        raise IngestError(path, "-", "not a text file") from None
+        data = path.read_bytes()
+    except OSError as e:  # missing, a folder, a symbolic link loop, no permission
+        raise read_error(path, e) from None
+    if data[:3] == UTF8_BOM:
+        data = data[3:]  # a byte order mark (Windows editors): ignored
+    elif data[:2] in (b"\xff\xfe", b"\xfe\xff") or b"\x00" in data[:4]:
+        raise IngestError(path, "-", "UTF-16 / UTF-32 text (a byte order mark or NUL bytes at the start); "
+                                     "expected ASCII / UTF-8 text: convert it, e.g. iconv -f UTF-16 -t UTF-8")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        raise IngestError(path, f"line {line}",
+                          f"not UTF-8 text: invalid byte {data[e.start:e.start + 1]!r} at offset {e.start} "
+                          f"(a binary file, or another encoding?)") from None
     rows = []
     for n, line in enumerate(text.splitlines(), start=1):
         cols = line.split()

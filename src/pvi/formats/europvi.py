@@ -74,18 +74,21 @@ from pvi.formats.common import (
     US_PER_S,
     IngestError,
     Quarantine,
+    ReadCounts,
     Reader,
     Tables,
     check_clocks,
     check_frame_steps,
     check_positions,
     finish,
+    absent,
     first_unsorted,
     frame_numbers,
     frame_step,
     later_duplicates,
     load_json,
     nonfinite_rows,
+    normalise_names,
     quarantine_track_gaps,
     yaw_from_quaternion,
 )
@@ -110,6 +113,8 @@ class EuroPVIReader(Reader):
     timestamp_unit: str  # auto | s | ms | us | ns
     auto_step_range_s: tuple[float, float]  # [lo, hi] the median step must fall in for "auto"
     sensors_dir: str  # folder of per-sequence sensor files, relative to root (or absolute)
+    pose_tolerance_m: float = 2.0  # ego annotation vs pose.json translation (median, xy): further
+    # apart, the two are not in the same frame (UTM annotations, local poses): the pose is not used
 
     name: ClassVar[str] = "europvi"
 
@@ -127,10 +132,11 @@ class EuroPVIReader(Reader):
         docs = []
         for stem in FILES:
             path = root / f"{stem}.json"
-            if not path.exists():
-                raise IngestError(path, "-", "file not found (a Euro-PVI folder holds train.json and "
-                                             "valtest.json)")
-            docs.append((stem, path, *_parse_doc(path, load_json(path))))
+            why = absent(path)
+            if why:
+                raise IngestError(path, "-", why + (" (a Euro-PVI folder holds train.json and valtest.json)"
+                                                    if why == "file not found" else ""))
+            docs.append((stem, path, *_parse_doc(path, load_json(path, q))))
         unit = self._unit(docs)
         steps = pd.DataFrame([(f"{stem}/{idx}", _step(ts, path, idx, unit), path)
                               for stem, path, seq_ts, _ in docs for idx, ts in seq_ts.items()],
@@ -152,7 +158,8 @@ class EuroPVIReader(Reader):
                            f"single frame: dt cannot be measured, set to the dataset median "
                            f"{fallback:.6g} s", "kept", INFO)
             seq_rows.loc[one, "dt"] = fallback
-        return finish(q, sequences=seq_rows, frames=frames, agents=agents, sensors=sensors, calibrations=cals)
+        return finish(q, read=_read_counts(docs), sequences=seq_rows, frames=frames, agents=agents,
+                      sensors=sensors, calibrations=cals)
 
     # ------------------------------------------------------------------------------------------
     def _unit(self, docs: list[tuple[str, Path, dict, dict]]) -> str:
@@ -304,6 +311,10 @@ class EuroPVIReader(Reader):
                       f"sensor ego poses are NaN", "kept")
                 continue
             raw = frames["raw_ts"].to_numpy()[idx]
+            if not self._same_frame(pose_path, seq, raw, frames[["ego_x", "ego_y"]].to_numpy()[idx],
+                                    poses[seq], q):
+                del poses[seq]
+                continue
             got = np.array([by_ts.get(int(t), np.nan) for t in raw])
             missing = np.isnan(got)
             q.add_many(pose_path, "poses", [f"{seq} @ {t}" for t in raw[missing]],
@@ -315,6 +326,30 @@ class EuroPVIReader(Reader):
         agents.loc[ego, "yaw"] = key.reindex(pd.MultiIndex.from_arrays(
             [agents.loc[ego, "sequence"], agents.loc[ego, "frame"]])).to_numpy()
         return poses
+
+    def _same_frame(self, pose_path: Path, seq: str, raw: np.ndarray, ego_xy: np.ndarray,
+                    pose: dict[int, tuple[list, list]], q: Quarantine) -> bool:
+        """Whether the ego's annotated positions ``ego_xy`` (F, 2) (frames at raw timestamps
+        ``raw``) and the pose file's translations agree: their median distance (x, y, over the
+        frames with both) is within ``pose_tolerance_m``.  Otherwise one defect row names the
+        sequence and both positions at the first such frame."""
+        tr = np.array([pose[int(t)][0][:2] if int(t) in pose else (np.nan, np.nan) for t in raw],
+                      dtype=np.float64).reshape(-1, 2)  # (F, 2)
+        both = np.isfinite(tr).all(axis=1) & np.isfinite(ego_xy).all(axis=1)
+        if not both.any():
+            return True
+        d = np.hypot(*(tr[both] - ego_xy[both]).T)
+        med = float(np.median(d))
+        if med <= self.pose_tolerance_m:
+            return True
+        i = int(np.flatnonzero(both)[0])
+        q.add(pose_path, "poses/translation", seq,
+              f"pose frame mismatch: the ego's annotated position ({ego_xy[i, 0]:.6g}, {ego_xy[i, 1]:.6g}) "
+              f"and its pose.json translation ({tr[i, 0]:.6g}, {tr[i, 1]:.6g}) at {raw[i]} are {d[0]:.6g} m "
+              f"apart ({med:.6g} m median over {int(both.sum())} frames; ingest.europvi.pose_tolerance_m = "
+              f"{self.pose_tolerance_m:g}): annotations and poses are not in the same frame (UTM vs local?); "
+              f"the sequence's ego yaw and sensor ego poses are NaN", "kept")
+        return False
 
     # ------------------------------------------------------------------------------------------
     def _read_sensors(self, root: Path, stem: str, frames: pd.DataFrame,
@@ -461,6 +496,8 @@ def _clean_annotations(ann: pd.DataFrame, path: Path, q: Quarantine) -> pd.DataF
                    "(as for a 2-element pos)", "kept")
         ann.loc[no_z, "z"] = 0.0
         cls = ann["cls"].to_numpy(dtype=object)
+        cls = normalise_names(q, path, "class", cls, FILE_CLASSES, keep)
+        ann["cls"] = cls
         unknown = keep & ~np.isin(cls, FILE_CLASSES)
         drop(unknown, "class", [f"unknown class: {c!r} (expected one of {'|'.join(FILE_CLASSES)}); "
                                 f"annotation dropped" for c in cls[unknown]])
@@ -518,7 +555,7 @@ def _read_pose(path: Path, seq: str, q: Quarantine) -> tuple[dict[int, float], d
 
     ``IngestError`` when the file as a whole is unusable (corrupt JSON, no ``poses`` object, wrong
     ``frame``); a malformed entry is one ``kept`` row (NaN pose at that timestamp)."""
-    doc = load_json(path)
+    doc = load_json(path, q)
     if not isinstance(doc, dict) or not isinstance(doc.get("poses"), dict):
         raise IngestError(path, "poses", "missing or not a JSON object")
     if doc.get("frame") != POSE_FRAME:
@@ -532,6 +569,13 @@ def _read_pose(path: Path, seq: str, q: Quarantine) -> tuple[dict[int, float], d
               ("" if _numbers(t, 3) else "translation: not [x, y, z] numbers")
         if bad:
             q.add(path, f"poses/{k}", f"{seq} @ {k}", f"malformed pose: {bad}; ego pose NaN at this "
+                  f"timestamp", "kept")
+            continue
+        nonfinite = [f"{name}[{j}] = {v}" for name, vals in (("translation", t), ("rotation", r))
+                     for j, v in enumerate(vals) if not np.isfinite(v)]
+        if nonfinite:
+            q.add(path, f"poses/{k}/{nonfinite[0].split('[')[0]}", f"{seq} @ {k}",
+                  f"non-finite pose value: {', '.join(nonfinite)} at timestamp {k}; ego pose NaN at this "
                   f"timestamp", "kept")
             continue
         ts.append(int(k))
@@ -569,7 +613,7 @@ def _read_calibration(path: Path, seq: str, n_files: dict[str, int], q: Quaranti
         drop(list(SENSOR_NAMES), "-", "missing calibration: no calibration.json next to the sensor files")
         return {}
     try:
-        doc = load_json(path)
+        doc = load_json(path, q)
     except IngestError as e:
         drop(list(SENSOR_NAMES), "-", f"corrupt calibration JSON: {e}")
         return {}
@@ -636,3 +680,31 @@ SENSOR_NAMES = ("camera", "lidar")
 SENSOR_MODALITY = {"camera": "camera", "lidar": "lidar"}
 SENSOR_EXT = {"camera": ".jpg", "lidar": ".pcd"}
 CALIBRATION_FILE = "calibration.json"
+
+
+def _read_counts(docs: list[tuple[str, Path, dict, dict]]) -> ReadCounts:
+    """What the files hold, for the loss budget: non-ego annotations of every ``ts_anno_dict``
+    entry, and tracks (file, sequence, inst_id) over the timestamps each sequence lists."""
+    rows, tracks = 0, set()
+    for stem, _, seq_ts, ts_anno in docs:
+        ids_of: dict[str, list[Any]] = {}
+        for t, entry in ts_anno.items():
+            ann = entry.get("annotations") if isinstance(entry, dict) else None
+            if isinstance(ann, list):
+                ids = [_inst_key(a) for a in ann]
+                ids_of[t] = [i for i in ids if i != EGO_INST_ID]
+                rows += len(ids_of[t])
+        for idx, ts in seq_ts.items():
+            for t in ts:
+                tracks.update((stem, idx, i) for i in ids_of.get(str(t), ()))
+    return ReadCounts(rows=rows, tracks=len(tracks))
+
+
+def _inst_key(a: Any) -> Any:
+    """A hashable stand-in for an annotation's ``inst_id`` (0: the ego)."""
+    inst = a.get("inst_id") if isinstance(a, dict) else None
+    if isinstance(inst, bool):
+        return repr(inst)
+    if isinstance(inst, float) and inst.is_integer():
+        return int(inst)
+    return inst if isinstance(inst, (int, str, float)) or inst is None else repr(inst)

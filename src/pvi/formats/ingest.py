@@ -13,7 +13,16 @@ import pandas as pd
 
 from pvi.formats import build_reader
 from pvi.data.schema import OutputError, check_output
-from pvi.formats.common import DEFECT, SHARED_OPTIONS, IngestError, Tables, summarise, write_tables
+from pvi.formats.common import (
+    DEFECT,
+    SHARED_OPTIONS,
+    IngestError,
+    Tables,
+    loss_budget,
+    read_error,
+    summarise,
+    write_tables,
+)
 
 PIPELINE_KEYS = ("source", "raw", "val_ids")  # keys of datasets.<D> that are not reader options
 MARKER = "sequences.parquet"  # what makes a folder an earlier output of this stage
@@ -51,12 +60,23 @@ def check_raw(raw: str | Path, dataset: str) -> Path:
     return raw
 
 
+def read(dataset: str, raw: str | Path, out: str | Path, params: dict[str, Any]) -> Tables:
+    """Read ``raw`` with the reader of ``dataset`` (``out`` is checked before anything is read).
+    A file that cannot be read (a symbolic link loop, a folder where a file is expected, no
+    permission) is an ``IngestError`` naming that path, never taken for a write error."""
+    reader = build_reader(dataset, **reader_options(params, dataset))
+    check_output(out, "folder", MARKER)
+    raw = check_raw(raw, dataset)
+    try:
+        return reader.read(raw)
+    except OSError as e:
+        raise read_error(e.filename or raw, e) from None
+
+
 def run(dataset: str, raw: str | Path, out: str | Path, params: dict[str, Any]) -> tuple[Tables, list[Path]]:
     """Read ``raw`` with the reader of ``dataset`` and write the tables under ``out`` (checked
     before anything is read; written whole or not at all, see ``write_tables``)."""
-    reader = build_reader(dataset, **reader_options(params, dataset))
-    check_output(out, "folder", MARKER)
-    tables = reader.read(check_raw(raw, dataset))
+    tables = read(dataset, raw, out, params)
     return tables, write_tables(tables, out)
 
 
@@ -97,9 +117,16 @@ def format_rows(q: pd.DataFrame, limit: int) -> str:
 
 
 def main(dataset: str, raw: str, out: str, params: dict[str, Any], strict: bool) -> int:
-    """Run the stage; exit code 0 ok, 1 strict and defect rows, 2 a data, output or params error."""
+    """Run the stage; exit code 0 ok, 1 strict and defect rows or the loss budget exceeded (no
+    tables written: an earlier run's are removed), 2 a data, output or params error."""
     try:
-        tables, written = run(dataset, raw, out, params)
+        tables = read(dataset, raw, out, params)
+        failure = _failure(dataset, tables, out, params, strict)
+        if failure:
+            print(format_summary(dataset, tables, []))
+            print(f"{failure}{remove_stale(out)}", file=sys.stderr)
+            return 1
+        written = write_tables(tables, out)
     except OutputError as e:
         print(f"ingest {dataset}: error: {e}", file=sys.stderr)
         return 2
@@ -113,12 +140,22 @@ def main(dataset: str, raw: str, out: str, params: dict[str, Any], strict: bool)
         print(f"ingest {dataset}: error in params: {e}{remove_stale(out)}", file=sys.stderr)
         return 2
     print(format_summary(dataset, tables, written))
+    return 0
+
+
+def _failure(dataset: str, tables: Tables, out: str | Path, params: dict[str, Any], strict: bool) -> str:
+    """Why the tables must not be written ('' when they may): strict mode with defect rows, or more
+    lost than ``ingest.max_drop_share`` (``loss_budget``)."""
     q = tables.quarantine
     defects = q[q["severity"] == DEFECT]
     if strict and len(defects):
-        defects.attrs["csv"] = str(Path(out) / "quarantine.csv")
-        print(f"ingest {dataset}: strict mode: {len(defects)} quarantine row(s) of severity {DEFECT} "
-              f"({len(q) - len(defects)} info rows do not count):\n"
-              f"{format_rows(defects, int(params['ingest']['max_rows_printed']))}", file=sys.stderr)
-        return 1
-    return 0
+        defects.attrs["csv"] = "the quarantine (not written; rerun without strict to write it)"
+        return (f"ingest {dataset}: strict mode: {len(defects)} quarantine row(s) of severity {DEFECT} "
+                f"({len(q) - len(defects)} info rows do not count); no tables were written:\n"
+                f"{format_rows(defects, int(params['ingest']['max_rows_printed']))}")
+    share = params["ingest"].get("max_drop_share")
+    if share is None:
+        raise ValueError("params.yaml: ingest.max_drop_share is missing (the share of annotation rows / "
+                         "tracks ingest may drop, e.g. 0.05)")
+    budget = loss_budget(tables, float(share))
+    return f"ingest {dataset}: {budget}" if budget else ""

@@ -52,6 +52,7 @@ import msgspec
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from pvi.data import schema
 from pvi.formats.common import (
@@ -59,12 +60,14 @@ from pvi.formats.common import (
     US_PER_S,
     IngestError,
     Quarantine,
+    ReadCounts,
     Reader,
     RecordFilter,
     Tables,
     check_clocks,
     check_frame_steps,
     check_positions,
+    absent,
     column,
     files_exist,
     finish,
@@ -269,7 +272,8 @@ class NuScenesReader(Reader):
         smp, seq_rows = self._samples(root, q, tabs, names, seq_info)
         sensors, calibrations, pose_tok = self._sensor_data(root, q, tabs, smp)
         frames, sensors = self._poses(root, q, smp, pose_tok, sensors)
-        agents = pd.concat([self._annotations(root, q, tabs, smp), _ego_rows(frames)], ignore_index=True)
+        ann, n_read, tracks_read = self._annotations(root, q, tabs, smp)
+        agents = pd.concat([ann, _ego_rows(frames)], ignore_index=True)
         seqs = pd.DataFrame(seq_rows, columns=list(schema.SEQUENCES))
         dropped = check_clocks(q, seqs, [self._path(root, "sample")] * len(seqs), "timestamp",
                                self.sequence_dt_tolerance, " nuScenes timestamps are microseconds.")
@@ -282,8 +286,27 @@ class NuScenesReader(Reader):
         q.add_many(self._path(root, "scene"), "name", unofficial[~unofficial.isin(dropped)].tolist(),
                    f"unofficial scene: not in the official {self.version} scene lists, source_split "
                    f"'{UNKNOWN}'; the split stage needs it in split.split_file", "kept", INFO)
-        return finish(q, sequences=keep(seqs), frames=keep(frames), agents=agents, sensors=keep(sensors),
-                      calibrations=calibrations)
+        return finish(q, read=self._read_counts(agents, n_read, tracks_read), sequences=keep(seqs),
+                      frames=keep(frames), agents=agents, sensors=keep(sensors), calibrations=calibrations)
+
+    def official(self, name: str) -> str:
+        """The official category a name stands for: ``category_map`` of the name, else of the name
+        stripped of white space and case-folded when that is official (else the mapped name)."""
+        got = self.category_map.get(name, name)
+        if got in CATEGORIES:
+            return got
+        norm = name.strip().casefold()
+        norm = self.category_map.get(norm, norm)
+        return norm if norm in CATEGORIES else got
+
+    def _read_counts(self, agents: pd.DataFrame, rows: int, tracks: int) -> ReadCounts:
+        """``ReadCounts``: annotations and instances read; kept ones of an unknown category (read
+        as class 'other' by their prefix: not what they are) are unclassified."""
+        a = agents[agents["instance"] != schema.EGO_INSTANCE]
+        cats = a["category"].astype(str)
+        bad = cats.isin([c for c in cats.unique() if self.official(c) not in CATEGORIES]).to_numpy()
+        return ReadCounts(rows=rows, tracks=tracks, unclassified_rows=int(bad.sum()),
+                          unclassified_tracks=int(a.loc[bad, ["sequence", "instance"]].drop_duplicates().shape[0]))
 
     def _check_folder(self, root: Path) -> None:
         tdir = root / self.version
@@ -292,7 +315,11 @@ class NuScenesReader(Reader):
             raise IngestError(tdir, "version", f"nuScenes table folder not found (datasets.nuscenes."
                                                f"version is {self.version!r}; versions under the "
                                                f"dataroot: {found or 'none'})")
-        missing = [t for t in TABLES if not self._path(root, t).exists()]
+        why = {t: absent(self._path(root, t)) for t in TABLES}
+        odd = [t for t, w in why.items() if w and w != "file not found"]  # a link loop, a broken link
+        if odd:
+            raise IngestError(self._path(root, odd[0]), "-", why[odd[0]])
+        missing = [t for t, w in why.items() if w]
         if missing:
             raise IngestError(self._path(root, missing[0]), "-",
                               f"missing nuScenes table(s): {', '.join(f'{t}.json' for t in missing)}")
@@ -522,8 +549,9 @@ class NuScenesReader(Reader):
 
     # ------------------------------------------------------------------------------------------
     def _annotations(self, root: Path, q: Quarantine, tabs: dict[str, dict[str, Any]],
-                     smp: _Samples) -> pd.DataFrame:
-        """sample_annotation -> AGENTS rows (vectorised joins to sample, instance, category)."""
+                     smp: _Samples) -> tuple[pd.DataFrame, int, int]:
+        """sample_annotation -> AGENTS rows (vectorised joins to sample, instance, category), and
+        the numbers of annotations and of instances read (``ReadCounts``)."""
         path = self._path(root, "sample_annotation")
         instance, category, attribute = tabs["instance"], tabs["category"], tabs["attribute"]
         attr_names = _strings(attribute["name"])
@@ -544,6 +572,7 @@ class NuScenesReader(Reader):
             "size": _vec(3), "rotation": _vec(4), "attribute_tokens": without_rider}, typed=True), q)
         tok = _strings(ann["token"])
         n = len(tok)
+        n_tracks = len(pc.unique(ann["instance_token"])) if n else 0
         keep = np.ones(n, bool)
 
         def drop(mask: np.ndarray, field: str, reason: str) -> None:
@@ -559,6 +588,16 @@ class NuScenesReader(Reader):
         ii = lookup(ann["instance_token"], instance["token"])  # (N,)
         drop(ii < 0, "instance_token", "dangling token: instance_token not in instance table; "
                                        "annotation dropped")
+        inst_names = pd.Series(_strings(instance["token"]), dtype=object)  # (I,)
+        norm = inst_names.str.strip().str.casefold()
+        empty = (norm == "").to_numpy()
+        drop(_at(empty, ii, False), "instance_token", "empty token: instance_token is empty or white space "
+             "(an id that cannot tell instances apart); annotation dropped")
+        near = norm[~empty & norm.duplicated(keep=False).to_numpy()]
+        for _, g in near.groupby(near, sort=True):
+            q.add(self._path(root, "instance"), "token", ", ".join(repr(t) for t in inst_names[g.index]),
+                  f"near-duplicate ids: {len(g)} instance tokens differ only by white space / case; kept "
+                  f"as distinct instances (one instance written twice?)", "kept")
         ci_of_inst = lookup(instance["category_token"], category["token"])  # (I,)
         ci = _at(ci_of_inst, ii, -1)  # (N,) category of each annotation
         bad_cat = keep & (ci < 0)
@@ -587,13 +626,17 @@ class NuScenesReader(Reader):
                                                    "rotation; kept with NaN yaw", "kept")
         k = np.flatnonzero(keep)
         cat_names = _strings(category["name"])
-        official = np.array([self.category_map.get(c, c) for c in cat_names], dtype=object)
+        official = np.array([self.official(c) for c in cat_names], dtype=object)
         # class per (category, without-rider) pair: a handful of unique combinations
         combo = ci[k] * 2 + ann["attribute_tokens"][k]
         uniq, inv = np.unique(combo, return_inverse=True)
         cls = np.array([category_class(official[u // 2], bool(u % 2)) for u in uniq], dtype=object)[inv]
         n_of = pd.Series(ci[k]).value_counts()
         for c in sorted(set(n_of.index.tolist())):
+            if official[c] in CATEGORIES and self.category_map.get(cat_names[c], cat_names[c]) not in CATEGORIES:
+                q.add(self._path(root, "category"), "name", _strings(category["token"])[c],
+                      f"normalised name: {cat_names[c]!r} read as {official[c]!r} (white space / case) in "
+                      f"{n_of[c]} annotation(s)", "kept", INFO)
             if official[c] not in CATEGORIES:
                 q.add(self._path(root, "category"), "name", _strings(category["token"])[c],
                       f"unknown category: {cat_names[c]!r} is not in the nuScenes taxonomy; its {n_of[c]} "
@@ -606,7 +649,7 @@ class NuScenesReader(Reader):
             "instance": pd.array(ann["instance_token"].take(pa.array(k)), dtype="string"),
             "cls": cls, "category": cat_names[ci[k]],
             "x": xyz[k, 0], "y": xyz[k, 1], "z": xyz[k, 2], "yaw": yaw,
-            "width": sz[:, 0], "length": sz[:, 1], "height": sz[:, 2]})
+            "width": sz[:, 0], "length": sz[:, 1], "height": sz[:, 2]}), n, n_tracks
 
 def _check_chain(file: Path, scene: str, first: int, next_idx: np.ndarray, idx: np.ndarray,
                  s_ok: np.ndarray, q: Quarantine) -> None:
