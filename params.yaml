@@ -364,8 +364,15 @@ ingest:
     other: 80.0
     ego: 80.0
   max_rows_printed: 50   # quarantine rows listed on the terminal (all are in quarantine.csv)
+  max_drop_share: 0.05   # loss budget: the stage fails (exit 1, no tables written) when it keeps less than
+                         # 1 - this of the non-ego annotation rows or tracks it read (a dropped, or kept but
+                         # unclassified, record counts as lost); the message names the main causes and fixes
   # Reader options of formats that are not (yet) in `datasets` (adding datasets.ethucy with raw:
   # would add its DVC stages; keys given there override these).
+  europvi:
+    pose_tolerance_m: 2.0      # pose.json translation vs the ego's annotated position (median x-y distance):
+                               # further apart, the two are not in one frame (UTM annotations, local poses):
+                               # a defect row, the sequence's ego yaw and sensor poses NaN
   ethucy:
     frame_period_s: 0.04       # seconds per frame id (25 fps video: 10 ids = 0.4 s)
     # file-stem prefix -> seconds per frame id, for files on another frame clock.  The Social-GAN /
