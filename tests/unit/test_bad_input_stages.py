@@ -518,3 +518,25 @@ def test_stats_out_is_a_folder(stats_inputs, tmp_path):
               "--out", tmp_path / "a_folder")
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert f"stats: {tmp_path / 'a_folder'}: output file expected, but a folder is there" in r.stderr, r.stderr
+
+
+def test_jpeg_header_claiming_a_huge_image_is_refused_before_decoding(sensors):
+    """A JPEG whose frame header says 30000 x 30000 had the decoder allocate 2.7 GB before finding
+    the size differs from the calibration's; now the header is read first (a quarantine row)."""
+    tmp, _, _, args, _ = sensors
+    jpg = tmp / "raw" / "sensors" / "train" / "1" / "camera" / "0.jpg"
+    blob = bytearray(jpg.read_bytes())
+    i = 2
+    while blob[i + 1] not in (0xC0, 0xC1, 0xC2):  # walk the markers to the frame header
+        i += 2 + int.from_bytes(blob[i + 2:i + 4], "big")
+    blob[i + 5:i + 9] = (30000).to_bytes(2, "big") * 2
+    jpg.write_bytes(bytes(blob))
+    out = tmp / "features2"
+    r = stage("render", *args, "--out", out)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    q = pd.read_csv(out / "quarantine.csv")
+    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [
+        (str(jpg), "image_size", "train/1/0/camera", "zeroed")]
+    assert q["reason"].iloc[0].startswith("image is 30000x30000 (JPEG frame header), the calibration says")
+    idx = pd.read_parquet(out / "index.parquet")
+    assert idx["has_camera"].sum() == 5 and idx["has_lidar"].all()  # the other five crops, every BEV
