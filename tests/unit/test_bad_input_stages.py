@@ -540,3 +540,33 @@ def test_jpeg_header_claiming_a_huge_image_is_refused_before_decoding(sensors):
     assert q["reason"].iloc[0].startswith("image is 30000x30000 (JPEG frame header), the calibration says")
     idx = pd.read_parquet(out / "index.parquet")
     assert idx["has_camera"].sum() == 5 and idx["has_lidar"].all()  # the other five crops, every BEV
+
+
+def test_stats_on_an_implausible_frame_step_names_the_unit_setting(stats_inputs, tmp_path):
+    """dt 1e-7 s (timestamps in us read as ns): the 0.5 s smoothing window was 5,000,001 frames, a
+    10-million-row padding looped over that many times (hours) before."""
+    seqs = pd.read_parquet(stats_inputs / "europvi" / "sequences.parquet")
+    seqs["dt"] = 1e-7
+    seqs.to_parquet(stats_inputs / "europvi" / "sequences.parquet", index=False)
+    out = tmp_path / "stats.json"
+    r = subprocess.run([sys.executable, str(REPO / "pipeline" / "stats.py"), "--interim", str(stats_inputs),
+                        "--processed", str(tmp_path / "p"), "--figures", str(tmp_path / "f"), "--out", str(out)],
+                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert (f"{stats_inputs / 'europvi' / 'sequences.parquet'}: field 'dt': the measured frame step 1e-07 s is "
+            f"implausible") in r.stderr and "check datasets.europvi.timestamp_unit" in r.stderr, r.stderr
+    assert not out.exists()
+
+
+def test_smoothing_window_wider_than_every_track_is_bounded():
+    """The padding of the smoothed kinematics is bounded by the longest run, not by smooth_s / dt."""
+    from pvi.data import interaction
+
+    a = pd.DataFrame({"sequence": "s", "instance": "1", "cls": "ped", "frame": np.arange(40),
+                      "x": np.arange(40) * 0.1, "y": 0.0})
+    s = pd.DataFrame({"sequence": ["s"], "dt": [1e-7]})
+    t0 = time.monotonic()
+    k = interaction.kinematics(a, s, smooth_s=0.5)  # a window of 5,000,001 frames
+    assert time.monotonic() - t0 < 5 and k["sx"].isna().all() and len(k) == 40
+    k = interaction.kinematics(a, s.assign(dt=0.1), smooth_s=0.5)  # 5 frames: unchanged
+    assert k["sx"].notna().sum() == 36

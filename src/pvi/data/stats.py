@@ -47,6 +47,7 @@ class StatsConfig:
     closest_within_m: tuple[float, ...]
     figure_dpi: int
     json_digits: int
+    plausible_step_s: tuple[float, float] | None = None  # extract.plausible_step_s (None: unchecked)
 
     def __post_init__(self) -> None:
         edges = set(float(b) for b in self.distance_bins_m)
@@ -65,6 +66,8 @@ class StatsConfig:
             closest_within_m=tuple(float(d) for d in s["closest_within_m"]),
             figure_dpi=int(s["figure_dpi"]),
             json_digits=int(s["json_digits"]),
+            plausible_step_s=(None if params.get("extract", {}).get("plausible_step_s") is None
+                              else tuple(float(x) for x in params["extract"]["plausible_step_s"])),
         )
 
 
@@ -165,6 +168,14 @@ def dataset_stats(interim: Path, processed: Path | None, cfg: StatsConfig) -> tu
     if seqs.empty:
         raise ValueError(f"{interim / 'sequences.parquet'}: no sequences (ingest kept none: see "
                          f"{interim / 'quarantine.csv'}); no statistics of {interim.name}")
+    dt = float(np.median(seqs["dt"].to_numpy(np.float64)))
+    if cfg.plausible_step_s is not None and not (cfg.plausible_step_s[0] <= dt <= cfg.plausible_step_s[1]):
+        from pvi.data.extract import STEP_SETTINGS
+
+        raise ValueError(f"{interim / 'sequences.parquet'}: field 'dt': the measured frame step {dt:.6g} s is "
+                         f"implausible for trajectory data (extract.plausible_step_s = {list(cfg.plausible_step_s)} s): "
+                         f"speeds and accelerations would be wrong; check "
+                         f"{STEP_SETTINGS.get(interim.name, STEP_SETTINGS[None])} and re-run ingest")
     ca = interaction.closest_approach(agents)
     avd = interaction.accel_vs_distance(agents, seqs, cfg.accel_smooth_s)
     accel, accel_long = accel_summary(avd, cfg.distance_bins_m)
