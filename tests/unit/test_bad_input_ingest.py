@@ -431,3 +431,41 @@ def test_unreadable_file_is_a_read_error(eu, tmp_path, capsys):
         f.chmod(0)
         rc, err = ingest(ds, root, tmp_path / f"o_{ds}", capsys)
         assert rc == 2 and f"{f}: field '-': permission denied" in err
+
+
+def _sensors(root: Path, seq_idx: str, stamps: list[str]) -> Path:
+    """calibration.json and one camera / lidar file per timestamp for one train sequence."""
+    d = root / "sensors" / "train" / seq_idx
+    (d / "camera").mkdir(parents=True)
+    (d / "lidar").mkdir()
+    (d / "calibration.json").write_text(json.dumps({
+        "camera": {"modality": "camera", "translation": [1.5, 0.0, 1.6], "rotation": [0.5, -0.5, 0.5, -0.5],
+                   "intrinsic": [[1000.0, 0.0, 640.0], [0.0, 1000.0, 403.0], [0.0, 0.0, 1.0]],
+                   "width": 1280, "height": 806},
+        "lidar": {"modality": "lidar", "translation": [0.0, 0.0, 1.8], "rotation": [1.0, 0.0, 0.0, 0.0]}}))
+    for t in stamps:
+        (d / "camera" / f"{t}.jpg").write_bytes(b"\xff\xd8 jpeg")
+        (d / "lidar" / f"{t}.pcd").write_bytes(b"pcd")
+    return d
+
+
+def test_sensor_file_that_is_a_link_loop_or_a_folder_is_named(eu, tmp_path, capsys):
+    """A link loop stopped the whole ingest ('error writing <out>'); a folder named <ts>.jpg was a
+    sensor file that exists."""
+    stamps = load(eu.root, "train")["seq_ts_dict"]["0"][:5]
+    d = _sensors(eu.root, "0", stamps)
+    loop, folder = d / "camera" / f"{stamps[1]}.jpg", d / "lidar" / f"{stamps[2]}.pcd"
+    loop.unlink()
+    loop.symlink_to(loop)
+    folder.unlink()
+    folder.mkdir()
+    out = tmp_path / "interim"
+    assert ingest("europvi", eu.root, out, capsys)[0] == 0
+    q = quarantine(out)
+    assert list(zip(q["file"], q["record"], q["action"], q["severity"])) == [
+        (str(loop), f"train/0 camera {stamps[1]}", "kept", "defect"),
+        (str(folder), f"train/0 lidar {stamps[2]}", "kept", "defect")]
+    assert q["reason"].iloc[0].startswith("unreadable file: symbolic link loop")
+    assert q["reason"].iloc[1].startswith("a folder, not a file; record kept with exists = false")
+    s = pd.read_parquet(out / "sensors.parquet")
+    assert len(s) == 10 and s["exists"].sum() == 8 and out_counts(out) == CLEAN_EU

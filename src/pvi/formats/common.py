@@ -25,6 +25,10 @@ Checks every reader shares (``Reader`` fields, from ``params.yaml`` ``ingest``):
   outlier (the next step comes back: the row is dropped) or a lost track (the track is cut: the
   rows from there on become instance ``<instance>#<k>``); an ego jump is only reported.
 
+The loss budget (``loss_budget``, run by the ingest stage): a reader returns with its tables what
+the raw files held (``ReadCounts``: non-ego annotation rows and tracks); keeping less than
+``1 - ingest.max_drop_share`` of either fails the stage, naming the main causes and their fixes.
+
 Quarantine ``reason`` strings are written ``"<kind>: <detail>"``; the part before the first colon
 is the kind that ``summarise`` counts (e.g. ``"track gap: 3 missing frames (12 -> 16)"``).
 """

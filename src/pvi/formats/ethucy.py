@@ -20,7 +20,9 @@ Normalisation:
 * every row is a pedestrian (``cls`` ped, ``category`` "pedestrian", z 0, yaw and size NaN);
   ``has_ego`` is False and the frames' ego pose is NaN.
 
-Bad input: a line that is not numbers, or a missing file: ``IngestError`` (file and line).
+Bad input: a line that is not numbers, or a missing file: ``IngestError`` (file and line); so is a
+file that cannot be read (a link loop, a folder named ``*.txt``), UTF-16 text, or bytes that are not
+UTF-8 (the offset); a UTF-8 byte order mark is ignored.
 An empty file (0 bytes or only blank lines): ``dropped_sequence`` (the other files are read).
 NaN/inf positions, non-integer frame ids and a pedestrian listed twice in one frame: the row is
 dropped (``dropped_row``); unsorted frames: sorted (one ``kept`` row per file); frame and track

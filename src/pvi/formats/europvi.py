@@ -49,7 +49,17 @@ Bad input:
 * ``ts_anno_dict`` entries no sequence lists: dropped (one ``dropped_row`` per timestamp);
 * frame gaps and track gaps: kept, one ``kept`` row each noting the number of missing frames;
 * ``pose.json`` missing: no ego yaw (no row); corrupt or truncated: the sequence's ego yaw and
-  sensor ego poses are NaN (one ``kept`` row); a malformed entry: NaN at that timestamp (``kept``);
+  sensor ego poses are NaN (one ``kept`` row); a malformed entry, or a NaN / inf value in one
+  ("non-finite pose value", naming the field and timestamp): NaN at that timestamp (``kept``);
+* ``pose.json`` in another frame than the annotations (the median x-y distance of the ego's
+  annotated position from the pose translation beyond ``pose_tolerance_m``, e.g. UTM annotations
+  with local poses): the sequence's ego yaw and sensor ego poses are NaN (one ``kept`` defect row
+  naming both positions);
+* a class spelt with white space or capitals (``' ped'``, ``'PED'``): read as that class (one
+  ``kept`` info row per spelling, with its count);
+* a key twice in one JSON object (e.g. a timestamp of ``ts_anno_dict``): the last value is read,
+  one ``kept`` defect row names the file and the key (``load_json``);
+* a sensor file that cannot be stat'ed (a link loop) or is a folder: ``kept`` with ``exists`` false;
 * a sequence id that cannot be a folder name (longer than the file system allows): its sensor
   folder cannot exist, the sequence is read without sensors (``kept``);
 * sensors: a missing / corrupt ``calibration.json`` or a malformed sensor entry: that sequence's
@@ -60,6 +70,7 @@ Bad input:
 """
 from __future__ import annotations
 
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -673,7 +684,13 @@ def _calibration_row(entry: Any, sensor: str) -> dict[str, Any] | str:
 def _check_file(path: Path) -> str:
     """'' or why ``path`` cannot be a sensor file (ingest checks presence and size only: decoding,
     image size and point layout are the render stage's checks, in its quarantine.csv)."""
-    return "" if path.stat().st_size > 0 else "empty file: 0 bytes"
+    try:
+        st = path.stat()
+    except OSError as e:  # a symbolic link loop, a broken link: named, this record only
+        return f"unreadable file: {absent(path) or e.strerror}"
+    if stat.S_ISDIR(st.st_mode):
+        return "a folder, not a file"
+    return "" if st.st_size > 0 else "empty file: 0 bytes"
 
 
 SENSOR_NAMES = ("camera", "lidar")

@@ -35,6 +35,8 @@ Bad input: missing table / folder, corrupt JSON or a missing field of a table: `
 Record-level problems are quarantined (see ``read``): duplicate tokens, dangling tokens (scene,
 sample, instance, category, calibrated_sensor, sensor, ego_pose), non-finite boxes, two samples of a
 scene at one timestamp, an instance annotated twice in one sample, chain/timestamp disagreement,
+an empty instance token (``dropped_row``), instance tokens differing only by white space / case
+(``kept``), a category name differing from an official one only so (read as it, ``kept`` info),
 missing sensor files (``missing_file``, severity info), frame gaps and track gaps (``kept``, info),
 scenes on another clock (``check_clocks``: dropped) and implausible positions (``check_positions``).
 """
