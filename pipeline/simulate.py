@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 
+from pvi.data.schema import die_with_parent, write_error_message
 from pvi.params import load_params
 from pvi.sim.generate import simulate_dataset
 
@@ -27,10 +29,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     t0 = time.perf_counter()
+    os.register_at_fork(after_in_child=die_with_parent)  # the per-sequence workers die with this process
     try:
         summary = simulate_dataset(args.dataset, load_params(args.params), args.out, workers=args.workers)
     except (ValueError, FileNotFoundError) as e:
         print(f"simulate: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a full disk, a read-only --out, ...: the raw folder is incomplete
+        print(f"simulate: error: {write_error_message(args.out, e).split('; nothing was written')[0]}; the "
+              f"raw logs in {args.out} are incomplete: free space or choose another --out, then re-run the stage",
+              file=sys.stderr)
         return 2
     logging.getLogger("simulate").info("%s done in %.1f s: %s", args.dataset, time.perf_counter() - t0,
                                        {k: v for k, v in summary.items() if k != "table_bytes"})

@@ -570,3 +570,57 @@ def test_smoothing_window_wider_than_every_track_is_bounded():
     assert time.monotonic() - t0 < 5 and k["sx"].isna().all() and len(k) == 40
     k = interaction.kinematics(a, s.assign(dt=0.1), smooth_s=0.5)  # 5 frames: unchanged
     assert k["sx"].notna().sum() == 36
+
+
+# ---- simulate ------------------------------------------------------------------------------------
+SLOW_SIMULATE = """
+import runpy, sys, time
+import pvi.sim.generate as g
+def slow(job):
+    time.sleep(60)
+slow.__module__, slow.__qualname__ = g.__name__, "_write_job"
+g._write_job = slow
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_simulate_workers_die_with_the_stage_process(tmp_path):
+    p = subprocess.Popen([sys.executable, "-c", SLOW_SIMULATE, str(REPO / "pipeline" / "simulate.py"),
+                          "--dataset", "europvi", "--out", str(tmp_path / "raw"), "--workers", "2"],
+                         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            workers = _children(p.pid)
+        assert len(workers) == 2, "the simulate workers did not start"
+        time.sleep(0.5)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        deadline = time.monotonic() + 10
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers), "simulate workers outlived the stage process"
+    finally:
+        for w in workers:
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+        if p.poll() is None:
+            p.kill()
+
+
+def test_simulate_write_error_is_one_message(tmp_path, monkeypatch, capsys):
+    import pvi.sim.generate as g
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "raw" / "train.json"))
+
+    monkeypatch.setattr(g, "_run", full)  # (where the per-sequence workers write)
+    monkeypatch.chdir(REPO)
+    assert script("simulate").main(["--dataset", "europvi", "--out", str(tmp_path / "raw"), "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert (f"simulate: error: {tmp_path / 'raw'}: cannot write the output: {tmp_path / 'raw' / 'train.json'}: "
+            f"[Errno 28] the disk is full; the raw logs in {tmp_path / 'raw'} are incomplete") in err, err

@@ -19,9 +19,12 @@ Conventions
 """
 from __future__ import annotations
 
+import ctypes
 import errno
 import os
 import shutil
+import signal
+import sys
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -269,3 +272,23 @@ def _remove(p: Path) -> None:
         shutil.rmtree(p)
     elif p.exists() or p.is_symlink():
         p.unlink()
+
+
+# ----------------------------------------------------------------------------------------------
+# Worker processes of the stages
+# ----------------------------------------------------------------------------------------------
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(parent: int | None = None) -> None:
+    """Make this (worker) process die when its parent dies (SIGKILL, SIGBUS, the out-of-memory
+    killer: no worker is left running): ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` on Linux; and when
+    ``parent`` is given and is no longer the parent (it died before this ran), exit at once.  A
+    pool's ``initializer`` (``initargs=(os.getpid(),)``), or ``os.register_at_fork(after_in_child=...)``."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass
+    if parent is not None and os.getppid() != parent:
+        os._exit(1)

@@ -26,18 +26,15 @@ float16 (N, C_s, G_s, G_s), ``meta.json``, ``quarantine.csv``.  Rows of the arra
 are never written, so the ``.npy`` files are sparse on disk where few targets have sensors
 (nuScenes crops / BEVs).  They are written with ``os.pwrite`` (not memory maps: a full disk is an
 ``OSError``, never a SIGBUS), after a free-space check against an upper bound of the bytes written.
-Workers die with the stage process (``_die_with_parent``).  A sequence whose targets lie implausibly
+Workers die with the stage process (``schema.die_with_parent``).  A sequence whose targets lie implausibly
 far from its sensors' ego poses, or all come out empty, gets a ``defect`` row (``_frame_check``).
 """
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import multiprocessing as mp
 import os
-import signal
-import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -503,25 +500,11 @@ def _map(fn: Any, tasks: list[Any], workers: int) -> Iterator[Any]:
     if workers <= 1 or len(tasks) <= 1:
         yield from map(fn, tasks)
         return
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_die_with_parent,
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=schema.die_with_parent,
                              initargs=(os.getpid(),)) as ex:
         yield from ex.map(fn, tasks, chunksize=1)
 
 
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _die_with_parent(parent: int) -> None:
-    """Worker initializer: the worker is killed when the stage process dies (SIGKILL, SIGBUS, out of
-    memory: no worker is left behind), on Linux by ``prctl(PR_SET_PDEATHSIG)``; elsewhere, and if the
-    parent died before this ran, the parent-pid check ends it."""
-    if sys.platform.startswith("linux"):
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent:
-        os._exit(1)
 
 
 def _summary(index: pd.DataFrame, q: pd.DataFrame, ground: dict[str, int], cfg: RenderConfig,
