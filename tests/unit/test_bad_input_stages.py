@@ -624,3 +624,38 @@ def test_simulate_write_error_is_one_message(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert (f"simulate: error: {tmp_path / 'raw'}: cannot write the output: {tmp_path / 'raw' / 'train.json'}: "
             f"[Errno 28] the disk is full; the raw logs in {tmp_path / 'raw'} are incomplete") in err, err
+
+
+def test_split_without_targets_is_a_warning_with_the_counts(stats_inputs, tmp_path, clean):
+    """A split whose sequences have no window with a target (here: val names sequences the windows
+    do not hold) passed without a word before; training / evaluating on it means nothing."""
+    w_clean, _ = clean
+    proc = tmp_path / "processed" / "europvi"
+    proc.mkdir(parents=True)
+    w_clean.save(proc / "windows")
+    seqs = sorted(set(w_clean.windows["sequence"]))
+    pd.DataFrame({"sequence": seqs + ["gone/1"], "split": ["train"] * 8 + ["test"] * 2 + ["val"]}).to_parquet(
+        proc / "splits.parquet", index=False)
+    r = stage("stats", "--interim", stats_inputs, "--processed", tmp_path / "processed", "--figures",
+              tmp_path / "f", "--out", tmp_path / "stats.json")
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert f"{proc / 'splits.parquet'}: split(s) ['val'] hold no prediction target" in r.stderr, r.stderr
+    s = json.loads((tmp_path / "stats.json").read_text())["europvi"]["splits"]
+    assert s["val"]["targets"] == 0 and s["train"]["targets"] + s["test"]["targets"] == int(w_clean.is_target.sum())
+
+
+@pytest.mark.parametrize("name", ["extract", "render"])
+def test_read_only_parent_of_out_is_reported_before_reading(tmp_path, monkeypatch, caplog, name):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real = os.access  # root may write anywhere: report what the mode says
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == ro else real(p, mode))
+    out = ro / "new" / "out"
+    missing = tmp_path / "no_input"
+    args = (["--dataset", "europvi", "--interim", str(missing)] if name == "extract" else
+            ["--dataset", "europvi", "--windows", str(missing), "--interim", str(missing), "--raw", str(missing)])
+    monkeypatch.chdir(REPO)
+    assert script(name).main([*args, "--out", str(out)]) == 1
+    msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
+    assert f"{out}: cannot create the output folder: {ro} is not writable" in msg and "no_input" not in msg, msg
+    assert list(ro.iterdir()) == []
