@@ -396,9 +396,9 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
             if cfg.scene_source == "lidar":
                 scenes.write(r.idx[lid_rows], r.scene[lid_rows])
         if files is not None:
-            raster, has, mq = scene.render_map_scenes(targets, pd.read_parquet(interim_dir / "sequences.parquet"),
-                                                      files, cfg.map_res_m, cfg.scene_size_m, cfg.scene_res_m)
-            scenes.write(np.arange(n), raster.astype(np.float16))
+            _, has, mq = scene.render_map_scenes(targets, pd.read_parquet(interim_dir / "sequences.parquet"), files,
+                                                 cfg.map_res_m, cfg.scene_size_m, cfg.scene_res_m,
+                                                 sink=scenes.write, chunk=cfg.max_task_targets)
             col.cols["has_scene"][:] = has
             col.quarantine += mq
     finally:

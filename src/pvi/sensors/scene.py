@@ -123,12 +123,15 @@ def map_scenes(mask: np.ndarray, map_res_m: float, centres_xy: np.ndarray, size_
 
 
 def render_map_scenes(targets: pd.DataFrame, sequences: pd.DataFrame, files: dict[str, Path],
-                      map_res_m: float, size_m: float, res_m: float
-                      ) -> tuple[np.ndarray, np.ndarray, list[dict[str, str]]]:
+                      map_res_m: float, size_m: float, res_m: float, sink: Any = None, chunk: int = 2000
+                      ) -> tuple[np.ndarray | None, np.ndarray, list[dict[str, str]]]:
     """Map rasters (T, 1, G, G) of every target (``targets``: sequence, x, y), has_scene (T,) and
-    quarantine rows (a location without a map, a map that does not decode: its targets zeroed)."""
+    quarantine rows (a location without a map, a map that does not decode: its targets zeroed).
+
+    With ``sink``, the rasters are not gathered: ``sink(rows, rasters)`` receives them in blocks of
+    at most ``chunk`` targets (bounded memory) and None is returned in their place."""
     g = lidar.bev_grid(size_m, res_m)
-    out = np.zeros((len(targets), 1, g, g), np.float32)
+    out = None if sink is not None else np.zeros((len(targets), 1, g, g), np.float32)
     has = np.zeros(len(targets), bool)
     q: list[dict[str, str]] = []
     loc_of = dict(zip(sequences["sequence"].astype(str), sequences["location"].astype(str)))
@@ -148,6 +151,12 @@ def render_map_scenes(targets: pd.DataFrame, sequences: pd.DataFrame, files: dic
             q.append({"file": str(path), "field": "file", "record": name, "reason": str(e).split(": ", 1)[-1],
                       "action": "zeroed"})
             continue
-        out[idx] = map_scenes(mask, map_res_m, xy[idx], size_m, res_m)
+        for a in range(0, len(idx), chunk if sink is not None else max(len(idx), 1)):
+            part = idx[a:a + chunk] if sink is not None else idx
+            raster = map_scenes(mask, map_res_m, xy[part], size_m, res_m)
+            if sink is not None:
+                sink(part, raster)
+            else:
+                out[part] = raster
         has[idx] = True
     return out, has, q
