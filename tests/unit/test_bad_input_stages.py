@@ -659,3 +659,30 @@ def test_read_only_parent_of_out_is_reported_before_reading(tmp_path, monkeypatc
     msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
     assert f"{out}: cannot create the output folder: {ro} is not writable" in msg and "no_input" not in msg, msg
     assert list(ro.iterdir()) == []
+
+
+def test_render_windows_without_targets_or_with_a_truncated_array(sensors):
+    """No target: an empty render output, exit 0, before; a truncated is_target.npy: 'EOF: reading
+    array header' naming no file."""
+    from test_sensors_render import write_windows
+
+    tmp, _, rows, args, out = sensors
+    before = tree(out)
+    w = write_windows(tmp / "w_none", rows.assign(is_target=False))
+    r = stage("render", *args[:2], "--windows", w, *args[4:], "--out", out)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"{w / 'is_target.npy'}: the windows hold no prediction target: nothing to render" in r.stderr, r.stderr
+    w = write_windows(tmp / "w_cut", rows)
+    (w / "is_target.npy").write_bytes((w / "is_target.npy").read_bytes()[:100])
+    r = stage("render", *args[:2], "--windows", w, *args[4:], "--out", out)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"{w / 'is_target.npy'}: unreadable array: " in r.stderr and "re-run the extract stage" in r.stderr
+    assert tree(out) == before
+
+
+def test_truncated_windows_array_is_named(clean, tmp_path):
+    w_clean, _ = clean
+    w_clean.save(tmp_path / "windows")
+    (tmp_path / "windows" / "fut.npy").write_bytes((tmp_path / "windows" / "fut.npy").read_bytes()[:64])
+    with pytest.raises(ValueError, match=r"windows/fut.npy: unreadable array: .*re-run the extract stage"):
+        Windows.load(tmp_path / "windows")

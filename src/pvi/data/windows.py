@@ -144,8 +144,8 @@ class Windows:
             raise ValueError(f"{meta_path}: windows format {meta.get('format_version')}, this code reads "
                              f"{FORMAT_VERSION} (re-run the extract stage)")
         mode = "r" if mmap else None
-        arrays = {n: np.load(folder / f"{n}.npy", mmap_mode=mode) for n in ARRAYS}
-        feats = {n: np.load(folder / f"feat_{n}.npy", mmap_mode=mode) for n in meta["feats"]}
+        arrays = {n: _load_array(folder / f"{n}.npy", mode) for n in ARRAYS}
+        feats = {n: _load_array(folder / f"feat_{n}.npy", mode) for n in meta["feats"]}
         tol = meta["clock_tolerance_steps"]
         return cls(
             dt=float(meta["dt"]),
@@ -189,3 +189,13 @@ class Windows:
         seqs = set(splits.loc[splits["split"] == name, "sequence"])
         keep = self.windows["sequence"].isin(seqs).to_numpy()
         return self.select(np.flatnonzero(keep))
+
+
+def _load_array(path: Path, mode: str | None) -> np.ndarray:
+    """``np.load`` naming the file when it is missing, truncated or not a ``.npy`` (no pickles)."""
+    try:
+        return np.load(path, mmap_mode=mode)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: array missing from the windows folder (re-run the extract stage)") from None
+    except (OSError, ValueError, EOFError) as e:
+        raise ValueError(f"{path}: unreadable array: {e} (re-run the extract stage)") from None

@@ -121,7 +121,12 @@ def targets_table(windows_dir: Path, agents: pd.DataFrame) -> pd.DataFrame:
     dist_to_ego, and the agent's box centre x, y, z at that frame (interim ``agents``)."""
     win = pd.read_parquet(windows_dir / "windows.parquet")
     ag = pd.read_parquet(windows_dir / "agents.parquet")
-    is_target = np.load(windows_dir / "is_target.npy")
+    try:
+        is_target = np.load(windows_dir / "is_target.npy")
+    except (OSError, ValueError, EOFError) as e:  # (a truncated or foreign file; FileNotFoundError is an OSError)
+        if isinstance(e, FileNotFoundError):
+            raise FileNotFoundError(f"{windows_dir / 'is_target.npy'}: not found (run the extract stage)") from None
+        raise ValueError(f"{windows_dir / 'is_target.npy'}: unreadable array: {e} (re-run the extract stage)") from None
     if len(is_target) != len(ag):
         raise ValueError(f"{windows_dir}: is_target.npy has {len(is_target)} rows, agents.parquet {len(ag)}")
     rows = np.flatnonzero(is_target)
@@ -379,6 +384,9 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
         if missing:
             raise KeyError(f"{interim_dir / (t + '.parquet')}: lacks columns {missing} (re-run ingest)")
     targets = targets_table(windows_dir, tabs["agents"])
+    if targets.empty:
+        raise ValueError(f"{windows_dir / 'is_target.npy'}: the windows hold no prediction target: nothing to "
+                         f"render (re-run the extract stage)")
     n, g, c = len(targets), cfg.grid, len(lidar.BEV_CHANNELS)
     gs = cfg.scene_grid
     shapes = {"crops": (np.uint8, (n, cfg.out_px, cfg.out_px, 3)), "bev": (np.float16, (n, c, g, g)),
