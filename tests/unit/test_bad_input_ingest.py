@@ -469,3 +469,16 @@ def test_sensor_file_that_is_a_link_loop_or_a_folder_is_named(eu, tmp_path, caps
     assert q["reason"].iloc[1].startswith("a folder, not a file; record kept with exists = false")
     s = pd.read_parquet(out / "sensors.parquet")
     assert len(s) == 10 and s["exists"].sum() == 8 and out_counts(out) == CLEAN_EU
+
+
+def test_duplicate_key_in_a_small_nuscenes_table_is_a_defect_row(nu, tmp_path, capsys):
+    path = nu.root / "v1.0-trainval" / "category.json"
+    path.write_text(path.read_text().replace('"name": ', '"name": "pedestrian", "name": ', 1))
+    out = tmp_path / "interim"
+    assert ingest("nuscenes", nu.root, out, capsys)[0] == 0
+    q = quarantine(out)
+    q = q[q["severity"] == "defect"]
+    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [(str(path), "name", "name x2", "kept")]
+    assert q["reason"].iloc[0].startswith("duplicate key: 'name' appears 2 times in one JSON object")
+    a = read_interim(out)["agents"]
+    assert out_counts(out) == CLEAN_NU and set(a.loc[a["instance"] != "ego", "cls"]) == {"ped"}

@@ -37,6 +37,7 @@ sample, instance, category, calibrated_sensor, sensor, ego_pose), non-finite box
 scene at one timestamp, an instance annotated twice in one sample, chain/timestamp disagreement,
 an empty instance token (``dropped_row``), instance tokens differing only by white space / case
 (``kept``), a category name differing from an official one only so (read as it, ``kept`` info),
+a key twice in one record of a small table (``KEY_CHECKED``: ``kept``, the last value),
 missing sensor files (``missing_file``, severity info), frame gaps and track gaps (``kept``, info),
 scenes on another clock (``check_clocks``: dropped) and implausible positions (``check_positions``).
 """
@@ -80,6 +81,7 @@ from pvi.formats.common import (
     int_column,
     iter_json_records,
     later_duplicates,
+    load_json,
     lookup,
     nonfinite_rows,
     quarantine_track_gaps,
@@ -98,6 +100,10 @@ SPLITS_FILE = "nuscenes_splits.json"
 VERSION_SPLITS = {"v1.0-trainval": ("train", "val"), "v1.0-test": ("test",),
                   "v1.0-mini": ("mini_train", "mini_val")}
 UNKNOWN = "unknown"
+# The small tables checked for a key that appears twice in one record (a hand edit: the parsers keep
+# the last value without a word; a quarantine row names it).  The large ones (sample, sample_data,
+# sample_annotation, ego_pose, instance) are not: the check would parse them a second time.
+KEY_CHECKED = ("attribute", "calibrated_sensor", "category", "log", "map", "scene", "sensor", "visibility")
 MB = 1 << 20
 # The official category names: the 23 annotated classes of v1.0 and the 9 more of nuScenes-lidarseg
 # (category.json of v1.0-trainval / v1.0-mini with lidarseg).
@@ -341,7 +347,10 @@ class NuScenesReader(Reader):
             "instance": {"token": _str, "category_token": _str},
             "sample": {"token": _str, "timestamp": _int, "scene_token": _str, "next": _str},
         }
-        return {t: self._unique_tokens(root, t, self._load(root, t, f), q) for t, f in fields.items()}
+        tabs = {t: self._unique_tokens(root, t, self._load(root, t, f), q) for t, f in fields.items()}
+        for t in KEY_CHECKED:  # (parsed once more whole: small; the large tables are not checked)
+            load_json(self._path(root, t), q)
+        return tabs
 
     def _scenes(self, root: Path, q: Quarantine, tabs: dict[str, dict[str, Any]]
                 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
