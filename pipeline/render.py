@@ -76,6 +76,9 @@ def _sheet(args: argparse.Namespace, params: dict) -> int:
     if args.features is None or args.splits is None:
         log.error("--sheet needs --features and --splits")
         return 2
+    check_output(args.out, "file")  # before any input is read
+    if not args.splits.exists():
+        raise FileNotFoundError(f"{args.splits}: not found (run the split stage)")
     shown = contact_sheet(args.features, args.interim, args.raw, args.windows, pd.read_parquet(args.splits),
                           params, args.dataset, args.out)
     log.info("wrote %s: %d %s targets + real keyframe panel (%s)", args.out, len(shown["targets"]),

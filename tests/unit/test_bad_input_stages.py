@@ -686,3 +686,16 @@ def test_truncated_windows_array_is_named(clean, tmp_path):
     (tmp_path / "windows" / "fut.npy").write_bytes((tmp_path / "windows" / "fut.npy").read_bytes()[:64])
     with pytest.raises(ValueError, match=r"windows/fut.npy: unreadable array: .*re-run the extract stage"):
         Windows.load(tmp_path / "windows")
+
+
+def test_contact_sheet_out_is_a_folder_or_the_splits_missing(sensors):
+    tmp, _, _, args, out = sensors
+    (tmp / "a_folder").mkdir()
+    sheet = ["--sheet", "--features", out, "--splits", tmp / "no_splits.parquet"]
+    r = stage("render", *args, *sheet, "--out", tmp / "a_folder")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"render: {tmp / 'a_folder'}: output file expected, but a folder is there" in r.stderr, r.stderr
+    r = stage("render", *args, *sheet, "--out", tmp / "sheet.png")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"render: {tmp / 'no_splits.parquet'}: not found (run the split stage)" in r.stderr, r.stderr
+    assert not (tmp / "sheet.png").exists()

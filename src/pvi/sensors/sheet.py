@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from pvi.data import schema  # noqa: E402
 from pvi.sensors import lidar  # noqa: E402
 from pvi.sensors.render import RenderConfig, render_targets  # noqa: E402
 
@@ -97,9 +98,11 @@ def draw_sheet(panels: list[tuple[str, np.ndarray | None, np.ndarray | None]], o
             a_bev.plot([(g - 1) / 2], [(g - 1) / 2], marker="+", color="red", markersize=8, mew=1)
             a_bev.set_title("BEV max height (up = ego heading)", fontsize=6)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi, metadata={"Software": None})
-    plt.close(fig)
+    try:
+        with schema.atomic_output(out) as tmp:  # whole or not at all (the earlier sheet kept on an error)
+            fig.savefig(tmp, dpi=dpi, format="png", metadata={"Software": None})
+    finally:
+        plt.close(fig)
 
 
 def contact_sheet(features_dir: Path, interim_dir: Path, raw_root: Path, windows_dir: Path,
