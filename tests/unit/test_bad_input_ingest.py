@@ -482,3 +482,19 @@ def test_duplicate_key_in_a_small_nuscenes_table_is_a_defect_row(nu, tmp_path, c
     assert q["reason"].iloc[0].startswith("duplicate key: 'name' appears 2 times in one JSON object")
     a = read_interim(out)["agents"]
     assert out_counts(out) == CLEAN_NU and set(a.loc[a["instance"] != "ego", "cls"]) == {"ped"}
+
+
+def test_timestamps_differing_only_by_white_space_are_matched(eu, tmp_path, capsys):
+    """A frame 'without annotations' plus an 'unreferenced timestamp' dropped before."""
+    doc = load(eu.root, "train")
+    a, b = doc["seq_ts_dict"]["0"][5], doc["seq_ts_dict"]["1"][6]
+    doc["seq_ts_dict"]["0"][5] = f" {a}"  # padded in the sequence's list
+    doc["ts_anno_dict"][f"{b}\n"] = doc["ts_anno_dict"].pop(b)  # padded as the key
+    save(eu.root, "train", doc)
+    out = tmp_path / "interim"
+    assert ingest("europvi", eu.root, out, capsys, strict=True)[0] == 0
+    q = quarantine(out)
+    assert list(zip(q["field"], q["record"], q["action"], q["severity"])) == [
+        ("seq_ts_dict/0", f"train/0 @ ' {a}'", "kept", "info"), ("seq_ts_dict/1", f"train/1 @ '{b}'", "kept", "info")]
+    assert q["reason"].iloc[1] == f"white space in a timestamp: '{b}' of seq_ts_dict matched to the ts_anno_dict key '{b}\\n'"
+    assert out_counts(out) == CLEAN_EU and len(read_interim(out)["agents"]) == 2000

@@ -55,6 +55,8 @@ Bad input:
   annotated position from the pose translation beyond ``pose_tolerance_m``, e.g. UTM annotations
   with local poses): the sequence's ego yaw and sensor ego poses are NaN (one ``kept`` defect row
   naming both positions);
+* a timestamp of ``seq_ts_dict`` and its ``ts_anno_dict`` key differing only by white space:
+  matched (one ``kept`` info row);
 * a class spelt with white space or capitals (``' ped'``, ``'PED'``): read as that class (one
   ``kept`` info row per spelling, with its count);
 * a key twice in one JSON object (e.g. a timestamp of ``ts_anno_dict``): the last value is read,
@@ -211,6 +213,7 @@ class EuroPVIReader(Reader):
         frame_parts: list[pd.DataFrame] = []
         rows: list[tuple[Any, ...]] = []  # one per annotation, columns ANN_COLUMNS
         used: set[str] = set()
+        padded = {k.strip(): k for k in ts_anno if k != k.strip()}  # ts_anno_dict keys with white space
         for seq_idx in tqdm(sorted(seq_ts, key=_seq_sort_key), desc=f"{path.name} sequences",
                             leave=False, disable=len(seq_ts) < PROGRESS_MIN):
             seq = f"{stem}/{seq_idx}"
@@ -261,6 +264,12 @@ class EuroPVIReader(Reader):
             used.update(ts_str)
             for fr, t_us, t in zip(frames, ts_us, ts_str):
                 entry = ts_anno.get(t)
+                key = t.strip() if t.strip() in ts_anno else padded.get(t.strip())
+                if entry is None and key is not None:  # the same timestamp but for white space
+                    q.add(path, f"seq_ts_dict/{seq_idx}", f"{seq} @ {t!r}", f"white space in a timestamp: "
+                          f"{t!r} of seq_ts_dict matched to the ts_anno_dict key {key!r}", "kept", INFO)
+                    used.add(key)
+                    entry = ts_anno[key]
                 if entry is None:
                     q.add(path, "ts_anno_dict", f"{seq} @ {t}",
                           "missing frame annotations: timestamp listed in seq_ts_dict has no "
