@@ -1141,7 +1141,7 @@ def loss_budget(tables: Tables, max_share: float) -> str:
     over = {k: (n, kept) for k, (n, kept) in lost.items() if n and (n - kept) / n > max_share}
     if not over:
         return ""
-    lines = [f"loss budget exceeded: kept " + ", ".join(
+    lines = ["loss budget exceeded: kept " + ", ".join(
         f"{max(kept, 0)} of {n} {k} ({(n - kept) / n:.1%} lost)" for k, (n, kept) in lost.items() if n)
         + f"; allowed: ingest.max_drop_share = {max_share:g}"]
     q = tables.quarantine
@@ -1156,5 +1156,5 @@ def loss_budget(tables: Tables, max_share: float) -> str:
             lines.append(f"              fix: {FIXES.get(kind, 'see these rows in the quarantine')}")
     else:
         lines.append("  no quarantine row of severity defect explains it")
-    lines.append(f"  no tables were written; fix the input, or raise ingest.max_drop_share to accept the loss")
+    lines.append("  no tables were written; fix the input, or raise ingest.max_drop_share to accept the loss")
     return "\n".join(lines)

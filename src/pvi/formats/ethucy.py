@@ -45,6 +45,7 @@ from pvi.data import schema
 from pvi.formats.common import (
     INFO,
     US_PER_S,
+    UTF8_BOM,
     IngestError,
     Quarantine,
     ReadCounts,
@@ -61,7 +62,6 @@ from pvi.formats.common import (
     nonfinite_rows,
     quarantine_track_gaps,
     read_error,
-    UTF8_BOM,
 )
 
 SUFFIX = ".txt"

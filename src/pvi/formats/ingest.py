@@ -121,7 +121,7 @@ def main(dataset: str, raw: str, out: str, params: dict[str, Any], strict: bool)
     tables written: an earlier run's are removed), 2 a data, output or params error."""
     try:
         tables = read(dataset, raw, out, params)
-        failure = _failure(dataset, tables, out, params, strict)
+        failure = _failure(dataset, tables, params, strict)
         if failure:
             print(format_summary(dataset, tables, []))
             print(f"{failure}{remove_stale(out)}", file=sys.stderr)
@@ -143,7 +143,7 @@ def main(dataset: str, raw: str, out: str, params: dict[str, Any], strict: bool)
     return 0
 
 
-def _failure(dataset: str, tables: Tables, out: str | Path, params: dict[str, Any], strict: bool) -> str:
+def _failure(dataset: str, tables: Tables, params: dict[str, Any], strict: bool) -> str:
     """Why the tables must not be written ('' when they may): strict mode with defect rows, or more
     lost than ``ingest.max_drop_share`` (``loss_budget``)."""
     q = tables.quarantine
