@@ -343,6 +343,7 @@ stages:
   extract_experiment:  # windows with the experiments' settings (pipeline/extract.py --params-section)
     foreach:
       europvi_2hz:         {dataset: europvi, interim: data/interim/europvi_2hz, section: transfer.extract}
+      transfer-nuscenes:   {dataset: nuscenes, interim: data/interim/nuscenes, section: transfer.extract}
       joint-europvi_2hz:   {dataset: europvi, interim: data/interim/europvi_2hz, section: joint.extract}
       joint-nuscenes:      {dataset: nuscenes, interim: data/interim/nuscenes, section: joint.extract}
     do:
@@ -446,7 +447,7 @@ stages:
         python pipeline/train.py --dataset europvi_2hz --run ${item}
         --windows data/processed/experiments/europvi_2hz/windows
         --splits data/processed/europvi/splits.parquet
-        --out models/europvi_2hz/${item} --checkpoints checkpoints/europvi_2hz/${item}
+        --out models/transfer/europvi_2hz/${item} --checkpoints checkpoints/transfer/europvi_2hz/${item}
       deps:
         - pipeline/train.py
         - src/pvi/models
@@ -459,7 +460,29 @@ stages:
         - train
         - runs.${item}
       outs:
-        - models/europvi_2hz/${item}
+        - models/transfer/europvi_2hz/${item}
+
+  train_transfer_nuscenes:   # the transferred arm: trained on nuScenes windows with the 2 Hz test windows' observation
+    foreach: ${transfer.runs}
+    do:
+      cmd: >-
+        python pipeline/train.py --dataset nuscenes --run ${item}
+        --windows data/processed/experiments/transfer-nuscenes/windows
+        --splits data/processed/nuscenes/splits.parquet
+        --out models/transfer/nuscenes/${item} --checkpoints checkpoints/transfer/nuscenes/${item}
+      deps:
+        - pipeline/train.py
+        - src/pvi/models
+        - src/pvi/train
+        - src/pvi/metrics
+        - data/processed/experiments/transfer-nuscenes/windows
+        - data/processed/nuscenes/splits.parquet
+      params:
+        - protocol
+        - train
+        - runs.${item}
+      outs:
+        - models/transfer/nuscenes/${item}
 
   evaluate_transfer:   # on the Euro-PVI test split at 2 Hz: trained on nuScenes, and (the reference) on Euro-PVI @ 2 Hz
     matrix:
@@ -467,7 +490,7 @@ stages:
       run: ${transfer.runs}
     cmd: >-
       python pipeline/evaluate.py --dataset ${item.train_set} --run ${item.run}
-      --model models/${item.train_set}/${item.run}
+      --model models/transfer/${item.train_set}/${item.run}
       --windows data/processed/experiments/europvi_2hz/windows
       --splits data/processed/europvi/splits.parquet
       --experiment transfer --eval-dataset europvi_2hz
@@ -477,7 +500,7 @@ stages:
       - src/pvi/metrics
       - src/pvi/models
       - src/pvi/train
-      - models/${item.train_set}/${item.run}
+      - models/transfer/${item.train_set}/${item.run}
       - data/processed/experiments/europvi_2hz/windows
       - data/processed/europvi/splits.parquet
     params:

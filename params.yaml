@@ -646,6 +646,9 @@ evaluate:
                                #   (2000 samples cost ~100x a Best-of-20 draw: docs/results.md "KDE NLL")
   nll_batch_targets: 64        # targets per sampling batch of that pass (bounds memory: 2000 x 64 x 30 x 2 float64 = 61 MB)
   nll_log_pdf_min: -20.0       # KDE log-density clip (Trajectron++)
+  nll_bandwidth_floor_m: 0.01  # the KDE kernel's smallest standard deviation: identical or collinear samples (a
+                               #   deterministic model) give a 1 cm Gaussian instead of NaN (Trajectron++: NaN);
+                               #   a set whose kernel is wider in every direction is unchanged (pvi.metrics.kde)
   distance_bins_m: [0, 5, 8, 12, 20, 30, 50]   # closest-approach bins of the error-vs-distance breakdown
   batch_size: 64               # windows per batch
   max_sample_rows: 2048        # (sample, agent) rows per model.sample call: the 2000-sample KDE pass draws in chunks of

@@ -72,7 +72,7 @@ def main() -> None:
                     nll_s[max_rows] += t1 - t0
                     if max_rows is None:
                         per_target_nll(s, sub.fut[sub.is_target], dt=test_w.dt, horizons_s=ecfg.horizons_s,
-                                       log_pdf_min=ecfg.nll_log_pdf_min)
+                                       log_pdf_min=ecfg.nll_log_pdf_min, bandwidth_floor_m=ecfg.nll_bandwidth_floor_m)
                         kde_s += time.perf_counter() - t1
             print(f"{run:<14}{precision:<10}{best_s[None]:>23.1f}{best_s[ecfg.max_sample_rows]:>10.1f}{nll_s[None]:>17.1f}"
                   f"{nll_s[ecfg.max_sample_rows]:>10.1f}{kde_s:>7.1f}", flush=True)

@@ -25,7 +25,7 @@ import pandas as pd
 
 from pvi.params import load_params
 from pvi.report import figures as fig
-from pvi.report.claims import check_claims, claims_config, claims_record, flagged, sanity
+from pvi.report.claims import check_claims, claims_config, claims_record, flagged, nll_rows, sanity
 from pvi.report.document import write_report
 from pvi.report.intervals import TargetStore
 from pvi.report.paper import paper_table, table1, table_keys, write_paper_table, write_table1
@@ -113,10 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         claims = check_claims(long, store, ccfg)
         other = collect_other_protocol(in_domain, PROTOCOLS)
         budget = collect_budget(per_seed)
+        nll = nll_rows(long, store, ccfg, f"nll_{horizons[-1]:g}s")
         record = args.tables / "claims.json"
-        record.write_text(json.dumps(claims_record(claims, checks), indent=1, sort_keys=True) + "\n")
+        record.write_text(json.dumps(claims_record(claims, checks, nll), indent=1, sort_keys=True) + "\n")
         written.append(record)
-        write_report(args.report, params, stats, claims, long, other, cfg.metric, written, budget, checks)
+        write_report(args.report, params, stats, claims, long, other, cfg.metric, written, budget, checks, nll)
         for path in [*written, args.report]:
             log.info("wrote %s", path)
         for c in claims:

@@ -126,11 +126,11 @@ def test_one_model_param_reruns_only_its_stages(mini_repo):
     changed = set(status)
     assert changed, "changing a model param changed nothing"
     # its in-domain stages, the experiment stages of that run (train_joint@<set>-cv_sampled,
-    # train_transfer@cv_sampled, evaluate_transfer@<set>-cv_sampled, ... when the profile lists it there)
+    # train_transfer[_nuscenes]@cv_sampled, evaluate_transfer@<set>-cv_sampled, ... when the profile lists it there)
     # and the report
     allowed = {f"{s}@{d}-cv_sampled" for s in ("train", "evaluate") for d in ("europvi", "nuscenes")} | {"report"}
     experiment_stages = {c for c in changed if c.split("@")[0] in ("train_joint", "evaluate_joint", "train_transfer",
-                                                                   "evaluate_transfer")
+                                                                   "train_transfer_nuscenes", "evaluate_transfer")
                          and (c.endswith("-cv_sampled") or c.endswith("@cv_sampled"))}
     unexpected = changed - allowed - experiment_stages
     assert not unexpected, f"unexpected stages changed: {sorted(unexpected)}"

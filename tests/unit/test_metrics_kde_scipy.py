@@ -3,6 +3,7 @@ sample sets of many agents and timesteps at once (issue 5, section 1: to 1e-4)."
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.stats import gaussian_kde
 
 from pvi.metrics.kde import kde_log_density, kde_nll
@@ -105,3 +106,45 @@ def test_kde_float32_terms_below_the_smallest_normal_float_are_recomputed_exactl
     ref = np.array([gaussian_kde(samples[:, 0, t].T).logpdf(gt[0, t])[0] for t in range(2)])
     assert (ref > -15).all()  # above the clip
     np.testing.assert_allclose(ours[0], ref, atol=1e-6)
+
+
+FLOOR = 0.01
+
+
+def test_identical_samples_get_the_bandwidth_floor_not_nan():
+    """A deterministic model's N identical samples: the moment covariance is round-off (possibly
+    negative, which gave NaN: 297 of 400 such sets at 30 m offsets); with the floor the kernel is
+    floor^2 I around the sample, a known Gaussian log-density (clipped at -20)."""
+    rng = np.random.default_rng(0)
+    for n in (50, 2000):
+        p = rng.normal(0, 30, (1, 40, 12, 2))
+        samples = np.repeat(p, n, axis=0)
+        gt = p[0] + rng.normal(0, 0.02, (40, 12, 2))
+        got = kde_log_density(samples, gt, -20.0, bandwidth_floor_m=FLOOR)
+        d2 = ((gt - p[0]) ** 2).sum(-1)
+        want = np.maximum(-np.log(2 * np.pi * FLOOR ** 2) - d2 / (2 * FLOOR ** 2), -20.0)
+        assert np.isfinite(got).all()
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_collinear_samples_keep_their_spread_along_the_line():
+    """Samples on a line: along it the kernel keeps scipy's variance, across it the floor."""
+    from scipy.stats import multivariate_normal
+
+    n = 50
+    samples = np.zeros((n, 1, 1, 2))
+    samples[:, 0, 0, 0] = np.linspace(0.0, 1.0, n)
+    gt = np.array([[[0.5, 0.003]]])
+    got = kde_log_density(samples, gt, -20.0, bandwidth_floor_m=FLOOR)[0, 0]
+    kxx = np.var(samples[:, 0, 0, 0], ddof=1) * n ** (-2 / 6)  # Scott's factor squared, d = 2
+    cov = np.diag([kxx + FLOOR ** 2, FLOOR ** 2])
+    want = np.log(np.mean([multivariate_normal(samples[i, 0, 0], cov).pdf(gt[0, 0]) for i in range(n)]))
+    assert got == pytest.approx(want, abs=1e-9)
+
+
+def test_the_floor_does_not_change_a_wide_sample_set():
+    rng = np.random.default_rng(1)
+    samples = rng.normal(0, 0.5, (300, 7, 6, 2))
+    gt = rng.normal(0, 0.5, (7, 6, 2))
+    assert np.array_equal(kde_log_density(samples, gt, -20.0, bandwidth_floor_m=FLOOR),
+                          kde_log_density(samples, gt, -20.0))

@@ -563,3 +563,32 @@ def test_code_line_names_the_commit_of_every_trained_seed():
     assert code_line(one) == "every train run of one commit: `f9d2caa6f00f` (3 train runs: 2 learned seeds, 1 baseline runs)"
     assert code_line(pd.DataFrame({"git_commit": [""]})) == "no train run found"
     assert code_line(pd.DataFrame(columns=["git_commit"])) == "no train run found"
+
+
+def test_nll_rows_with_intervals_and_unequal_nll_targets(long, tmp_path):
+    """Every in-domain evaluation's per-target NLL gets a row with its interval; a run whose NLL is
+    missing on some targets is named in the report (it used to drop out silently)."""
+    from pvi.report.claims import nll_rows
+    from pvi.report.document import nll_section
+    from pvi.train.evaluation import read_targets
+
+    store = TargetStore(long)
+    rows = {r.group: r for r in nll_rows(long, store, CFG, "nll_3s")}
+    assert len(rows) == 2 * len(RUNS)
+    jb = rows["in_domain:europvi>europvi/jbcvae_pppv"]
+    assert jb.value == pytest.approx(0.0) and jb.n_targets == 60 and jb.interval.lo == pytest.approx(0.0)
+    assert "- europvi: every run has its NLL on the same 60 targets." in nll_section(list(rows.values()))
+    group = "in_domain:europvi>europvi/cvae"
+    df, meta = read_targets(store.paths[group])
+    df.loc[df["instance"].isin(["0", "1"]), "nll_3s"] = np.nan  # in every seed
+    df.loc[(df["instance"] == "2") & (df["seed"] == 1), "nll_3s"] = np.nan  # in one seed
+    path = tmp_path / "nan.targets.parquet"
+    write_targets(path, df, meta)
+    store = TargetStore(long)
+    store.paths[group] = str(path)
+    rows = {r.group: r for r in nll_rows(long, store, CFG, "nll_3s")}
+    assert rows[group].n_targets == 57 and rows[group].note == "1 targets have nll_3s in some seeds only (left out)"
+    text = "\n".join(nll_section(list(rows.values())))
+    assert "- europvi: **not the same NLL targets**: most runs 60, europvi>europvi/cvae (57)" in text
+    assert "| in_domain:europvi>europvi/cvae | +0.000 [+0.000, +0.000] (95 %) | 57 |" not in text  # "{:.3f}" format
+    assert "| in_domain:europvi>europvi/cvae | 0.000 [0.000, 0.000] (95 %) | 57 |" in text

@@ -77,8 +77,21 @@ def test_run_names_method_and_variant():
 
 def test_transfer_check_needs_the_models_frame_step():
     w = straight_windows(n_windows=2, dt=0.5, pred_len=6)
-    check_transfer_data({"dt": 0.5, "pred_len": 6}, w, "cfg.json", "win")  # no error
+    obs = w.obs_len
+    check_transfer_data({"dt": 0.5, "obs_len": obs, "pred_len": 6}, w, "cfg.json", "win")  # no error
     with pytest.raises(ValueError, match="win: windows have dt=0.1.*trained with dt=0.5"):
-        check_transfer_data({"dt": 0.5, "pred_len": 30}, straight_windows(n_windows=2, dt=0.1), "cfg.json", "win")
+        check_transfer_data({"dt": 0.5, "obs_len": obs, "pred_len": 30}, straight_windows(n_windows=2, dt=0.1),
+                            "cfg.json", "win")
     with pytest.raises(ValueError, match="pred_len=6.*pred_len=12"):
-        check_transfer_data({"dt": 0.5, "pred_len": 12}, w, "cfg.json", "win")
+        check_transfer_data({"dt": 0.5, "obs_len": obs, "pred_len": 12}, w, "cfg.json", "win")
+
+
+def test_transfer_check_refuses_another_observation_length():
+    """Like with like in training too: a model trained on 10 observed positions (nuScenes in-domain,
+    5 s) is refused on windows with 2, naming both."""
+    w = straight_windows(n_windows=2, dt=0.5, pred_len=6)
+    with pytest.raises(ValueError, match=f"win: windows have obs_len={w.obs_len} observed positions, the model of "
+                                         "cfg.json was trained on obs_len=10"):
+        check_transfer_data({"dt": 0.5, "obs_len": 10, "pred_len": 6}, w, "cfg.json", "win")
+    with pytest.raises(ValueError, match="cfg.json: field 'obs_len' missing"):
+        check_transfer_data({"dt": 0.5, "pred_len": 6}, w, "cfg.json", "win")

@@ -29,11 +29,16 @@ timesteps):
   ``ROW_BLOCK`` rows whatever the number of cells, so a cell's value does not depend on the other
   cells computed beside it (bit for bit).
 
-Departure: Trajectron++ returns NaN when a sample set is degenerate (singular covariance, e.g. a
-deterministic model whose N samples are identical, or samples on a line).  Here a degenerate set
-gives the clip value: log-density = ``log_pdf_min``, so a deterministic model scores NLL
-``-log_pdf_min`` (20).  Degenerate means det(cov) <= SINGULAR_RTOL * trace(cov)^2 (det/trace^2 is
-scale free and at most 1/4; 1e-10 is an axis ratio of about 1e-5).
+Departure: Trajectron++ (scipy) fails or returns NaN when a sample set is degenerate (singular
+covariance: a deterministic model whose N samples are identical, or samples on a line); and the
+covariance of identical samples computed from moments is round-off, possibly negative, which gave NaN
+here too (297 of 400 identical sample sets at 30 m offsets, ~12 % of a deterministic model's test
+targets).  Here the kernel has a **bandwidth floor** (``bandwidth_floor_m``, params
+``evaluate.nll_bandwidth_floor_m``): where the kernel covariance's smaller eigenvalue is below
+floor^2 it is lifted to floor^2 (K + (floor^2 - lambda_min) I), so a degenerate set is a sharp
+Gaussian of standard deviation ``floor`` around its samples (its direction along a line kept), and
+every other set is exactly scipy's.  With floor 0 a degenerate set (det(K) <= SINGULAR_RTOL *
+trace(K)^2, or a non-positive variance) gives the clip value ``log_pdf_min``.
 """
 from __future__ import annotations
 
@@ -60,8 +65,11 @@ _FLOOR_MARGIN = 2.0**24
 
 
 def kde_log_density(samples: np.ndarray, gt: np.ndarray, log_pdf_min: float,
-                    chunk_elements: int = CHUNK_ELEMENTS) -> np.ndarray:
-    """(A, T) clipped log-density of ``gt`` (A, T, 2) under the KDE of ``samples`` (N, A, T, 2)."""
+                    chunk_elements: int = CHUNK_ELEMENTS, bandwidth_floor_m: float = 0.0) -> np.ndarray:
+    """(A, T) clipped log-density of ``gt`` (A, T, 2) under the KDE of ``samples`` (N, A, T, 2);
+    ``bandwidth_floor_m``: the kernel's smallest standard deviation (module docstring)."""
+    if not (bandwidth_floor_m >= 0 and math.isfinite(bandwidth_floor_m)):
+        raise ValueError(f"bandwidth_floor_m: a finite number >= 0, got {bandwidth_floor_m}")
     x = np.asarray(samples)
     n = x.shape[0]
     if n < 2:
@@ -79,7 +87,7 @@ def kde_log_density(samples: np.ndarray, gt: np.ndarray, log_pdf_min: float,
         xc, yc = xs[:, sl], ys[sl]
         if yc.shape[0] == 1:  # NumPy sums a lone column pairwise, several columns row by row: pad to two
             xc, yc = np.repeat(xc, 2, axis=1), np.repeat(yc, 2, axis=0)
-        out[sl] = _cells_log_density(xc, yc, log_pdf_min)[: out[sl].shape[0]]
+        out[sl] = _cells_log_density(xc, yc, log_pdf_min, bandwidth_floor_m)[: out[sl].shape[0]]
     return out.reshape(cells_shape)
 
 
@@ -89,7 +97,7 @@ def _offsets(x: np.ndarray, y: np.ndarray, d0: np.ndarray, d1: np.ndarray) -> No
     np.subtract(y[:, 1], x[:, :, 1], out=d1)
 
 
-def _cells_log_density(x: np.ndarray, y: np.ndarray, log_pdf_min: float) -> np.ndarray:
+def _cells_log_density(x: np.ndarray, y: np.ndarray, log_pdf_min: float, floor: float = 0.0) -> np.ndarray:
     """(c,) clipped log-density of ``y`` (c, 2) under the KDE of ``x`` (N, c, 2), c >= 2."""
     n, c = x.shape[0], y.shape[0]
     rows = min(n, ROW_BLOCK)
@@ -114,8 +122,13 @@ def _cells_log_density(x: np.ndarray, y: np.ndarray, log_pdf_min: float) -> np.n
     kxx = (s00 / n - m0 * m0) * scale  # (c,) kernel covariance
     kyy = (s11 / n - m1 * m1) * scale
     kxy = (s01 / n - m0 * m1) * scale
+    if floor > 0:  # lift the smaller eigenvalue to floor^2 where it is below (round-off negatives included)
+        lam_min = 0.5 * (kxx + kyy) - np.hypot(0.5 * (kxx - kyy), kxy)  # (c,)
+        lift = np.maximum(floor * floor - lam_min, 0.0)
+        kxx, kyy = kxx + lift, kyy + lift
     det = kxx * kyy - kxy * kxy  # (c,)
-    singular = ~(det > SINGULAR_RTOL * (kxx + kyy) ** 2)  # (c,), also catches trace == 0 and NaN
+    # (c,) also catches trace == 0, NaN and a negative variance (det > 0 with kxx, kyy < 0)
+    singular = ~(det > SINGULAR_RTOL * (kxx + kyy) ** 2) | ~(kxx > 0)
     # Cholesky factor K = L L^T (safe values where singular); u = L^-1 d / sqrt(2): |u|^2 = d^T K^-1 d / 2
     l00 = np.sqrt(np.where(singular, 1.0, kxx))  # (c,)
     l10 = np.where(singular, 0.0, kxy) / l00

@@ -86,11 +86,13 @@ def per_target_errors(
 
 
 def per_target_nll(samples: np.ndarray, gt: np.ndarray, *, dt: float, horizons_s: Sequence[float],
-                   log_pdf_min: float, clock_tolerance_steps: float | None = None) -> dict[str, np.ndarray]:
-    """KDE NLL of each target over all the samples given: ``{"nll_<h>s": (A,)}``."""
+                   log_pdf_min: float, clock_tolerance_steps: float | None = None,
+                   bandwidth_floor_m: float = 0.0) -> dict[str, np.ndarray]:
+    """KDE NLL of each target over all the samples given: ``{"nll_<h>s": (A,)}`` (``bandwidth_floor_m``:
+    ``pvi.metrics.kde``)."""
     gt = np.asarray(gt, dtype=np.float64)
     steps = horizon_steps(horizons_s, dt, gt.shape[1], clock_tolerance_steps)
-    logpdf = kde_log_density(samples, gt, log_pdf_min)  # (A, T)
+    logpdf = kde_log_density(samples, gt, log_pdf_min, bandwidth_floor_m=bandwidth_floor_m)  # (A, T)
     return {f"nll_{h:g}s": kde_nll(logpdf, k) for h, k in zip(horizons_s, steps)}
 
 

@@ -370,14 +370,54 @@ def _interval_record(iv: Interval, verdict: str) -> dict[str, Any]:
     return {"estimate": _finite(iv.estimate), "lo": _finite(iv.lo), "hi": _finite(iv.hi), "verdict": verdict}
 
 
-def claims_record(claims: Sequence[Claim], rows: Sequence[Sanity]) -> dict[str, Any]:
+def claims_record(claims: Sequence[Claim], rows: Sequence[Sanity], nll: Sequence[NllRow] = ()) -> dict[str, Any]:
     """The report's verdicts, estimates and interval bounds as JSON (``reports/tables/claims.json``;
     the regression check's ``report`` section); an unbounded or non-finite bound is null."""
-    out: dict[str, Any] = {"claims": {}, "sanity": {}}
+    out: dict[str, Any] = {"claims": {}, "sanity": {}, "nll": {}}
+    for r in nll:
+        if r.interval is not None:
+            out["nll"][f"{r.group}/{r.metric}"] = {**_interval_record(r.interval, ""), "n_targets": r.n_targets}
     for c in claims:
         parts = {p.label: {**_interval_record(p.interval, p.verdict), "holm_rejected": r}
                  for p, r in zip(c.parts, c.rejected)}
         out["claims"][c.key] = {"verdict": c.verdict, "missing": len(c.missing), "parts": parts}
     for r in rows:
         out["sanity"][r.group] = ({"verdict": r.verdict} if r.interval is None else _interval_record(r.interval, r.verdict))
+    return out
+
+
+@dataclass
+class NllRow:
+    """One evaluation's KDE NLL at one horizon: its mean over seeds with the report's interval."""
+
+    group: str
+    metric: str  # e.g. nll_3s
+    value: float  # mean over seeds and the NLL targets
+    interval: Interval | None
+    n_targets: int  # targets with a finite NLL in every seed
+    note: str = ""
+
+
+def nll_rows(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig, metric: str) -> list[NllRow]:
+    """``NllRow`` of every in-domain evaluation in ``long`` (seed-aggregated) from its per-target
+    parquet: the interval of a single mean (seeds and test sequences as for the claims)."""
+    look = _Lookup(long, store, cfg)
+    out = []
+    for r in long[long["experiment"] == IN_DOMAIN].drop_duplicates("group").itertuples(index=False):
+        try:
+            errors, targets = store.matrix(r.group, metric)
+        except (ValueError, FileNotFoundError) as exc:
+            out.append(NllRow(r.group, metric, math.nan, None, 0, f"no per-target {metric} ({exc})"))
+            continue
+        finite = np.isfinite(errors)
+        keep = finite.all(axis=0)
+        note = ""
+        if (finite.any(axis=0) & ~keep).any():
+            note = f"{int((finite.any(axis=0) & ~keep).sum())} targets have {metric} in some seeds only (left out)"
+        if not keep.any():
+            out.append(NllRow(r.group, metric, math.nan, None, 0, note or f"no finite per-target {metric}"))
+            continue
+        arm = Arm(r.dataset, r.group, errors[:, keep], cluster_codes(targets[keep]), seed_free=look.seed_free(r.group))
+        iv = interval({"a": arm}, lambda v: v["a"], cfg.intervals, f"nll/{r.group}/{metric}")
+        out.append(NllRow(r.group, metric, iv.estimate, iv, int(keep.sum()), note))
     return out

@@ -15,7 +15,7 @@ from typing import Any, Mapping, Sequence
 
 import pandas as pd
 
-from pvi.report.claims import BASELINES, BEATS, Claim, Sanity
+from pvi.report.claims import BASELINES, BEATS, Claim, NllRow, Sanity
 from pvi.report.paper import METRIC_PREFIX
 from pvi.report.results import IN_DOMAIN, aggregate_seeds
 from pvi.report.tables import SANITY_MARK
@@ -163,6 +163,36 @@ def sanity_section(rows: Sequence[Sanity], metric: str) -> list[str]:
     return lines + [""]
 
 
+def nll_section(rows: Sequence[NllRow]) -> list[str]:
+    """Every in-domain evaluation's KDE NLL with its interval, and whether the runs of a dataset
+    have their NLL on the same number of targets (and if not, which differ)."""
+    if not rows:
+        return []
+    metric = rows[0].metric
+    lines = ["## KDE NLL with intervals", "",
+             f"`test/{metric}` (nats, lower is better) from the per-target NLL of the evaluate stage's parquets: mean "
+             "over seeds and the NLL targets, with its 95 % interval (seeds and test sequences, as for the claims).", "",
+             "| Evaluation | NLL [interval] | NLL targets | |", "|---|---|---|---|"]
+    for r in rows:
+        iv = r.interval.text("{:.3f}") if r.interval is not None else "n/a"
+        lines.append(f"| {r.group} | {iv} | {r.n_targets} | {r.note} |")
+    by_dataset: dict[str, dict[str, int]] = {}
+    for r in rows:
+        if r.interval is not None:
+            by_dataset.setdefault(r.group.split(":", 1)[1].split(">", 1)[0], {})[r.group] = r.n_targets
+    lines.append("")
+    for ds, counts in sorted(by_dataset.items()):
+        if len(set(counts.values())) == 1:
+            lines.append(f"- {ds}: every run has its NLL on the same {next(iter(counts.values()))} targets.")
+        else:
+            common = max(set(counts.values()), key=list(counts.values()).count)
+            odd = [f"{g.split(':', 1)[1]} ({n})" for g, n in counts.items() if n != common]
+            lines.append(f"- {ds}: **not the same NLL targets**: most runs {common}, {_listed(odd)} -- targets whose "
+                         "NLL is not finite (a degenerate sample set without the bandwidth floor, "
+                         "`evaluate.nll_bandwidth_floor_m`) drop out of that run's mean only.")
+    return lines + [""]
+
+
 def budget_section(budget: pd.DataFrame) -> list[str]:
     lines = ["## Training budget per run", "",
              "From each seed's MLflow train run (metrics `steps`, `plateaued`, `wall_time_s`).", "",
@@ -249,7 +279,7 @@ def outputs_section(written: Sequence[Path], root: Path) -> list[str]:
 
 def write_report(path: Path, params: Mapping[str, Any], stats: Mapping[str, Any] | None, claims: Sequence[Claim],
                  long: pd.DataFrame, other: pd.DataFrame, metric: str, written: Sequence[Path],
-                 budget: pd.DataFrame, sanity: Sequence[Sanity]) -> Path:
+                 budget: pd.DataFrame, sanity: Sequence[Sanity], nll: Sequence[NllRow] = ()) -> Path:
     """REPORT.md; ``long``: the seed-aggregated table, ``other``: per-seed runs of the other protocol,
     ``budget``: ``pvi.report.results.collect_budget``."""
     runs = long.drop_duplicates("group")
@@ -261,7 +291,7 @@ def write_report(path: Path, params: Mapping[str, Any], stats: Mapping[str, Any]
             f"{int((runs['experiment'] != IN_DOMAIN).sum())} transfer / joint evaluations. Do not edit by hand; "
             "docs/results.md explains how to read it.", ""]
     body = (head + first_screen(params, long, budget, claims, sanity, metric) + sanity_section(sanity, metric)
-            + budget_section(budget) + data_section(params, stats) + protocol_section(params)
+            + nll_section(nll) + budget_section(budget) + data_section(params, stats) + protocol_section(params)
             + claims_section(claims, metric) + protocol_gap_section(long, other, metric, params["protocol"])
             + outputs_section(written, path.parent.parent))
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -94,12 +94,15 @@ class EvaluateConfig:
     batch_size: int  # windows per batch
     device: str  # cpu | cuda
     max_sample_rows: int | None = None  # (sample, agent) rows per model.sample call (models.base.sample_targets); None: no bound
+    nll_bandwidth_floor_m: float = 0.0  # the KDE kernel's smallest standard deviation (pvi.metrics.kde; 0: none)
 
 
 def evaluate_config(params: dict[str, Any]) -> EvaluateConfig:
     ecfg = config_from_dict(EvaluateConfig, params["evaluate"], owner="evaluate")
     if ecfg.nll_n_samples < 2:
         raise ValueError(f"evaluate.nll_n_samples: the KDE needs at least 2 samples, got {ecfg.nll_n_samples}")
+    if not (ecfg.nll_bandwidth_floor_m >= 0 and math.isfinite(ecfg.nll_bandwidth_floor_m)):
+        raise ValueError(f"evaluate.nll_bandwidth_floor_m: a finite number >= 0, got {ecfg.nll_bandwidth_floor_m}")
     if ecfg.max_sample_rows is not None and ecfg.max_sample_rows < 1:
         raise ValueError(f"evaluate.max_sample_rows: must be >= 1 or null, got {ecfg.max_sample_rows}")
     if ecfg.nll_batch_targets < 1 or (ecfg.nll_max_windows is not None and ecfg.nll_max_windows < 1):
@@ -186,7 +189,8 @@ def evaluate_targets(model: Any, w: Windows, protocol: str, ecfg: EvaluateConfig
         s = sample_targets(model, sub, protocol, ecfg.nll_n_samples, len(ids), derive_seed(seed, PURPOSE_NLL, i), device,
                            visual=visual, max_rows=ecfg.max_sample_rows)  # (nll_n, t, pred_len, 2)
         values = per_target_nll(s, sub.fut[sub.is_target], dt=w.dt, horizons_s=ecfg.horizons_s,
-                                log_pdf_min=ecfg.nll_log_pdf_min, clock_tolerance_steps=w.clock_tolerance_steps)
+                                log_pdf_min=ecfg.nll_log_pdf_min, clock_tolerance_steps=w.clock_tolerance_steps,
+                                bandwidth_floor_m=ecfg.nll_bandwidth_floor_m)
         where = position.loc[sub.agents[SOURCE_ROW].to_numpy()[sub.is_target]].to_numpy()
         for name, v in values.items():
             nll[name][where] = v
@@ -382,15 +386,21 @@ def _check_model(config: dict[str, Any], folder: Path, dataset: str, run: str, p
 
 
 def check_transfer_data(config: dict[str, Any], test_w: Any, cfg_path: Path, windows_dir: str | Path) -> None:
-    """A model evaluated on other data needs windows at its frame step and prediction length.
+    """A model evaluated on other data needs windows at its frame step, observation length and
+    prediction length: like with like (a model trained on 10 observed positions and tested on 2
+    would be judged on a change of observation, not of data).
 
     Both frame steps are measured (real clocks drift): they are the same step when over the whole
     predicted horizon they differ by at most the windows' clock tolerance (a fraction of a step)."""
     from pvi.data.windows import same_frame_step
 
-    for key in ("dt", "pred_len"):
+    for key in ("dt", "obs_len", "pred_len"):
         if config.get(key) is None:
             raise ValueError(f"{cfg_path}: field {key!r} missing")
+    if int(config["obs_len"]) != int(test_w.obs_len):
+        raise ValueError(f"{windows_dir}: windows have obs_len={test_w.obs_len} observed positions, the model of "
+                         f"{cfg_path} was trained on obs_len={config['obs_len']} (train it on windows with the test "
+                         "windows' observation: dvc.yaml train_transfer_nuscenes, params transfer.extract)")
     if int(config["pred_len"]) != int(test_w.pred_len):
         raise ValueError(f"{windows_dir}: windows have pred_len={test_w.pred_len}, the model of {cfg_path} was "
                          f"trained with pred_len={config['pred_len']} (extract the evaluation data to match)")
