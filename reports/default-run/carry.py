@@ -9,9 +9,10 @@ carried here, in git:
 * ``dvc.lock``: the lock entries of every stage run so far (data stages are rerun in each
   part; their outputs are byte-identical for the same params, which ``restore`` lets DVC check);
 * ``metrics/``: ``reports/metrics``: each evaluation's metrics JSON, and its per-target parquet
-  with only the columns the report reads (seed, target keys, class, closest approach and the
-  claims metric ``report.claims.metric``; the per-target files hold 15 metrics, ~5 MB per
-  nuScenes evaluation, ~120 MB for the profile);
+  with only the columns the report reads (seed, target keys, class, closest approach, the
+  claims metric ``report.claims.metric`` and the KDE NLL at the last horizon, ``nll_<h>s``, where
+  the file has it; the per-target files hold 15 metrics, ~5 MB per nuScenes evaluation, ~120 MB for
+  the profile);
 * ``mlflow.db.gz``: the MLflow store (train and evaluate runs, params, metrics, tags);
 * ``mlartifacts/``: its artifacts **without the model weights**, except those of the runs the
   report's qualitative figure samples (in-domain Trajectron++ and Joint-beta-cVAE P-P + P-V,
@@ -94,10 +95,11 @@ def _copy_tree(src: Path, dst: Path, skip=lambda p: False) -> int:
     return n
 
 
-def _carry_targets(src: Path, dst: Path, metric: str) -> None:
+def _carry_targets(src: Path, dst: Path, metric: str, nll: str) -> None:
     """The per-target parquet ``src`` with the report's columns only (its metadata kept)."""
-    cols = [*KEY_COLUMNS, metric]
-    missing = [c for c in cols if c not in pq.read_schema(src).names]
+    names = pq.read_schema(src).names
+    cols = [*KEY_COLUMNS, metric] + ([nll] if nll in names else [])
+    missing = [c for c in cols if c not in names]
     if missing:
         _fail(f"{src}: columns {missing} missing")
     table = pq.read_table(src, columns=cols).replace_schema_metadata(pq.read_schema(src).metadata)
@@ -113,11 +115,12 @@ def save(run: Path) -> None:
     shutil.copyfile(run / "dvc.lock", HERE / "dvc.lock")
     params = yaml.safe_load((run / "params.yaml").read_text())
     metric, first_seed = params["report"]["claims"]["metric"], str(params["train"]["seeds"][0])
+    nll = f"nll_{params['evaluate']['horizons_s'][-1]:g}s"  # the report's "KDE NLL with intervals"
     n_metrics = _copy_tree(run / "reports" / "metrics", HERE / "metrics", skip=lambda f: f.name.endswith(TARGETS))
     for f in sorted((run / "reports" / "metrics").rglob("*" + TARGETS)):
         out = HERE / "metrics" / f.relative_to(run / "reports" / "metrics")
         out.parent.mkdir(parents=True, exist_ok=True)
-        _carry_targets(f, out, metric)
+        _carry_targets(f, out, metric, nll)
         n_metrics += 1
     with tempfile.TemporaryDirectory() as tmp:  # a consistent copy even if a stage is writing
         snap = Path(tmp) / "mlflow.db"
