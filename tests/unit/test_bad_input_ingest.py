@@ -498,3 +498,24 @@ def test_timestamps_differing_only_by_white_space_are_matched(eu, tmp_path, caps
         ("seq_ts_dict/0", f"train/0 @ ' {a}'", "kept", "info"), ("seq_ts_dict/1", f"train/1 @ '{b}'", "kept", "info")]
     assert q["reason"].iloc[1] == f"white space in a timestamp: '{b}' of seq_ts_dict matched to the ts_anno_dict key '{b}\\n'"
     assert out_counts(out) == CLEAN_EU and len(read_interim(out)["agents"]) == 2000
+
+
+def test_permission_denied_is_a_read_error_not_a_write_error(eu, tmp_path, capsys, monkeypatch):
+    """The same as a mode-0 file, for a run as root (which reads any file): 'error writing <out>:
+    [Errno 13]' before."""
+    eth = _eth(tmp_path / "eth")
+    denied = {eu.root / "train.json", eth / "zara1" / "train" / "a.txt"}
+    real = Path.read_bytes
+
+    def read_bytes(self):
+        if self in denied:
+            raise PermissionError(13, "Permission denied", str(self))
+        return real(self)
+
+    monkeypatch.setattr(Path, "read_bytes", read_bytes)
+    for ds, root, f in (("europvi", eu.root, eu.root / "train.json"), ("ethucy", eth, eth / "zara1" / "train" / "a.txt")):
+        rc, err = ingest(ds, root, tmp_path / f"o_{ds}", capsys)
+        assert rc == 2 and "error writing" not in err
+        assert f"{f}: field '-': permission denied: the file cannot be read (check its mode and owner)" in err
+    denied.clear()
+    assert ingest("ethucy", eth, tmp_path / "o_ethucy", capsys)[0] == 0 and out_counts(tmp_path / "o_ethucy") == (2, 2, 40)
