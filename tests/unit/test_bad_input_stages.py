@@ -699,3 +699,21 @@ def test_contact_sheet_out_is_a_folder_or_the_splits_missing(sensors):
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert f"render: {tmp / 'no_splits.parquet'}: not found (run the split stage)" in r.stderr, r.stderr
     assert not (tmp / "sheet.png").exists()
+
+
+def test_stats_leaves_a_sequence_spanning_1e11_frames_out_of_the_hours(tmp_path):
+    """The extra-digit timestamp made Table 1 say 3.9 million hours before."""
+    out = {}
+    for name, edit in (("clean", None), ("digit", _extra_digit)):
+        interim = ingested(tmp_path / name, edit)
+        (tmp_path / name / "i").mkdir()
+        interim.rename(tmp_path / name / "i" / "europvi")
+        r = stage("stats", "--interim", tmp_path / name / "i", "--processed", tmp_path / name / "p",
+                  "--figures", tmp_path / name / "f", "--out", tmp_path / name / "stats.json")
+        assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+        out[name] = (json.loads((tmp_path / name / "stats.json").read_text())["europvi"]["table1"], r.stderr)
+    (clean, _), (digit, err) = out["clean"], out["digit"]
+    assert digit["hours"] == pytest.approx(clean["hours"] * 9 / 10, rel=1e-3)  # the other nine sequences
+    assert digit["sequences"] == clean["sequences"] == 10 and digit["ped_tracks"] == clean["ped_tracks"]
+    assert ("frames.parquet: 1 sequence(s) span more than extract.max_sequence_frames = 1000000 frames and are "
+            "left out of the hours (extract drops them too): train/2 (140195784173 frames)") in err, err

@@ -48,6 +48,7 @@ class StatsConfig:
     figure_dpi: int
     json_digits: int
     plausible_step_s: tuple[float, float] | None = None  # extract.plausible_step_s (None: unchecked)
+    max_sequence_frames: float = float("inf")  # extract.max_sequence_frames: longer spans left out of the hours
 
     def __post_init__(self) -> None:
         edges = set(float(b) for b in self.distance_bins_m)
@@ -66,6 +67,7 @@ class StatsConfig:
             closest_within_m=tuple(float(d) for d in s["closest_within_m"]),
             figure_dpi=int(s["figure_dpi"]),
             json_digits=int(s["json_digits"]),
+            max_sequence_frames=float(params.get("extract", {}).get("max_sequence_frames", float("inf"))),
             plausible_step_s=(None if params.get("extract", {}).get("plausible_step_s") is None
                               else tuple(float(x) for x in params["extract"]["plausible_step_s"])),
         )
@@ -76,16 +78,25 @@ class StatsConfig:
 
 
 def table1_row(sequences: pd.DataFrame, frames: pd.DataFrame, agents: pd.DataFrame,
-               sensors: pd.DataFrame, calibrations: pd.DataFrame) -> dict[str, Any]:
+               sensors: pd.DataFrame, calibrations: pd.DataFrame, max_frames: float = float("inf"),
+               source: str = "frames") -> dict[str, Any]:
     """Sequences, hours, ped / bike tracks and sensor availability (paper Table 1).
 
     Hours: per sequence ``(last frame - first frame + 1) * dt`` over the frames table (gaps
-    included), summed.  Sensors: modality from the sensor rows' calibration (``calibrations.
+    included), summed; a sequence spanning more than ``max_frames`` is left out of the hours (with a
+    warning: a corrupt timestamp, extract drops it).  Sensors: modality from the sensor rows' calibration (``calibrations.
     modality``); ``rows`` says rows exist, ``files`` says some row's file exists on disk.
     """
     span = frames.groupby("sequence", sort=True)["frame"].agg(["min", "max"])
     dt = sequences.drop_duplicates("sequence").set_index("sequence")["dt"].astype(float)
-    dur = (span["max"] - span["min"] + 1) * dt.reindex(span.index)
+    n_span = span["max"] - span["min"] + 1
+    long = n_span[n_span > max_frames]
+    if len(long):  # one timestamp with an extra digit spans ~1e11 frames: thousands of hours
+        log.warning("%s: %d sequence(s) span more than extract.max_sequence_frames = %.0f frames and are left "
+                    "out of the hours (extract drops them too): %s", source, len(long), max_frames,
+                    ", ".join(f"{k} ({v} frames)" for k, v in long.head(5).items()))
+        n_span = n_span[n_span <= max_frames]
+    dur = n_span * dt.reindex(n_span.index)
     tracks = agents[["sequence", "instance", "cls"]].drop_duplicates(["sequence", "instance"])
     mod = sensors.merge(calibrations[["calibration_id", "modality"]].drop_duplicates("calibration_id"),
                         on="calibration_id", how="left")  # fmt: skip
@@ -180,7 +191,8 @@ def dataset_stats(interim: Path, processed: Path | None, cfg: StatsConfig) -> tu
     avd = interaction.accel_vs_distance(agents, seqs, cfg.accel_smooth_s)
     accel, accel_long = accel_summary(avd, cfg.distance_bins_m)
     out: dict[str, Any] = {
-        "table1": table1_row(seqs, t["frames"], agents, t["sensors"], t["calibrations"]),
+        "table1": table1_row(seqs, t["frames"], agents, t["sensors"], t["calibrations"], cfg.max_sequence_frames,
+                             str(interim / "frames.parquet")),
         "closest_approach": closest_approach_summary(ca, cfg.closest_within_m),
         "accel_vs_distance": accel,
         "ego_braking_fraction": interaction.ego_braking_fraction(
