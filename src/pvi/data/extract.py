@@ -22,6 +22,12 @@ already drops them, ``ingest.sequence_dt_tolerance``).  ``clock_tolerance_steps`
 the windows: a duration within that fraction of a step of a whole number of steps is that number
 (real keyframe periods are 0.499896 s, not 0.5 s).
 
+Bounds (checked on the tables before any grid is allocated): a sequence spanning more than
+``max_sequence_frames`` frames, or whose dense arrays would need more than ``max_sequence_mib``, is
+dropped with a quarantine row (``summary["sequences_dropped_too_large"]``, the stage writes them to
+``<windows>/quarantine.csv``); a dataset frame step outside ``plausible_step_s`` is an error naming
+the time-unit setting (``STEP_SETTINGS``), not the window lengths.
+
 Derivative features per protocol (``Windows.feats``, float32 ``(A, obs_len, 2)``, 0 where masked),
 see ``pvi.data.tracks``:
   ``vel_leak_free`` / ``acc_leak_free``: backward differences of the observed steps only.
