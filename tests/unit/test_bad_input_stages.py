@@ -307,7 +307,8 @@ def test_render_write_error_is_one_message_and_keeps_the_earlier_output(sensors,
     monkeypatch.chdir(REPO)
     assert script("render").main([*args, "--out", str(out)]) == 1
     msg = " ".join(r.getMessage() for r in caplog.records if r.levelname == "ERROR")
-    assert f"{out}: cannot write the output: {out}: [Errno {err}] {says}" in msg, msg
+    assert f"{out}: cannot write the output: " in msg and f".npy: [Errno {err}] {says}" in msg, msg
+    assert f"an earlier output at {out}, if any, is left as it was" in msg
     assert tree(out) == before and sorted(p.name for p in tmp.iterdir() if p.name.startswith(".")) == []
 
 

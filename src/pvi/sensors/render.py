@@ -442,7 +442,10 @@ class _NpyRows:
         for i, v in zip(rows, values):
             data, at = memoryview(v.reshape(-1)).cast("B"), self.offset + int(i) * self.row_bytes
             while len(data):
-                k = os.pwrite(self.fd, data, at)
+                try:
+                    k = os.pwrite(self.fd, data, at)
+                except OSError as e:  # (pwrite names no file)
+                    raise OSError(e.errno, e.strerror, str(self.path)) from None
                 data, at = data[k:], at + k
 
     def close(self) -> None:
