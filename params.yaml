@@ -442,6 +442,8 @@ render:                         # camera crops + lidar BEVs of every prediction 
     min_targets: 5              #   row in quarantine.csv (annotations and ego poses in different frames?):
     range_m: 200.0              #   >= far_share of its targets farther than range_m from the sensor record's
     far_share: 0.5              #   ego position (lidar ~100 m), or every one out of view and with an empty BEV
+  max_sensor_file_mb: 256       # a larger camera image / lidar sweep is quarantined unread (real: 0.1 .. 5 MB;
+                                #   every worker would read it whole into memory)
   crop_px: 256                  # square crop of the full image centred at the target (paper: 256)
   out_px: 64                    # the crop is area-resized to this side before storing (12 KB/target)
   bev_size_m: 5.0               # BEV side, centred at the target (paper: 5 m x 5 m)

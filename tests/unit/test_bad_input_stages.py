@@ -718,3 +718,20 @@ def test_stats_leaves_a_sequence_spanning_1e11_frames_out_of_the_hours(tmp_path)
     assert digit["sequences"] == clean["sequences"] == 10 and digit["ped_tracks"] == clean["ped_tracks"]
     assert ("frames.parquet: 1 sequence(s) span more than extract.max_sequence_frames = 1000000 frames and are "
             "left out of the hours (extract drops them too): train/2 (140195784173 frames)") in err, err
+
+
+def test_huge_sensor_file_is_quarantined_unread(sensors):
+    """A 300 MB (sparse) file as a lidar sweep was read whole into a worker's memory before."""
+    tmp, _, _, args, _ = sensors
+    pcd = tmp / "raw" / "sensors" / "train" / "0" / "lidar" / "1.pcd"
+    with open(pcd, "wb") as f:
+        f.truncate(300 * 2**20)
+    out = tmp / "features2"
+    r = stage("render", *args, "--out", out)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    q = pd.read_csv(out / "quarantine.csv")
+    assert list(zip(q["file"], q["field"], q["record"], q["action"])) == [(str(pcd), "file", "train/0/1/lidar", "zeroed")]
+    assert q["reason"].iloc[0] == (f"{300 * 2**20} bytes is larger than render.max_sensor_file_mb = 256 MB: not the "
+                                   f"sensor file of one frame")
+    idx = pd.read_parquet(out / "index.parquet")
+    assert idx["has_lidar"].sum() == 5 and idx["has_camera"].all()

@@ -6,22 +6,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pvi.sensors.errors import SensorFileError
+from pvi.sensors.errors import SensorFileError, read_sensor_file
 
 JPEG_SOI, JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
 
 
-def load_jpeg(path: str | Path, width: int, height: int) -> np.ndarray:
+def load_jpeg(path: str | Path, width: int, height: int, max_bytes: float | None = None) -> np.ndarray:
     """The RGB image (height, width, 3) uint8 of a JPEG file.
 
     Raises ``SensorFileError`` when the file is missing, is not a complete JPEG (start/end markers:
     libjpeg decodes a truncated file to a grey-filled image without failing), does not decode, or
     has another size than its calibration says.
     """
-    try:
-        blob = Path(path).read_bytes()
-    except OSError as e:
-        raise SensorFileError(path, "file", f"cannot read: {e.strerror or e}") from None
+    blob = read_sensor_file(path, max_bytes)
     if not blob.startswith(JPEG_SOI):
         raise SensorFileError(path, "jpeg", "not a JPEG file (no start-of-image marker)")
     if not blob.rstrip(b"\x00").endswith(JPEG_EOI):

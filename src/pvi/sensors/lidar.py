@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pvi.sensors.errors import SensorFileError
+from pvi.sensors.errors import SensorFileError, read_sensor_file
 from pvi.sensors.geometry import Pose
 
 NUSCENES_FIELDS = ("x", "y", "z", "intensity", "ring")  # .pcd.bin: float32 x 5 per point
@@ -30,16 +30,13 @@ PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "u1", ("U", 2): "<u2", 
 MAX_RING = 255  # ring indices are whole numbers 0..255 (a float32 x 4 file read as x 5 is not)
 
 
-def load_pcd_bin(path: str | Path) -> np.ndarray:
+def load_pcd_bin(path: str | Path, max_bytes: float | None = None) -> np.ndarray:
     """Points (N, 4) float32 x, y, z, intensity (sensor frame) of a nuScenes ``.pcd.bin``.
 
     Layout checks: size a multiple of 5 float32, ring column whole numbers in 0..255,
     coordinates finite; a violation raises ``SensorFileError``.
     """
-    try:
-        blob = Path(path).read_bytes()
-    except OSError as e:
-        raise SensorFileError(path, "file", f"cannot read: {e.strerror or e}") from None
+    blob = read_sensor_file(path, max_bytes)
     row = 4 * len(NUSCENES_FIELDS)
     if len(blob) == 0 or len(blob) % row:
         raise SensorFileError(path, "points", f"{len(blob)} bytes is not a whole number of "
@@ -53,13 +50,10 @@ def load_pcd_bin(path: str | Path) -> np.ndarray:
     return _finite(path, pts[:, :4].copy())
 
 
-def load_pcd(path: str | Path) -> np.ndarray:
+def load_pcd(path: str | Path, max_bytes: float | None = None) -> np.ndarray:
     """Points (N, 4) float32 x, y, z, intensity of a PCD file (``DATA ascii`` or ``binary`` parsed
     here; ``binary_compressed`` read with open3d's tensor I/O, which keeps custom fields)."""
-    try:
-        blob = Path(path).read_bytes()
-    except OSError as e:
-        raise SensorFileError(path, "file", f"cannot read: {e.strerror or e}") from None
+    blob = read_sensor_file(path, max_bytes)
     header, body = _pcd_header(path, blob)
     fields = header["FIELDS"]
     missing = [f for f in PCD_FIELDS if f not in fields]
@@ -90,13 +84,13 @@ def load_pcd(path: str | Path) -> np.ndarray:
     return _finite(path, pts)
 
 
-def load_points(path: str | Path) -> np.ndarray:
+def load_points(path: str | Path, max_bytes: float | None = None) -> np.ndarray:
     """Points (N, 4) x, y, z, intensity of a sweep, by file name (``.pcd.bin`` or ``.pcd``)."""
     name = str(path)
     if name.endswith(".pcd.bin") or name.endswith(".bin"):
-        return load_pcd_bin(path)
+        return load_pcd_bin(path, max_bytes)
     if name.endswith(".pcd"):
-        return load_pcd(path)
+        return load_pcd(path, max_bytes)
     raise SensorFileError(path, "file", "unknown lidar file type (expected .pcd.bin or .pcd)")
 
 

@@ -76,6 +76,7 @@ class RenderConfig:
     map_res_m: float = 1.0  # metres per map pixel (source map)
     map_version: str | None = None  # the nuScenes tables folder holding map.json / log.json (source map)
     max_task_targets: int = 2000  # targets per worker task (bounds a task's arrays: ~28 KB a target)
+    max_sensor_file_mb: float | None = None  # a larger camera / lidar file is quarantined unread (None: any)
     frame_check: dict[str, float] | None = None  # render.frame_check (annotation vs pose frames); None: off
 
     @classmethod
@@ -100,7 +101,12 @@ class RenderConfig:
                    scene_source=str(source), scene_size_m=float(sc["size_m"]), scene_res_m=float(sc["res_m"]),
                    map_res_m=float(sc["map_res_m"]), map_version=ds.get("version"),
                    max_task_targets=int(r.get("max_task_targets", 2000)),
+                   max_sensor_file_mb=None if r.get("max_sensor_file_mb") is None else float(r["max_sensor_file_mb"]),
                    frame_check={k: float(v) for k, v in r["frame_check"].items()} if r.get("frame_check") else None)
+
+    @property
+    def max_file_bytes(self) -> float | None:
+        return None if self.max_sensor_file_mb is None else self.max_sensor_file_mb * 2**20
 
     @property
     def grid(self) -> int:
@@ -220,7 +226,7 @@ def _render_frame(f: _Frame, raw_root: Path, cfg: RenderConfig, q: list[dict[str
             res["u"], res["v"], res["depth"] = u, v, depth
             res["in_view"] = (depth > 0) & in_image(u, v, w, h)
             try:
-                img = camera.load_jpeg(raw_root / f.cam["path"], w, h)
+                img = camera.load_jpeg(raw_root / f.cam["path"], w, h, cfg.max_file_bytes)
             except SensorFileError as e:
                 q.append(_quarantine_row(raw_root, f.cam, e.field, e.reason))
             else:
@@ -233,7 +239,7 @@ def _render_frame(f: _Frame, raw_root: Path, cfg: RenderConfig, q: list[dict[str
             ego, cal = poses
             res["ego_dist"] = np.hypot(*(f.centres[:, :2] - ego.trans[:2]).T)
             try:
-                pts = lidar.load_points(raw_root / f.lid["path"])
+                pts = lidar.load_points(raw_root / f.lid["path"], cfg.max_file_bytes)
             except SensorFileError as e:
                 q.append(_quarantine_row(raw_root, f.lid, e.field, e.reason))
             else:
