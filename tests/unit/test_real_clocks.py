@@ -91,17 +91,25 @@ def test_drifting_jittered_clocks_train_evaluate_transfer_combine(tmp_path, para
         # dt is exact to the jitter (300 us x 1.3 m/s per step) -- one step off would be 0.65 m
         assert m["cv"]["test/fde_3s_n20"] < 0.01 and m["cv"]["test/ade_1s_n20"] < 0.01
 
-    # transfer: the nuScenes-trained model on Euro-PVI resampled to 2 Hz (0.50010 s vs 0.49975 s)
+    # transfer: a model trained on nuScenes windows with the transfer observation, on Euro-PVI resampled
+    # to 2 Hz (0.50010 s vs 0.49975 s)
     rs, _ = resample_interim(read_interim(eu_dir / "interim"), 0.5, params["transfer"]["resample"]["rel_tolerance"])
     (work / "eu2").mkdir()
     for name, df in rs.items():
         df.to_parquet(work / "eu2" / f"{name}.parquet", index=False)
     eu2 = _stage_data("europvi", None, work / "transfer", params, section="transfer", interim=work / "eu2")
+    nu2 = _stage_data("nuscenes", None, work / "transfer-nuscenes", params, section="transfer", interim=nu_dir / "interim")
     assert Windows.load(eu2 / "windows").dt == pytest.approx(5 * w_eu.dt)
-    m = evaluate_run("nuscenes", "cv_sampled", work / "models" / "nuscenes" / "cv_sampled", eu2 / "windows",
+    assert Windows.load(nu2 / "windows").obs_len == Windows.load(eu2 / "windows").obs_len != w_nu.obs_len
+    train_run("nuscenes", "cv_sampled", nu2 / "windows", nu2 / "splits.parquet", work / "models" / "transfer-nu", params)
+    m = evaluate_run("nuscenes", "cv_sampled", work / "models" / "transfer-nu", eu2 / "windows",
                      eu2 / "splits.parquet", work / "metrics" / "transfer.json", params, experiment="transfer",
                      eval_dataset="europvi_2hz")
     assert m["test/n_targets"] > 0
+    with pytest.raises(ValueError, match="obs_len"):  # the in-domain nuScenes model: another observation
+        evaluate_run("nuscenes", "cv_sampled", work / "models" / "nuscenes" / "cv_sampled", eu2 / "windows",
+                     eu2 / "splits.parquet", work / "metrics" / "transfer2.json", params, experiment="transfer",
+                     eval_dataset="europvi_2hz")
 
     # joint training: nuScenes + Euro-PVI @ 2 Hz windows combined, trained, evaluated on nuScenes
     j_nu = _stage_data("nuscenes", None, work / "joint", params, section="joint", interim=nu_dir / "interim")
@@ -132,8 +140,9 @@ def test_frame_steps_further_apart_than_the_tolerance_are_still_refused(tmp_path
     d = _stage_data("nuscenes", nu.root, tmp_path / "w", p)
     w = Windows.load(d / "windows")
     with pytest.raises(ValueError, match=r"windows have dt=0\.4.*trained with dt=0\.499896.*clock tolerance"):
-        check_transfer_data({"dt": 0.499896, "pred_len": w.pred_len}, w, tmp_path / "config.json", d)
-    check_transfer_data({"dt": 0.4 * (1 + 5e-4), "pred_len": w.pred_len}, w, tmp_path / "config.json", d)
+        check_transfer_data({"dt": 0.499896, "obs_len": w.obs_len, "pred_len": w.pred_len}, w, tmp_path / "config.json", d)
+    check_transfer_data({"dt": 0.4 * (1 + 5e-4), "obs_len": w.obs_len, "pred_len": w.pred_len}, w,
+                        tmp_path / "config.json", d)
     parts = {"a": w, "b": Windows.load(d / "windows")}
     parts["b"].dt = 0.5
     with pytest.raises(ValueError, match="windows 'b': dt 0.5 s differs"):
