@@ -60,6 +60,9 @@ stages:
       - extract.dt_rel_tolerance
       - extract.clock_tolerance_steps
       - extract.position_resolution_m
+      - extract.max_sequence_frames
+      - extract.max_sequence_mib
+      - extract.plausible_step_s
     outs:
       - data/processed/${item.dataset}/windows
 
@@ -105,6 +108,8 @@ stages:
         - render.sensors.${key}
         - render.ground
         - render.scene
+        - render.frame_check
+        - render.max_sensor_file_mb
         - datasets.${key}                        # version: the nuScenes tables holding map.json / log.json
       outs:
         - data/features/${key}
@@ -146,6 +151,8 @@ stages:
     params:
       - stats
       - datasets
+      - extract.plausible_step_s
+      - extract.max_sequence_frames
     metrics:
       - reports/dataset_stats.json:
           cache: false
@@ -365,6 +372,9 @@ stages:
         - extract.dt_rel_tolerance
         - extract.clock_tolerance_steps
         - extract.position_resolution_m
+        - extract.max_sequence_frames
+        - extract.max_sequence_mib
+        - extract.plausible_step_s
       outs:
         - data/processed/experiments/${key}/windows
 
