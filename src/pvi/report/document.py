@@ -173,9 +173,16 @@ def nll_section(rows: Sequence[NllRow]) -> list[str]:
              f"`test/{metric}` (nats, lower is better) from the per-target NLL of the evaluate stage's parquets: mean "
              "over seeds and the NLL targets, with its 95 % interval (seeds and test sequences, as for the claims).", "",
              "| Evaluation | NLL [interval] | NLL targets | |", "|---|---|---|---|"]
-    for r in rows:
-        iv = r.interval.text("{:.3f}") if r.interval is not None else "n/a"
-        lines.append(f"| {r.group} | {iv} | {r.n_targets} | {r.note} |")
+    have = [r for r in rows if r.interval is not None]
+    for r in have:
+        lines.append(f"| {r.group} | {r.interval.text('{:.3f}')} | {r.n_targets} | {r.note} |")
+    if not have:
+        lines.append("| (none) | | | |")
+    missing = [r for r in rows if r.interval is None]
+    if missing:
+        lines += ["", f"**{len(missing)} evaluations have no per-target `{metric}`** (their parquets do not hold it, "
+                  f"e.g. a run carried without the column): {_listed([r.group for r in missing])}; their NLL is the "
+                  "mean over seeds of the tables only, without an interval."]
     by_dataset: dict[str, dict[str, int]] = {}
     for r in rows:
         if r.interval is not None:
