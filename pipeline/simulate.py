@@ -5,7 +5,9 @@
 Reads params.yaml (`seed`, `simulate.<dataset>`, `datasets.<dataset>.source`, and for Euro-PVI
 `datasets.europvi.val_ids`).  When the dataset's source is not `simulated`, only
 `<out>/NOT_SIMULATED.txt` is written.  See `pvi.sim` for what is simulated and the formats; the
-camera / lidar files (`simulate.<dataset>.sensors`) are written by the same per-sequence workers.
+camera / lidar files (`simulate.<dataset>.sensors`) are written by the same per-sequence workers,
+into a temporary folder beside `--out` that replaces it only when everything is written (a failed
+or killed run leaves the earlier folder as it was).
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import os
 import sys
 import time
 
-from pvi.data.schema import die_with_parent, write_error_message
+from pvi.data.schema import atomic_output, die_with_parent, write_error_message
 from pvi.params import load_params
 from pvi.sim.generate import simulate_dataset
 
@@ -31,14 +33,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     os.register_at_fork(after_in_child=die_with_parent)  # the per-sequence workers die with this process
     try:
-        summary = simulate_dataset(args.dataset, load_params(args.params), args.out, workers=args.workers)
+        params = load_params(args.params)
+        with atomic_output(args.out) as tmp:  # whole or not at all: a killed or failed run leaves the earlier folder
+            summary = simulate_dataset(args.dataset, params, tmp, workers=args.workers)
     except (ValueError, FileNotFoundError) as e:
         print(f"simulate: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a full disk, a read-only --out, ...: the raw folder is incomplete
-        print(f"simulate: error: {write_error_message(args.out, e).split('; nothing was written')[0]}; the "
-              f"raw logs in {args.out} are incomplete: free space or choose another --out, then re-run the stage",
-              file=sys.stderr)
+        print(f"simulate: error: {write_error_message(args.out, e)}", file=sys.stderr)
         return 2
     logging.getLogger("simulate").info("%s done in %.1f s: %s", args.dataset, time.perf_counter() - t0,
                                        {k: v for k, v in summary.items() if k != "table_bytes"})

@@ -614,17 +614,23 @@ def test_simulate_workers_die_with_the_stage_process(tmp_path):
 
 
 def test_simulate_write_error_is_one_message(tmp_path, monkeypatch, capsys):
+    """A write error is one message, and the output is atomic: the earlier raw folder stays whole,
+    no half-written folder is left beside it."""
     import pvi.sim.generate as g
 
     def full(*a, **k):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "raw" / "train.json"))
 
+    earlier = tmp_path / "raw"
+    earlier.mkdir()
+    (earlier / "train.json").write_text("[]")
     monkeypatch.setattr(g, "_run", full)  # (where the per-sequence workers write)
     monkeypatch.chdir(REPO)
     assert script("simulate").main(["--dataset", "europvi", "--out", str(tmp_path / "raw"), "--workers", "1"]) == 2
     err = capsys.readouterr().err
     assert (f"simulate: error: {tmp_path / 'raw'}: cannot write the output: {tmp_path / 'raw' / 'train.json'}: "
-            f"[Errno 28] the disk is full; the raw logs in {tmp_path / 'raw'} are incomplete") in err, err
+            f"[Errno 28] the disk is full; nothing was written") in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw"] and (earlier / "train.json").read_text() == "[]"
 
 
 def test_split_without_targets_is_a_warning_with_the_counts(stats_inputs, tmp_path, clean):
