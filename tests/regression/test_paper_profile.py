@@ -91,6 +91,6 @@ def test_paper_profile_smoke_run_end_to_end(mini_run_session, tmp_path, monkeypa
     text = (root / "reports/REPORT.md").read_text()
     first = text.split("## Sanity")[0]
     assert "at most 4 optimiser steps" in first and "over the last 10 validations" in first
-    assert "| Seeds | 5 per learned run (0, 1, 2, 3, 4)" in first and "B = 200" in first
+    assert "| Seeds | 5 per learned run (0, 1, 2, 3, 4)" in first and "Welch-Satterthwaite" in first
     assert "KDE NLL from 50 samples per target" in first and "seeded subset of 4 test windows" in first
     assert "**NOT plateaued (budget ran out)" in first  # 4 steps never reach a plateau of 10 validations

@@ -323,7 +323,11 @@ def test_metrics_json_and_evaluate_runs(repo):
             assert data["seed_std"]["test/fde_3s_n20"] == pytest.approx(
                 float(np.std([m["test/fde_3s_n20"] for m in per_seed], ddof=1)), abs=1e-4)
     cv = json.loads((root / "reports/metrics/nuscenes/cv.json").read_text())
-    assert cv["test/fde_3s_n20"] == 0.0 and cv["test/nll_3s"] == 20.0 and "seed_std" not in cv  # one seed
+    # one seed; its identical samples hit the straight-line truth exactly: the KDE of the bandwidth floor f
+    # (evaluate.nll_bandwidth_floor_m) gives log-density -log(2 pi f^2) at every step (was the clip, 20)
+    floor = repo["params"]["evaluate"]["nll_bandwidth_floor_m"]
+    assert cv["test/fde_3s_n20"] == 0.0 and "seed_std" not in cv
+    assert cv["test/nll_3s"] == pytest.approx(math.log(2 * math.pi * floor ** 2), abs=1e-4)
     assert cv["test/n_targets"] == 9 and cv["test/ped/n_targets"] + cv["test/bike/n_targets"] == 9
     assert cv["test/nll_n_targets"] == 9  # 9 test windows < evaluate.nll_max_windows: every target
     sampled = json.loads((root / "reports/metrics/nuscenes/cv_sampled.json").read_text())
@@ -356,7 +360,7 @@ def test_report_tables_come_from_mlflow(repo):
     from pvi.report.paper import table_keys
 
     assert sorted(p.name for p in tables.iterdir()) == sorted(
-        f"{t}.{ext}" for t in ["results", "table1", *table_keys()] for ext in ("md", "csv", "tex"))
+        [f"{t}.{ext}" for t in ["results", "table1", *table_keys()] for ext in ("md", "csv", "tex")] + ["claims.json"])
     csv = pd.read_csv(tables / "results.csv")
     assert csv["run"].tolist() == list(RUNS)
     eval_runs = _runs(repo, "evaluate")
