@@ -550,3 +550,37 @@ def test_a_killed_seed_process_is_one_clear_error(monkeypatch, caplog):
     args = ["--dataset", "d", "--run", "r", "--windows", "w", "--splits", "s", "--out", "o"]
     assert train.main(args) == 1
     assert "ended abruptly" in caplog.text
+
+
+class Ramped(NoisyGain):
+    """NoisyGain with a warm-up of its own (as Trajectron++'s annealing ramps)."""
+
+    def warmup_steps(self) -> int:
+        return 7
+
+
+def test_the_plateau_rule_waits_for_the_models_warm_up(tmp_path):
+    """lr 0: the validation curve is flat from the first validation, so the plateau rule (patience
+    2) stops a model without warm-up at step 3; one with a 7-step warm-up trains on to step 7."""
+    train_w, val_w = _windows()
+    cfg = _cfg(max_steps=12, lr=0.0, plateau_patience=2, plateau_min_rel_improvement=0.01)
+    for cls, stop in ((NoisyGain, 3), (Ramped, 7)):
+        seed_everything(11)
+        res = fit(cls(CVConfig(), pp=False, pv=True), train_w, val_w, cfg, protocol="leak_free", select_split="val",
+                  seed=3, out_dir=tmp_path / cls.__name__, fingerprint="fp")
+        assert res.plateaued and res.steps_done == stop, (cls.__name__, res.steps_done)
+
+
+def test_trajectron_warm_up_is_its_kl_and_logit_clip_ramps_at_99_percent():
+    from pvi.models.trajectron import TrajectronConfig, sigmoid_anneal
+
+    model = build_model("trajectron_pp", {}, True, True)
+    c = model.cfg
+    assert isinstance(c, TrajectronConfig)
+    step = model.warmup_steps()
+    assert step == 860  # 400 + 100 ln 99 = 859.5 (the logit clip is done at 576)
+    kl = lambda s: sigmoid_anneal(s, c.kl_weight_start, c.kl_weight, c.kl_crossover, c.kl_sigmoid_divisor)  # noqa: E731
+    assert kl(step) >= 0.99 * c.kl_weight > kl(step - 1)
+    clip = sigmoid_anneal(step, c.z_logit_clip_start, c.z_logit_clip_final, c.z_logit_clip_crossover,
+                          c.z_logit_clip_divisor)
+    assert clip >= 0.99 * c.z_logit_clip_final

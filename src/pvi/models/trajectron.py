@@ -81,6 +81,7 @@ Departures from the released code (also see params ``models.trajectron_pp``):
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -139,6 +140,23 @@ def sigmoid_anneal(step: float, start: float, finish: float, centre: float, divi
     """The released ``sigmoid_anneal``: start + (finish - start) * sigmoid((step - centre) / (centre / divisor))."""
     width = centre / divisor
     return start + (finish - start) * float(torch.sigmoid(torch.tensor((step - centre) / width, dtype=torch.float64)))
+
+
+RAMP_DONE = 0.99  # an annealing ramp is done at this fraction of its final value (the plateau rule waits for it)
+
+
+def ramp_done_step(start: float, finish: float, centre: float, divisor: float) -> int:
+    """The first integer step at which ``sigmoid_anneal`` has covered ``RAMP_DONE`` of the way from
+    ``start`` to ``finish`` relative to ``finish`` (|w - finish| <= (1 - RAMP_DONE) |finish|)."""
+    if finish == start:
+        return 0
+    frac = (RAMP_DONE * finish - start) / (finish - start)  # sigmoid(x) needed (increasing ramp)
+    if finish < start:
+        frac = ((2 - RAMP_DONE) * finish - start) / (finish - start)
+    if frac <= 0:
+        return 0
+    x = math.log(frac / (1 - frac))
+    return max(0, math.ceil(centre + x * centre / divisor))
 
 
 def last_hidden(lstm: nn.LSTM, x: Tensor, run: Tensor, state: tuple[Tensor, Tensor] | None = None) -> Tensor:
@@ -403,6 +421,15 @@ class Trajectron(Predictor):
     def kl_weight(self, step: int) -> float:
         c = self.cfg
         return sigmoid_anneal(step, c.kl_weight_start, c.kl_weight, c.kl_crossover, c.kl_sigmoid_divisor)
+
+    def warmup_steps(self) -> int:
+        """The first step at which both annealing ramps (KL weight, latent logit clip) are at
+        ``RAMP_DONE`` (99 %) of their final values: before it the loss is still being re-weighted
+        (defaults: KL 400 + 100 ln 99 = 860, logit clip 575)."""
+        c = self.cfg
+        return max(ramp_done_step(c.kl_weight_start, c.kl_weight, c.kl_crossover, c.kl_sigmoid_divisor),
+                   ramp_done_step(c.z_logit_clip_start, c.z_logit_clip_final, c.z_logit_clip_crossover,
+                                  c.z_logit_clip_divisor))
 
     def z_logit_clip(self, step: int) -> float:
         c = self.cfg

@@ -19,7 +19,10 @@
   ``val_horizons_s`` (if the selection split has no target, the latest weights, with a warning).
 * Plateau (``plateau_patience`` P, ``plateau_min_rel_improvement`` r): with b_k the best selection
   metric over validations 1..k, training stops at validation k once k > P, the step is at least
-  ``min_steps`` and b_{k-P} - b_k <= r * |b_{k-P}|: the last P validations improved the best by at
+  ``min_steps`` and at least the model's own warm-up (``warmup_steps()``: the step where its
+  annealing ramps are done, Trajectron++'s KL weight and logit clip at 99 % of their final values;
+  before it the loss itself is still changing, so a flat validation curve is no plateau) and
+  b_{k-P} - b_k <= r * |b_{k-P}|: the last P validations improved the best by at
   most r (relative), e.g. "less than 1 % better over the last 5 validations".  ``plateaued`` records
   whether the rule held when training ended (False: the step budget ran out first).  P None: never.
 * After every validation a checkpoint (weights, optimizer, RNG states, step, best state, history,
@@ -142,6 +145,14 @@ class FitResult:
 
 def selection_metric(split: str, cfg: TrainConfig) -> str:
     return f"{split}/fde_{cfg.val_horizons_s[-1]:g}s_n{cfg.val_n_samples}"
+
+
+def model_warmup_steps(model: Any) -> int:
+    """The optimiser steps of a model's own warm-up (``Predictor.warmup_steps``; 0 for a model
+    without one), looking through a DistributedDataParallel wrapper."""
+    inner = getattr(model, "module", model)
+    fn = getattr(inner, "warmup_steps", None)
+    return int(fn()) if callable(fn) else 0
 
 
 def plateau_reached(values: list[float], patience: int | None, min_rel: float) -> bool:
@@ -402,9 +413,11 @@ def fit(
         history.append({"step": step, **metrics})
         log_fn(metrics, step)
 
+    warm_until = max(cfg.min_steps, model_warmup_steps(model))
+
     def plateaued() -> bool:
         values = [h.get(metric, math.nan) for h in history]
-        return done >= cfg.min_steps and plateau_reached(values, cfg.plateau_patience, cfg.plateau_min_rel_improvement)
+        return done >= warm_until and plateau_reached(values, cfg.plateau_patience, cfg.plateau_min_rel_improvement)
 
     stopped = plateaued()
     pending = [s for s in validation_steps(cfg) if s > done or not history]
