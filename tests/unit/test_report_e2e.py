@@ -35,7 +35,7 @@ def test_report_md_says_data_protocol_and_a_verdict_per_claim(mini_run_session):
     first = text.split("## Sanity")[0]  # the first screen: data, protocol, budget, seeds, intervals, verdicts
     for row in ("| Data |", "| Protocol |", "| Budget |", "| Code |", "| Seeds |", "| Intervals |", "### Verdicts", "**Sanity**"):
         assert row in first, row
-    assert "trained seeds stopped on the plateau" in first and f"| Seeds | {len(params['train']['seeds'])} per learned run" in first
+    assert "distinct trainings (seeds) stopped on the plateau" in first and f"| Seeds | {len(params['train']['seeds'])} per learned run" in first
 
 
 def test_tables_match_the_mlflow_numbers_of_the_metrics_json(mini_run_session):

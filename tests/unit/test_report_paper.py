@@ -409,7 +409,7 @@ def test_report_md_first_screen_and_protocol_gap(per_seed, long, targets, tmp_pa
     assert "| Data | europvi: **SIMULATED**; nuscenes: **real** (`/data/nuscenes`) |" in first
     assert "KDE NLL from 2000 samples per target (Trajectron++: 2000) on the targets of a seeded subset of 200" in first
     assert "at most 600 optimiser steps of 64 windows, validation every 50 steps" in first
-    assert "**34 of 36** trained seeds stopped on the plateau" in first
+    assert "**34 of 36** distinct trainings (seeds) stopped on the plateau" in first
     assert "**NOT plateaued (budget ran out): europvi>europvi/tpp_pp seed 2 (300 steps), nuscenes>nuscenes/tpp_pp seed 2" in first
     assert "| Seeds | 3 per learned run (0, 1, 2)" in first and "Welch-Satterthwaite" in first and "Holm" in first
     # what each verdict rests on: the runs it compares plateaued / beat sampled CV, or which do not
@@ -592,3 +592,24 @@ def test_nll_rows_with_intervals_and_unequal_nll_targets(long, tmp_path):
     assert "- europvi: **not the same NLL targets**: most runs 60, europvi>europvi/cvae (57)" in text
     assert "| in_domain:europvi>europvi/cvae | +0.000 [+0.000, +0.000] (95 %) | 57 |" not in text  # "{:.3f}" format
     assert "| in_domain:europvi>europvi/cvae | 0.000 [0.000, 0.000] (95 %) | 57 |" in text
+
+
+def test_budget_counts_each_training_once():
+    """A transfer evaluation of an in-domain training shares its train run: counted once (the report
+    said "11 of 99" for 87 distinct trainings)."""
+    from pvi.report.document import budget_line
+
+    rows = []
+    for group, run_id, plat in (("in_domain:nuscenes>nuscenes/tpp_pppv", "t1", False),
+                                ("transfer:nuscenes>europvi_2hz/tpp_pppv", "t1", False),
+                                ("in_domain:europvi>europvi/tpp_pppv", "t2", True),
+                                ("in_domain:europvi>europvi/cvae", "", True)):
+        rows.append({"group": group, "experiment": group.split(":")[0], "dataset": "x", "train_dataset": "x",
+                     "run": "r", "method": "m", "seed": 0, "max_steps": 600.0, "steps": 600.0, "plateaued": plat,
+                     "wall_time_s": 1.0, "git_commit": "c", "train_run_id": run_id})
+    params = {"train": {"max_steps": 600, "batch_size": 64, "val_every_steps": 50, "plateau_patience": 5,
+                        "plateau_min_rel_improvement": 0.01}}
+    line = budget_line(params, pd.DataFrame(rows))
+    assert "**2 of 3** distinct trainings (seeds) stopped on the plateau" in line
+    assert "NOT plateaued (budget ran out): nuscenes>nuscenes/tpp_pppv seed 0 (600 steps)" in line
+    assert "europvi_2hz/tpp_pppv" not in line

@@ -49,18 +49,29 @@ def learned(budget: pd.DataFrame) -> pd.Series:
     return budget["max_steps"].fillna(0) > 0
 
 
+def distinct_trainings(trained: pd.DataFrame) -> pd.DataFrame:
+    """One row per training: an evaluation that re-uses another's trained model (the transfer and
+    joint experiments evaluate in-domain trainings on other windows) shares its ``train_run_id``
+    and is counted once; rows without a known train run count per (evaluation, seed)."""
+    if not {"train_run_id", "group", "seed"} <= set(trained.columns):
+        return trained
+    known = ~trained["train_run_id"].fillna("").isin(["", "unknown"])
+    key = trained["train_run_id"].where(known, trained["group"] + "#" + trained["seed"].astype(str))
+    return trained.loc[~key.duplicated()]
+
+
 def budget_line(params: Mapping[str, Any], budget: pd.DataFrame) -> str:
     t = params["train"]
     rule = (f"stop on the validation plateau (the best val FDE improved by <= {100 * t['plateau_min_rel_improvement']:g} % "
             f"over the last {t['plateau_patience']} validations)" if t.get("plateau_patience") else "no early stopping")
     head = (f"at most {t['max_steps']} optimiser steps of {t['batch_size']} windows, validation every "
             f"{t['val_every_steps']} steps, {rule}")
-    trained = budget[learned(budget)]
+    trained = distinct_trainings(budget[learned(budget)])
     if trained.empty:
         return head + "; no trained run found."
     plateaued = trained[trained["plateaued"] == True]  # noqa: E712 (None = not logged)
     not_plateaued = trained[trained["plateaued"] != True]  # noqa: E712
-    line = (f"{head}. **{len(plateaued)} of {len(trained)}** trained seeds stopped on the plateau "
+    line = (f"{head}. **{len(plateaued)} of {len(trained)}** distinct trainings (seeds) stopped on the plateau "
             f"(steps: median {trained['steps'].median():.0f}, max {trained['steps'].max():.0f})")
     if len(not_plateaued):
         names = [f"{r.group.split(':', 1)[1]} seed {r.seed} ({r.steps:.0f} steps)" for r in not_plateaued.itertuples()]
@@ -72,7 +83,7 @@ def code_line(budget: pd.DataFrame) -> str:
     """The git commit(s) of the code that trained the runs (their train runs' ``git_commit`` tags):
     every train run counts, the learned seeds (``max_steps`` > 0, as in the Budget row) and the
     parameter-free baselines, and each commit says how many of its runs are learned seeds."""
-    known = budget[budget["git_commit"].fillna("") != ""] if len(budget) else budget
+    known = distinct_trainings(budget[budget["git_commit"].fillna("") != ""]) if len(budget) else budget
     if len(known) == 0:
         return "no train run found"
     is_learned = learned(known)
