@@ -543,6 +543,8 @@ models:
     lr_decay_per_step: 0.9999  # learning_decay_rate per optimiser step
     min_lr: 1.0e-5             # min_learning_rate: floor of the decayed lr
     grad_clip_value: 1.0       # grad_clip, BY VALUE (the run's train.grad_clip_norm should stay null)
+    augment_rotation_step_deg: 15.0   # training windows turned about their origin by k x 15 deg, k uniform
+                               #   (release: scene.augment, 24 rotations); 0: no augmentation
   social_gan: &social_gan     # pvi.models.social_gan (released SGAN-20VP-20); train.lr 1.0e-3 is the generator's
     embedding_dim: 16          # Linear(2 -> 16) of velocities / relative positions
     encoder_h_dim: 32          # encoder LSTM (encoder_h_dim_g)

@@ -374,3 +374,42 @@ def test_rollout_in_row_blocks_is_the_whole_rollout(monkeypatch, precision):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
         else:  # the weight-gradient products are rounded to bfloat16 once per block: bf16-level agreement
             assert float((a - b).norm()) <= 0.02 * float(a.norm()) + 1e-6
+
+
+def test_rotation_augmentation_turns_each_scene_rigidly():
+    """Batch.rotated: distances between the agents of a window unchanged at every step, headings
+    (velocity directions) turned by the window's angle, masked entries still 0; Trajectron++'s
+    training step draws multiples of 15 degrees (the release's 24 scene rotations)."""
+    import math
+
+    from pvi.models import build_model
+    from pvi.models.base import Batch
+    from synth_windows import straight_windows
+
+    w = straight_windows(n_windows=4, agents_per_window=3, seed=3)
+    batch = Batch.from_windows(w, "leak_free")
+    angles = torch.tensor([0.0, math.pi / 2, math.radians(15), -1.0])
+    turned = batch.rotated(angles)
+    for i in range(batch.n_windows):
+        sl = slice(int(batch.window_start[i]), int(batch.window_start[i + 1]))
+        for name in ("hist", "fut"):
+            a, b = getattr(batch, name)[sl], getattr(turned, name)[sl]
+            torch.testing.assert_close(torch.cdist(b.transpose(0, 1), b.transpose(0, 1)),
+                                       torch.cdist(a.transpose(0, 1), a.transpose(0, 1)), atol=1e-4, rtol=0)
+        v0, v1 = batch.vel[sl][:, -1], turned.vel[sl][:, -1]
+        moving = v0.norm(dim=-1) > 1e-3
+        turn = torch.atan2(v1[:, 1], v1[:, 0]) - torch.atan2(v0[:, 1], v0[:, 0])
+        turn = torch.remainder(turn - angles[i] + math.pi, 2 * math.pi) - math.pi
+        assert moving.any() and turn[moving].abs().max() < 1e-4
+    assert (turned.hist[~batch.hist_mask] == 0).all() and (turned.fut[~batch.fut_mask] == 0).all()
+    torch.testing.assert_close(turned.rotated(-angles).hist, batch.hist, atol=1e-5, rtol=0)
+
+    model = build_model("trajectron_pp", {}, True, True)
+    torch.manual_seed(0)
+    drawn = model.augment(batch)
+    ratio = torch.atan2(drawn.fut[:, -1, 1], drawn.fut[:, -1, 0]) - torch.atan2(batch.fut[:, -1, 1], batch.fut[:, -1, 0])
+    steps = torch.remainder(torch.rad2deg(ratio), 360.0) / 15.0
+    moved = batch.fut[:, -1].norm(dim=-1) > 1e-3
+    assert torch.allclose(steps[moved], steps[moved].round(), atol=1e-3)
+    off = build_model("trajectron_pp", {"augment_rotation_step_deg": 0.0}, True, True)
+    assert off.augment(batch) is batch

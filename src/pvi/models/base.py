@@ -162,6 +162,24 @@ class Batch:
         counts = torch.diff(self.window_start)  # (W,)
         return torch.repeat_interleave(torch.arange(self.n_windows, device=counts.device), counts)
 
+    def rotated(self, angles: Tensor) -> "Batch":
+        """The batch with window w turned by ``angles[w]`` (W,) radians about its origin: positions
+        (history, future), velocities and accelerations of every row, the ego's included, so each
+        window's scene turns rigidly (distances kept, headings turned).  Masked entries stay 0.
+        Raster inputs (camera, lidar, scene) cannot be turned this way: a batch with one is refused."""
+        raster = [n for n in ("camera", "lidar", "scene") if getattr(self, n) is not None]
+        if raster:
+            raise ValueError(f"rotated: the batch has raster inputs {raster}, which a rotation of the coordinates "
+                             "would leave unturned")
+        a = angles.to(device=self.hist.device, dtype=torch.float32)[self.agent_window()]  # (A,)
+        c, s = torch.cos(a)[:, None], torch.sin(a)[:, None]  # (A, 1)
+
+        def turn(x: Tensor) -> Tensor:  # (A, T, 2)
+            return torch.stack([c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]], dim=-1)
+
+        return dataclasses.replace(self, hist=turn(self.hist), fut=turn(self.fut), vel=turn(self.vel),
+                                   acc=turn(self.acc))
+
     def select_agents(self, keep: Tensor) -> "Batch":
         """The agent rows where ``keep`` (A,) bool is true; windows keep their order (possibly empty)."""
         window = self.agent_window()  # (A,)

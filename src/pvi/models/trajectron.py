@@ -71,8 +71,10 @@ Departures from the released code (also see params ``models.trajectron_pp``):
   ``first_history_index``); observed steps before a gap are ignored.
 * q(z|x, y) has a 32-unit hidden layer as the issue asks (``q_z_xy_hidden``); the released
   config.json has ``q_z_xy_MLP_dims: null`` (``q_z_xy_hidden: 0`` reproduces that: one Linear).
-* No data augmentation by scene rotation; no Gumbel-softmax temperature (unused by the exact
-  enumeration over K in the released code).
+* The scene-rotation augmentation is drawn per training window (``augment``: every row of the
+  window, the ego's included, turned by one of 24 angles in 15 degree steps about the window's
+  origin; the release pre-rotates each training scene 24 times and picks one per sample).  No
+  Gumbel-softmax temperature (unused by the exact enumeration over K in the released code).
 * Ego rows (with ``pv``) are encoded and sampled like pedestrians; they are never targets, so the
   loss and the metrics ignore them.
 * Per-dataset settings: the runs use the pedestrian config's lr 1e-3 on Euro-PVI and nuScenes (the
@@ -134,6 +136,8 @@ class TrajectronConfig:
     lr_decay_per_step: float = 0.9999  # learning_decay_rate: exponential lr decay per optimiser step
     min_lr: float = 1.0e-5  # min_learning_rate: floor of the decayed lr
     grad_clip_value: float = 1.0  # grad_clip: every gradient element clipped into [-1, 1]
+    augment_rotation_step_deg: float = 15.0  # training only: each window's scene turned about its origin by
+    #   k x this, k uniform (release: scene.augment, 24 rotations in 15 degree steps); 0: no augmentation
 
 
 def sigmoid_anneal(step: float, start: float, finish: float, centre: float, divisor: float) -> float:
@@ -422,6 +426,17 @@ class Trajectron(Predictor):
         c = self.cfg
         return sigmoid_anneal(step, c.kl_weight_start, c.kl_weight, c.kl_crossover, c.kl_sigmoid_divisor)
 
+    def augment(self, batch: Batch) -> Batch:
+        """The released scene-rotation augmentation (training only): window w turned by k_w x
+        ``augment_rotation_step_deg``, k_w uniform over a full turn, drawn from the global torch
+        RNG (seeded per training seed, checkpointed with it)."""
+        step = self.cfg.augment_rotation_step_deg
+        if step <= 0:
+            return batch
+        n = max(1, round(360.0 / step))
+        k = torch.randint(0, n, (batch.n_windows,))
+        return batch.rotated(k.to(torch.float32) * math.radians(step))
+
     def warmup_steps(self) -> int:
         """The first step at which both annealing ramps (KL weight, latent logit clip) are at
         ``RAMP_DONE`` (99 %) of their final values: before it the loss is still being re-weighted
@@ -460,7 +475,7 @@ class Trajectron(Predictor):
         for group in opt.param_groups:
             group["lr"] = lr = max(group["base_lr"] * c.lr_decay_per_step**step, c.min_lr)
         self.schedule_step = step
-        terms = self.loss(batch)
+        terms = self.loss(self.augment(batch))
         opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         nn.utils.clip_grad_value_(self.parameters(), c.grad_clip_value)
