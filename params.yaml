@@ -489,8 +489,8 @@ models:
     heading_sigma_rad: 0.15    # heading noise (rad)
     min_speed_mps: 0.3         # below this speed the noise is absolute (m/s)
   cvae: &cvae                  # pvi.models.cvae (no interactions: pp/pv false)
-    beta: 1.0                  # KL weight against the per-step MEAN NLL (released reduction): 1 = the paper's cVAE
-                               # (the exact ELBO in these units would be 1 / pred_len)
+    beta: 1.0                  # with beta_over_pred_len: KL weight 1 / pred_len against the per-step MEAN NLL
+    beta_over_pred_len: true   #   (the released reduction) = the ELBO, the same objective on both datasets
     loss_classes: [ped, bike]  # agents whose future NLL is trained
     latent_dim: 32             # z per agent (paper appendix)
     embed_dim: 32              # Linear(4 -> 32) input embedding of the encoders
@@ -506,7 +506,8 @@ models:
     lr_decay_per_step: 0.9999  # exponential lr decay per optimiser step (paper appendix)
   beta_cvae: &beta_cvae        # the same model with beta 0.1
     <<: *cvae
-    beta: 0.1                  # paper: 0.08-0.12 works
+    beta: 0.1                  # paper: 0.08-0.12 works, in the released units (KL against ONE step's NLL)
+    beta_over_pred_len: false
   joint_beta_cvae: &joint_beta_cvae   # pvi.models.joint_cvae (paper Eq. 2-5); paper: train.lr 3.0e-3
     <<: *cvae
     beta: 0.1                  # paper: 0.08-0.12 works

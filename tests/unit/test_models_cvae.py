@@ -451,3 +451,20 @@ def test_samples_integrate_draws_of_the_per_step_displacement_gaussian():
     constant_heads(means)
     flat = samples(means, b, n=3)[:, 1] - b.hist[1, -1]
     torch.testing.assert_close(flat, (torch.arange(1, 31)[:, None] * mu).expand(3, -1, -1), rtol=1e-5, atol=1e-5)
+
+
+def test_cvae_is_the_elbo_on_both_datasets_and_beta_cvae_keeps_its_beta():
+    """params.yaml's cvae: KL weight x pred_len = 1 on Euro-PVI (30 steps) and nuScenes (6), the ELBO
+    in the per-step mean units; beta_cvae: 0.1 whatever pred_len (the released units)."""
+    from pathlib import Path
+
+    import yaml
+
+    from pvi.models import build_model
+
+    params = yaml.safe_load((Path(__file__).resolve().parents[2] / "params.yaml").read_text())
+    cvae = build_model("cvae", params["models"]["cvae"], False, False)
+    beta = build_model("beta_cvae", params["models"]["beta_cvae"], False, False)
+    for pred_len in (30, 6):
+        assert cvae.kl_weight(pred_len) * pred_len == pytest.approx(1.0)
+        assert beta.kl_weight(pred_len) == pytest.approx(0.1)

@@ -1,7 +1,8 @@
 """cVAE and beta-cVAE: the paper's non-interacting ablations of Joint-beta-cVAE (Eq. 1).
 
-One class, two registry entries: ``cvae`` (ELBO, beta = 1) and ``beta_cvae`` (beta = 0.1, the
-paper's Joint-beta-cVAE value; 0.08-0.12 works).  Per agent i, independently:
+One class, two registry entries: ``cvae`` (the ELBO: KL weight 1 / pred_len against the per-step
+mean NLL, ``beta_over_pred_len``) and ``beta_cvae`` (beta = 0.1 in the released units, the paper's
+Joint-beta-cVAE value; 0.08-0.12 works).  Per agent i, independently:
 
 * observation encoder x_i = LSTM(128)(Linear(4 -> 32)([v, a]) ++ class embedding) over the observed
   velocity and acceleration features of the protocol (scaled by ``vel_scale_mps`` /
@@ -17,11 +18,14 @@ paper's Joint-beta-cVAE value; 0.08-0.12 works).  Per agent i, independently:
 
 Loss (the released ``main.py`` reduction, so beta is the paper's beta on every dataset)::
 
-    loss = mean_{(i,t) in S} -log N(d_it; mu_it, Sigma_it)  +  beta * mean_{i in A} KL(q(z_i | x_i, y_i) || p(z_i | x_i))
+    loss = mean_{(i,t) in S} -log N(d_it; mu_it, Sigma_it)  +  w * mean_{i in A} KL(q(z_i | x_i, y_i) || p(z_i | x_i)),
+    w = beta (beta_cvae: 0.1), or beta / pred_len with ``beta_over_pred_len`` (cvae: 1 / pred_len, the ELBO)
 
 S: the (agent, step) pairs of agents of ``loss_classes`` whose step has both endpoints observed;
-A: every agent of the batch the model sees; z_i drawn from q (reparameterised).  The KL of one
-agent therefore weighs against the NLL of ONE step, for any ``pred_len`` (30 at 10 Hz, 6 at 2 Hz).
+A: every agent of the batch the model sees; z_i drawn from q (reparameterised).  With w = beta the
+KL of one agent weighs against the NLL of ONE step, for any ``pred_len`` (30 at 10 Hz, 6 at 2 Hz):
+beta = 1 there would be an ELBO weight of 30 on Euro-PVI and 6 on nuScenes (a collapsed posterior),
+so cVAE uses w = 1 / pred_len.
 Logged terms: ``nll``, ``kl`` (the two means) and ``ade`` (the mean trajectory decoded from the
 posterior sample, target agents).
 
@@ -73,7 +77,8 @@ VEL_FEATURES = 2  # [vx, vy] of the posterior encoder
 
 @dataclass
 class CVAEConfig:
-    beta: float = 1.0  # KL weight against the per-step mean NLL: 1 = cvae; 0.1 = beta_cvae (paper: 0.08-0.12)
+    beta: float = 1.0  # KL weight against the per-step mean NLL: 0.1 = beta_cvae (paper: 0.08-0.12)
+    beta_over_pred_len: bool = False  # true: the KL weight is beta / pred_len (beta 1: the exact ELBO, cvae)
     latent_dim: int = 32  # z per agent (paper appendix)
     embed_dim: int = 32  # Linear(4 -> 32) input embedding of the encoders
     hidden: int = 128  # encoder, posterior and decoder LSTM units (paper appendix)
@@ -192,7 +197,14 @@ class CVAE(Predictor):
         nll = (g.nll(disp) * step_mask).sum() / step_mask.sum().clamp(min=1)  # () masked steps contribute 0
         kl_mean = kl.sum() / max(batch.n_agents, 1)
         ade = masked_ade(self.positions(batch, g.mu), batch).detach()
-        return {"loss": nll + cfg.beta * kl_mean, "nll": nll.detach(), "kl": kl_mean.detach(), "ade": ade}
+        return {"loss": nll + self.kl_weight(batch.pred_len) * kl_mean, "nll": nll.detach(), "kl": kl_mean.detach(),
+                "ade": ade}
+
+    def kl_weight(self, pred_len: int) -> float:
+        """The KL's weight against the per-step mean NLL: ``beta``, or with ``beta_over_pred_len``
+        beta / pred_len (beta 1: the ELBO -- the sum of the steps' NLL plus the KL, divided by
+        pred_len -- the same objective on every dataset whatever its horizon in steps)."""
+        return self.cfg.beta / pred_len if self.cfg.beta_over_pred_len else self.cfg.beta
 
     def _sample(self, batch: Batch, n: int, generator: torch.Generator | None) -> Tensor:
         x_enc = self.encode(batch)  # (A, H)
