@@ -514,7 +514,7 @@ models:
     loss_classes: [ego, ped, bike]   # the ego's future is a training target (never a test input)
     attn_hidden: 64            # social / latent attention hidden units (paper appendix)
     pos_scale_m: 10.0          # relative positions are divided by this in the attention keys (m)
-  trajectron_pp: &trajectron_pp   # pvi.models.trajectron (released config/config.json, pedestrians); train.lr 1.0e-3
+  trajectron_pp: &trajectron_pp   # pvi.models.trajectron (released config/config.json, pedestrians); train.lr 3.0e-3 (nuScenes int_ee)
     history_dim: 32            # enc_rnn_dim_history: LSTM over [position, velocity, acceleration]
     edge_dim: 32               # enc_rnn_dim_edge: one LSTM per edge type (PED-PED if pp, PED-EGO if pv)
     future_dim: 32             # enc_rnn_dim_future: bi-LSTM over the future (posterior)
@@ -594,13 +594,15 @@ models:
 runs:
   cv:         {method: cv, pp: false, pv: false, visual: none, model: *cv, train: {max_steps: 0, seeds: [0]}}   # deterministic: one seed
   cv_sampled: {method: cv_sampled, pp: false, pv: false, visual: none, model: *cv_sampled, train: {max_steps: 0}}
-  # pp = P-P only, pppv = P-P + P-V (paper Table 2); train: the paper's / released optimiser settings
+  # pp = P-P only, pppv = P-P + P-V (paper Table 2); train.lr: one rule for every method, its release's
+  # value (its paper's without a release) and Joint-beta-cVAE's for its ablations cVAE / beta-cVAE
+  # (pvi.models.registry.RELEASED_LR, checked by tests/unit/test_hyperparameters.py)
   sgan_pp:     {method: social_gan, pp: true, pv: false, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
   sgan_pppv:   {method: social_gan, pp: true, pv: true, visual: none, model: *social_gan, train: {lr: 1.0e-3}}
-  tpp_pp:      {method: trajectron_pp, pp: true, pv: false, visual: none, model: *trajectron_pp, train: {lr: 1.0e-3}}
-  tpp_pppv:    {method: trajectron_pp, pp: true, pv: true, visual: none, model: *trajectron_pp, train: {lr: 1.0e-3}}
-  cvae:        {method: cvae, pp: false, pv: false, visual: none, model: *cvae, train: {lr: 1.0e-3}}
-  beta_cvae:   {method: beta_cvae, pp: false, pv: false, visual: none, model: *beta_cvae, train: {lr: 1.0e-3}}
+  tpp_pp:      {method: trajectron_pp, pp: true, pv: false, visual: none, model: *trajectron_pp, train: {lr: 3.0e-3}}
+  tpp_pppv:    {method: trajectron_pp, pp: true, pv: true, visual: none, model: *trajectron_pp, train: {lr: 3.0e-3}}
+  cvae:        {method: cvae, pp: false, pv: false, visual: none, model: *cvae, train: {lr: 3.0e-3}}
+  beta_cvae:   {method: beta_cvae, pp: false, pv: false, visual: none, model: *beta_cvae, train: {lr: 3.0e-3}}
   jbcvae_pp:   {method: joint_beta_cvae, pp: true, pv: false, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
   jbcvae_pppv: {method: joint_beta_cvae, pp: true, pv: true, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
 

@@ -23,6 +23,22 @@ MODELS: dict[str, type[Predictor]] = {
 }
 
 
+# The hyper-parameter rule, the same for every method: each method trains at its release's (or,
+# without a release, its paper's) optimiser settings; the paper's own ablations of a method share
+# that method's.  params.yaml ``runs.*.train.lr`` must equal these (tests/unit/test_hyperparameters.py).
+RELEASED_LR: dict[str, tuple[float, str]] = {
+    "joint_beta_cvae": (3.0e-3, "Joint-beta-cVAE paper appendix / release main.py"),
+    "cvae": (3.0e-3, "the paper's ablation of Joint-beta-cVAE: its lr"),
+    "beta_cvae": (3.0e-3, "the paper's ablation of Joint-beta-cVAE: its lr"),
+    "trajectron_pp": (3.0e-3, "Trajectron++ release, nuScenes int_ee config (vehicle-pedestrian data)"),
+    "social_gan": (1.0e-3, "Social-GAN release scripts/run_traj.sh (g and d learning rates)"),
+    "sophie": (1.0e-3, "SoPhie paper (no released code): Adam 1e-3"),
+}
+HYPERPARAMETER_RULE = ("every method at its release's optimiser settings (its paper's where there is no release); "
+                       "the paper's ablations of Joint-beta-cVAE (cVAE, beta-cVAE) at its lr: "
+                       + ", ".join(f"{m} {lr:g}" for m, (lr, _) in RELEASED_LR.items()))
+
+
 def build_model(method: str, cfg: dict[str, Any] | None, pp: bool, pv: bool, visual: str = "none") -> Predictor:
     """The model ``method`` with hyper-parameters ``cfg`` (params ``models.<method>``).
 

@@ -77,9 +77,10 @@ Departures from the released code (also see params ``models.trajectron_pp``):
   Gumbel-softmax temperature (unused by the exact enumeration over K in the released code).
 * Ego rows (with ``pv``) are encoded and sampled like pedestrians; they are never targets, so the
   loss and the metrics ignore them.
-* Per-dataset settings: the runs use the pedestrian config's lr 1e-3 on Euro-PVI and nuScenes (the
-  released nuScenes ``int_ee`` config has 3e-3); on ETH/UCY the release's 3 m PEDESTRIAN-PEDESTRIAN
-  radius comes from params ``ethucy_experiment.method_settings`` (10 m here, its nuScenes value).
+* Per-dataset settings: the runs use the released nuScenes ``int_ee`` config's lr 3e-3 on Euro-PVI
+  and nuScenes (vehicle-pedestrian data; the pedestrian config has 1e-3, which the ETH/UCY
+  experiment uses, with the release's 3 m PEDESTRIAN-PEDESTRIAN radius, from params
+  ``ethucy_experiment.method_settings``; 10 m here, its nuScenes value).
 """
 from __future__ import annotations
 

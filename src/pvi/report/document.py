@@ -15,6 +15,7 @@ from typing import Any, Mapping, Sequence
 
 import pandas as pd
 
+from pvi.models.registry import HYPERPARAMETER_RULE
 from pvi.report.claims import BASELINES, BEATS, Claim, NllRow, Sanity
 from pvi.report.paper import METRIC_PREFIX
 from pvi.report.results import IN_DOMAIN, aggregate_seeds
@@ -123,6 +124,7 @@ def first_screen(params: Mapping[str, Any], long: pd.DataFrame, budget: pd.DataF
              f"(lower is better); {_nll_line(params, long)} |",
              f"| Budget | {budget_line(params, budget)} |",
              f"| Code | {code_line(budget)} |",
+             f"| Hyper-parameters | one rule for every method: {HYPERPARAMETER_RULE} |",
              f"| Seeds | {len(seeds)} per learned run ({', '.join(map(str, seeds))}); tables show the mean ± standard "
              "deviation over seeds |",
              f"| Intervals | {100 * float(c['confidence']):g} % two-sided t interval of each paired comparison: each run's "

@@ -1,0 +1,32 @@
+"""One hyper-parameter rule for every method (issue 23): every learned run of params.yaml trains at
+its method's released lr (pvi.models.registry.RELEASED_LR), the cVAE family at Joint-beta-cVAE's."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+
+from pvi.models.registry import HYPERPARAMETER_RULE, RELEASED_LR
+
+PARAMS = yaml.safe_load((Path(__file__).resolve().parents[2] / "params.yaml").read_text())
+
+
+def _learned_runs():
+    for section in ("runs", "scene_runs", "visual_runs"):
+        for name, spec in (PARAMS.get(section) or {}).items():
+            if spec["method"] not in ("cv", "cv_sampled"):
+                yield name, spec
+
+
+def test_every_learned_run_trains_at_its_methods_released_lr():
+    runs = dict(_learned_runs())
+    assert runs, "no learned run in params.yaml"
+    for name, spec in runs.items():
+        lr = spec.get("train", {}).get("lr", PARAMS["train"]["lr"])
+        assert lr == RELEASED_LR[spec["method"]][0], (name, lr)
+
+
+def test_the_cvae_family_shares_joint_beta_cvaes_lr():
+    family = {RELEASED_LR[m][0] for m in ("cvae", "beta_cvae", "joint_beta_cvae")}
+    assert family == {3.0e-3}
+    assert "cvae 0.003" in HYPERPARAMETER_RULE and "trajectron_pp 0.003" in HYPERPARAMETER_RULE
