@@ -30,3 +30,15 @@ def test_the_cvae_family_shares_joint_beta_cvaes_lr():
     family = {RELEASED_LR[m][0] for m in ("cvae", "beta_cvae", "joint_beta_cvae")}
     assert family == {3.0e-3}
     assert "cvae 0.003" in HYPERPARAMETER_RULE and "trajectron_pp 0.003" in HYPERPARAMETER_RULE
+
+
+def test_report_names_runs_off_the_rule():
+    from pvi.report.document import hyperparameter_line
+
+    assert hyperparameter_line(PARAMS).startswith("one rule for every method")
+    old = {"train": {"lr": 1e-3}, "runs": {"tpp_pp": {"method": "trajectron_pp", "train": {"lr": 1e-3}},
+                                           "cvae": {"method": "cvae"}, "cv": {"method": "cv"},
+                                           "jbcvae_pp": {"method": "joint_beta_cvae", "train": {"lr": 3e-3}}}}
+    line = hyperparameter_line(old)
+    assert line.startswith("**not one rule**: tpp_pp 0.001 (released 0.003), cvae 0.001 (released 0.003) train off")
+    assert "jbcvae_pp" not in line.split(" train off")[0]

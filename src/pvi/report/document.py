@@ -15,7 +15,7 @@ from typing import Any, Mapping, Sequence
 
 import pandas as pd
 
-from pvi.models.registry import HYPERPARAMETER_RULE
+from pvi.models.registry import HYPERPARAMETER_RULE, RELEASED_LR
 from pvi.report.claims import BASELINES, BEATS, Claim, NllRow, Sanity
 from pvi.report.paper import METRIC_PREFIX
 from pvi.report.results import IN_DOMAIN, aggregate_seeds
@@ -80,6 +80,25 @@ def budget_line(params: Mapping[str, Any], budget: pd.DataFrame) -> str:
     return line + "."
 
 
+def hyperparameter_line(params: Mapping[str, Any]) -> str:
+    """Whether every learned run of the params trains at its method's released lr (the rule of
+    ``pvi.models.registry``), naming the runs that do not."""
+    default = (params.get("train") or {}).get("lr")
+    off = []
+    for section in ("runs", "scene_runs", "visual_runs"):
+        for name, spec in (params.get(section) or {}).items():
+            method = spec.get("method")
+            if method not in RELEASED_LR:
+                continue
+            lr = (spec.get("train") or {}).get("lr", default)
+            if lr is None or float(lr) != RELEASED_LR[method][0]:
+                off.append(f"{name} {lr:g} (released {RELEASED_LR[method][0]:g})" if lr is not None else f"{name} ?")
+    if not off:
+        return f"one rule for every method: {HYPERPARAMETER_RULE}"
+    return (f"**not one rule**: {_listed(off)} train off their method's released lr -- compare those methods "
+            f"with care (the rule: {HYPERPARAMETER_RULE})")
+
+
 def code_line(budget: pd.DataFrame) -> str:
     """The git commit(s) of the code that trained the runs (their train runs' ``git_commit`` tags):
     every train run counts, the learned seeds (``max_steps`` > 0, as in the Budget row) and the
@@ -124,7 +143,7 @@ def first_screen(params: Mapping[str, Any], long: pd.DataFrame, budget: pd.DataF
              f"(lower is better); {_nll_line(params, long)} |",
              f"| Budget | {budget_line(params, budget)} |",
              f"| Code | {code_line(budget)} |",
-             f"| Hyper-parameters | one rule for every method: {HYPERPARAMETER_RULE} |",
+             f"| Hyper-parameters | {hyperparameter_line(params)} |",
              f"| Seeds | {len(seeds)} per learned run ({', '.join(map(str, seeds))}); tables show the mean ± standard "
              "deviation over seeds |",
              f"| Intervals | {100 * float(c['confidence']):g} % two-sided t interval of each paired comparison: each run's "
