@@ -510,7 +510,8 @@ models:
     beta_over_pred_len: false
   joint_beta_cvae: &joint_beta_cvae   # pvi.models.joint_cvae (paper Eq. 2-5); paper: train.lr 3.0e-3
     <<: *cvae
-    beta: 0.1                  # paper: 0.08-0.12 works
+    beta: 0.1                  # paper: 0.08-0.12 works, in the released units (KL against ONE step's NLL)
+    beta_over_pred_len: false
     loss_classes: [ego, ped, bike]   # the ego's future is a training target (never a test input)
     attn_hidden: 64            # social / latent attention hidden units (paper appendix)
     pos_scale_m: 10.0          # relative positions are divided by this in the attention keys (m)

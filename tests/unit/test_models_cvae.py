@@ -465,6 +465,7 @@ def test_cvae_is_the_elbo_on_both_datasets_and_beta_cvae_keeps_its_beta():
     params = yaml.safe_load((Path(__file__).resolve().parents[2] / "params.yaml").read_text())
     cvae = build_model("cvae", params["models"]["cvae"], False, False)
     beta = build_model("beta_cvae", params["models"]["beta_cvae"], False, False)
+    joint = build_model("joint_beta_cvae", params["models"]["joint_beta_cvae"], True, True)  # merges cvae's params
     for pred_len in (30, 6):
         assert cvae.kl_weight(pred_len) * pred_len == pytest.approx(1.0)
-        assert beta.kl_weight(pred_len) == pytest.approx(0.1)
+        assert beta.kl_weight(pred_len) == pytest.approx(0.1) and joint.kl_weight(pred_len) == pytest.approx(0.1)
