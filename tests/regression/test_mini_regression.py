@@ -65,11 +65,17 @@ def test_an_improvement_beyond_the_tolerance_fails_and_says_how_to_rebaseline():
 
 @pytest.mark.slow
 def test_mini_profile_tells_cvae_from_beta_cvae(mini_run_session):
-    """beta (1.0 vs 0.1) must move the mini numbers beyond the tolerance: losing beta would fail."""
+    """The KL weights of cvae (1 / pred_len: 1/30 on Euro-PVI, 1/6 on nuScenes) and beta_cvae (0.1)
+    must reach the models: the two runs differ on every dataset (losing the weight makes them
+    identical), and beyond the tolerance on at least one (after the mini run's 4 steps the 3x
+    apart Euro-PVI weights move FDE by ~3e-4 only; the weights themselves: test_models_cvae.py)."""
     snap, tol = mini_run_session.snapshot["metrics"], load_tolerances()["metrics"]
+    gaps = {}
     for ds in ("europvi", "nuscenes"):
         a, b = (snap[f"{ds}/{run}.json:test/fde_3s_n20"] for run in ("cvae", "beta_cvae"))
-        assert abs(a - b) > max(tol["abs"], tol["rel"] * abs(a)), (ds, a, b)
+        assert a != b, (ds, a, b)
+        gaps[ds] = abs(a - b) / max(tol["abs"], tol["rel"] * abs(a))
+    assert max(gaps.values()) > 1, gaps
 
 
 def test_nan_and_report_values_fail():
