@@ -533,6 +533,7 @@ stages:
     deps:
       - pipeline/report.py
       - src/pvi/report
+      - profiles/paper.yaml           # the release schedules the Budget table compares with
       - src/pvi/train/tracking.py
       - src/pvi/train/evaluation.py   # load_model (qualitative figure), the per-target parquet reader
       - src/pvi/models                # sampling the qualitative examples

@@ -24,6 +24,7 @@ from pathlib import Path
 import pandas as pd
 
 from pvi.params import load_params
+from pvi.profiles import PROFILE_DIR, load_profile
 from pvi.report import figures as fig
 from pvi.report.claims import check_claims, claims_config, claims_record, flagged, nll_rows, sanity
 from pvi.report.document import write_report
@@ -117,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
         record = args.tables / "claims.json"
         record.write_text(json.dumps(claims_record(claims, checks, nll), indent=1, sort_keys=True) + "\n")
         written.append(record)
-        write_report(args.report, params, stats, claims, long, other, cfg.metric, written, budget, checks, nll)
+        paper_yaml = PROFILE_DIR / "paper.yaml"
+        paper = load_profile("paper") if paper_yaml.exists() else None  # the release schedules (Budget table)
+        write_report(args.report, params, stats, claims, long, other, cfg.metric, written, budget, checks, nll, paper)
         for path in [*written, args.report]:
             log.info("wrote %s", path)
         for c in claims:

@@ -613,3 +613,17 @@ def test_budget_counts_each_training_once():
     assert "**2 of 3** distinct trainings (seeds) stopped on the plateau" in line
     assert "NOT plateaued (budget ran out): nuscenes>nuscenes/tpp_pppv seed 0 (600 steps)" in line
     assert "europvi_2hz/tpp_pppv" not in line
+
+
+def test_budget_table_shows_the_share_of_the_release_schedule():
+    from pvi.report.document import budget_section, release_steps
+
+    params = {"runs": {"tpp_pp": {}, "jbcvae_pp": {}}, "scene_runs": {"sophie_pp": {}}}
+    paper = {"train.max_steps": 62000, "runs.tpp_pp.train.max_steps": 6200, "scene_runs.sophie_pp.train.max_steps": 20000}
+    rel = release_steps(params, paper)
+    assert rel == {"tpp_pp": 6200.0, "jbcvae_pp": 62000.0, "sophie_pp": 20000.0}
+    budget = pd.DataFrame([{"group": "in_domain:europvi>europvi/tpp_pp", "run": "tpp_pp", "seed": s, "max_steps": 600.0,
+                            "steps": st, "plateaued": False, "wall_time_s": 10.0} for s, st in ((0, 600.0), (1, 450.0), (2, 600.0))])
+    text = "\n".join(budget_section(budget, rel))
+    assert "| in_domain:europvi>europvi/tpp_pp | 0/1/2 | 600/450/600 | NO/NO/NO | 10/10/10 | 600 / 6200 = 9.7 % |" in text
+    assert release_steps(params, None) == {}

@@ -232,18 +232,37 @@ def nll_section(rows: Sequence[NllRow]) -> list[str]:
     return lines + [""]
 
 
-def budget_section(budget: pd.DataFrame) -> list[str]:
+def release_steps(params: Mapping[str, Any], paper: Mapping[str, Any] | None) -> dict[str, float]:
+    """Each run's release schedule in optimiser steps of the same batch: the ``paper`` profile's
+    ``max_steps`` for the run (its own override, else the profile's ``train.max_steps``); empty
+    without the profile."""
+    if not paper:
+        return {}
+    out = {}
+    for section in ("runs", "scene_runs", "visual_runs"):
+        for name in params.get(section) or {}:
+            steps = paper.get(f"{section}.{name}.train.max_steps", paper.get("train.max_steps"))
+            if steps:
+                out[name] = float(steps)
+    return out
+
+
+def budget_section(budget: pd.DataFrame, release: Mapping[str, float] | None = None) -> list[str]:
+    release = release or {}
     lines = ["## Training budget per run", "",
-             "From each seed's MLflow train run (metrics `steps`, `plateaued`, `wall_time_s`).", "",
-             "| Evaluation | seeds | steps | plateaued | train wall time (s) |", "|---|---|---|---|---|"]
+             "From each seed's MLflow train run (metrics `steps`, `plateaued`, `wall_time_s`); \"of the release\": "
+             "the median steps as a share of the run's release schedule (profiles/paper.yaml, the same batch size).", "",
+             "| Evaluation | seeds | steps | plateaued | train wall time (s) | of the release |", "|---|---|---|---|---|---|"]
     trained = budget[learned(budget)]
     for group, g in trained.groupby("group", sort=False):
         steps = "/".join(f"{s:.0f}" for s in g["steps"])
         plat = "/".join("yes" if p is True else "NO" if p is False else "?" for p in g["plateaued"])
         wall = "/".join(f"{w:.0f}" for w in g["wall_time_s"])
-        lines.append(f"| {group} | {'/'.join(map(str, g['seed']))} | {steps} | {plat} | {wall} |")
+        rel = release.get(str(g["run"].iloc[0]))
+        share = f"{g['steps'].median():.0f} / {rel:.0f} = {100 * g['steps'].median() / rel:.1f} %" if rel else "n/a"
+        lines.append(f"| {group} | {'/'.join(map(str, g['seed']))} | {steps} | {plat} | {wall} | {share} |")
     if trained.empty:
-        lines.append("| (no trained run) | | | | |")
+        lines.append("| (no trained run) | | | | | |")
     return lines + [""]
 
 
@@ -318,7 +337,8 @@ def outputs_section(written: Sequence[Path], root: Path) -> list[str]:
 
 def write_report(path: Path, params: Mapping[str, Any], stats: Mapping[str, Any] | None, claims: Sequence[Claim],
                  long: pd.DataFrame, other: pd.DataFrame, metric: str, written: Sequence[Path],
-                 budget: pd.DataFrame, sanity: Sequence[Sanity], nll: Sequence[NllRow] = ()) -> Path:
+                 budget: pd.DataFrame, sanity: Sequence[Sanity], nll: Sequence[NllRow] = (),
+                 paper_profile: Mapping[str, Any] | None = None) -> Path:
     """REPORT.md; ``long``: the seed-aggregated table, ``other``: per-seed runs of the other protocol,
     ``budget``: ``pvi.report.results.collect_budget``."""
     runs = long.drop_duplicates("group")
@@ -330,7 +350,7 @@ def write_report(path: Path, params: Mapping[str, Any], stats: Mapping[str, Any]
             f"{int((runs['experiment'] != IN_DOMAIN).sum())} transfer / joint evaluations. Do not edit by hand; "
             "docs/results.md explains how to read it.", ""]
     body = (head + first_screen(params, long, budget, claims, sanity, metric) + sanity_section(sanity, metric)
-            + nll_section(nll) + budget_section(budget) + data_section(params, stats) + protocol_section(params)
+            + nll_section(nll) + budget_section(budget, release_steps(params, paper_profile)) + data_section(params, stats) + protocol_section(params)
             + claims_section(claims, metric) + protocol_gap_section(long, other, metric, params["protocol"])
             + outputs_section(written, path.parent.parent))
     path.parent.mkdir(parents=True, exist_ok=True)
