@@ -326,16 +326,45 @@ def test_render_checks_free_space_before_writing(sensors, monkeypatch, caplog):
     assert tree(out) == before
 
 
-SLOW_RENDER = """
+SLOW_WORKER = """
 import runpy, sys, time
-import pvi.sensors.render as r
-def slow(args):
+import {module} as m
+def slow(*args):
     time.sleep(60)
-slow.__module__, slow.__qualname__ = r.__name__, "_render_sequence"
-r._render_sequence = slow
+slow.__module__, slow.__qualname__ = m.__name__, "{func}"
+m.{func} = slow
 sys.argv = sys.argv[1:]
 runpy.run_path(sys.argv[0], run_name="__main__")
 """
+
+
+def _kill_stage_and_check_its_workers(stage_name: str, module: str, func: str, stage_args: list, settle_s: float) -> None:
+    """Run pipeline/<stage_name>.py with its per-task worker function ``module.func`` replaced by a
+    60 s sleep, wait for its 2 worker processes, SIGKILL the stage process (as SIGBUS or the OOM
+    killer would) and assert that the workers die with it."""
+    script = SLOW_WORKER.format(module=module, func=func)
+    p = subprocess.Popen([sys.executable, "-c", script, str(REPO / "pipeline" / f"{stage_name}.py"),
+                          *map(str, stage_args)], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            workers = _children(p.pid)
+        assert len(workers) == 2, f"the {stage_name} workers did not start"
+        time.sleep(settle_s)  # (the initializer has run)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        deadline = time.monotonic() + 10
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers), f"{stage_name} workers outlived the stage process"
+    finally:
+        for w in workers:  # (only the processes this test started)
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+        if p.poll() is None:
+            p.kill()
 
 
 def _children(pid: int) -> list[int]:
@@ -363,28 +392,7 @@ def test_render_workers_die_with_the_stage_process(sensors):
     """Render killed (SIGBUS, OOM killer) left its two worker processes running before."""
     tmp, _, _, args, out = sensors
     before = tree(out)
-    p = subprocess.Popen([sys.executable, "-c", SLOW_RENDER, str(REPO / "pipeline" / "render.py"), *args,
-                          "--out", str(out)], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    workers: list[int] = []
-    try:
-        deadline = time.monotonic() + 60
-        while len(workers) < 2 and time.monotonic() < deadline:
-            time.sleep(0.2)
-            workers = _children(p.pid)
-        assert len(workers) == 2, "the render workers did not start"
-        time.sleep(1.0)  # (the initializer has run)
-        p.send_signal(signal.SIGKILL)
-        p.wait()
-        deadline = time.monotonic() + 10
-        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert not any(_alive(w) for w in workers), "render workers outlived the stage process"
-    finally:
-        for w in workers:  # (only the processes this test started)
-            if _alive(w):
-                os.kill(w, signal.SIGKILL)
-        if p.poll() is None:
-            p.kill()
+    _kill_stage_and_check_its_workers("render", "pvi.sensors.render", "_render_sequence", [*args, "--out", out], 1.0)
     assert tree(out) == before  # the earlier output whole; the killed run's temporary folder beside it ...
     r = stage("render", *args, "--out", out)
     assert r.returncode == 0, r.stderr
@@ -574,43 +582,10 @@ def test_smoothing_window_wider_than_every_track_is_bounded():
 
 
 # ---- simulate ------------------------------------------------------------------------------------
-SLOW_SIMULATE = """
-import runpy, sys, time
-import pvi.sim.generate as g
-def slow(job):
-    time.sleep(60)
-slow.__module__, slow.__qualname__ = g.__name__, "_write_job"
-g._write_job = slow
-sys.argv = sys.argv[1:]
-runpy.run_path(sys.argv[0], run_name="__main__")
-"""
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_simulate_workers_die_with_the_stage_process(tmp_path):
-    p = subprocess.Popen([sys.executable, "-c", SLOW_SIMULATE, str(REPO / "pipeline" / "simulate.py"),
-                          "--dataset", "europvi", "--out", str(tmp_path / "raw"), "--workers", "2"],
-                         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    workers: list[int] = []
-    try:
-        deadline = time.monotonic() + 60
-        while len(workers) < 2 and time.monotonic() < deadline:
-            time.sleep(0.2)
-            workers = _children(p.pid)
-        assert len(workers) == 2, "the simulate workers did not start"
-        time.sleep(0.5)
-        p.send_signal(signal.SIGKILL)
-        p.wait()
-        deadline = time.monotonic() + 10
-        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert not any(_alive(w) for w in workers), "simulate workers outlived the stage process"
-    finally:
-        for w in workers:
-            if _alive(w):
-                os.kill(w, signal.SIGKILL)
-        if p.poll() is None:
-            p.kill()
+    _kill_stage_and_check_its_workers("simulate", "pvi.sim.generate", "_write_job",
+                                      ["--dataset", "europvi", "--out", tmp_path / "raw", "--workers", "2"], 0.5)
 
 
 def test_simulate_write_error_is_one_message(tmp_path, monkeypatch, capsys):
