@@ -269,7 +269,8 @@ def error_vs_distance(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig) 
             if len(bins) < 2:
                 claim.notes.append(f"{ds} {sel['method']}: fewer than 2 populated bins")
                 continue
-            arms = {label: Arm(ds, gid, errors, cluster_codes(targets), mask) for label, mask in bins}
+            clusters = cluster_codes(targets)
+            arms = {label: Arm(ds, gid, errors, clusters, mask) for label, mask in bins}
             names = [label for label, _ in bins]
             full = {k: float(a.errors[:, a.mask].mean()) for k, a in arms.items()}
             shown = ", ".join(f"{k.removeprefix('ca_')}: {_f(full[k])} (n={int(arms[k].mask.sum())})" for k in names)
@@ -391,6 +392,7 @@ class NllRow:
     """One evaluation's KDE NLL at one horizon: its mean over seeds with the report's interval."""
 
     group: str
+    dataset: str  # evaluated on
     metric: str  # e.g. nll_3s
     value: float  # mean over seeds and the NLL targets
     interval: Interval | None
@@ -407,7 +409,7 @@ def nll_rows(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig, metric: s
         try:
             errors, targets = store.matrix(r.group, metric)
         except (ValueError, FileNotFoundError) as exc:
-            out.append(NllRow(r.group, metric, math.nan, None, 0, f"no per-target {metric} ({exc})"))
+            out.append(NllRow(r.group, r.dataset, metric, math.nan, None, 0, f"no per-target {metric} ({exc})"))
             continue
         finite = np.isfinite(errors)
         keep = finite.all(axis=0)
@@ -415,9 +417,9 @@ def nll_rows(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig, metric: s
         if (finite.any(axis=0) & ~keep).any():
             note = f"{int((finite.any(axis=0) & ~keep).sum())} targets have {metric} in some seeds only (left out)"
         if not keep.any():
-            out.append(NllRow(r.group, metric, math.nan, None, 0, note or f"no finite per-target {metric}"))
+            out.append(NllRow(r.group, r.dataset, metric, math.nan, None, 0, note or f"no finite per-target {metric}"))
             continue
         arm = Arm(r.dataset, r.group, errors[:, keep], cluster_codes(targets[keep]), seed_free=look.seed_free(r.group))
         iv = interval({"a": arm}, lambda v: v["a"], cfg.intervals, f"nll/{r.group}/{metric}")
-        out.append(NllRow(r.group, metric, iv.estimate, iv, int(keep.sum()), note))
+        out.append(NllRow(r.group, r.dataset, metric, iv.estimate, iv, int(keep.sum()), note))
     return out

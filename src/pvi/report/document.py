@@ -203,7 +203,7 @@ def nll_section(rows: Sequence[NllRow]) -> list[str]:
     metric = rows[0].metric
     lines = ["## KDE NLL with intervals", "",
              f"`test/{metric}` (nats, lower is better) from the per-target NLL of the evaluate stage's parquets: mean "
-             "over seeds and the NLL targets, with its 95 % interval (seeds and test sequences, as for the claims).", "",
+             "over seeds and the NLL targets, with its interval (seeds and test sequences, as for the claims).", "",
              "| Evaluation | NLL [interval] | NLL targets | |", "|---|---|---|---|"]
     have = [r for r in rows if r.interval is not None]
     for r in have:
@@ -216,9 +216,8 @@ def nll_section(rows: Sequence[NllRow]) -> list[str]:
                   f"e.g. a run carried without the column): {_listed([r.group for r in missing])}; their NLL is the "
                   "mean over seeds of the tables only, without an interval."]
     by_dataset: dict[str, dict[str, int]] = {}
-    for r in rows:
-        if r.interval is not None:
-            by_dataset.setdefault(r.group.split(":", 1)[1].split(">", 1)[0], {})[r.group] = r.n_targets
+    for r in have:
+        by_dataset.setdefault(r.dataset, {})[r.group] = r.n_targets
     lines.append("")
     for ds, counts in sorted(by_dataset.items()):
         if len(set(counts.values())) == 1:

@@ -142,7 +142,8 @@ def interval(arms: Mapping[str, Arm], statistic: Callable[[Mapping[str, np.ndarr
     estimate = float(np.asarray(statistic({n: m[i:i + 1] for i, n in enumerate(names)}))[0])
     g = _gradient(statistic, names, m)
     n_targets = {p: int(a.errors.shape[1]) for p, a in pops.items()}
-    n_clusters = {p: int(len(np.unique(a.clusters))) for p, a in pops.items()}
+    codes = {p: np.unique(a.clusters, return_inverse=True)[1] for p, a in pops.items()}  # (T,) 0..C-1
+    n_clusters = {p: int(c.max()) + 1 if len(c) else 0 for p, c in codes.items()}
     terms: list[tuple[float, float]] = []  # (variance term, degrees of freedom)
     seed_v, unknown = 0.0, []
     for e, s in evals.items():
@@ -158,7 +159,7 @@ def interval(arms: Mapping[str, Arm], statistic: Callable[[Mapping[str, np.ndarr
         terms.append((v, s - 1))
         seed_v += v
     for p, first in pops.items():
-        codes, c = np.unique(first.clusters, return_inverse=True)[1], n_clusters[p]
+        c = n_clusters[p]
         h = np.zeros(first.errors.shape[1])
         for i, n in enumerate(names):
             arm = arms[n]
@@ -167,7 +168,7 @@ def interval(arms: Mapping[str, Arm], statistic: Callable[[Mapping[str, np.ndarr
             xbar = arm.errors.mean(axis=0)
             mask = np.ones(len(xbar), bool) if arm.mask is None else arm.mask
             h[mask] += g[i] * (xbar[mask] - m[i]) / mask.sum()
-        u = np.bincount(codes, weights=h, minlength=c)
+        u = np.bincount(codes[p], weights=h, minlength=c)
         if c > 1:
             terms.append((c / (c - 1) * float(np.sum(u ** 2)), c - 1))
     total = sum(v for v, _ in terms)
@@ -192,7 +193,7 @@ def _seed_means(arm: Arm) -> np.ndarray:
 def _gradient(statistic: Callable[[Mapping[str, np.ndarray]], np.ndarray], names: Sequence[str],
               m: np.ndarray) -> np.ndarray:
     """(K,) df/dm at m by central differences (one call of the statistic on 2K columns); a
-    difference's gradient is exact, a ratio's to ~1e-10 relative."""
+    difference's gradient is exact, a ratio's within 1e-6 relative (tests/unit/test_intervals.py)."""
     k = len(m)
     step = 1e-6 * np.maximum(1.0, np.abs(m))
     cols = np.repeat(m[:, None], 2 * k, axis=1)  # (K, 2K)
