@@ -564,6 +564,7 @@ def test_the_plateau_rule_waits_for_the_models_warm_up(tmp_path):
     2) stops a model without warm-up at step 3; one with a 7-step warm-up trains on to step 7."""
     train_w, val_w = _windows()
     cfg = _cfg(max_steps=12, lr=0.0, plateau_patience=2, plateau_min_rel_improvement=0.01)
+    assert NoisyGain(CVConfig(), pp=False, pv=True).warmup_steps() == 0  # the Predictor default: no warm-up
     for cls, stop in ((NoisyGain, 3), (Ramped, 7)):
         seed_everything(11)
         res = fit(cls(CVConfig(), pp=False, pv=True), train_w, val_w, cfg, protocol="leak_free", select_split="val",
@@ -578,6 +579,7 @@ def test_trajectron_warm_up_is_its_kl_and_logit_clip_ramps_at_99_percent():
     c = model.cfg
     assert isinstance(c, TrajectronConfig)
     step = model.warmup_steps()
+    assert isinstance(model.n_trainable, int) and model.n_trainable > 0  # (a property, logged to MLflow)
     assert step == 860  # 400 + 100 ln 99 = 859.5 (the logit clip is done at 576)
     kl = lambda s: sigmoid_anneal(s, c.kl_weight_start, c.kl_weight, c.kl_crossover, c.kl_sigmoid_divisor)  # noqa: E731
     assert kl(step) >= 0.99 * c.kl_weight > kl(step - 1)

@@ -353,12 +353,12 @@ class Predictor(nn.Module):
         full[:, keep] = out
         return full
 
-    @property
     def warmup_steps(self) -> int:
         """Optimiser steps of this model's own warm-up (annealing ramps of its loss): the training
         loop's plateau rule is not applied before them.  0: none."""
         return 0
 
+    @property
     def n_trainable(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
 

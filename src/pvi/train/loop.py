@@ -148,11 +148,9 @@ def selection_metric(split: str, cfg: TrainConfig) -> str:
 
 
 def model_warmup_steps(model: Any) -> int:
-    """The optimiser steps of a model's own warm-up (``Predictor.warmup_steps``; 0 for a model
-    without one), looking through a DistributedDataParallel wrapper."""
-    inner = getattr(model, "module", model)
-    fn = getattr(inner, "warmup_steps", None)
-    return int(fn()) if callable(fn) else 0
+    """The optimiser steps of a model's own warm-up (``Predictor.warmup_steps``), looking through a
+    DistributedDataParallel wrapper."""
+    return int(getattr(model, "module", model).warmup_steps())
 
 
 def plateau_reached(values: list[float], patience: int | None, min_rel: float) -> bool:
