@@ -193,17 +193,9 @@ def repro(work: Path, env: dict[str, str]) -> str:
 
 
 def numbers(obj: Any, prefix: str = "") -> dict[str, float]:
-    """Flat ``{dotted key: number}`` of a nested JSON object (strings and booleans left out)."""
-    out: dict[str, float] = {}
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            out.update(numbers(v, f"{prefix}{k}."))
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            out.update(numbers(v, f"{prefix}{i}."))
-    elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
-        out[prefix.rstrip(".")] = obj
-    return out
+    """Flat ``{dotted key: number}`` of a nested JSON object (``values`` without the strings,
+    booleans and nulls)."""
+    return {k: v for k, v in values(obj, prefix).items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
 
 
 def values(obj: Any, prefix: str = "") -> dict[str, Any]:

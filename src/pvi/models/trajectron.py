@@ -155,9 +155,8 @@ def ramp_done_step(start: float, finish: float, centre: float, divisor: float) -
     ``start`` to ``finish`` relative to ``finish`` (|w - finish| <= (1 - RAMP_DONE) |finish|)."""
     if finish == start:
         return 0
-    frac = (RAMP_DONE * finish - start) / (finish - start)  # sigmoid(x) needed (increasing ramp)
-    if finish < start:
-        frac = ((2 - RAMP_DONE) * finish - start) / (finish - start)
+    target = RAMP_DONE * finish if finish > start else (2 - RAMP_DONE) * finish  # 99 % of the way
+    frac = (target - start) / (finish - start)  # the sigmoid's value needed
     if frac <= 0:
         return 0
     x = math.log(frac / (1 - frac))
