@@ -515,6 +515,8 @@ models:
     loss_classes: [ego, ped, bike]   # the ego's future is a training target (never a test input)
     attn_hidden: 64            # social / latent attention hidden units (paper appendix)
     pos_scale_m: 10.0          # relative positions are divided by this in the attention keys (m)
+    prior_chain: release       # training-time prior of the KL: release = its own chain of draws (released
+                               #   JointPrior; no future reaches it) | teacher_forced = at the posterior's latents
   trajectron_pp: &trajectron_pp   # pvi.models.trajectron (released config/config.json, pedestrians); train.lr 3.0e-3 (nuScenes int_ee)
     history_dim: 32            # enc_rnn_dim_history: LSTM over [position, velocity, acceleration]
     edge_dim: 32               # enc_rnn_dim_edge: one LSTM per edge type (PED-PED if pp, PED-EGO if pv)
@@ -606,6 +608,17 @@ runs:
   beta_cvae:   {method: beta_cvae, pp: false, pv: false, visual: none, model: *beta_cvae, train: {lr: 3.0e-3}}
   jbcvae_pp:   {method: joint_beta_cvae, pp: true, pv: false, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
   jbcvae_pppv: {method: joint_beta_cvae, pp: true, pv: true, visual: none, model: *joint_beta_cvae, train: {lr: 3.0e-3}}
+  # ablation (issue 27; not in the paper): P-P+P-V with the ego only as a partner -- in the attentions and in
+  # slot 0 of the latent chains, its posterior and KL as every agent's -- but its future no NLL target; with
+  # jbcvae_pp / jbcvae_pppv it splits the P-V gain into "the ego as a partner" and "the ego's future as a loss
+  # target".  Not selected by any paper row, claim or figure (pvi/report/paper_numbers.json "ablations").
+  jbcvae_pppv_egoctx:
+    method: joint_beta_cvae
+    pp: true
+    pv: true
+    visual: none
+    model: {<<: *joint_beta_cvae, loss_classes: [ped, bike]}
+    train: {lr: 3.0e-3}
 
 # SoPhie (social + physical attention over the render stage's scene raster, render.scene): the
 # train_scene / evaluate_scene stages, on every dataset, with data/features/<dataset>.  Same fields as runs.
@@ -638,7 +651,11 @@ train:
                                #   (1.1-2.5x faster steps on this CPU, the float32 plateau to 0-1.3 %); fp32: float32 throughout
                                #   (docs/performance.md "Precision"); a model is evaluated at the precision it was trained with
   batch_size: 64               # windows per step
-  lr: 1.0e-3                   # Adam
+  lr: 1.0e-3                   # Adam (each run's train.lr: one rule, runs below)
+  lr_schedule: cosine          # cosine: one schedule for every method, tied to max_steps (pvi.train.loop.lr_factor):
+  lr_warmup_steps: 50          #   a linear warm-up over these steps, then a cosine decay to
+  lr_final_fraction: 0.01      #   this fraction of lr at the last step; release: each method's own
+                               #   (the cVAE family's / Trajectron++'s 0.9999 per step: 0.94 of lr after 600 steps)
   grad_clip_norm: null         # max gradient L2 norm; null = no clipping
   val_n_samples: 20            # model selection: Best-of-N FDE at the last of val_horizons_s
   val_horizons_s: [1.0, 2.0, 3.0]   # selection metrics logged per validation (val/ade_1s_n20, ...)

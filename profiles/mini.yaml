@@ -22,6 +22,7 @@ train.seeds: [0, 1]            # two seeds: the across-seeds path (mean, spread,
 train.parallel_seeds: 1        # one after the other in the stage's process (the test harness's fork server; the
 train.threads: null            #   parallel-seeds path is tested in tests/unit/test_train.py), torch's default threads
 train.val_max_windows: 16
+train.lr_warmup_steps: 1       # the cosine schedule over the 4 steps (a 50-step warm-up would keep the lr at 2-8 %)
 train.val_n_samples: 5
 evaluate.nll_n_samples: 50     # the KDE NLL pass on a subset of the test windows
 evaluate.nll_max_windows: 8

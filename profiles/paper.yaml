@@ -14,6 +14,7 @@ train.seeds: [0, 1, 2, 3, 4]
 train.parallel_seeds: 1                # one GPU: the seeds one after the other, each with the whole device ...
 train.threads: null                    # ... and torch's default CPU threads
 train.val_max_windows: null            # model selection on the whole validation split
+train.lr_schedule: release             # each release's own lr schedule (the cVAE family's and Trajectron++'s 0.9999 per step)
 runs.sgan_pp.train.max_steps: 20000    # Social-GAN release (scripts/run_traj.sh): --num_iterations 20000
 runs.sgan_pppv.train.max_steps: 20000
 scene_runs.sophie_pp.train.max_steps: 20000  # SoPhie: no released code; Social-GAN's budget

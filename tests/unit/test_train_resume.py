@@ -168,7 +168,7 @@ def test_plateau_rule_hand_computed():
 
 def test_patience_stops_on_the_plateau_at_the_same_step_after_a_resume(stage):
     root, params, run = stage
-    params["train"].update(max_steps=16, plateau_patience=1, plateau_min_rel_improvement=0.5)
+    params["train"].update(max_steps=16, plateau_patience=1, plateau_min_rel_improvement=0.5, lr_warmup_steps=0)  # no lr warm-up to wait for
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     assert run("whole") == 0
     assert run("killed", "--stop-after-steps=1") == 0

@@ -218,18 +218,21 @@ class CVAE(Predictor):
         """Adam(``train.lr``; the paper uses 3e-3) over all parameters; ``training_step`` decays its
         lr per step and applies ``train.grad_clip_norm``."""
         self._grad_clip_norm = train_cfg.grad_clip_norm
+        self._lr_decay = self.cfg.lr_decay_per_step if train_cfg.lr_schedule == "release" else 1.0
         opt = torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=train_cfg.lr)
         for group in opt.param_groups:
             group["base_lr"] = train_cfg.lr
         return {"adam": opt}
 
     def training_step(self, batch: Batch, optimizers: dict[str, torch.optim.Optimizer], step: int) -> dict[str, Tensor]:
-        """One Adam step on the ELBO with lr = train.lr * lr_decay_per_step ** step (``step``: the
-        loop's global batch index, so a resumed run continues the same schedule)."""
+        """One Adam step on the ELBO with lr = base_lr * lr_decay_per_step ** step under
+        ``train.lr_schedule: release`` (base_lr = train.lr; ``step``: the loop's global batch index,
+        so a resumed run continues the same schedule); under ``cosine`` the loop sets base_lr per
+        step and the decay is off."""
         opt = optimizers["adam"]
         lr = 0.0
         for group in opt.param_groups:
-            group["lr"] = lr = group["base_lr"] * self.cfg.lr_decay_per_step**step
+            group["lr"] = lr = group["base_lr"] * getattr(self, "_lr_decay", self.cfg.lr_decay_per_step)**step
         terms = self.loss(batch)
         opt.zero_grad(set_to_none=True)
         terms["loss"].backward()

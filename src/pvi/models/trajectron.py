@@ -460,6 +460,7 @@ class Trajectron(Predictor):
                 f"train.grad_clip_norm = {train_cfg.grad_clip_norm}: {type(self).__name__} clips its gradients by value "
                 f"with its own grad_clip_value ({self.cfg.grad_clip_value}); set train.grad_clip_norm to null for this run"
             )
+        self._lr_decay = self.cfg.lr_decay_per_step if train_cfg.lr_schedule == "release" else 1.0
         opt = torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=train_cfg.lr)
         for group in opt.param_groups:
             group["base_lr"] = train_cfg.lr
@@ -467,13 +468,14 @@ class Trajectron(Predictor):
 
     def training_step(self, batch: Batch, optimizers: dict[str, torch.optim.Optimizer], step: int) -> dict[str, Tensor]:
         """One Adam step (``step``: the loop's global batch index, the same after a resume):
-        lr = max(train.lr * lr_decay_per_step ** step, min_lr), the annealed KL weight and logit
+        lr = max(base_lr * lr_decay_per_step ** step, min_lr) (``train.lr_schedule: release``, base_lr
+        = train.lr; ``cosine``: the loop sets base_lr per step, the decay is off), the annealed KL weight and logit
         clip of step + 1, gradients clipped by value at ``grad_clip_value``."""
         c = self.cfg
         opt = optimizers["adam"]
         lr = 0.0
         for group in opt.param_groups:
-            group["lr"] = lr = max(group["base_lr"] * c.lr_decay_per_step**step, c.min_lr)
+            group["lr"] = lr = max(group["base_lr"] * getattr(self, "_lr_decay", c.lr_decay_per_step)**step, c.min_lr)
         self.schedule_step = step
         terms = self.loss(self.augment(batch))
         opt.zero_grad(set_to_none=True)

@@ -21,7 +21,8 @@
   metric over validations 1..k, training stops at validation k once k > P, the step is at least
   ``min_steps`` and at least the model's own warm-up (``warmup_steps()``: the step where its
   annealing ramps are done, Trajectron++'s KL weight and logit clip at 99 % of their final values;
-  before it the loss itself is still changing, so a flat validation curve is no plateau) and
+  before it the loss itself is still changing, so a flat validation curve is no plateau) and the
+  lr warm-up of ``train.lr_schedule: cosine`` (``lr_factor``), and
   b_{k-P} - b_k <= r * |b_{k-P}|: the last P validations improved the best by at
   most r (relative), e.g. "less than 1 % better over the last 5 validations".  ``plateaued`` records
   whether the rule held when training ended (False: the step budget ran out first).  P None: never.
@@ -105,6 +106,9 @@ class TrainConfig:
     parallel_seeds: int = 1  # seeds trained at the same time, one process each (pvi.train.runs)
     threads: int | None = None  # torch threads per training process; None: torch's default (serial) or cores / parallel
     precision: str = "fp32"  # fp32 | bf16: the forward passes under bfloat16 autocast (pvi.models.base "Precision")
+    lr_schedule: str = "release"  # release: each method's own (constant or its exponential decay); cosine: lr_factor
+    lr_warmup_steps: int = 0  # cosine: linear warm-up over these first steps
+    lr_final_fraction: float = 1.0  # cosine: the lr at the last step (max_steps - 1) as a fraction of train.lr
 
 
 def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
@@ -119,9 +123,53 @@ def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None
         if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
             raise ValueError(f"train.{name}: must be >= 1 or null, got {getattr(cfg, name)}")
     check_precision(cfg.precision)
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"train.lr_schedule: expected one of {', '.join(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
+    if cfg.lr_warmup_steps < 0:
+        raise ValueError(f"train.lr_warmup_steps: must be >= 0, got {cfg.lr_warmup_steps}")
+    if not 0.0 < cfg.lr_final_fraction <= 1.0:
+        raise ValueError(f"train.lr_final_fraction: must be in (0, 1], got {cfg.lr_final_fraction}")
     if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"train.seeds: expected a non-empty list of distinct integers, got {cfg.seeds}")
     return cfg
+
+
+LR_SCHEDULES = ("release", "cosine")
+
+
+def lr_factor(cfg: TrainConfig, step: int) -> float:
+    """The loop's lr multiplier at optimiser step ``step`` (0-based; ``train.lr_schedule``).
+
+    ``release``: 1 (each method keeps its release's schedule: constant, or the cVAE family's and
+    Trajectron++'s exponential decay per step).  ``cosine``, tied to the budget (W =
+    ``lr_warmup_steps``, S = ``max_steps``, f = ``lr_final_fraction``): (s + 1) / W for s < W, then
+    f + (1 - f) (1 + cos(pi (s - W) / (S - 1 - W))) / 2, so 1 right after the warm-up and f at the last
+    step; every optimiser of every method follows it, and the methods' own decays
+    (``lr_decay_per_step`` of the cVAE family and Trajectron++) are off (their ``configure_optimizers``)."""
+    if cfg.lr_schedule == "release":
+        return 1.0
+    w, last = cfg.lr_warmup_steps, cfg.max_steps - 1
+    if step < w:
+        return (step + 1) / w
+    if last <= w:
+        return 1.0
+    t = min(1.0, (step - w) / (last - w))
+    return cfg.lr_final_fraction + (1.0 - cfg.lr_final_fraction) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def _optimizer_list(opt: "Optimizers | None") -> list[torch.optim.Optimizer]:
+    return [] if opt is None else list(opt.values()) if isinstance(opt, dict) else [opt]
+
+
+def apply_lr_schedule(opt: "Optimizers | None", cfg: TrainConfig, step: int) -> None:
+    """Sets every parameter group's lr (and ``base_lr``, which the methods' own step hooks read) to
+    its initial lr times ``lr_factor(cfg, step)``; nothing under ``release``."""
+    if cfg.lr_schedule == "release":
+        return
+    f = lr_factor(cfg, step)
+    for o in _optimizer_list(opt):
+        for group in o.param_groups:
+            group["lr"] = group["base_lr"] = group["initial_lr"] * f
 
 
 def resolve_device(name: str, owner: str) -> torch.device:
@@ -219,9 +267,14 @@ def make_optimizers(model: Predictor, cfg: TrainConfig) -> Optimizers | None:
     """The model's own optimisers when it has the training hook (module docstring), else Adam over
     the trainable parameters (None when there are none)."""
     if hasattr(model, "training_step"):
-        return model.configure_optimizers(cfg)
-    params = [p for p in model.parameters() if p.requires_grad]
-    return torch.optim.Adam(params, lr=cfg.lr) if params else None
+        opt = model.configure_optimizers(cfg)
+    else:
+        params = [p for p in model.parameters() if p.requires_grad]
+        opt = torch.optim.Adam(params, lr=cfg.lr) if params else None
+    for o in _optimizer_list(opt):  # the schedule's reference (restored with the optimiser state on resume)
+        for group in o.param_groups:
+            group["initial_lr"] = group["lr"]
+    return opt
 
 
 def _optimizer_state(opt: Optimizers | None) -> Any:
@@ -290,6 +343,7 @@ def train_steps(model: Predictor, opt: Optimizers | None, w: Windows, cfg: Train
             ids = np.array_split(ids, ddp.world.world_size)[ddp.world.rank]
         batch = Batch.from_windows(w, protocol, ids, visual=visual).to(device)
         weight = 1.0  # this rank's share of the global batch
+        apply_lr_schedule(opt, cfg, step)
         if ddp is not None:
             weight = shard_weight(int(batch.is_target.sum()), device)
             if ddp.grad_sync is not None:
@@ -411,7 +465,7 @@ def fit(
         history.append({"step": step, **metrics})
         log_fn(metrics, step)
 
-    warm_until = max(cfg.min_steps, model_warmup_steps(model))
+    warm_until = max(cfg.min_steps, model_warmup_steps(model), cfg.lr_warmup_steps if cfg.lr_schedule != "release" else 0)
 
     def plateaued() -> bool:
         values = [h.get(metric, math.nan) for h in history]
