@@ -26,11 +26,25 @@ order, i.e. by instance id as strings; the paper notes the factorisation is agno
 Loss (Eq. 5 with the released ``main.py`` reduction; beta = 0.1)::
 
     loss = mean_{(i,t) in S} -log N(d_it; mu_it, Sigma_it)
-           + beta * mean_{i in A} KL(q(z_i | z_<i, X, Y) || p(z_i | z_<i, X))
+           + beta * mean_{i in A} KL(q(z_i | z^q_<i, X, Y) || p(z_i | z^p_<i, X)),
+    z^q ~ q (the posterior chain's own draws), z^p ~ p (``prior_chain: release``) or z^p = z^q (``teacher_forced``)
 
 S: the (agent, step) pairs of ``loss_classes`` agents (ego, ped, bike: the ego's future is a
 training target, never an input of ``sample``) whose step displacement d_it has both endpoints
-observed; A: every agent of the windows; z_<i from the posterior (teacher forcing for the prior).
+observed; A: every agent of the windows; the decoder reads z^q.  ``prior_chain`` (default
+``release``, because the method is the released Joint-beta-cVAE: its ``JointBetaCVAE.forward``
+calls ``self.prior(x_enc, ...)``, whose ``joint_sample_batched`` draws each z_j from the prior
+itself, independently of the posterior's draws):
+
+* ``release``: the training-time prior runs its own chain, each z^p_j drawn (reparameterised) from
+  p(z_j | z^p_<j, X), exactly as ``sample`` does, so no future reaches a prior mean.  The KL term
+  compares two conditionals given DIFFERENT histories z_<i: a one-sample surrogate, not the ELBO's
+  KL(q(Z | X, Y) || p(Z | X)) (which for i > 1 needs the prior at the posterior's z_<i).
+* ``teacher_forced``: the prior is evaluated at the posterior's z^q_<i (``prior_given``), the
+  chain-rule KL of the ELBO.  Since s^q_i attends over every agent's future, z^q_<i carries y_i
+  (and every other future), so the prior of agent i learns to read its own future through the
+  earlier latents during training while ``sample`` feeds it prior draws that carry none.
+
 ``sample``: z from the prior chain, each step's displacement drawn from its Gaussian and integrated
 (``cvae.CVAE``; ``sample_noise: false`` = the means).
 
@@ -82,6 +96,7 @@ from pvi.models.layers import (
 )
 
 REL_DIM = 2  # relative position (x, y) in the attention keys
+PRIOR_CHAINS = ("release", "teacher_forced")  # JointCVAEConfig.prior_chain
 RGB = 3  # camera crop channels
 
 
@@ -91,6 +106,7 @@ class JointCVAEConfig(CVAEConfig):
     attn_hidden: int = 64  # hidden units of the social and latent attentions (paper appendix)
     pos_scale_m: float = 10.0  # relative positions are divided by this before the attention keys
     loss_classes: list[str] = field(default_factory=lambda: ["ego", "ped", "bike"])  # the ego's future is trained too
+    prior_chain: str = "release"  # training-time prior: release (its own draws z^p_<i) | teacher_forced (the posterior's z^q_<i)
     # visual conditioning (only read when the run's visual is not none)
     visual_dim: int = 32  # embedding per modality (camera, lidar)
     camera_px: int = 32  # camera crops are resized to this input size
@@ -124,6 +140,8 @@ class JointCVAE(CVAE):
     def _build_latents(self) -> None:
         cfg: JointCVAEConfig = self.cfg
         h, lat = cfg.hidden, cfg.latent_dim
+        if cfg.prior_chain not in PRIOR_CHAINS:
+            raise ValueError(f"models.joint_beta_cvae.prior_chain: {cfg.prior_chain!r} unknown (known: {', '.join(PRIOR_CHAINS)})")
         self.modalities = MODALITIES[self.visual]
         self.visual_dim = cfg.visual_dim * len(self.modalities)  # width of visual_features
         if "lidar" in self.modalities and (cfg.bev_channels is None or cfg.bev_channels < 1):
@@ -224,15 +242,29 @@ class JointCVAE(CVAE):
     def latents_train(self, batch: Batch, x_enc: Tensor) -> tuple[Tensor, Tensor]:
         sc = self.scene(batch, x_enc)
         z, mu_q, logvar_q = self.posterior_chain(batch, sc)  # (W, N, L)
-        mu_p, logvar_p = self.prior_given(sc, z)  # (W, N, L) each, on the posterior's z_<i
+        mu_p, logvar_p = self.training_prior(sc, z)  # (W, N, L) each
         kl = kl_diag_gaussian(mu_q, logvar_q, mu_p, logvar_p)  # (W, N)
         return sc.pad.unpad(z), sc.pad.unpad(kl)
+
+    def training_prior(self, sc: Scene, z_q: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """Mean and log-variance (W, N, L) of the prior the KL compares the posterior with, per
+        ``prior_chain``: ``release`` runs the prior chain on its own (reparameterised) draws, as
+        ``sample`` does, and ignores the posterior's latents ``z_q``; ``teacher_forced`` evaluates
+        every p(z_i | z_<i, X) at z_q (``prior_given``)."""
+        if self.cfg.prior_chain == "teacher_forced":
+            return self.prior_given(sc, z_q)
+        _, mu, logvar = self.chain(self.prior, self.prior_own(sc), sc.w_prior, sc.x, generator)
+        return mu, logvar
+
+    def prior_own(self, sc: Scene) -> Tensor:
+        """(W, N, H + H [+ V]) the prior chain's [x_i, s_i (+ visual)]: what it knows of agent i upfront."""
+        return torch.cat([sc.x, sc.own], dim=-1)
 
     def prior_given(self, sc: Scene, z: Tensor) -> tuple[Tensor, Tensor]:
         """Mean and log-variance (W, N, L) of every p(z_i | z_<i, X) for given latents ``z``
         (W, N, L) at once (teacher forcing: the same inputs as ``chain`` builds slot by slot)."""
         ctx = sc.w_prior @ torch.cat([sc.x, z], dim=-1)  # (W, N, H + L) attended [x_j, z_j], j < i
-        mu, logvar = self.prior(torch.cat([sc.x, sc.own, ctx], dim=-1)).chunk(2, dim=-1)
+        mu, logvar = self.prior(torch.cat([self.prior_own(sc), ctx], dim=-1)).chunk(2, dim=-1)
         return mu, logvar
 
     def latents_prior(self, batch: Batch, x_enc: Tensor, n: int, generator: torch.Generator | None) -> Tensor:
@@ -242,7 +274,6 @@ class JointCVAE(CVAE):
         def rep(t: Tensor) -> Tensor:  # (W, ...) -> (n * W, ...) sample-major
             return t.unsqueeze(0).expand(n, *t.shape).reshape(n * w_, *t.shape[1:])
 
-        own = torch.cat([sc.x, sc.own], dim=-1)  # (W, N, H + H + V)
-        z, _, _ = self.chain(self.prior, rep(own), rep(sc.w_prior), rep(sc.x), generator)  # (n * W, N, L)
+        z, _, _ = self.chain(self.prior, rep(self.prior_own(sc)), rep(sc.w_prior), rep(sc.x), generator)  # (n * W, N, L)
         z = z.reshape(n, w_, n_, z.shape[-1])  # (n, W, N, L)
         return z[:, sc.pad.window, sc.pad.slot]  # (n, A, L)
