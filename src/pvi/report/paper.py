@@ -7,7 +7,8 @@ the paper's LaTeX).  Each table names its ``source`` (the MLflow evaluate runs i
 ``pp``, ``pv``, ``visual``, maybe ``train_dataset``), never by run key, so the tables work for
 whatever runs exist: a row without a run shows ``n/a``.  Runs of a source that no paper row
 selects are appended below the paper's rows of the tables with ``extra_runs`` (Tables 2 and 3;
-label = run key, paper numbers ``n/a``).
+label = run key, or an ablation's label (``ablations``), paper numbers ``n/a``).  An ablation run
+shares a paper row's tags but is never selected by them (``select_run``).
 
 Written per table: ``<key>.md`` (cells ``ours (paper)``), ``<key>.tex`` (booktabs, ours only,
 the paper's column groups) and ``<key>.csv`` (ours and ``paper:<column>``).
@@ -37,6 +38,14 @@ def paper_numbers() -> dict[str, Any]:
     return json.loads(PAPER_FILE.read_text())
 
 
+def ablations() -> dict[str, str]:
+    """Run key -> table label of our ablation runs (``paper_numbers.json`` ``ablations``): runs whose
+    tags equal a paper row's (e.g. ``jbcvae_pppv_egoctx``: Joint-beta-cVAE P-P+P-V without the ego's
+    future as a loss target) although the paper has no such run.  ``select_run`` never returns
+    them for a selection by tags, so no paper row, claim or figure takes one by accident."""
+    return {k: v for k, v in paper_numbers().get("ablations", {}).items() if not k.startswith("_")}
+
+
 def table_keys() -> list[str]:
     return list(paper_numbers()["tables"])
 
@@ -53,8 +62,10 @@ def source_runs(long: pd.DataFrame, source: Mapping[str, str]) -> pd.DataFrame:
 
 def select_run(runs: pd.DataFrame, select: Mapping[str, str], what: str = "") -> str | None:
     """The ``group`` (one evaluation, all its seeds) of the first run whose tags match ``select``
-    (None: no such run)."""
+    (None: no such run); an ablation run (``ablations``) only when ``select`` names its ``run``."""
     keep = pd.Series(True, index=runs.index)
+    if "run" not in select and "run" in runs.columns:
+        keep &= ~runs["run"].isin(list(ablations()))
     for tag, value in select.items():
         keep &= runs[tag].astype(str) == str(value)
     ids = list(dict.fromkeys(runs.loc[keep, "group"]))
@@ -96,7 +107,8 @@ def paper_table(long: pd.DataFrame, key: str, flags: Mapping[str, str] | None = 
     for r in runs.itertuples(index=False) if spec.get("extra_runs") else ():  # our runs that are not a paper row
         if r.group not in used:
             sel = {"pp": r.pp, "pv": r.pv}
-            rows.append(_row(long, runs, spec, f"{r.run} (not in paper)", {"select": sel}, r.group, cols,
+            label = ablations().get(r.run, f"{r.run} (not in paper)")
+            rows.append(_row(long, runs, spec, label, {"select": sel}, r.group, cols,
                              [math.nan] * len(cols), flags))
     return pd.DataFrame(rows)
 
