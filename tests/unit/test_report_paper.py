@@ -627,3 +627,23 @@ def test_budget_table_shows_the_share_of_the_release_schedule():
     text = "\n".join(budget_section(budget, rel))
     assert "| in_domain:europvi>europvi/tpp_pp | 0/1/2 | 600/450/600 | NO/NO/NO | 10/10/10 | 600 / 6200 = 9.7 % |" in text
     assert release_steps(params, None) == {}
+
+
+def test_unconverged_and_below_baseline_runs_carry_their_training_evidence():
+    """Issue 23: a run that did not plateau is named with its last improvement, and a sanity row says
+    how its seeds trained (plateaued or not, the step of each seed's kept weights)."""
+    from pvi.report.document import budget_line, training_evidence
+
+    group = "in_domain:europvi>europvi/sgan_pp"
+    rows = [{"group": group, "experiment": "in_domain", "dataset": "europvi", "train_dataset": "europvi", "run": "sgan_pp",
+             "method": "social_gan", "seed": s, "max_steps": 600.0, "steps": steps, "selected_step": best,
+             "plateaued": plat, "wall_time_s": 1.0, "git_commit": "c", "train_run_id": f"t{s}"}
+            for s, steps, best, plat in ((0, 600.0, 550.0, False), (1, 400.0, 150.0, True), (2, 600.0, 600.0, False))]
+    budget = pd.DataFrame(rows)
+    params = {"train": {"max_steps": 600, "batch_size": 64, "val_every_steps": 50, "plateau_patience": 5,
+                        "plateau_min_rel_improvement": 0.01}}
+    line = budget_line(params, budget)
+    assert "europvi>europvi/sgan_pp seed 0 (600 steps, last improvement at 550)" in line
+    assert "seed 2 (600 steps, last improvement at 600)" in line
+    assert training_evidence(group, budget) == "plateaued 1 of 3; best validation at step 550/150/600 of 600/400/600"
+    assert training_evidence("in_domain:europvi>europvi/other", budget) == "--"

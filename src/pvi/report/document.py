@@ -75,9 +75,27 @@ def budget_line(params: Mapping[str, Any], budget: pd.DataFrame) -> str:
     line = (f"{head}. **{len(plateaued)} of {len(trained)}** distinct trainings (seeds) stopped on the plateau "
             f"(steps: median {trained['steps'].median():.0f}, max {trained['steps'].max():.0f})")
     if len(not_plateaued):
-        names = [f"{r.group.split(':', 1)[1]} seed {r.seed} ({r.steps:.0f} steps)" for r in not_plateaued.itertuples()]
+        names = [f"{r.group.split(':', 1)[1]} seed {r.seed} ({r.steps:.0f} steps{_last_improvement(r)})"
+                 for r in not_plateaued.itertuples()]
         line += f"; **NOT plateaued (budget ran out): {_listed(names)}** -- their numbers may still improve with more steps"
     return line + "."
+
+
+def _last_improvement(r: Any) -> str:
+    step = getattr(r, "selected_step", math.nan)
+    return f", last improvement at {step:.0f}" if isinstance(step, (int, float)) and math.isfinite(step) else ""
+
+
+def training_evidence(group: str, budget: pd.DataFrame) -> str:
+    """One line on how a run's seeds trained: plateaued or not, and the step of each seed's kept
+    weights (its last validation improvement) against its steps -- why a number may be what it is."""
+    g = distinct_trainings(budget[(budget["group"] == group) & learned(budget)])
+    if g.empty:
+        return "--"
+    plat = int((g["plateaued"] == True).sum())  # noqa: E712
+    best = "/".join(f"{s:.0f}" if math.isfinite(s) else "?" for s in g.get("selected_step", pd.Series([math.nan] * len(g))))
+    steps = "/".join(f"{s:.0f}" for s in g["steps"])
+    return f"plateaued {plat} of {len(g)}; best validation at step {best} of {steps}"
 
 
 def hyperparameter_line(params: Mapping[str, Any]) -> str:
@@ -162,7 +180,8 @@ def first_screen(params: Mapping[str, Any], long: pd.DataFrame, budget: pd.DataF
     flagged = [r for r in sanity if r.verdict != BEATS]
     lines += ["", f"**Sanity** (each learned run against sampled constant velocity, same test targets): "
               f"{len(sanity) - len(flagged)} of {len(sanity)} beat it with the interval"
-              + (f"; marked {SANITY_MARK} in every table: {_listed([f'{r.group} ({r.verdict})' for r in flagged])}."
+              + (f"; marked {SANITY_MARK} in every table: "
+                 f"{_listed([f'{r.group} ({r.verdict}; {training_evidence(r.group, budget)})' for r in flagged])}."
                  if flagged else ".")]
     return lines + [""]
 
@@ -184,14 +203,18 @@ def conditions(groups: Sequence[str], budget: pd.DataFrame, sanity: Sequence[San
     return ("**safe**: " if not short and not worse else "") + "; ".join(parts)
 
 
-def sanity_section(rows: Sequence[Sanity], metric: str) -> list[str]:
+def sanity_section(rows: Sequence[Sanity], metric: str, budget: pd.DataFrame | None = None) -> list[str]:
     lines = ["## Sanity: learned runs against sampled constant velocity", "",
              f"`{metric}` of the run and of `cv_sampled` on the same test targets; interval of run - cv_sampled. "
-             f"**beats** = the interval is below 0; anything else is marked {SANITY_MARK} in every table.", "",
-             "| Evaluation | run | cv_sampled | run - cv_sampled [interval] | |", "|---|---|---|---|---|"]
+             f"**beats** = the interval is below 0; anything else is marked {SANITY_MARK} in every table. "
+             "Training: whether its seeds stopped on the validation plateau and the step of each seed's kept "
+             "weights (its last improvement) of its steps: a run that does not beat the baseline after a plateau "
+             "is the method on these data, one whose budget ran out may be under-trained.", "",
+             "| Evaluation | run | cv_sampled | run - cv_sampled [interval] | | training |", "|---|---|---|---|---|---|"]
     for r in rows:
         iv = r.interval.text() if r.interval is not None else r.note or "n/a"
-        lines.append(f"| {r.group} | {_f(r.value)} | {_f(r.reference)} | {iv} | {r.verdict} |")
+        why = training_evidence(r.group, budget) if budget is not None else "--"
+        lines.append(f"| {r.group} | {_f(r.value)} | {_f(r.reference)} | {iv} | {r.verdict} | {why} |")
     return lines + [""]
 
 
@@ -348,7 +371,7 @@ def write_report(path: Path, params: Mapping[str, Any], stats: Mapping[str, Any]
             f"({int((learned['experiment'] == IN_DOMAIN).sum())} of learned methods), "
             f"{int((runs['experiment'] != IN_DOMAIN).sum())} transfer / joint evaluations. Do not edit by hand; "
             "docs/results.md explains how to read it.", ""]
-    body = (head + first_screen(params, long, budget, claims, sanity, metric) + sanity_section(sanity, metric)
+    body = (head + first_screen(params, long, budget, claims, sanity, metric) + sanity_section(sanity, metric, budget)
             + nll_section(nll) + budget_section(budget, release_steps(params, paper_profile)) + data_section(params, stats) + protocol_section(params)
             + claims_section(claims, metric) + protocol_gap_section(long, other, metric, params["protocol"])
             + outputs_section(written, path.parent.parent))

@@ -208,12 +208,13 @@ def _cross_check(path: Path, data: dict, runs: Sequence[Any]) -> None:
 
 
 BUDGET_COLUMNS = ["group", "experiment", "dataset", "train_dataset", "run", "method", "seed", "max_steps", "steps",
-                  "plateaued", "wall_time_s", "git_commit", "train_run_id"]
+                  "selected_step", "plateaued", "wall_time_s", "git_commit", "train_run_id"]
 
 
 def collect_budget(long: pd.DataFrame) -> pd.DataFrame:
     """What each seed's training did, from its MLflow train run (``long``: the per-seed table):
-    ``max_steps`` (param ``train.max_steps``), ``steps``, ``plateaued`` (bool; NaN-free only for
+    ``max_steps`` (param ``train.max_steps``), ``steps``, ``selected_step`` (the validation of the
+    kept weights: the last improvement of the best), ``plateaued`` (bool; NaN-free only for
     runs that logged it), ``wall_time_s`` and ``git_commit`` (the code that trained it, tag
     ``git_commit``); one row per (evaluation, seed).  Runs without a known train run get NaN / ""."""
     import mlflow
@@ -223,8 +224,8 @@ def collect_budget(long: pd.DataFrame) -> pd.DataFrame:
     rows = []
     cache: dict[str, Any] = {}
     for r in long.drop_duplicates(["group", "seed"]).itertuples(index=False):
-        info: dict[str, Any] = {"max_steps": math.nan, "steps": math.nan, "plateaued": None, "wall_time_s": math.nan,
-                                "git_commit": ""}
+        info: dict[str, Any] = {"max_steps": math.nan, "steps": math.nan, "selected_step": math.nan, "plateaued": None,
+                                "wall_time_s": math.nan, "git_commit": ""}
         if r.train_run_id not in ("", "unknown"):
             if r.train_run_id not in cache:
                 try:
@@ -234,6 +235,7 @@ def collect_budget(long: pd.DataFrame) -> pd.DataFrame:
             data = cache[r.train_run_id]
             m = data.metrics
             info = {"max_steps": float(data.params.get("train.max_steps", math.nan)), "steps": m.get("steps", math.nan),
+                    "selected_step": m.get("selected_step", math.nan),
                     "plateaued": bool(m["plateaued"]) if "plateaued" in m else None,
                     "wall_time_s": m.get("wall_time_s", math.nan), "git_commit": data.tags.get("git_commit", "unknown")}
         rows.append({"group": r.group, "experiment": r.experiment, "dataset": r.dataset, "train_dataset": r.train_dataset,
