@@ -110,7 +110,7 @@ stages:
         - render.scene
         - render.frame_check
         - render.max_sensor_file_mb
-        - datasets.${key}                        # version: the nuScenes tables holding map.json / log.json
+        - datasets.${key}                        # version: the nuScenes tables holding map.json / log.json; sensors_dir: the Euro-PVI map.png
       outs:
         - data/features/${key}
 

@@ -454,9 +454,11 @@ render:                         # camera crops + lidar BEVs of every prediction 
     size_m: 20.0                # side, centred at the target (the 5 m BEV holds a building / parked car
                                 #   for few targets: docs/models.md)
     res_m: 0.625                # cell side (32 x 32 cells)
-    source:                     # per dataset: lidar = the sweep's non-ground returns (BEV channels);
-      europvi: lidar            #   map = the nuScenes location map's drivable area (1 channel)
-      nuscenes: map             #   (sweeps exist for 20 of the 850 simulated nuScenes scenes, maps for all)
+    source:                     # per dataset: map = a drivable-area map of the static world (1 channel; no ego
+      europvi: map              #   information): nuScenes its location's maps/*.png, Euro-PVI the simulator's
+      nuscenes: map             #   <sensors_dir>/<file>/<seq>/map.png (the REAL Euro-PVI has none: the stage stops
+                                #   and says so); lidar = the ego's sweep, non-ground returns (3 BEV channels):
+                                #   its density and shadows tell a P-P model where the ego is (docs/models.md)
     map_res_m: 1.0              # metres per pixel of the nuScenes maps/*.png: the simulator's
                                 #   (simulate.nuscenes.nuscenes.map_resolution_m); real nuScenes: 0.1
   sensors:                      # names of the front camera / lidar in the normalised sensors table

@@ -157,7 +157,9 @@ def write_pcd(path: Path, xyzi: np.ndarray) -> None:
 def synthetic(root: Path, n_seq: int = 3) -> tuple[Tables, pd.DataFrame]:
     """``n_seq`` sequences of 2 frames; ego at (10 s, 0) heading 0.4 rad; one pedestrian 12 m ahead,
     2 m left, centre 0.9 m up: painted as a magenta disk at its projection and a 0.4 m-wide column
-    of lidar returns (1.8 m tall) on a flat ground of returns."""
+    of lidar returns (1.8 m tall) on a flat ground of returns.  Each sequence also gets the
+    simulator's static-world map (a carriageway |y| < 4 m; render.scene.source.europvi: map)."""
+    from pvi.sim.europvi import write_static_map
     cal = pd.DataFrame({"calibration_id": ["cam", "lid"], "sensor": ["camera", "lidar"],
                         "modality": ["camera", "lidar"], "translation": [CAM_T, LID_T],
                         "rotation": [OPTICAL, [1.0, 0, 0, 0]], "intrinsic": [np.ravel(K).tolist(), []],
@@ -166,6 +168,8 @@ def synthetic(root: Path, n_seq: int = 3) -> tuple[Tables, pd.DataFrame]:
     rng = np.random.default_rng(0)
     for s in range(n_seq):
         seq = f"train/{s}"
+        write_static_map(root / "sensors" / seq, {"surfaces": [{"type": "carriageway", "polygon": [
+            [-60.0, -4.0, 0.0], [60.0, -4.0, 0.0], [60.0, 4.0, 0.0], [-60.0, 4.0, 0.0]]}]})
         for fr in range(2):
             ego_t, ego_q = [10.0 * s + fr, 0.0, 0.0], zq(0.4)
             ego = Pose.from_tq(ego_t, ego_q)
@@ -191,14 +195,16 @@ def synthetic(root: Path, n_seq: int = 3) -> tuple[Tables, pd.DataFrame]:
                 sensors.append(dict(sequence=seq, frame=fr, timestamp=fr, sensor=name, path=path,
                                     calibration_id=cid, exists=True, ego_translation=ego_t, ego_rotation=ego_q))
     ag = pd.DataFrame(agents).assign(timestamp=0, category="x", yaw=0.0, width=np.nan, length=np.nan, height=np.nan)
-    tables = Tables(sequences=schema.empty("sequences"), frames=schema.empty("frames"),
+    seqs = pd.DataFrame([dict(dataset="europvi", sequence=f"train/{s}", source_split="train", location="unknown",
+                              dt=0.1, n_frames=2, has_ego=True) for s in range(n_seq)])
+    tables = Tables(sequences=schema.conform(seqs, "sequences"), frames=schema.empty("frames"),
                     agents=schema.conform(ag, "agents"), sensors=schema.conform(pd.DataFrame(sensors), "sensors"),
                     calibrations=schema.conform(cal, "calibrations"), quarantine=schema.empty("quarantine"))
     return tables, pd.DataFrame(rows)
 
 
 def cfg_for(workers: int = 1) -> RenderConfig:
-    return dataclasses.replace(RenderConfig.from_params(PARAMS, "europvi"), workers=workers)
+    return dataclasses.replace(RenderConfig.from_params(PARAMS, "europvi"), workers=workers, scene_source="lidar")  # no maps here
 
 
 def is_magenta(px: np.ndarray) -> bool:

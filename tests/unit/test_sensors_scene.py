@@ -86,10 +86,10 @@ def test_render_map_scenes_quarantines_what_it_cannot_draw(tmp_path):
     (tmp_path / "maps").mkdir()
     cv2.imwrite(str(tmp_path / "maps" / "a.png"), np.full((100, 100), 255, np.uint8))
     (tmp_path / "maps" / "broken.png").write_bytes(b"not a png")
-    files = {"a": tmp_path / "maps" / "a.png", "b": tmp_path / "maps" / "broken.png"}
-    seqs = pd.DataFrame({"sequence": ["s1", "s2", "s3"], "location": ["a", "b", "c"]})
+    files = {"a": scene.MapFile(tmp_path / "maps" / "a.png", 1.0), "b": scene.MapFile(tmp_path / "maps" / "broken.png", 1.0)}
+    map_of = {"s1": "a", "s2": "b", "s3": "c"}  # sequence -> location
     targets = pd.DataFrame({"sequence": ["s1", "s2", "s3", "s1"], "x": [50.0, 50, 50, 0], "y": [50.0, 50, 50, 0]})
-    out, has, q = scene.render_map_scenes(targets, seqs, files, 1.0, 20.0, 0.625)
+    out, has, q = scene.render_map_scenes(targets, map_of, files, 20.0, 0.625)
     assert has.tolist() == [True, False, False, True]
     assert (out[0] == 1).all() and out[1:3].sum() == 0
     assert 0 < out[3].mean() < 0.5  # the map's corner: a quarter of the square is on the map
@@ -123,7 +123,7 @@ def test_render_stage_writes_north_up_lidar_scenes(tmp_path):
 
     tables, rows = build(tmp_path / "raw")
     write_tables(tables, tmp_path / "interim")
-    cfg = dataclasses.replace(RenderConfig.from_params(PARAMS, "europvi"), workers=1)
+    cfg = dataclasses.replace(RenderConfig.from_params(PARAMS, "europvi"), workers=1, scene_source="lidar")
     summary = render_dataset(write_windows(tmp_path / "windows", rows), tmp_path / "interim", tmp_path / "raw",
                              tmp_path / "out", cfg, progress=False)
     sc = np.load(tmp_path / "out" / "scene.npy")

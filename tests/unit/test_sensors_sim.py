@@ -85,7 +85,7 @@ def rendered(tmp_path_factory):
     write_tables(tables, tmp / "interim")
     from test_sensors_render import write_windows  # tests/unit is on sys.path (rootdir-less layout)
 
-    cfg = dataclasses.replace(RenderConfig.from_params(PARAMS, "europvi"), workers=1)
+    cfg = dataclasses.replace(RenderConfig.from_params(PARAMS, "europvi"), workers=1, scene_source="lidar")  # no maps here
     render_dataset(write_windows(tmp / "windows", rows), tmp / "interim", tmp / "raw", tmp / "out", cfg, progress=False)
     return (cfg, pd.read_parquet(tmp / "out" / "index.parquet"), np.load(tmp / "out" / "crops.npy"),
             np.load(tmp / "out" / "bev.npy"), pd.read_csv(tmp / "out" / "quarantine.csv"))

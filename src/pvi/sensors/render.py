@@ -17,8 +17,10 @@ or whose file is missing (``exists`` false: ingest already lists those as ``miss
 zero arrays without a new row.
 
 SoPhie's scene raster (``pvi.sensors.scene``, params ``render.scene``): a wider, north-up
-top-view raster per target, from the same sweep (source ``lidar``, Euro-PVI) or from the nuScenes
-map of the scene's location (source ``map``: every target, with or without sensor files).
+top-view raster per target, from the same sweep (source ``lidar``: the ego's sweep) or from a
+drivable-area map of the static world (source ``map``, the default on both datasets: every target,
+with or without sensor files; nuScenes: its location's map, Euro-PVI: the sequence's map.png, which
+only the simulator writes).
 
 Outputs (``out_dir``): ``index.parquet`` (one row per target, columns ``INDEX_COLUMNS``),
 ``crops.npy`` uint8 (N, out_px, out_px, 3) RGB, ``bev.npy`` float16 (N, C, G, G), ``scene.npy``
@@ -73,8 +75,9 @@ class RenderConfig:
     scene_source: str = "lidar"  # render.scene.source.<dataset>: lidar | map (pvi.sensors.scene)
     scene_size_m: float = 20.0
     scene_res_m: float = 0.625
-    map_res_m: float = 1.0  # metres per map pixel (source map)
+    map_res_m: float = 1.0  # metres per map pixel (source map, nuScenes; Euro-PVI maps carry their own)
     map_version: str | None = None  # the nuScenes tables folder holding map.json / log.json (source map)
+    map_sensors_dir: str | None = None  # Euro-PVI (no map_version): the folder of <file>/<seq_idx>/map.png (source map)
     max_task_targets: int = 2000  # targets per worker task (bounds a task's arrays: ~28 KB a target)
     max_sensor_file_mb: float | None = None  # a larger camera / lidar file is quarantined unread (None: any)
     frame_check: dict[str, float] | None = None  # render.frame_check (annotation vs pose frames); None: off
@@ -89,7 +92,8 @@ class RenderConfig:
             raise KeyError(f"params.yaml: render.scene.source has no entry for dataset {dataset!r}")
         scene.channels(source)  # a clear error for an unknown source
         ds = params["datasets"].get(dataset, {})
-        if source == "map" and ds.get("source") == "simulated":  # the simulator's maps: one resolution, two params
+        # nuScenes' simulated maps: one resolution, two params (Euro-PVI maps carry theirs in map.json)
+        if source == "map" and "version" in ds and ds.get("source") == "simulated":
             sim_res = params["simulate"][dataset]["nuscenes"]["map_resolution_m"]
             if float(sim_res) != float(sc["map_res_m"]):
                 raise ValueError(f"params.yaml: render.scene.map_res_m ({sc['map_res_m']}) differs from "
@@ -100,6 +104,7 @@ class RenderConfig:
                    ground=lidar.GroundConfig(**r["ground"], seed=int(params["seed"])),
                    scene_source=str(source), scene_size_m=float(sc["size_m"]), scene_res_m=float(sc["res_m"]),
                    map_res_m=float(sc["map_res_m"]), map_version=ds.get("version"),
+                   map_sensors_dir=None if "version" in ds else ds.get("sensors_dir"),
                    max_task_targets=int(r.get("max_task_targets", 2000)),
                    max_sensor_file_mb=None if r.get("max_sensor_file_mb") is None else float(r["max_sensor_file_mb"]),
                    frame_check={k: float(v) for k, v in r["frame_check"].items()} if r.get("frame_check") else None)
@@ -380,11 +385,23 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
     summary also stored in ``meta.json``."""
     windows_dir, interim_dir, raw_root, out_dir = map(Path, (windows_dir, interim_dir, raw_root, out_dir))
     tabs = {t: pd.read_parquet(interim_dir / f"{t}.parquet") for t in ("agents", "sensors", "calibrations")}
-    files = None
-    if cfg.scene_source == "map":  # before the long sensor pass: a broken map table fails at once
-        if cfg.map_version is None:
-            raise KeyError("params.yaml: render.scene.source map needs datasets.<dataset>.version (the nuScenes tables)")
-        files = scene.nuscenes_map_files(raw_root, cfg.map_version)
+    files = map_of = None
+    if cfg.scene_source == "map":  # before the long sensor pass: a broken or absent map fails at once
+        sequences = pd.read_parquet(interim_dir / "sequences.parquet")
+        seq_ids = sequences["sequence"].astype(str).tolist()
+        if cfg.map_version is not None:  # nuScenes: one map per location
+            files = {loc: scene.MapFile(path, cfg.map_res_m)
+                     for loc, path in scene.nuscenes_map_files(raw_root, cfg.map_version).items()}
+            map_of = dict(zip(seq_ids, sequences["location"].astype(str)))
+            key_name, table = "location", "map.json"
+        elif cfg.map_sensors_dir is not None:  # Euro-PVI: one static-world map per sequence (the simulator's)
+            root = Path(cfg.map_sensors_dir)
+            root = root if root.is_absolute() else raw_root / root
+            files, map_of = scene.europvi_map_files(root, seq_ids), {q: q for q in seq_ids}
+            key_name, table = "sequence", scene.EUROPVI_MAP_META
+        else:
+            raise KeyError("params.yaml: render.scene.source map needs datasets.<dataset>.version (the nuScenes "
+                           "tables) or datasets.<dataset>.sensors_dir (Euro-PVI: the per-sequence map.png)")
     for t in ("sensors", "calibrations"):
         missing = [c for c in getattr(schema, t.upper()) if c not in tabs[t].columns]
         if missing:
@@ -410,9 +427,9 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
             if cfg.scene_source == "lidar":
                 scenes.write(r.idx[lid_rows], r.scene[lid_rows])
         if files is not None:
-            _, has, mq = scene.render_map_scenes(targets, pd.read_parquet(interim_dir / "sequences.parquet"), files,
-                                                 cfg.map_res_m, cfg.scene_size_m, cfg.scene_res_m,
-                                                 sink=scenes.write, chunk=cfg.max_task_targets)
+            _, has, mq = scene.render_map_scenes(targets, map_of, files, cfg.scene_size_m, cfg.scene_res_m,
+                                                 sink=scenes.write, chunk=cfg.max_task_targets,
+                                                 key_name=key_name, table=table)
             col.cols["has_scene"][:] = has
             col.quarantine += mq
     finally:

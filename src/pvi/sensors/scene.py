@@ -10,17 +10,23 @@ per dataset (params ``render.scene.source``):
   returns, rasterised as the lidar BEV (``pvi.sensors.lidar.rasterise``: max height above ground,
   log(1 + count), mean intensity) but wider and coarser -- buildings, parked cars, poles, kerbside
   objects and the other road users at that frame;
-* ``map`` (nuScenes: sweeps exist for 20 of 850 simulated scenes, the maps for all): the
-  location's ``semantic_prior`` drivable-area mask (``maps/*.png``, one per location via the
-  ``map`` table's ``log_tokens`` and the ``log`` table's ``location``), 1 = drivable, area-averaged
-  into the cells; outside the map 0.
+* ``map`` (the default on both datasets: a static world, nothing of the ego): a drivable-area mask,
+  1 = drivable, area-averaged into the cells, outside the map 0.  nuScenes: the location's
+  ``semantic_prior`` PNG (``maps/*.png``, one per location via the ``map`` table's ``log_tokens``
+  and the ``log`` table's ``location``; ``render.scene.map_res_m`` per pixel).  Euro-PVI: one
+  ``<sensors_dir>/<file>/<seq_idx>/map.png`` per sequence with its ``map.json`` (resolution and
+  origin; ``pvi.sim.europvi``): written by the simulator only.
 
-The real Euro-PVI release has no map, the real nuScenes has both (``source`` is a param).
+The ``lidar`` source is the EGO's sweep: its point density and occlusion shadows say where the ego
+is, so a "P-P" model reading it sees the ego.  The real Euro-PVI release has no map: with
+``source: map`` on it the render stage stops with a message naming both ways out (maps in the
+layout above, or ``source: lidar`` with that caveat); the real nuScenes has both.
 """
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +57,50 @@ def lidar_scene(points_world: np.ndarray, height: np.ndarray, centre_xy: np.ndar
     return lidar.rasterise(points_world, height, centre_xy, NORTH_UP, size_m, res_m, max_height_m)[0]
 
 
-# ---- the nuScenes maps -------------------------------------------------------------------------
+# ---- the maps ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MapFile:
+    """A drivable-area PNG: world (x, y) is pixel (col, row) = ((x - x0) / res_m, n_rows - (y - y0) / res_m)."""
+
+    path: Path
+    res_m: float
+    origin: tuple[float, float] = (0.0, 0.0)  # (x0, y0): world position of the south-west corner
+
+
+EUROPVI_MAP, EUROPVI_MAP_META = "map.png", "map.json"
+
+
+def europvi_map_files(sensors_root: str | Path, sequences: list[str]) -> dict[str, MapFile]:
+    """sequence (``"<file>/<seq_idx>"``) -> its static-world map, for every sequence with a
+    ``<sensors_root>/<sequence>/map.json``; a ``ValueError`` naming the file and field when one is
+    malformed.  None found at all is an error: the real Euro-PVI release has no map."""
+    root = Path(sensors_root)
+    out: dict[str, MapFile] = {}
+    for seq in sequences:
+        meta_path = root / seq / EUROPVI_MAP_META
+        if not meta_path.is_file():
+            continue
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{meta_path}: not valid JSON ({e})") from e
+        res, origin = (meta.get(k) if isinstance(meta, dict) else None for k in ("resolution_m", "origin"))
+        if not isinstance(res, (int, float)) or isinstance(res, bool) or not res > 0:
+            raise ValueError(f"{meta_path}: field 'resolution_m' must be a positive number (got {res!r})")
+        finite = isinstance(origin, list) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in origin)
+        if not finite or len(origin) != 2:
+            raise ValueError(f"{meta_path}: field 'origin' must be [x0, y0] in metres (got {origin!r})")
+        out[seq] = MapFile(root / seq / EUROPVI_MAP, float(res), (float(origin[0]), float(origin[1])))
+    if sequences and not out:
+        raise FileNotFoundError(
+            f"{root}: no sequence has a {EUROPVI_MAP_META} / {EUROPVI_MAP} (render.scene.source.europvi is map). "
+            f"The real Euro-PVI release has no map; the simulator writes one per sequence. Give each sequence a "
+            f"drivable-area map in that layout (docs/data.md), or set render.scene.source.europvi: lidar -- the "
+            f"ego's own sweep, which tells a P-P model where the ego is (docs/models.md)")
+    return out
+
+
 def _records(path: Path, fields: tuple[str, ...]) -> list[dict[str, Any]]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing (the nuScenes table of the maps, render.scene.source map)")
@@ -122,11 +171,13 @@ def map_scenes(mask: np.ndarray, map_res_m: float, centres_xy: np.ndarray, size_
     return out
 
 
-def render_map_scenes(targets: pd.DataFrame, sequences: pd.DataFrame, files: dict[str, Path],
-                      map_res_m: float, size_m: float, res_m: float, sink: Any = None, chunk: int = 2000
-                      ) -> tuple[np.ndarray | None, np.ndarray, list[dict[str, str]]]:
+def render_map_scenes(targets: pd.DataFrame, map_of: dict[str, str], files: dict[str, MapFile],
+                      size_m: float, res_m: float, sink: Any = None, chunk: int = 2000, key_name: str = "location",
+                      table: str = "map.json") -> tuple[np.ndarray | None, np.ndarray, list[dict[str, str]]]:
     """Map rasters (T, 1, G, G) of every target (``targets``: sequence, x, y), has_scene (T,) and
-    quarantine rows (a location without a map, a map that does not decode: its targets zeroed).
+    quarantine rows (a target whose map key has no map, a map that does not decode: zeroed).
+    ``map_of``: sequence -> map key (nuScenes: its location; Euro-PVI: the sequence itself, named
+    ``key_name`` in the rows, whose file is ``table``); ``files``: map key -> its map.
 
     With ``sink``, the rasters are not gathered: ``sink(rows, rasters)`` receives them in blocks of
     at most ``chunk`` targets (bounded memory) and None is returned in their place."""
@@ -134,26 +185,27 @@ def render_map_scenes(targets: pd.DataFrame, sequences: pd.DataFrame, files: dic
     out = None if sink is not None else np.zeros((len(targets), 1, g, g), np.float32)
     has = np.zeros(len(targets), bool)
     q: list[dict[str, str]] = []
-    loc_of = dict(zip(sequences["sequence"].astype(str), sequences["location"].astype(str)))
-    loc = targets["sequence"].astype(str).map(loc_of).fillna("").to_numpy()
+    key = targets["sequence"].astype(str).map(map_of).fillna("").to_numpy()
     xy = targets[["x", "y"]].to_numpy(np.float64)
-    for name in sorted(set(loc)):
-        idx = np.flatnonzero(loc == name)
-        path = files.get(name)
-        if path is None:
-            q.append({"file": "map.json", "field": "log_tokens", "record": name or "(no location)",
-                      "reason": f"no map for location {name!r}: {len(idx)} targets without a scene raster",
+    for name in sorted(set(key)):
+        idx = np.flatnonzero(key == name)
+        mf = files.get(name)
+        if mf is None:
+            q.append({"file": table, "field": "log_tokens" if key_name == "location" else "file",
+                      "record": name or f"(no {key_name})",
+                      "reason": f"no map for {key_name} {name!r}: {len(idx)} targets without a scene raster",
                       "action": "zeroed"})
             continue
         try:
-            mask = load_map(path)
+            mask = load_map(mf.path)
         except ValueError as e:
-            q.append({"file": str(path), "field": "file", "record": name, "reason": str(e).split(": ", 1)[-1],
+            q.append({"file": str(mf.path), "field": "file", "record": name, "reason": str(e).split(": ", 1)[-1],
                       "action": "zeroed"})
             continue
+        origin = np.asarray(mf.origin, np.float64)
         for a in range(0, len(idx), chunk if sink is not None else max(len(idx), 1)):
             part = idx[a:a + chunk] if sink is not None else idx
-            raster = map_scenes(mask, map_res_m, xy[part], size_m, res_m)
+            raster = map_scenes(mask, mf.res_m, xy[part] - origin, size_m, res_m)
             if sink is not None:
                 sink(part, raster)
             else:

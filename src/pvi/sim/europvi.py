@@ -10,6 +10,14 @@ Layout under ``<out>/``::
                                                                        "rotation": [w, x, y, z]}}}
     sensors/<file>/<seq_idx>/calibration.json, camera/<ts>.jpg, lidar/<ts>.pcd
                                  the simulated sensors (layout and fields: ``pvi.sim.sensors``)
+    sensors/<file>/<seq_idx>/map.png, map.json
+                                 a drivable-area mask of the sequence's static world (NOT in the real
+                                 release, which has no map): 255 = carriageway or side street (the
+                                 surfaces of the simulated nuScenes maps, ``pvi.sim.nuscenes``), at
+                                 ``MAP_RESOLUTION_M``; map.json = {"layer": "drivable", "frame": "world",
+                                 "resolution_m": r, "origin": [x0, y0]}: pixel (col, row) =
+                                 ((x - x0) / r, n_rows - (y - y0) / r), the nuScenes MapMask convention
+                                 with an origin (each sequence has its own world offset)
     sim/world/<file>/<seq_idx>.json   the world description (``pvi.sim.world``)
 
 * timestamps: integer strings, microseconds since the epoch, exact 100000 us steps; sequences of a
@@ -25,15 +33,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import orjson
 
 from pvi.sim.annotate import POS_DECIMALS, SeqLog, yaw_quaternions
 from pvi.sim.config import SensorsConfig
+from pvi.sim.nuscenes import drivable_polygons, rasterize
 from pvi.sim.sensors import write_europvi_sensors
 from pvi.sim.world import dump_world
 
 FILES = ("train", "valtest")
+MAP_RESOLUTION_M = 0.25  # metres per pixel of the static-world maps (real nuScenes maps: 0.1)
+MAP_MARGIN_M = 20.0  # the map extends this far beyond the drivable surfaces (a scene raster's side)
 
 
 def valtest_ids(n_valtest: int, val_ids: list[int] | tuple[int, ...]) -> list[int]:
@@ -88,10 +100,34 @@ def pose_json(log: SeqLog) -> bytes:
     return orjson.dumps({"frame": "world", "poses": poses})
 
 
+def static_map(world: dict, res_m: float = MAP_RESOLUTION_M, margin_m: float = MAP_MARGIN_M) -> tuple[np.ndarray, dict]:
+    """(uint8 mask (rows, cols), map.json record) of a world JSON's drivable surfaces: a square
+    over their bounding box plus ``margin_m``, its origin (south-west corner) on the pixel grid."""
+    polys = drivable_polygons(world)
+    pts = np.concatenate(polys) if polys else np.zeros((1, 2))
+    lo = np.floor((pts.min(axis=0) - margin_m) / res_m) * res_m  # (2,) south-west corner
+    extent = float(np.ceil((pts.max(axis=0) + margin_m - lo).max() / res_m) * res_m)
+    mask = rasterize([p - lo for p in polys], extent, res_m)
+    return mask, {"layer": "drivable", "frame": "world", "resolution_m": res_m, "origin": [float(lo[0]), float(lo[1])]}
+
+
+def write_static_map(seq_dir: Path, world: dict) -> list[Path]:
+    """``<seq_dir>/map.png`` and ``map.json`` (module docstring) of the sequence's static world."""
+    mask, meta = static_map(world)
+    ok, buf = cv2.imencode(".png", mask, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:
+        raise RuntimeError(f"{seq_dir / 'map.png'}: PNG encoding failed")
+    seq_dir.mkdir(parents=True, exist_ok=True)
+    (seq_dir / "map.png").write_bytes(buf.tobytes())
+    (seq_dir / "map.json").write_bytes(orjson.dumps(meta))
+    return [seq_dir / "map.png", seq_dir / "map.json"]
+
+
 def write_sequence_files(out: Path, log: SeqLog, sensors: SensorsConfig | None = None,
                          rng: np.random.Generator | None = None) -> list[Path]:
-    """Per-sequence files: the pose, the world JSON and (with ``sensors`` enabled) the camera /
-    lidar files and calibration (``pvi.sim.sensors``, drawing its noise from ``rng``)."""
+    """Per-sequence files: the pose, the world JSON, the static-world map (``write_static_map``) and
+    (with ``sensors`` enabled) the camera / lidar files and calibration (``pvi.sim.sensors``, drawing
+    its noise from ``rng``)."""
     seq_dir = out / "sensors" / log.split / log.seq_id
     pose = seq_dir / "pose.json"
     world = out / "sim" / "world" / log.split / f"{log.seq_id}.json"
@@ -99,7 +135,7 @@ def write_sequence_files(out: Path, log: SeqLog, sensors: SensorsConfig | None =
     for path, blob in ((pose, pose_blob), (world, dump_world(log.world))):
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(blob)
-    written = [pose, world]
+    written = [pose, world, *write_static_map(seq_dir, log.world)]
     if sensors is not None and sensors.enabled:
         if rng is None:
             raise ValueError("write_sequence_files: sensors need an rng")
