@@ -42,3 +42,13 @@ def test_report_names_runs_off_the_rule():
     line = hyperparameter_line(old)
     assert line.startswith("**not one rule**: tpp_pp 0.001 (released 0.003), cvae 0.001 (released 0.003) train off")
     assert "jbcvae_pp" not in line.split(" train off")[0]
+
+
+def test_report_names_the_lr_schedule_and_runs_off_it():
+    from pvi.report.document import hyperparameter_line
+
+    assert "lr schedule `cosine` for every optimiser: 50 warm-up steps, then down to 0.01 x lr" in hyperparameter_line(PARAMS)
+    p = {"train": {"lr": 3e-3, "lr_schedule": "cosine", "lr_warmup_steps": 5, "lr_final_fraction": 0.1},
+         "runs": {"cvae": {"method": "cvae", "train": {"lr_schedule": "release"}}, "beta_cvae": {"method": "beta_cvae"}}}
+    line = hyperparameter_line(p)
+    assert line.endswith("5 warm-up steps, then down to 0.1 x lr at the last step; **other schedule**: cvae (release)")

@@ -111,10 +111,24 @@ def hyperparameter_line(params: Mapping[str, Any]) -> str:
             lr = (spec.get("train") or {}).get("lr", default)
             if lr is None or float(lr) != RELEASED_LR[method][0]:
                 off.append(f"{name} {lr:g} (released {RELEASED_LR[method][0]:g})" if lr is not None else f"{name} ?")
-    if not off:
-        return f"one rule for every method: {HYPERPARAMETER_RULE}"
-    return (f"**not one rule**: {_listed(off)} train off their method's released lr -- compare those methods "
+    line = (f"one rule for every method: {HYPERPARAMETER_RULE}" if not off else
+            f"**not one rule**: {_listed(off)} train off their method's released lr -- compare those methods "
             f"with care (the rule: {HYPERPARAMETER_RULE})")
+    return line + "; " + schedule_line(params)
+
+
+def schedule_line(params: Mapping[str, Any]) -> str:
+    """The lr schedule of the learned runs (``train.lr_schedule``), naming runs that override it."""
+    t = params.get("train") or {}
+    kind = t.get("lr_schedule", "release")
+    text = (f"lr schedule `cosine` for every optimiser: {t.get('lr_warmup_steps', 0)} warm-up steps, then down to "
+            f"{t.get('lr_final_fraction', 1.0):g} x lr at the last step" if kind == "cosine"
+            else f"lr schedule `{kind}`: each method's release schedule")
+    own = [f"{name} ({spec['train']['lr_schedule']})"
+           for section in ("runs", "scene_runs", "visual_runs") for name, spec in (params.get(section) or {}).items()
+           if spec.get("method") in RELEASED_LR and "lr_schedule" in (spec.get("train") or {})
+           and spec["train"]["lr_schedule"] != kind]
+    return text + (f"; **other schedule**: {_listed(own)}" if own else "")
 
 
 def code_line(budget: pd.DataFrame) -> str:
