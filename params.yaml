@@ -587,6 +587,8 @@ models:
     visual_dim: 32             # embedding per modality, concatenated to the prior / posterior inputs
     camera_px: 32              # camera crops are resized to this input size (CPU-sized; VGG-16: 224)
     bev_px: 32                 # lidar BEV rasters are resized to this input size
+    visual_pixels: keep        # keep | zero: crops and BEVs replaced by zeros at the model input, their masks
+                               #   (present / missing: the camera's is "in the ego's field of view") kept
     bev_channels: null         # C of the render stage's bev.npy; null: taken from the data (recorded in config.json)
     cnn_channels: [16, 32, 32] # one VGG-like block (3x3 conv + ReLU, 2x2 max-pool) per entry
     cnn_convs_per_block: 1     # convs per block (VGG-16: 2-3)
@@ -634,6 +636,17 @@ scene_runs:
 visual_datasets: [europvi]
 visual_runs:
   jbcvae_pppv_camlidar: {method: joint_beta_cvae, pp: true, pv: true, visual: camera+lidar, model: *joint_beta_cvae_visual, train: {lr: 3.0e-3}}
+  # ablation (issue 27; not in the paper): the same run with every crop and BEV zeroed at the model input and
+  # the masks kept, so it gets the geometry of the visual inputs (which targets are in the camera's view / have a
+  # BEV) and no vision; jbcvae_pppv -> _blind -> _camlidar splits the camera + lidar gain into that geometry and
+  # vision.  Not selected by any paper row, claim or figure (pvi/report/paper_numbers.json "ablations").
+  jbcvae_pppv_camlidar_blind:
+    method: joint_beta_cvae
+    pp: true
+    pv: true
+    visual: camera+lidar
+    model: {<<: *joint_beta_cvae_visual, visual_pixels: zero}
+    train: {lr: 3.0e-3}
 
 train:
   device: cpu                  # cpu | cuda (an error when CUDA is asked and not available)

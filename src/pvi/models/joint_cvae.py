@@ -72,6 +72,13 @@ and the posterior MLPs are conditioned on them.  Agents that are not targets, ha
 or are out of the camera's view (``in_view`` false: the stored crop is black) get a learned
 "missing" embedding per modality (``layers.VisualEncoder``).  The decoder is not conditioned on
 them directly (the paper conditions the latent distributions).
+
+``visual_pixels`` (ablation, issue 27; not in the paper): ``keep`` (default) feeds the crops and
+BEVs; ``zero`` replaces every crop and BEV by zeros at the model input and keeps the masks, so a
+target with a crop / BEV gets the CNN's (learned) embedding of an all-zero image and the others the
+"missing" embedding: the model sees exactly which modality is present (the camera's: "in the ego's
+field of view") and no pixel.  With ``keep`` minus ``zero`` the camera + lidar gain splits into
+vision and that geometry.
 """
 from __future__ import annotations
 
@@ -97,6 +104,7 @@ from pvi.models.layers import (
 
 REL_DIM = 2  # relative position (x, y) in the attention keys
 PRIOR_CHAINS = ("release", "teacher_forced")  # JointCVAEConfig.prior_chain
+VISUAL_PIXELS = ("keep", "zero")  # JointCVAEConfig.visual_pixels
 RGB = 3  # camera crop channels
 
 
@@ -111,6 +119,7 @@ class JointCVAEConfig(CVAEConfig):
     visual_dim: int = 32  # embedding per modality (camera, lidar)
     camera_px: int = 32  # camera crops are resized to this input size
     bev_px: int = 32  # lidar BEV rasters are resized to this input size
+    visual_pixels: str = "keep"  # keep | zero: crops and BEVs replaced by zeros at the input, masks kept (ablation)
     bev_channels: int | None = None  # channels C of the BEV raster; None: the features' C (pvi.train.runs fills it in)
     cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 32])  # one conv block per entry
     cnn_convs_per_block: int = 1  # 3x3 conv + ReLU layers per block (VGG-16: 2-3)
@@ -142,6 +151,8 @@ class JointCVAE(CVAE):
         h, lat = cfg.hidden, cfg.latent_dim
         if cfg.prior_chain not in PRIOR_CHAINS:
             raise ValueError(f"models.joint_beta_cvae.prior_chain: {cfg.prior_chain!r} unknown (known: {', '.join(PRIOR_CHAINS)})")
+        if cfg.visual_pixels not in VISUAL_PIXELS:
+            raise ValueError(f"models.joint_beta_cvae.visual_pixels: {cfg.visual_pixels!r} unknown (known: {', '.join(VISUAL_PIXELS)})")
         self.modalities = MODALITIES[self.visual]
         self.visual_dim = cfg.visual_dim * len(self.modalities)  # width of visual_features
         if "lidar" in self.modalities and (cfg.bev_channels is None or cfg.bev_channels < 1):
@@ -170,6 +181,8 @@ class JointCVAE(CVAE):
             if x is None or mask is None:
                 raise ValueError(f"JointCVAE(visual={self.visual!r}): the batch has no {m} input "
                                  "(train/evaluate need --features, the render stage's folder)")
+            if self.cfg.visual_pixels == "zero":  # the ablation: no pixel reaches the model, the mask does
+                x = torch.zeros_like(x)
             parts.append(self.visual_encoders[m](x, mask))  # (A, visual_dim)
         return torch.cat(parts, dim=-1)
 
