@@ -105,6 +105,7 @@ stages:
         - render.bev_size_m
         - render.bev_res_m
         - render.bev_max_height_m
+        - render.bev_north
         - render.sensors.${key}
         - render.ground
         - render.scene

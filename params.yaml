@@ -449,6 +449,8 @@ render:                         # camera crops + lidar BEVs of every prediction 
   bev_size_m: 5.0               # BEV side, centred at the target (paper: 5 m x 5 m)
   bev_res_m: 0.125              # BEV cell side (40 x 40 cells; 9.6 KB/target at 3 float16 channels)
   bev_max_height_m: 3.0         # returns higher above ground are left out (canopies, facades above)
+  bev_north: true               # also write bev_north.npy: the same BEV north-up (world axes, no ego heading
+                                #   in its axes) for runs with model bev_frame: north (+9.6 KB/target)
   scene:                        # SoPhie's physical-attention input (pvi.sensors.scene; docs/models.md): a
                                 # north-up top-view raster per target, wider than the 5 m BEV
     size_m: 20.0                # side, centred at the target (the 5 m BEV holds a building / parked car
@@ -589,6 +591,8 @@ models:
     bev_px: 32                 # lidar BEV rasters are resized to this input size
     visual_pixels: keep        # keep | zero: crops and BEVs replaced by zeros at the model input, their masks
                                #   (present / missing: the camera's is "in the ego's field of view") kept
+    bev_frame: ego             # ego | north: the BEV read, rows along the ego heading (bev.npy) or north-up
+                               #   (bev_north.npy, render.bev_north)
     bev_channels: null         # C of the render stage's bev.npy; null: taken from the data (recorded in config.json)
     cnn_channels: [16, 32, 32] # one VGG-like block (3x3 conv + ReLU, 2x2 max-pool) per entry
     cnn_convs_per_block: 1     # convs per block (VGG-16: 2-3)
@@ -646,6 +650,15 @@ visual_runs:
     pv: true
     visual: camera+lidar
     model: {<<: *joint_beta_cvae_visual, visual_pixels: zero}
+    train: {lr: 3.0e-3}
+  # ablation (issue 27; not in the paper): the camera + lidar run with the BEV north-up (world axes) instead of
+  # along the ego heading: jbcvae_pppv_camlidar -> _north is what the ego heading in the BEV's axes adds.
+  jbcvae_pppv_camlidar_north:
+    method: joint_beta_cvae
+    pp: true
+    pv: true
+    visual: camera+lidar
+    model: {<<: *joint_beta_cvae_visual, bev_frame: north}
     train: {lr: 3.0e-3}
 
 train:

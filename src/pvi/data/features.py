@@ -8,7 +8,9 @@ The contract (written by the render stage; read here):
   ``in_view``, ``has_lidar`` (bool).  Other columns (window, sequence, frame, instance, cls,
   bev_points, dist_to_ego, ...) are carried but not read.
 * ``crops.npy``: uint8 (N, P, P, 3) RGB camera crops aligned with the index rows (zeros where none);
-* ``bev.npy``: float16 (N, C, G, G) lidar bird's-eye-view rasters aligned with the index rows;
+* ``bev.npy``: float16 (N, C, G, G) lidar bird's-eye-view rasters aligned with the index rows,
+  rows along the ego heading; ``bev_north.npy`` (read instead for ``bev_frame`` ``north``; written
+  with ``render.bev_north``): the same rasters north-up (world axes);
 * ``scene.npy`` (read for visual ``scene``, SoPhie): float16 (N, C_s, G_s, G_s) north-up scene rasters
   (``pvi.sensors.scene``), with index column ``has_scene``;
 * ``meta.json``: channel names and sizes; when it lists ``bev_channels`` (names) their number must
@@ -37,6 +39,7 @@ from pvi.data.windows import Windows
 
 INDEX_FILE, CROPS_FILE, BEV_FILE, META_FILE = "index.parquet", "crops.npy", "bev.npy", "meta.json"
 SCENE_FILE = "scene.npy"
+BEV_FILES = {"ego": BEV_FILE, "north": "bev_north.npy"}  # bev_frame -> the BEV file (render.bev_north writes north)
 INDEX_COLUMNS = ("row", "has_camera", "in_view", "has_lidar")
 SOURCE_ROW = "source_row"  # agents column: row of the full windows arrays (pvi.train.runs.load_split)
 MODALITIES = {"none": (), "camera": ("camera",), "lidar": ("lidar",), "camera+lidar": ("camera", "lidar"),
@@ -61,14 +64,21 @@ class VisualFeatures:
     scene: np.ndarray | None = None  # (N, C_s, G_s, G_s) float16 (memory map; visual scene only)
 
     @classmethod
-    def load(cls, folder: str | Path, visual: str = "camera+lidar") -> "VisualFeatures":
-        """Open ``folder`` for the run's ``visual`` kind; a clear error naming the file and field
-        for anything missing or inconsistent."""
+    def load(cls, folder: str | Path, visual: str = "camera+lidar", bev_frame: str = "ego") -> "VisualFeatures":
+        """Open ``folder`` for the run's ``visual`` kind, its BEV in ``bev_frame`` (``ego``: bev.npy,
+        ``north``: bev_north.npy); a clear error naming the file and field for anything missing or
+        inconsistent."""
         folder = Path(folder)
         if visual not in MODALITIES or visual == "none":
             raise ValueError(f"{folder}: visual {visual!r} has no features (known: {', '.join(k for k in MODALITIES if k != 'none')})")
+        if bev_frame not in BEV_FILES:
+            raise ValueError(f"{folder}: bev_frame {bev_frame!r} unknown (known: {', '.join(BEV_FILES)})")
+        bev_file = BEV_FILES[bev_frame]
+        if bev_frame != "ego" and not (folder / bev_file).is_file():
+            raise FileNotFoundError(f"{folder / bev_file}: missing (bev_frame {bev_frame}: run the render stage "
+                                    f"with render.bev_north: true)")
         wants_scene = "scene" in MODALITIES[visual]
-        for name in (INDEX_FILE, CROPS_FILE, BEV_FILE, META_FILE, *((SCENE_FILE,) if wants_scene else ())):
+        for name in (INDEX_FILE, CROPS_FILE, bev_file, META_FILE, *((SCENE_FILE,) if wants_scene else ())):
             if not (folder / name).is_file():
                 raise FileNotFoundError(f"{folder / name}: missing (run the render stage)")
         try:
@@ -85,15 +95,15 @@ class VisualFeatures:
         if len(np.unique(rows)) != len(rows):
             raise ValueError(f"{folder / INDEX_FILE}: field 'row' repeats agent rows")
         crops = np.load(folder / CROPS_FILE, mmap_mode="r")
-        bev = np.load(folder / BEV_FILE, mmap_mode="r")
+        bev = np.load(folder / bev_file, mmap_mode="r")
         n = len(index)
         if crops.dtype != np.uint8 or crops.ndim != 4 or crops.shape[0] != n or crops.shape[3] != 3 or crops.shape[1] != crops.shape[2]:
             raise ValueError(f"{folder / CROPS_FILE}: expected uint8 ({n}, P, P, 3), got {crops.dtype} {crops.shape}")
         if bev.ndim != 4 or bev.shape[0] != n or bev.shape[2] != bev.shape[3] or not np.issubdtype(bev.dtype, np.floating):
-            raise ValueError(f"{folder / BEV_FILE}: expected float (N={n}, C, G, G), got {bev.dtype} {bev.shape}")
+            raise ValueError(f"{folder / bev_file}: expected float (N={n}, C, G, G), got {bev.dtype} {bev.shape}")
         names = meta.get("bev_channels")
         if isinstance(names, list) and len(names) != bev.shape[1]:
-            raise ValueError(f"{folder / META_FILE}: field 'bev_channels' names {len(names)} channels, bev.npy has {bev.shape[1]}")
+            raise ValueError(f"{folder / META_FILE}: field 'bev_channels' names {len(names)} channels, {bev_file} has {bev.shape[1]}")
         scene = has_scene = None
         if wants_scene:
             scene = np.load(folder / SCENE_FILE, mmap_mode="r")

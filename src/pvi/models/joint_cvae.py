@@ -78,7 +78,10 @@ BEVs; ``zero`` replaces every crop and BEV by zeros at the model input and keeps
 target with a crop / BEV gets the CNN's (learned) embedding of an all-zero image and the others the
 "missing" embedding: the model sees exactly which modality is present (the camera's: "in the ego's
 field of view") and no pixel.  With ``keep`` minus ``zero`` the camera + lidar gain splits into
-vision and that geometry.
+vision and that geometry.  ``bev_frame`` (ablation, issue 27): which BEV the run reads, ``ego``
+(default: bev.npy, rows along the ego heading at the sweep) or ``north`` (bev_north.npy, world axes,
+written with ``render.bev_north``); the model is the same, ``pvi.train.runs.load_visual`` picks
+the file, so the heading in the BEV's axes can be told apart from what the BEV shows.
 """
 from __future__ import annotations
 
@@ -88,7 +91,7 @@ from typing import ClassVar
 import torch
 from torch import Tensor, nn
 
-from pvi.data.features import MODALITIES
+from pvi.data.features import BEV_FILES, MODALITIES
 from pvi.models.base import EGO_CLASS, VISUAL_KINDS, Batch
 from pvi.models.cvae import CVAE, CVAEConfig
 from pvi.models.layers import (
@@ -120,6 +123,7 @@ class JointCVAEConfig(CVAEConfig):
     camera_px: int = 32  # camera crops are resized to this input size
     bev_px: int = 32  # lidar BEV rasters are resized to this input size
     visual_pixels: str = "keep"  # keep | zero: crops and BEVs replaced by zeros at the input, masks kept (ablation)
+    bev_frame: str = "ego"  # ego | north: the BEV the run's features give (bev.npy | bev_north.npy; pvi.train.runs)
     bev_channels: int | None = None  # channels C of the BEV raster; None: the features' C (pvi.train.runs fills it in)
     cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 32])  # one conv block per entry
     cnn_convs_per_block: int = 1  # 3x3 conv + ReLU layers per block (VGG-16: 2-3)
@@ -153,6 +157,8 @@ class JointCVAE(CVAE):
             raise ValueError(f"models.joint_beta_cvae.prior_chain: {cfg.prior_chain!r} unknown (known: {', '.join(PRIOR_CHAINS)})")
         if cfg.visual_pixels not in VISUAL_PIXELS:
             raise ValueError(f"models.joint_beta_cvae.visual_pixels: {cfg.visual_pixels!r} unknown (known: {', '.join(VISUAL_PIXELS)})")
+        if cfg.bev_frame not in BEV_FILES:
+            raise ValueError(f"models.joint_beta_cvae.bev_frame: {cfg.bev_frame!r} unknown (known: {', '.join(BEV_FILES)})")
         self.modalities = MODALITIES[self.visual]
         self.visual_dim = cfg.visual_dim * len(self.modalities)  # width of visual_features
         if "lidar" in self.modalities and (cfg.bev_channels is None or cfg.bev_channels < 1):

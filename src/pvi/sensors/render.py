@@ -6,7 +6,11 @@ calibration chain (world -> ego at the camera record's own timestamp -> camera -
 ``crop_px`` square centred there (zero padded) is cut and resized to ``out_px``.  The lidar sweep
 of that frame goes to the vehicle frame, loses its ground (``pvi.sensors.lidar``), goes to the
 world with the sweep's ego pose and is rasterised to a ``bev_size_m`` BEV centred at the agent,
-rows along the ego heading at the sweep (row 0 = forward edge, col 0 = left edge).
+rows along the ego heading at the sweep (row 0 = forward edge, col 0 = left edge).  With
+``render.bev_north`` the same returns are also rasterised north-up (rows along world +y, row 0 =
+the north edge, col 0 = the west edge: no ego heading in the raster's axes), into ``bev_north.npy``;
+a visual run reads it with ``models.joint_beta_cvae_visual.bev_frame: north`` (issue 27: how much of
+the camera + lidar gain is the ego heading in the BEV's axes).
 
 Each image and sweep is decoded ONCE per frame and every target of that frame is cut from it;
 sequences are spread over a process pool (``render.workers``); the bytes written do not depend on
@@ -23,7 +27,8 @@ with or without sensor files; nuScenes: its location's map, Euro-PVI: the sequen
 only the simulator writes).
 
 Outputs (``out_dir``): ``index.parquet`` (one row per target, columns ``INDEX_COLUMNS``),
-``crops.npy`` uint8 (N, out_px, out_px, 3) RGB, ``bev.npy`` float16 (N, C, G, G), ``scene.npy``
+``crops.npy`` uint8 (N, out_px, out_px, 3) RGB, ``bev.npy`` float16 (N, C, G, G) (and
+``bev_north.npy``, the same shape, with ``bev_north``), ``scene.npy``
 float16 (N, C_s, G_s, G_s), ``meta.json``, ``quarantine.csv``.  Rows of the arrays that stay zero
 are never written, so the ``.npy`` files are sparse on disk where few targets have sensors
 (nuScenes crops / BEVs).  They are written with ``os.pwrite`` (not memory maps: a full disk is an
@@ -57,6 +62,7 @@ INDEX_COLUMNS = ("row", "window", "sequence", "frame", "instance", "cls", "in_vi
                  "depth_m", "has_camera", "has_lidar", "bev_points", "has_scene", "dist_to_ego")
 ZEROED = "zeroed"  # quarantine action: the frame's targets get zero arrays and has_* false
 FORMAT_VERSION = 2  # 2: + scene.npy / has_scene (SoPhie's scene raster)
+BEV_NORTH = "bev_north"  # the north-up BEV file's stem (render.bev_north)
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,7 @@ class RenderConfig:
     max_task_targets: int = 2000  # targets per worker task (bounds a task's arrays: ~28 KB a target)
     max_sensor_file_mb: float | None = None  # a larger camera / lidar file is quarantined unread (None: any)
     frame_check: dict[str, float] | None = None  # render.frame_check (annotation vs pose frames); None: off
+    bev_north: bool = False  # render.bev_north: also write bev_north.npy, the BEV in world axes (north-up)
 
     @classmethod
     def from_params(cls, params: dict[str, Any], dataset: str) -> "RenderConfig":
@@ -107,7 +114,8 @@ class RenderConfig:
                    map_sensors_dir=None if "version" in ds else ds.get("sensors_dir"),
                    max_task_targets=int(r.get("max_task_targets", 2000)),
                    max_sensor_file_mb=None if r.get("max_sensor_file_mb") is None else float(r["max_sensor_file_mb"]),
-                   frame_check={k: float(v) for k, v in r["frame_check"].items()} if r.get("frame_check") else None)
+                   frame_check={k: float(v) for k, v in r["frame_check"].items()} if r.get("frame_check") else None,
+                   bev_north=bool(r.get("bev_north", False)))
 
     @property
     def max_file_bytes(self) -> float | None:
@@ -187,6 +195,7 @@ class _Result:
     ego_dist: np.ndarray  # (n,) m from the sensor record's ego position (NaN: no usable record)
     crops: np.ndarray  # (n, out, out, 3) uint8 (zeros where nothing)
     bev: np.ndarray  # (n, C, G, G) float16
+    bev_north: np.ndarray  # (n, C, G, G) float16 north-up (render.bev_north; else (n, 0, 0, 0))
     scene: np.ndarray  # (n, C_s, G_s, G_s) float16
     quarantine: list[dict[str, str]]
     ground: dict[str, int]
@@ -220,6 +229,7 @@ def _render_frame(f: _Frame, raw_root: Path, cfg: RenderConfig, q: list[dict[str
            "in_view": np.zeros(n, bool), "has_camera": np.zeros(n, bool), "has_lidar": np.zeros(n, bool),
            "bev_points": np.zeros(n, np.int64), "crops": np.zeros((n, out, out, 3), np.uint8),
            "bev": np.zeros((n, len(lidar.BEV_CHANNELS), g, g), np.float16), "has_scene": np.zeros(n, bool),
+           "bev_north": np.zeros((n, len(lidar.BEV_CHANNELS), g, g) if cfg.bev_north else (n, 0, 0, 0), np.float16),
            "scene": np.zeros((n, len(cfg.scene_channels), cfg.scene_grid, cfg.scene_grid), np.float16),
            "ego_dist": np.full(n, np.nan)}
     if _has_file(f.cam):
@@ -257,6 +267,10 @@ def _render_frame(f: _Frame, raw_root: Path, cfg: RenderConfig, q: list[dict[str
                     bev, k = lidar.rasterise(world, height, f.centres[i, :2], heading, cfg.bev_size_m,
                                              cfg.bev_res_m, cfg.bev_max_height_m)
                     res["bev"][i], res["bev_points"][i] = bev.astype(np.float16), k
+                    if cfg.bev_north:  # the same returns in world axes (bev_points stays the ego frame's count)
+                        res["bev_north"][i] = lidar.rasterise(world, height, f.centres[i, :2], scene.NORTH_UP,
+                                                              cfg.bev_size_m, cfg.bev_res_m,
+                                                              cfg.bev_max_height_m)[0].astype(np.float16)
                 if cfg.scene_source == "lidar":
                     res["has_scene"][:] = True
                     for i in range(n):
@@ -275,7 +289,8 @@ def _render_sequence(args: tuple[list[_Frame], Path, RenderConfig]) -> _Result:
                    depth=cat["depth"], in_view=cat["in_view"], has_camera=cat["has_camera"],
                    has_lidar=cat["has_lidar"], bev_points=cat["bev_points"], has_scene=cat["has_scene"],
                    ego_dist=cat["ego_dist"],
-                   crops=cat["crops"], bev=cat["bev"], scene=cat["scene"], quarantine=q, ground=ground,
+                   crops=cat["crops"], bev=cat["bev"], bev_north=cat["bev_north"], scene=cat["scene"],
+                   quarantine=q, ground=ground,
                    n_frames=len(frames))
 
 
@@ -414,9 +429,14 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
     gs = cfg.scene_grid
     shapes = {"crops": (np.uint8, (n, cfg.out_px, cfg.out_px, 3)), "bev": (np.float16, (n, c, g, g)),
               "scene": (np.float16, (n, len(cfg.scene_channels), gs, gs))}
+    if cfg.bev_north:
+        shapes[BEV_NORTH] = shapes["bev"]
     schema.check_free_space(out_dir, _estimated_bytes(targets, tabs["sensors"], cfg, shapes), "the render outputs")
     out_dir.mkdir(parents=True, exist_ok=True)
     crops, bev, scenes = (_NpyRows(out_dir / f"{name}.npy", *shapes[name]) for name in ("crops", "bev", "scene"))
+    north = _NpyRows(out_dir / f"{BEV_NORTH}.npy", *shapes[BEV_NORTH]) if cfg.bev_north else None
+    if north is None:  # no stale north-up BEV of an earlier render beside this one's bev.npy
+        (out_dir / f"{BEV_NORTH}.npy").unlink(missing_ok=True)
     col = _Collector(targets)
     try:
         for r in _render_all(targets, tabs["sensors"], tabs["calibrations"], raw_root, cfg,
@@ -424,6 +444,8 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
             cam_rows, lid_rows = col.add(r)
             crops.write(r.idx[cam_rows], r.crops[cam_rows])  # only rows with data: the rest stays sparse zeros
             bev.write(r.idx[lid_rows], r.bev[lid_rows])
+            if north is not None:
+                north.write(r.idx[lid_rows], r.bev_north[lid_rows])
             if cfg.scene_source == "lidar":
                 scenes.write(r.idx[lid_rows], r.scene[lid_rows])
         if files is not None:
@@ -433,7 +455,7 @@ def render_dataset(windows_dir: str | Path, interim_dir: str | Path, raw_root: s
             col.cols["has_scene"][:] = has
             col.quarantine += mq
     finally:
-        for f in (crops, bev, scenes):
+        for f in (crops, bev, scenes, *((north,) if north is not None else ())):
             f.close()
     col.quarantine += _frame_check(col, interim_dir / "sensors.parquet", cfg)
     index, q = col.index(), col.quarantine_frame()
@@ -488,7 +510,7 @@ def _estimated_bytes(targets: pd.DataFrame, sensors: pd.DataFrame, cfg: RenderCo
     n_cam, n_lid = (int(key.merge(have[have["sensor"] == name][["sequence", "frame"]], how="inner").shape[0])
                     for name in (cfg.camera_sensor, cfg.lidar_sensor))
     n_scene = len(targets) if cfg.scene_source == "map" else n_lid
-    return n_cam * row["crops"] + n_lid * row["bev"] + n_scene * row["scene"] + 200 * len(targets) + 3 * 4096
+    return n_cam * row["crops"] + n_lid * (row["bev"] + row.get(BEV_NORTH, 0)) + n_scene * row["scene"] + 200 * len(targets) + 3 * 4096
 
 
 def _frame_check(col: _Collector, sensors_path: Path, cfg: RenderConfig) -> list[dict[str, str]]:
@@ -558,6 +580,8 @@ def _summary(index: pd.DataFrame, q: pd.DataFrame, ground: dict[str, int], cfg: 
         "bev_axes": "bev[n, c, row, col]: cell side bev_res_m; rows along the ego heading at the "
                     "sweep, row 0 = forward edge (+bev_size_m/2 ahead of the agent), col 0 = left edge; "
                     "the agent centre is the grid centre",
+        **({"bev_north_axes": "bev_north[n, c, row, col]: as bev, rows along world +y (north-up): row 0 = "
+                              "north edge, col 0 = west edge"} if cfg.bev_north else {}),
         "crop": "crops[n] = RGB crop_px square centred at (u, v) (pixel i has its centre at i), zero "
                 "padded outside the image, area-resized to out_px; zeros where not in_view or no camera",
         "image_sizes": sizes,

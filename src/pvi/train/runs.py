@@ -37,7 +37,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from pvi.data.features import SOURCE_ROW, VisualFeatures
+from pvi.data.features import BEV_FILES, SOURCE_ROW, VisualFeatures
 from pvi.data.windows import Windows
 from pvi.models import build_model
 from pvi.models.base import PROTOCOLS, config_from_dict, feature_names
@@ -101,6 +101,11 @@ def stage_params(params: dict[str, Any], stage: str, run: str) -> dict[str, Any]
     return out
 
 
+def bev_frame_of(spec: RunSpec) -> str:
+    """The BEV a visual run reads (its model's ``bev_frame``: ``ego``, the default, or ``north``)."""
+    return str(spec.model.get("bev_frame", "ego"))
+
+
 def load_visual(spec: RunSpec, run: str, features_dir: str | Path | None) -> VisualFeatures | None:
     """The run's visual features (None for ``visual: none``); an error when they are needed and
     not given, or given to a run without visual input."""
@@ -110,9 +115,9 @@ def load_visual(spec: RunSpec, run: str, features_dir: str | Path | None) -> Vis
         return None
     if features_dir is None:
         raise ValueError(f"runs.{run}: visual {spec.visual!r} needs the render stage's features (--features DIR)")
-    feats = VisualFeatures.load(features_dir, spec.visual)
+    feats = VisualFeatures.load(features_dir, spec.visual, bev_frame_of(spec))
     # raster channels the model is built for: taken from the data (and recorded in config.json's cfg)
-    for modality, field_name, file, have in (("lidar", "bev_channels", "bev.npy", feats.bev_channels),
+    for modality, field_name, file, have in (("lidar", "bev_channels", BEV_FILES[bev_frame_of(spec)], feats.bev_channels),
                                              ("scene", "scene_channels", "scene.npy", feats.scene_channels)):
         if modality not in feats.modalities:
             continue
@@ -348,7 +353,8 @@ def _worker_train_seed(job: SeedJob, seed: int) -> FitResult:
     if _WORKER_DATA is None:
         train_w = load_split(job.windows_dir, job.splits_path, "train", job.protocol)
         select_w = load_split(job.windows_dir, job.splits_path, SELECTION_SPLIT[job.protocol], job.protocol)
-        visual = None if job.spec.visual == "none" else VisualFeatures.load(job.features_dir, job.spec.visual)
+        visual = None if job.spec.visual == "none" else VisualFeatures.load(job.features_dir, job.spec.visual,
+                                                                            bev_frame_of(job.spec))
         _WORKER_DATA = (train_w, select_w, visual)
     return train_seed(job, seed, _WORKER_DATA)
 
