@@ -22,7 +22,9 @@ train.seeds: [0, 1]            # two seeds: the across-seeds path (mean, spread,
 train.parallel_seeds: 1        # one after the other in the stage's process (the test harness's fork server; the
 train.threads: null            #   parallel-seeds path is tested in tests/unit/test_train.py), torch's default threads
 train.val_max_windows: 16
-train.lr_warmup_steps: 1       # the cosine schedule over the 4 steps (a 50-step warm-up would keep the lr at 2-8 %)
+train.lr_warmup_steps: 0       # the cosine schedule's code path at a constant lr: in 4 steps a decay (or the 50-step
+train.lr_final_fraction: 1.0   #   warm-up: 2-8 % of lr) leaves too little training to tell cvae from beta_cvae
+                               #   (tests/regression: their gap fell to 0.66 of the tolerance); the schedule: test_lr_schedule.py
 train.val_n_samples: 5
 evaluate.nll_n_samples: 50     # the KDE NLL pass on a subset of the test windows
 evaluate.nll_max_windows: 8
