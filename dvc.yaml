@@ -214,6 +214,59 @@ stages:
       - reports/metrics/${item.dataset}/${item.run}.targets.parquet   # per-target errors of every seed (the report's intervals)
 
 
+  # The paper protocol beside the default (params paper_protocol): the same scripts with --protocol paper, the
+  # models and metrics in their own folders (the report finds the MLflow runs by their tag protocol=paper).
+  train_paper:
+    matrix:
+      dataset: ${datasets}
+      run: ${paper_protocol.runs}
+    cmd: >-
+      python pipeline/train.py --dataset ${item.dataset} --run ${item.run} --protocol paper
+      --windows data/processed/${item.dataset}/windows
+      --splits data/processed/${item.dataset}/splits.parquet
+      --out models/paper_protocol/${item.dataset}/${item.run}
+      --checkpoints checkpoints/paper_protocol/${item.dataset}/${item.run}
+    deps:
+      - pipeline/train.py
+      - src/pvi/models
+      - src/pvi/train
+      - src/pvi/metrics
+      - data/processed/${item.dataset}/windows
+      - data/processed/${item.dataset}/splits.parquet
+    params:
+      - train
+      - runs.${item.run}
+    outs:
+      - models/paper_protocol/${item.dataset}/${item.run}
+
+  evaluate_paper:
+    matrix:
+      dataset: ${datasets}
+      run: ${paper_protocol.runs}
+    cmd: >-
+      python pipeline/evaluate.py --dataset ${item.dataset} --run ${item.run} --protocol paper
+      --model models/paper_protocol/${item.dataset}/${item.run}
+      --windows data/processed/${item.dataset}/windows
+      --splits data/processed/${item.dataset}/splits.parquet
+      --out reports/metrics/paper_protocol/${item.dataset}/${item.run}.json
+    deps:
+      - pipeline/evaluate.py
+      - src/pvi/metrics
+      - src/pvi/models
+      - src/pvi/train
+      - models/paper_protocol/${item.dataset}/${item.run}
+      - data/processed/${item.dataset}/windows
+      - data/processed/${item.dataset}/splits.parquet
+    params:
+      - seed
+      - evaluate
+      - runs.${item.run}
+    metrics:
+      - reports/metrics/paper_protocol/${item.dataset}/${item.run}.json:
+          cache: false
+    outs:
+      - reports/metrics/paper_protocol/${item.dataset}/${item.run}.targets.parquet
+
   # SoPhie (params scene_runs: social + physical attention over the render stage's scene raster) on
   # every dataset: the same scripts with --features, the render stage's output.
   train_scene:

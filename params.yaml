@@ -725,6 +725,12 @@ transfer:
   # cv_sampled: the parameter-free reference of the sanity rows on these windows
   runs: [tpp_pp, tpp_pppv, jbcvae_pp, jbcvae_pppv, cv_sampled]
 
+# The paper protocol, measured beside the leak_free default (REPORT.md "leak_free vs paper protocol"): these
+# runs are also trained and evaluated with `protocol: paper` (the released code's derivatives over observed +
+# future positions, model selection on test) by the train_paper / evaluate_paper stages, on every dataset.
+paper_protocol:
+  runs: [jbcvae_pp, jbcvae_pppv]   # keys of `runs`
+
 # Joint training (appendix): Joint-beta-cVAE trained on nuScenes + Euro-PVI @ 2 Hz (and, for the
 # reference row, on nuScenes alone with the same windows), evaluated on the nuScenes test split
 # with a 1 s observation.

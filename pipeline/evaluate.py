@@ -3,7 +3,7 @@
     python pipeline/evaluate.py --dataset D --run R --model models/D/R --windows DIR --splits FILE \
         --out reports/metrics/D/R.json
 
-Params: seed, protocol, evaluate, runs.R (or visual_runs.R, with --features DIR: the render stage's
+Params: seed, protocol (``--protocol`` overrides it), evaluate, runs.R (or visual_runs.R, with --features DIR: the render stage's
 folder).  Evaluates every seed of the model folder; writes the metrics JSON (DVC metrics: the mean
 over seeds, seed_std), the per-target parquet beside it (<out stem>.targets.parquet: one row per
 seed and test target) and logs one MLflow run <D>/<method>[+variant] per seed (stage evaluate,
@@ -24,7 +24,7 @@ import argparse
 import logging
 import sys
 
-from pvi.params import load_params
+from pvi.params import load_params, with_protocol
 from pvi.train.evaluation import evaluate_run
 from pvi.train.runs import DATA_ERRORS
 
@@ -42,10 +42,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--experiment", default="in_domain", help="MLflow tag experiment: in_domain | transfer | joint")
     ap.add_argument("--eval-dataset", help="dataset of --windows when it is not --dataset (tag eval_dataset)")
     ap.add_argument("--features", help="the render stage's features folder (runs with visual input only)")
+    ap.add_argument("--protocol", choices=("leak_free", "paper"),
+                    help="this stage's protocol instead of params protocol (the paper_protocol stages: --protocol paper)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out, load_params(),
+        evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out, with_protocol(load_params(), args.protocol),
                      experiment=args.experiment, eval_dataset=args.eval_dataset,
                      features_dir=args.features)
     except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback

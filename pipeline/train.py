@@ -2,7 +2,7 @@
 
     python pipeline/train.py --dataset D --run R --windows DIR --splits FILE --out models/D/R
 
-Params: protocol, train, runs.R (or visual_runs.R, with --features DIR: the render stage's
+Params: protocol (``--protocol`` overrides it: the paper_protocol stages), train, runs.R (or visual_runs.R, with --features DIR: the render stage's
 folder).  Trains once per seed of train.seeds (train.parallel_seeds at a time, one process each): writes
 <out>/seed_<k>/model.pt and <out>/seed_<k>/config.json and logs one MLflow run <D>/<method> per
 seed (stage train, tag seed; metrics steps, wall_time_s, plateaued).  A killed run resumes from
@@ -22,7 +22,7 @@ import argparse
 import logging
 import sys
 
-from pvi.params import load_params
+from pvi.params import load_params, with_protocol
 from pvi.train.runs import DATA_ERRORS, SeedProcessDied, train_run
 
 log = logging.getLogger("train")
@@ -41,10 +41,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stop-after-steps", type=int, default=None,
                     help="testing aid: stop (as if killed) at the first validation after this many optimiser "
                          "steps of the stage (all seeds counted), leaving the checkpoints")
+    ap.add_argument("--protocol", choices=("leak_free", "paper"),
+                    help="this stage's protocol instead of params protocol (the paper_protocol stages: --protocol paper)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        train_run(args.dataset, args.run, args.windows, args.splits, args.out, load_params(),
+        train_run(args.dataset, args.run, args.windows, args.splits, args.out, with_protocol(load_params(), args.protocol),
                   stop_after=args.stop_after_steps, checkpoint_dir=args.checkpoints, features_dir=args.features)
     except (*DATA_ERRORS, SeedProcessDied) as exc:  # a data / params problem, a killed seed process: one clear line
         log.error("%s", exc)

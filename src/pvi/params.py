@@ -23,6 +23,12 @@ def load_params(path: str | Path = DEFAULT_PATH) -> dict[str, Any]:
     return params
 
 
+def with_protocol(params: dict[str, Any], protocol: str | None) -> dict[str, Any]:
+    """``params`` with its ``protocol`` replaced (a stage's ``--protocol``: the paper_protocol
+    stages of dvc.yaml), or unchanged for None."""
+    return {**params, "protocol": protocol} if protocol else params
+
+
 def params_hash(obj: Any) -> str:
     """A short stable hash of a JSON-able params subtree (key order does not matter)."""
     blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()

@@ -83,7 +83,8 @@ def test_every_run_is_in_mlflow_with_its_tags(mini_repo):
     # in-domain evaluate runs by (dataset, run key) (names are <dataset>/<method>[+variant], README);
     # the train run is the one the evaluate run names (a joint train run may share dataset and run tags)
     evals = {f"{r.data.tags['dataset']}/{r.data.tags['run']}": r for r in runs
-             if r.data.tags["stage"] == "evaluate" and r.data.tags.get("experiment") == "in_domain"}
+             if r.data.tags["stage"] == "evaluate" and r.data.tags.get("experiment") == "in_domain"
+             and r.data.tags.get("protocol") == params["protocol"]}  # (not the paper_protocol stages' runs)
     by_key = {("evaluate", k): r for k, r in evals.items()}
     by_key |= {("train", k): client.get_run(r.data.tags["train_run_id"]) for k, r in evals.items()}
     tag_keys = {"dataset", "method", "run", "pp", "pv", "visual", "protocol", "seed", "git_commit", "data_hash", "params_hash"}
@@ -104,6 +105,30 @@ def test_every_run_is_in_mlflow_with_its_tags(mini_repo):
                 assert "train/loss" in train.data.metrics, (ds, name)
                 validations = len(client.get_metric_history(train.info.run_id, "train/loss"))
                 assert validations * params["train"]["val_every_steps"] >= train.data.metrics["steps"] > 0, (ds, name)
+
+
+def test_paper_protocol_runs_fill_the_report_gap_section(mini_repo):
+    """Issue 27 item 3: the paper_protocol runs are trained and evaluated under protocol paper, and
+    REPORT.md's "leak_free vs paper protocol" section has their numbers (it said "not measured")."""
+    work, env = mini_repo
+    import mlflow
+
+    params = yaml.safe_load((work / "params.yaml").read_text())
+    client = mlflow.MlflowClient(tracking_uri=env["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name("pvi")
+    runs = client.search_runs([exp.experiment_id], "tags.protocol = 'paper' and tags.stage = 'evaluate'", max_results=5000)
+    found = {(r.data.tags["dataset"], r.data.tags["run"]) for r in runs}
+    expected = {(ds, run) for ds in params["datasets"] for run in params["paper_protocol"]["runs"]}
+    assert expected <= found, sorted(expected - found)
+    for ds, run in expected:
+        config = json.loads(next((work / f"models/paper_protocol/{ds}/{run}").glob("seed_*/config.json")).read_text())
+        assert config["protocol"] == "paper"
+    section = (work / "reports/REPORT.md").read_text().split("## leak_free vs paper protocol")[1].split("\n## ")[0]
+    assert "not measured" not in section
+    for ds, run in expected:
+        row = next(line for line in section.splitlines() if line.startswith(f"| {ds} | {run} |"))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert all(math.isfinite(float(c)) for c in cells[2:]), row
 
 
 def test_second_repro_is_a_noop(mini_repo):

@@ -37,6 +37,7 @@ RESULT_COLUMNS = ["dataset", "run", "method", "pp", "pv", "visual", "metric", "v
 GROUP_KEYS = ["group", "metric"]
 IN_DOMAIN = "in_domain"
 EXPERIMENTS = ("transfer", "joint")  # reports/metrics/<experiment>/*.json
+PAPER_PROTOCOL_DIR = "paper_protocol"  # reports/metrics/paper_protocol/<dataset>/*.json: found through MLflow tags
 # string fields of an experiment's metrics JSON that, when present, also select its MLflow run by tag
 # (two joint evaluations of one run trained on different sets share data and params hashes)
 IDENTITY_FIELDS = ("train_dataset", "run")
@@ -112,7 +113,7 @@ def collect_results(metrics_dir: str | Path, runs: Sequence[str], datasets: Sequ
     experiment_id = tracking.setup_experiment()
     rows = []
     folders = sorted(p for p in metrics_dir.iterdir() if p.is_dir())
-    for ds_dir in [p for p in folders if (p.name in datasets if datasets is not None else p.name not in EXPERIMENTS)]:
+    for ds_dir in [p for p in folders if (p.name in datasets if datasets is not None else p.name not in (*EXPERIMENTS, PAPER_PROTOCOL_DIR))]:
         present = [r for r in runs if (ds_dir / f"{r}.json").exists()]
         if not present:
             log.warning("%s: no metrics of any run in params runs; dataset skipped", ds_dir)
