@@ -664,7 +664,7 @@ visual_runs:
 train:
   device: cpu                  # cpu | cuda (an error when CUDA is asked and not available)
   # Budget (docs/results.md "Training budget"; bench/learning_curves.py measures where each run plateaus):
-  max_steps: 1500              # optimiser steps at most (batches of batch_size windows); 0: no optimisation; 1500: 11 of 13
+  max_steps: 1500              # optimiser steps at most (batches of batch_size windows); 0: no optimisation; 1500: 12 of 14
                                #   learning curves at the cosine recipe stop on the plateau at 900-1450 (docs/results.md "Learning curves")
   val_every_steps: 50          # validate, select, checkpoint and test the plateau every this many steps (and at the last)
   plateau_patience: 5          # P: stop once the last P validations improved the best selection metric ...
