@@ -47,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out, with_protocol(load_params(), args.protocol),
+        evaluate_run(args.dataset, args.run, args.model, args.windows, args.splits, args.out,
+                     with_protocol(load_params(), args.protocol),
                      experiment=args.experiment, eval_dataset=args.eval_dataset,
                      features_dir=args.features)
     except DATA_ERRORS as exc:  # a data / params problem: one clear line, no traceback

@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        train_run(args.dataset, args.run, args.windows, args.splits, args.out, with_protocol(load_params(), args.protocol),
+        train_run(args.dataset, args.run, args.windows, args.splits, args.out,
+                  with_protocol(load_params(), args.protocol),
                   stop_after=args.stop_after_steps, checkpoint_dir=args.checkpoints, features_dir=args.features)
     except (*DATA_ERRORS, SeedProcessDied) as exc:  # a data / params problem, a killed seed process: one clear line
         log.error("%s", exc)

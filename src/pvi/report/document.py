@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import pandas as pd
 
@@ -98,19 +98,25 @@ def training_evidence(group: str, budget: pd.DataFrame) -> str:
     return f"plateaued {plat} of {len(g)}; best validation at step {best} of {steps}"
 
 
+def _learned_specs(params: Mapping[str, Any]) -> Iterator[tuple[str, Mapping[str, Any]]]:
+    """(run key, spec) of every run of params ``runs`` / ``scene_runs`` / ``visual_runs`` whose method
+    has a released lr (the learned methods of ``pvi.models.registry.RELEASED_LR``)."""
+    for section in ("runs", "scene_runs", "visual_runs"):
+        for name, spec in (params.get(section) or {}).items():
+            if spec.get("method") in RELEASED_LR:
+                yield name, spec
+
+
 def hyperparameter_line(params: Mapping[str, Any]) -> str:
     """Whether every learned run of the params trains at its method's released lr (the rule of
     ``pvi.models.registry``), naming the runs that do not."""
     default = (params.get("train") or {}).get("lr")
     off = []
-    for section in ("runs", "scene_runs", "visual_runs"):
-        for name, spec in (params.get(section) or {}).items():
-            method = spec.get("method")
-            if method not in RELEASED_LR:
-                continue
-            lr = (spec.get("train") or {}).get("lr", default)
-            if lr is None or float(lr) != RELEASED_LR[method][0]:
-                off.append(f"{name} {lr:g} (released {RELEASED_LR[method][0]:g})" if lr is not None else f"{name} ?")
+    for name, spec in _learned_specs(params):
+        released = RELEASED_LR[spec["method"]][0]
+        lr = (spec.get("train") or {}).get("lr", default)
+        if lr is None or float(lr) != released:
+            off.append(f"{name} {lr:g} (released {released:g})" if lr is not None else f"{name} ?")
     line = (f"one rule for every method: {HYPERPARAMETER_RULE}" if not off else
             f"**not one rule**: {_listed(off)} train off their method's released lr -- compare those methods "
             f"with care (the rule: {HYPERPARAMETER_RULE})")
@@ -124,10 +130,8 @@ def schedule_line(params: Mapping[str, Any]) -> str:
     text = (f"lr schedule `cosine` for every optimiser: {t.get('lr_warmup_steps', 0)} warm-up steps, then down to "
             f"{t.get('lr_final_fraction', 1.0):g} x lr at the last step" if kind == "cosine"
             else f"lr schedule `{kind}`: each method's release schedule")
-    own = [f"{name} ({spec['train']['lr_schedule']})"
-           for section in ("runs", "scene_runs", "visual_runs") for name, spec in (params.get(section) or {}).items()
-           if spec.get("method") in RELEASED_LR and "lr_schedule" in (spec.get("train") or {})
-           and spec["train"]["lr_schedule"] != kind]
+    own = [f"{name} ({spec['train']['lr_schedule']})" for name, spec in _learned_specs(params)
+           if (spec.get("train") or {}).get("lr_schedule", kind) != kind]
     return text + (f"; **other schedule**: {_listed(own)}" if own else "")
 
 

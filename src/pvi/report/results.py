@@ -38,6 +38,7 @@ GROUP_KEYS = ["group", "metric"]
 IN_DOMAIN = "in_domain"
 EXPERIMENTS = ("transfer", "joint")  # reports/metrics/<experiment>/*.json
 PAPER_PROTOCOL_DIR = "paper_protocol"  # reports/metrics/paper_protocol/<dataset>/*.json: found through MLflow tags
+NOT_DATASET_DIRS = (*EXPERIMENTS, PAPER_PROTOCOL_DIR)  # folders of reports/metrics that are not a dataset's
 # string fields of an experiment's metrics JSON that, when present, also select its MLflow run by tag
 # (two joint evaluations of one run trained on different sets share data and params hashes)
 IDENTITY_FIELDS = ("train_dataset", "run")
@@ -106,14 +107,14 @@ def _targets_of(path: Path, data: dict) -> str:
 
 def collect_results(metrics_dir: str | Path, runs: Sequence[str], datasets: Sequence[str] | None = None) -> pd.DataFrame:
     """Long table (``RESULT_COLUMNS``) of every metric of every (dataset, run) from MLflow; only the
-    folders named in ``datasets`` (default: every folder but ``EXPERIMENTS``)."""
+    folders named in ``datasets`` (default: every folder but ``NOT_DATASET_DIRS``)."""
     metrics_dir = Path(metrics_dir)
     if not metrics_dir.is_dir():
         raise FileNotFoundError(f"{metrics_dir}: metrics folder not found (run the evaluate stages)")
     experiment_id = tracking.setup_experiment()
     rows = []
     folders = sorted(p for p in metrics_dir.iterdir() if p.is_dir())
-    for ds_dir in [p for p in folders if (p.name in datasets if datasets is not None else p.name not in (*EXPERIMENTS, PAPER_PROTOCOL_DIR))]:
+    for ds_dir in [p for p in folders if (p.name in datasets if datasets is not None else p.name not in NOT_DATASET_DIRS)]:
         present = [r for r in runs if (ds_dir / f"{r}.json").exists()]
         if not present:
             log.warning("%s: no metrics of any run in params runs; dataset skipped", ds_dir)

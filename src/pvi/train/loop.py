@@ -111,6 +111,9 @@ class TrainConfig:
     lr_final_fraction: float = 1.0  # cosine: the lr at the last step (max_steps - 1) as a fraction of train.lr
 
 
+LR_SCHEDULES = ("release", "cosine")  # train.lr_schedule (lr_factor)
+
+
 def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
     cfg = config_from_dict(TrainConfig, {**train, **(overrides or {})}, owner="train")
     for name in ("max_steps", "min_steps"):
@@ -132,9 +135,6 @@ def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None
     if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"train.seeds: expected a non-empty list of distinct integers, got {cfg.seeds}")
     return cfg
-
-
-LR_SCHEDULES = ("release", "cosine")
 
 
 def lr_factor(cfg: TrainConfig, step: int) -> float:
@@ -377,7 +377,7 @@ def _setup_distributed(model: Predictor, opt: Optimizers | None, train_w: Window
     if opt is None:  # nothing to synchronise (e.g. the CV baselines)
         return _Distributed(wd, None, None)
     if hasattr(model, "training_step"):
-        return _Distributed(wd, None, GradSync(list(opt.values()) if isinstance(opt, dict) else [opt]))
+        return _Distributed(wd, None, GradSync(_optimizer_list(opt)))
     device = resolve_device(cfg.device, "train.device")
     ids = [device.index if device.index is not None else torch.cuda.current_device()] if device.type == "cuda" else None
     wrapped = DistributedDataParallel(LossModule(model), device_ids=ids, find_unused_parameters=True)
