@@ -579,6 +579,166 @@ stages:
     outs:
       - reports/metrics/transfer/${item.train_set}-${item.run}.targets.parquet
 
+  # ---- dose-response (params dose, pvi.experiments.dose; README "Experiments"): the Euro-PVI simulator at each
+  # ego_reaction_gain of dose.gains, through the same scripts into folders of its own (dataset europvi_g<gain>)
+  dose_simulate:
+    matrix:
+      gain: ${dose.gains}
+    cmd: >-
+      python pipeline/simulate.py --dataset europvi --ego-reaction-gain ${item.gain}
+      --out data/raw/dose/europvi_g${item.gain}
+    deps:
+      - pipeline/simulate.py
+      - src/pvi/sim
+      - src/pvi/experiments/dose.py
+      - src/pvi/sensors/geometry.py
+      - src/pvi/data/splits.py
+      - data/europvi_val_ids.json
+    params:
+      - seed
+      - datasets.europvi.val_ids
+      - simulate.europvi
+      - dose.simulate
+    outs:
+      - data/raw/dose/europvi_g${item.gain}
+
+  dose_effect:         # the ego's counterfactual effect on the agents of that simulation (the dose given)
+    matrix:
+      gain: ${dose.gains}
+    cmd: >-
+      python pipeline/effect.py --ego-reaction-gain ${item.gain}
+      --out reports/metrics/dose/effect/europvi_g${item.gain}.json
+    deps:
+      - pipeline/effect.py
+      - src/pvi/sim
+      - src/pvi/experiments/dose.py
+      - data/europvi_val_ids.json
+    params:
+      - seed
+      - datasets.europvi.val_ids
+      - simulate.europvi
+      - dose.simulate
+      - dose.effect
+      - report.claims.confidence
+    metrics:
+      - reports/metrics/dose/effect/europvi_g${item.gain}.json:
+          cache: false
+
+  dose_ingest:
+    matrix:
+      gain: ${dose.gains}
+    cmd: >-
+      python pipeline/ingest.py --dataset europvi --raw data/raw/dose/europvi_g${item.gain}
+      --out data/interim/dose/europvi_g${item.gain}
+    deps:
+      - pipeline/ingest.py
+      - src/pvi/formats
+      - src/pvi/data/schema.py
+      - data/raw/dose/europvi_g${item.gain}
+    params:
+      - datasets.europvi
+      - ingest
+    outs:
+      - data/interim/dose/europvi_g${item.gain}
+
+  dose_extract:
+    matrix:
+      gain: ${dose.gains}
+    cmd: >-
+      python pipeline/extract.py --dataset europvi --interim data/interim/dose/europvi_g${item.gain}
+      --out data/processed/dose/europvi_g${item.gain}/windows
+    deps:
+      - pipeline/extract.py
+      - src/pvi/data/extract.py
+      - src/pvi/data/tracks.py
+      - src/pvi/data/interaction.py
+      - src/pvi/data/schema.py
+      - src/pvi/data/windows.py
+      - data/interim/dose/europvi_g${item.gain}
+    params:
+      - extract.europvi
+      - extract.protocols
+      - extract.keep_classes
+      - extract.dt_rel_tolerance
+      - extract.clock_tolerance_steps
+      - extract.position_resolution_m
+      - extract.max_sequence_frames
+      - extract.max_sequence_mib
+      - extract.plausible_step_s
+    outs:
+      - data/processed/dose/europvi_g${item.gain}/windows
+
+  dose_split:
+    matrix:
+      gain: ${dose.gains}
+    cmd: >-
+      python pipeline/split.py --dataset europvi --interim data/interim/dose/europvi_g${item.gain}
+      --out data/processed/dose/europvi_g${item.gain}/splits.parquet
+    deps:
+      - pipeline/split.py
+      - src/pvi/data/splits.py
+      - data/interim/dose/europvi_g${item.gain}
+      - data/europvi_val_ids.json
+    params:
+      - seed
+      - split
+      - datasets.europvi.val_ids
+    outs:
+      - data/processed/dose/europvi_g${item.gain}/splits.parquet
+
+  dose_train:
+    matrix:
+      gain: ${dose.gains}
+      run: ${dose.runs}
+    cmd: >-
+      python pipeline/train.py --dataset europvi_g${item.gain} --run ${item.run}
+      --windows data/processed/dose/europvi_g${item.gain}/windows
+      --splits data/processed/dose/europvi_g${item.gain}/splits.parquet
+      --out models/dose/europvi_g${item.gain}/${item.run}
+      --checkpoints checkpoints/dose/europvi_g${item.gain}/${item.run}
+    deps:
+      - pipeline/train.py
+      - src/pvi/models
+      - src/pvi/train
+      - src/pvi/metrics
+      - data/processed/dose/europvi_g${item.gain}/windows
+      - data/processed/dose/europvi_g${item.gain}/splits.parquet
+    params:
+      - protocol
+      - train
+      - runs.${item.run}
+    outs:
+      - models/dose/europvi_g${item.gain}/${item.run}
+
+  dose_evaluate:
+    matrix:
+      gain: ${dose.gains}
+      run: ${dose.runs}
+    cmd: >-
+      python pipeline/evaluate.py --dataset europvi_g${item.gain} --run ${item.run}
+      --model models/dose/europvi_g${item.gain}/${item.run}
+      --windows data/processed/dose/europvi_g${item.gain}/windows
+      --splits data/processed/dose/europvi_g${item.gain}/splits.parquet
+      --experiment dose --out reports/metrics/dose/europvi_g${item.gain}-${item.run}.json
+    deps:
+      - pipeline/evaluate.py
+      - src/pvi/metrics
+      - src/pvi/models
+      - src/pvi/train
+      - models/dose/europvi_g${item.gain}/${item.run}
+      - data/processed/dose/europvi_g${item.gain}/windows
+      - data/processed/dose/europvi_g${item.gain}/splits.parquet
+    params:
+      - seed
+      - protocol
+      - evaluate
+      - runs.${item.run}
+    metrics:
+      - reports/metrics/dose/europvi_g${item.gain}-${item.run}.json:
+          cache: false
+    outs:
+      - reports/metrics/dose/europvi_g${item.gain}-${item.run}.targets.parquet
+
   report:
     cmd: >-
       python pipeline/report.py --metrics reports/metrics --stats reports/dataset_stats.json
@@ -610,6 +770,7 @@ stages:
       - evaluate
       - transfer
       - joint
+      - dose
       - report
     outs:
       - reports/tables:

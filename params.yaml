@@ -731,6 +731,22 @@ transfer:
 paper_protocol:
   runs: [jbcvae_pp, jbcvae_pppv]   # keys of `runs`
 
+# Dose-response (issue 27; pvi.experiments.dose; REPORT.md "Dose-response: can the pipeline see P-V?"): the
+# Euro-PVI simulator once per ego_reaction_gain of `gains` (0: the pedestrians and bicyclists ignore the ego;
+# 1: the default profile; 2: stronger reactions), each simulation ingested, extracted, split, trained on and
+# evaluated like Euro-PVI (dvc.yaml dose_* stages), plus the ego's counterfactual effect (the dose given).
+# Empty here: its 36 trainings (3 gains x 4 runs x 3 seeds) are `make repro PROFILE=dose` (profiles/dose.yaml).
+dose:
+  gains: []                      # e.g. [0.0, 1.0, 2.0]; written as floats (the folder names: europvi_g0.0, ...)
+  simulate:                      # dotted overrides of simulate.europvi for these simulations (the rest: the default profile's)
+    sensors.enabled: false       # trajectories only: no camera / lidar files (no run of `runs` below reads them)
+  runs: [jbcvae_pp, jbcvae_pppv, tpp_pp, tpp_pppv]   # keys of `runs`: P-P and P-P+P-V of each method
+  effect:                        # the counterfactual (pvi.sim.counterfactual): the ego hidden from the agents
+    sequences: 150               # the first this many sequences of each simulation (plan order: train split first)
+    horizons_s: [1.0, 2.0, 3.0]
+    branch_every_s: 0.5          # a counterfactual branch every this many seconds of a sequence
+    radius_m: 50.0               # agents within this of the ego at the branch
+
 # Joint training (appendix): Joint-beta-cVAE trained on nuScenes + Euro-PVI @ 2 Hz (and, for the
 # reference row, on nuScenes alone with the same windows), evaluated on the nuScenes test split
 # with a 1 s observation.

@@ -1,7 +1,7 @@
 """How much the ego changes where the simulator's pedestrians and bicyclists go: a counterfactual.
 
 For each simulated sequence (the default profile's Euro-PVI and nuScenes simulator settings), the
-engine is run as the simulate stage runs it; every ``--branch-every-s`` (after the burn-in, while
+engine is run as the simulate stage runs it (``pvi.sim.counterfactual``); every ``--branch-every-s`` (after the burn-in, while
 ``--horizon-s`` remains) a copy of the whole state is continued for ``--horizon-s`` with the ego
 hidden from the pedestrians and bicyclists (for their step only: the ego is moved 1e7 m along the
 street and stopped, so no force, gap judgement, hurry, stop or slow-down sees it; the ego still
@@ -21,7 +21,6 @@ of the effect at each horizon, the share with an effect above 0.5 m, and the mea
 from __future__ import annotations
 
 import argparse
-import copy
 import sys
 import time
 from pathlib import Path
@@ -32,59 +31,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
 from pvi.params import load_params  # noqa: E402
-from pvi.sim.engine import Engine  # noqa: E402
-from pvi.sim.generate import build_scenario, jobs_from_params  # noqa: E402
+from pvi.sim.counterfactual import sequence_effects  # noqa: E402
+from pvi.sim.generate import jobs_from_params  # noqa: E402
 
 BINS = (0.0, 5.0, 8.0, 12.0, 20.0, 30.0, 50.0)
-FAR_M = 1e7
-
-
-def hidden_ego_agent_step(eng: Engine, t: float) -> None:
-    """The agents' step with the ego (vehicle 0) out of their sight."""
-    vs, vv = eng.vs, eng.vv
-    eng.vs, eng.vv = vs.copy(), vv.copy()
-    eng.vs[0], eng.vv[0] = FAR_M, 0.0
-    try:
-        eng._agent_step(t)
-    finally:
-        eng.vs, eng.vv = vs, vv
-
-
-def sequence_effects(job, horizons_s: list[float], branch_every_s: float, radius_m: float,
-                     hide: bool = True) -> list[np.ndarray]:
-    """Rows (distance to ego, effect at each horizon..., CV error at each horizon...) of one sequence."""
-    scn, _ = build_scenario(job)
-    eng = Engine(scn, job.cfg)
-    dt = scn.dt
-    h_steps = [int(round(h / dt)) for h in horizons_s]
-    every = int(round(branch_every_s / dt))
-    pos_hist: dict[int, np.ndarray] = {}
-    branches: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    for k in range(eng.n_steps):
-        pos_hist[k] = eng.pos.copy()
-        rec = k - eng.n_burn
-        if eng.n and rec >= 0 and rec % every == 0 and k + h_steps[-1] < eng.n_steps:
-            ego = np.array([eng.vs[0], eng.vd[0]])
-            dist = np.hypot(*(eng.pos - ego).T)
-            keep = dist < radius_m
-            if keep.any():
-                cf = copy.deepcopy(eng, memo={id(scn): scn, id(job.cfg): job.cfg})
-                cf_pos = []
-                for j in range(1, h_steps[-1] + 1):
-                    cf.step(k + j - 1, hidden_ego_agent_step if hide else None)
-                    if j in h_steps:
-                        cf_pos.append(cf.pos[keep].copy())
-                branches.append((k, keep, dist[keep], eng.vel[keep].copy(), np.stack(cf_pos, 1)))
-        if k < eng.n_steps - 1:
-            eng.step(k)
-    rows = []
-    for k, keep, dist, vel, cf_pos in branches:
-        fact = np.stack([pos_hist[k + h][keep] for h in h_steps], 1)  # (A, H, 2)
-        effect = np.linalg.norm(fact - cf_pos, axis=-1)  # (A, H)
-        cv = pos_hist[k][keep][:, None] + vel[:, None] * (np.array(h_steps) * dt)[None, :, None]
-        cv_err = np.linalg.norm(fact - cv, axis=-1)
-        rows.append(np.column_stack([dist, effect, cv_err]))
-    return rows
 
 
 def summarise(name: str, rows: np.ndarray, horizons_s: list[float]) -> None:
@@ -121,8 +71,8 @@ def main() -> int:
     for ds in args.datasets:
         jobs = jobs_from_params(ds, params)[: args.sequences]
         t0 = time.perf_counter()
-        rows = [r for job in jobs for r in sequence_effects(job, args.horizons_s, args.branch_every_s, args.radius_m,
-                                                            hide=not args.no_hide)]
+        rows = [sequence_effects(job, args.horizons_s, args.branch_every_s, args.radius_m, hide=not args.no_hide)
+                for job in jobs]
         summarise(f"{ds} (simulator, default profile, {len(jobs)} sequences, {time.perf_counter() - t0:.0f} s)",
                   np.concatenate(rows), args.horizons_s)
     return 0

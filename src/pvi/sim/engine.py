@@ -16,7 +16,10 @@ critical gap; at crosswalks a vehicle that can still stop comfortably is expecte
 stop before entering a lane when a vehicle comes, hurry across (``hurry_factor``) when one
 approaches while in its lane, slow down next to a passing vehicle, keep abreast in a group;
 bicyclists also keep a safe headway behind vehicles and swerve towards the kerb (and slow) when a
-vehicle comes up behind them.  ``g = ego_reaction_gain`` scales the continuous reactions.
+vehicle comes up behind them.  ``g = ego_reaction_gain`` scales the continuous reactions; at
+``g = 0`` the pedestrians and bicyclists ignore the ego altogether (``hide_ego``: no force, gap
+judgement, stop, hurry or slow-down sees it, and they do not bump into it), the other vehicles'
+continuous reactions are off and their decisions stay; the ego still drives and yields to them.
 
 Vehicles (``V``, the ego first) drive along their lane centre with the Intelligent Driver Model;
 the leader is the most constraining of: the vehicle ahead in the lane, any agent inside the
@@ -276,6 +279,13 @@ class Engine:
         return cand & ~conflict.any(axis=1)
 
     def _agent_step(self, t: float) -> None:
+        if self.cfg.social_force.ego_reaction_gain == 0 and len(self.vs):
+            hide_ego(self, t)  # the agents ignore the ego altogether
+        else:
+            self._react(t)
+
+    def _react(self, t: float) -> None:
+        """The pedestrians' and bicyclists' step, seeing every vehicle."""
         c, sf, pc, bc = self.cfg, self.cfg.social_force, self.cfg.peds, self.cfg.bikes
         dt, n = self.scn.dt, self.n
         gain = sf.ego_reaction_gain
@@ -520,6 +530,22 @@ class Engine:
                 self.step(k)
         return Rollout(t=np.arange(nf) * scn.dt * spf, agent_pos=out_p, agent_vel=out_v, agent_state=out_st,
                        veh_s=out_s, veh_v=out_vv, veh_acc=out_a, veh_lead=out_l)
+
+
+FAR_M = 1e7  # where the hidden ego is put for the agents' step (beyond every range)
+
+
+def hide_ego(eng: Engine, t: float) -> None:
+    """The agents' step with the ego (vehicle 0) out of their sight: moved ``FAR_M`` along the street
+    and stopped for that step only, so no force, gap judgement, hurry, stop or slow-down sees it
+    (``ego_reaction_gain`` 0, and the counterfactual of ``pvi.sim.counterfactual``)."""
+    vs, vv = eng.vs, eng.vv
+    eng.vs, eng.vv = vs.copy(), vv.copy()
+    eng.vs[0], eng.vv[0] = FAR_M, 0.0
+    try:
+        eng._react(t)
+    finally:
+        eng.vs, eng.vv = vs, vv
 
 
 def simulate(scn: Scenario, cfg: SimConfig) -> Rollout:

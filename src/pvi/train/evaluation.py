@@ -32,7 +32,8 @@ evaluate matrix) requires the test windows to be the data the model was trained 
 (``eval_dataset``): the data check is then that the windows have the model's frame step ``dt``
 and ``pred_len`` (horizons are in seconds, so in-domain and transfer numbers compare); the
 evaluation's ``params_hash`` also covers the experiment's params section.  ``ethucy`` (the
-ETH/UCY leave-one-out, ``pvi.experiments.ethucy``) tests on the model's own data like ``in_domain``.
+ETH/UCY leave-one-out, ``pvi.experiments.ethucy``) and ``dose`` (the dose-response simulations,
+``pvi.experiments.dose``) test on the model's own data like ``in_domain``.
 """
 from __future__ import annotations
 
@@ -67,8 +68,8 @@ log = logging.getLogger(__name__)
 
 ROUND_DIGITS = 4  # metrics JSON precision (1e-4 m): stable across platforms
 IN_DOMAIN = "in_domain"
-EXPERIMENTS = (IN_DOMAIN, "transfer", "joint", "ethucy")  # MLflow tag ``experiment``
-SAME_DATA = (IN_DOMAIN, "ethucy")  # experiments that test on the data the model was trained on
+EXPERIMENTS = (IN_DOMAIN, "transfer", "joint", "ethucy", "dose")  # MLflow tag ``experiment``
+SAME_DATA = (IN_DOMAIN, "ethucy", "dose")  # experiments that test on the data the model was trained on
 PARAMS_SECTION = {"transfer": "transfer", "joint": "joint", "ethucy": "ethucy_experiment"}
 TARGETS_SUFFIX = ".targets.parquet"
 # columns of the per-target parquet that identify a target (with ``seed``, a row)
