@@ -5,12 +5,13 @@
         --figures reports/figures/report --plots reports/plots --report reports/REPORT.md
 
 Params: datasets, seed, protocol, train, runs, scene_runs, visual_runs, visual_datasets, evaluate, transfer, joint,
-report.  Reads the per-seed MLflow evaluate / train runs and the per-target parquets beside the metrics
+dose (gains, runs), report.  Reads the per-seed MLflow evaluate / train runs and the per-target parquets beside the metrics
 JSONs (the claims' and sanity rows' intervals).  Writes (docs/results.md, README "Report"):
 <tables>/results.{md,csv,tex} (every run), table1|table2|table3|table4|appendix_*.{md,tex,csv} (the
-paper's layout; markdown cells "ours (paper)"), <tables>/claims.json (every verdict, estimate and interval
+paper's layout; markdown cells "ours (paper)"), <tables>/dose_response.{json,md} (the dose-response
+experiment, pvi.report.dose), <tables>/claims.json (every verdict, estimate and interval
 bound: the regression check's report section), <figures>/*.png (Fig. 2, Fig. 6, qualitative,
-training curves), <plots>/error_vs_distance.csv and <plots>/training/<dataset>_<run>.csv (dvc plots)
+training curves, dose_response), <plots>/error_vs_distance.csv and <plots>/training/<dataset>_<run>.csv (dvc plots)
 and REPORT.md (data, protocol, the paper's claims checked, protocol gap).
 """
 from __future__ import annotations
@@ -25,6 +26,7 @@ import pandas as pd
 
 from pvi.params import load_params
 from pvi.profiles import PROFILE_DIR, load_profile
+from pvi.report import dose as dose_report
 from pvi.report import figures as fig
 from pvi.report.claims import check_claims, claims_config, claims_record, flagged, nll_rows, sanity
 from pvi.report.document import write_report
@@ -60,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", required=True, type=Path, help="figures folder")
     ap.add_argument("--plots", required=True, type=Path, help="dvc plots data folder")
     ap.add_argument("--report", required=True, type=Path, help="REPORT.md")
+    ap.add_argument("--dose-effects", type=Path, action="append", default=None,
+                    help="folder of the dose experiment's effect files (effect_<dataset>.json or <dataset>.json; "
+                         "repeatable; default: <metrics>/dose/effect, the dose_effect stages' folder)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -118,9 +123,14 @@ def main(argv: list[str] | None = None) -> int:
         record = args.tables / "claims.json"
         record.write_text(json.dumps(claims_record(claims, checks, nll), indent=1, sort_keys=True) + "\n")
         written.append(record)
+        effects = args.dose_effects or [args.metrics / "dose" / "effect"]
+        dose = dose_report.dose_response(long, store, ccfg, params, effects)
+        dose.figure = dose_report.plot(dose, args.figures / dose_report.FIGURE, cfg.dpi)
+        written += [dose.figure, *dose_report.write_tables(dose, args.tables)]
         paper_yaml = PROFILE_DIR / "paper.yaml"
         paper = load_profile("paper") if paper_yaml.exists() else None  # the release schedules (Budget table)
-        write_report(args.report, params, stats, claims, long, other, cfg.metric, written, budget, checks, nll, paper)
+        write_report(args.report, params, stats, claims, long, other, cfg.metric, written, budget, checks, nll, paper,
+                     dose=dose)
         for path in [*written, args.report]:
             log.info("wrote %s", path)
         for c in claims:

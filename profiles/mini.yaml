@@ -28,3 +28,6 @@ train.lr_final_fraction: 1.0   #   warm-up: 2-8 % of lr) leaves too little train
 train.val_n_samples: 5
 evaluate.nll_n_samples: 50     # the KDE NLL pass on a subset of the test windows
 evaluate.nll_max_windows: 8
+dose.gains: [0.0, 1.0]         # the dose-response stages on the mini simulations (gain 0: the ego hidden from the agents)
+dose.runs: [jbcvae_pp, jbcvae_pppv, cv_sampled]   # one method's pair and the sanity reference (Trajectron++'s code path: in-domain)
+dose.effect.sequences: 4

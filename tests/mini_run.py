@@ -33,6 +33,7 @@ ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 METRICS_DIR = "reports/metrics"
 STATS_FILE = "reports/dataset_stats.json"
 CLAIMS_FILE = "reports/tables/claims.json"
+DOSE_FILE = "reports/tables/dose_response.json"
 
 
 def run(cmd: list[str], cwd: Path, env: dict[str, str]) -> str:
@@ -211,7 +212,7 @@ def snapshot(work: Path) -> dict[str, dict[str, Any]]:
     """``{"metrics": {<file>:<key>: value}, "stats": {<dotted key>: value}, "report": {<dotted key>:
     value}}`` of a finished run: every number of ``reports/metrics/**.json`` and of
     ``reports/dataset_stats.json``, and every verdict, estimate and bound of the report stage's
-    ``reports/tables/claims.json``."""
+    ``reports/tables/claims.json`` and ``reports/tables/dose_response.json`` (keys ``dose_response.*``)."""
     metrics: dict[str, float] = {}
     for path in sorted((work / METRICS_DIR).rglob("*.json")):
         rel = path.relative_to(work / METRICS_DIR).as_posix()
@@ -219,4 +220,7 @@ def snapshot(work: Path) -> dict[str, dict[str, Any]]:
             metrics[f"{rel}:{key}"] = value
     stats = numbers(json.loads((work / STATS_FILE).read_text()))
     report = values(json.loads((work / CLAIMS_FILE).read_text()))
+    dose = work / DOSE_FILE
+    if dose.exists():  # the dose-response section's numbers and verdicts (pvi.report.dose)
+        report.update(values(json.loads(dose.read_text()), "dose_response."))
     return {"metrics": metrics, "stats": stats, "report": report}

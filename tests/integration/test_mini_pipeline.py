@@ -131,6 +131,40 @@ def test_paper_protocol_runs_fill_the_report_gap_section(mini_repo):
         assert all(math.isfinite(float(c)) for c in cells[2:]), row
 
 
+def test_dose_response_stages_run_in_the_mini_profile(mini_repo):
+    """Issue 27 item 1: the dose-response stages simulate, train and evaluate per gain of params
+    dose.gains; the ego's counterfactual effect is exactly 0 at gain 0; the evaluations are MLflow runs
+    of experiment dose on the dataset europvi_g<gain>; REPORT.md has the section with a row per gain."""
+    work, env = mini_repo
+    import mlflow
+
+    from pvi.experiments.dose import dataset_name
+
+    params = yaml.safe_load((work / "params.yaml").read_text())
+    gains, runs = params["dose"]["gains"], params["dose"]["runs"]
+    assert 0.0 in gains and len(gains) >= 2 and runs
+    for g in gains:
+        ds = dataset_name(g)
+        effect = json.loads((work / f"reports/metrics/dose/effect/{ds}.json").read_text())
+        assert effect["gain"] == g and effect["sequences"] == params["dose"]["effect"]["sequences"]
+        if g == 0.0:
+            assert effect["agent_branches"] > 0 and effect["mean_m"] == [0.0] * len(effect["horizons_s"])
+        assert not any((work / f"data/raw/dose/{ds}/sensors").rglob("*.jpg"))  # dose.simulate: no camera files
+        for run_name in runs:
+            metrics = json.loads((work / f"reports/metrics/dose/{ds}-{run_name}.json").read_text())
+            assert (metrics["experiment"], metrics["eval_dataset"], metrics["run"]) == ("dose", ds, run_name)
+            assert math.isfinite(metrics["test/fde_3s_n20"]) and metrics["seeds"] == params["train"]["seeds"]
+    client = mlflow.MlflowClient(tracking_uri=env["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name("pvi")
+    found = {(r.data.tags["dataset"], r.data.tags["run"]) for r in client.search_runs(
+        [exp.experiment_id], "tags.experiment = 'dose' and tags.stage = 'evaluate'", max_results=5000)}
+    assert {(dataset_name(g), r) for g in gains for r in runs} <= found
+    section = (work / "reports/REPORT.md").read_text().split("## Dose-response")[1].split("\n## ")[0]
+    assert "Not run in this profile" not in section
+    for g in gains:
+        assert any(line.startswith(f"| {g:g} |") or line.startswith(f"| {g} |") for line in section.splitlines()), (g, section)
+
+
 def test_second_repro_is_a_noop(mini_repo):
     work, env = mini_repo
     out = run(["dvc", "repro"], work, env)
@@ -151,11 +185,13 @@ def test_one_model_param_reruns_only_its_stages(mini_repo):
     changed = set(status)
     assert changed, "changing a model param changed nothing"
     # its in-domain stages, the experiment stages of that run (train_joint@<set>-cv_sampled,
-    # train_transfer[_nuscenes]@cv_sampled, evaluate_transfer@<set>-cv_sampled, ... when the profile lists it there)
+    # train_transfer[_nuscenes]@cv_sampled, evaluate_transfer@<set>-cv_sampled, dose_train@<gain>-cv_sampled, ...
+    # when the profile lists it there)
     # and the report
     allowed = {f"{s}@{d}-cv_sampled" for s in ("train", "evaluate") for d in ("europvi", "nuscenes")} | {"report"}
     experiment_stages = {c for c in changed if c.split("@")[0] in ("train_joint", "evaluate_joint", "train_transfer",
-                                                                   "train_transfer_nuscenes", "evaluate_transfer")
+                                                                   "train_transfer_nuscenes", "evaluate_transfer",
+                                                                   "dose_train", "dose_evaluate")
                          and (c.endswith("-cv_sampled") or c.endswith("@cv_sampled"))}
     unexpected = changed - allowed - experiment_stages
     assert not unexpected, f"unexpected stages changed: {sorted(unexpected)}"

@@ -4,7 +4,8 @@ Baseline format (written by ``make baseline``)::
 
     {"metrics": {"<file under reports/metrics>:<key>": value, ...},   # e.g. "europvi/cv.json:test/fde_3s_n20"
      "stats":   {"<dotted key of reports/dataset_stats.json>": value, ...},
-     "report":  {"<dotted key of reports/tables/claims.json>": value, ...}}   # verdicts, estimates, bounds
+     "report":  {"<dotted key of reports/tables/claims.json>": value,    # verdicts, estimates, bounds
+                 "dose_response.<dotted key of reports/tables/dose_response.json>": value, ...}}
 
 Rules (tolerances.yaml): a metric fails when it moves EITHER way by more than max(abs, rel *
 |baseline|): higher is a regression, lower is just as suspicious (a future-leak bug makes errors

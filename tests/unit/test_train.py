@@ -360,7 +360,7 @@ def test_report_tables_come_from_mlflow(repo):
     from pvi.report.paper import table_keys
 
     assert sorted(p.name for p in tables.iterdir()) == sorted(
-        [f"{t}.{ext}" for t in ["results", "table1", *table_keys()] for ext in ("md", "csv", "tex")] + ["claims.json"])
+        [f"{t}.{ext}" for t in ["results", "table1", *table_keys()] for ext in ("md", "csv", "tex")] + ["claims.json", "dose_response.json", "dose_response.md"])
     csv = pd.read_csv(tables / "results.csv")
     assert csv["run"].tolist() == list(RUNS)
     eval_runs = _runs(repo, "evaluate")

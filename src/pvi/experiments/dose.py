@@ -63,6 +63,12 @@ def simulate_params(params: Mapping[str, Any], gain: float, section: str = "dose
         node = node[key]
     overrides = dict(node or {})
     prefix = f"simulate.{DATASET}."
+    for key in overrides:  # a typo is an error, not a new key the simulator would reject less clearly
+        leaf: Any = out.get("simulate", {}).get(DATASET, {})
+        for part in key.split("."):
+            if not isinstance(leaf, Mapping) or part not in leaf:
+                raise ValueError(f"params {section}: key {key!r} is not in simulate.{DATASET}")
+            leaf = leaf[part]
     try:
         apply(out, {prefix + k: v for k, v in overrides.items()})
         apply(out, {prefix + GAIN_KEY: float(gain_text(gain))})

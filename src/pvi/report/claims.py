@@ -208,8 +208,11 @@ def _label(sel: Mapping[str, str]) -> str:
     return f"{sel['method']}{flags}{visual}"
 
 
+PV_CLAIM = "pv_gain_larger_on_europvi"
+
+
 def pv_gain(long: pd.DataFrame, store: TargetStore, cfg: ClaimConfig) -> Claim:
-    claim = Claim("pv_gain_larger_on_europvi", "The P-V gain is larger on Euro-PVI than on nuScenes for every method "
+    claim = Claim(PV_CLAIM, "The P-V gain is larger on Euro-PVI than on nuScenes for every method "
                   "(relative gain (P-P - P-P+P-V) / P-P)")
     for method in PV_METHODS:
         look = _Lookup(long, store, cfg)

@@ -6,7 +6,7 @@ and ``seeds`` of the current evaluation; for each seed the MLflow run used is th
 run tagged ``stage=evaluate`` with that dataset, run, hashes and seed.  The JSON values (means over
 seeds) are only cross-checked against the mean of the MLflow runs (a difference is logged as a
 warning).  Folders of ``reports/metrics`` that are not a dataset of params ``datasets`` are not
-read here: ``transfer/`` and ``joint/`` hold the experiments of ``collect_experiments`` (the MLflow
+read here: ``transfer/``, ``joint/`` and ``dose/`` hold the experiments of ``collect_experiments`` (the MLflow
 runs are the latest FINISHED evaluate runs tagged ``experiment=<folder>`` with the JSON's hashes,
 seed and, when the JSON has them, its ``IDENTITY_FIELDS``).
 
@@ -36,7 +36,7 @@ RESULT_COLUMNS = ["dataset", "run", "method", "pp", "pv", "visual", "metric", "v
                   "spread", "n_seeds"]
 GROUP_KEYS = ["group", "metric"]
 IN_DOMAIN = "in_domain"
-EXPERIMENTS = ("transfer", "joint")  # reports/metrics/<experiment>/*.json
+EXPERIMENTS = ("transfer", "joint", "dose")  # reports/metrics/<experiment>/*.json (dose: pvi.experiments.dose)
 PAPER_PROTOCOL_DIR = "paper_protocol"  # reports/metrics/paper_protocol/<dataset>/*.json: found through MLflow tags
 NOT_DATASET_DIRS = (*EXPERIMENTS, PAPER_PROTOCOL_DIR)  # folders of reports/metrics that are not a dataset's
 # string fields of an experiment's metrics JSON that, when present, also select its MLflow run by tag
@@ -135,7 +135,7 @@ def collect_results(metrics_dir: str | Path, runs: Sequence[str], datasets: Sequ
 
 
 def collect_experiments(metrics_dir: str | Path) -> pd.DataFrame:
-    """Long table of the transfer / joint evaluations (``reports/metrics/<experiment>/*.json``);
+    """Long table of the transfer / joint / dose evaluations (``reports/metrics/<experiment>/*.json``);
     ``dataset`` = the run's ``eval_dataset`` tag; empty when none exist."""
     metrics_dir = Path(metrics_dir)
     experiment_id = tracking.setup_experiment()

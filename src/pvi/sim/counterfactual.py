@@ -94,6 +94,8 @@ def summary(per_sequence: Sequence[np.ndarray], horizons_s: Sequence[float], con
     mean, lo, hi = cluster_mean_interval([r[:, nh] for r in per_sequence], confidence)
     none = [float("nan")] * nh
     def clean(x: Any) -> Any:
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
         if isinstance(x, list):
             return [clean(v) for v in x]
         return None if isinstance(x, float) and not np.isfinite(x) else x
