@@ -62,9 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", required=True, type=Path, help="figures folder")
     ap.add_argument("--plots", required=True, type=Path, help="dvc plots data folder")
     ap.add_argument("--report", required=True, type=Path, help="REPORT.md")
-    ap.add_argument("--dose-effects", type=Path, action="append", default=None,
-                    help="folder of the dose experiment's effect files (effect_<dataset>.json or <dataset>.json; "
-                         "repeatable; default: <metrics>/dose/effect, the dose_effect stages' folder)")
+    ap.add_argument("--dose-effects", type=Path, default=None,
+                    help="folder of the dose experiment's effect files <dataset>.json "
+                         "(default: <metrics>/dose/effect, the dose_effect stages' folder)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         record = args.tables / "claims.json"
         record.write_text(json.dumps(claims_record(claims, checks, nll), indent=1, sort_keys=True) + "\n")
         written.append(record)
-        effects = args.dose_effects or [args.metrics / "dose" / "effect"]
+        effects = args.dose_effects or args.metrics / "dose" / "effect"
         dose = dose_report.dose_response(long, store, ccfg, params, effects)
         dose.figure = dose_report.plot(dose, args.figures / dose_report.FIGURE, cfg.dpi)
         written += [dose.figure, *dose_report.write_tables(dose, args.tables)]

@@ -94,7 +94,7 @@ def effects(folder: Path, gains=(0.0, 2.0)) -> Path:
     for g in gains:
         mean, lo, hi, share = EFFECT[g]
         ds = dataset_name(g)
-        (out / f"effect_{ds}.json").write_text(json.dumps({
+        (out / f"{ds}.json").write_text(json.dumps({
             "gain": g, "dataset": ds, "sequences": 100, "agent_branches": 1234, "horizons_s": [1.0, 2.0, 3.0],
             "mean_m": [mean / 3, mean / 2, mean], "median_m": [0, 0, mean / 2], "p90_m": [0, 0, 2 * mean],
             "share_above_0_5m": share, "cv_error_mean_m": [0.1, 0.3, 0.6], "mean_m_ci": [lo, hi]}))

@@ -12,8 +12,8 @@ method:
   two gains are independent populations, so their variances add (its interval is wider than either
   gain's own).  At gain 0 the pedestrians ignore the ego: whatever P-V gain remains is what the ego
   tells a model besides interaction (its heading, its braking).  The interaction part must grow with
-  the ego's measured effect (the simulator's counterfactual: ``effect_<dataset>.json`` or
-  ``<dataset>.json`` in the effect folders, ``read_effects``; dvc.yaml: ``reports/metrics/dose/effect/``);
+  the ego's measured effect (the simulator's counterfactual: ``<dataset>.json`` in the effect folder,
+  ``read_effects``; dvc.yaml's dose_effect stages: ``reports/metrics/dose/effect/``);
 * the **trend**: with the gains ordered by the measured effect (by the gain where an effect file is
   missing), the steps gain(next) - gain(previous) with their intervals: the interaction part grows
   monotonically in the estimates when every step's estimate is > 0, and the intervals say so when
@@ -45,7 +45,6 @@ from pvi.report.tables import to_markdown
 log = logging.getLogger(__name__)
 
 NOT_EVALUATED = "not evaluated"
-DEFAULT_RUNS = ("jbcvae_pp", "jbcvae_pppv", "tpp_pp", "tpp_pppv")
 TITLE = "## Dose-response: can the pipeline see P-V?"
 NOT_RUN = "Not run in this profile: `make repro PROFILE=dose` runs it (README)"
 FIGURE = "dose_response.png"
@@ -68,7 +67,7 @@ def dose_config(params: Mapping[str, Any]) -> DoseConfig:
     specs = params.get("runs") or {}
     methods: dict[str, dict[bool, dict[str, str]]] = {}
     notes = []
-    for key in dose.get("runs") or DEFAULT_RUNS:
+    for key in dose.get("runs") or ():
         spec = specs.get(key)
         if not isinstance(spec, Mapping) or "method" not in spec:
             notes.append(f"run {key} of dose.runs is not a run of params runs")
@@ -90,7 +89,7 @@ def dose_config(params: Mapping[str, Any]) -> DoseConfig:
 
 @dataclass(frozen=True)
 class Effect:
-    """The simulator's counterfactual effect of the ego at one gain (``effect_<dataset>.json``)."""
+    """The simulator's counterfactual effect of the ego at one gain (``<dataset>.json``)."""
 
     gain: float
     dataset: str
@@ -115,26 +114,17 @@ def _num(x: Any) -> float:
     return v
 
 
-def effect_candidates(folders: Sequence[str | Path], dataset: str) -> list[Path]:
-    """Where the effect file of ``dataset`` may be: ``<folder>/effect_<dataset>.json`` or
-    ``<folder>/<dataset>.json`` (dvc.yaml's ``reports/metrics/dose/effect/``) of each folder."""
-    return [Path(f) / name for f in folders for name in (f"effect_{dataset}.json", f"{dataset}.json")]
-
-
-def read_effects(folders: str | Path | Sequence[str | Path] | None,
-                 gains: Sequence[float]) -> tuple[dict[float, Effect], list[str]]:
-    """The effect file of every gain, the first of ``effect_candidates`` that exists (absent or
-    unreadable: a note, no entry)."""
+def read_effects(folder: str | Path | None, gains: Sequence[float]) -> tuple[dict[float, Effect], list[str]]:
+    """The effect file ``<folder>/<dataset>.json`` of every gain (absent or unreadable: a note, no entry)."""
     out: dict[float, Effect] = {}
     notes: list[str] = []
-    if folders is None:
+    if folder is None:
         return out, (["no effect folder given: the ego effects are n/a"] if gains else [])
-    folders = [folders] if isinstance(folders, (str, Path)) else list(folders)
     for g in gains:
         ds = dataset_name(g)
-        path = next((p for p in effect_candidates(folders, ds) if p.exists()), None)
-        if path is None:
-            notes.append(f"no effect file of {ds} in {', '.join(map(str, folders))} (its ego effect is n/a)")
+        path = Path(folder) / f"{ds}.json"
+        if not path.exists():
+            notes.append(f"no effect file {path} (the ego effect of {ds} is n/a)")
             continue
         try:
             data = json.loads(path.read_text())
@@ -223,7 +213,7 @@ def _seed_aggregated(long: pd.DataFrame) -> pd.DataFrame:
 
 
 def dose_response(long: pd.DataFrame, store: Any, cfg: ClaimConfig, params: Mapping[str, Any],
-                  effects_dir: str | Path | Sequence[str | Path] | None) -> DoseResult:
+                  effects_dir: str | Path | None) -> DoseResult:
     """Every gain's and method's P-V gain and interaction part (module docstring).  ``long``: the
     results long table with the experiments' rows (per-seed or seed-aggregated), ``store``: its
     ``TargetStore``."""
