@@ -329,3 +329,27 @@ def test_discriminator_learns_to_separate():
 
 def test_is_a_social_gan():
     assert isinstance(build_model("social_gan", {}, True, True), SocialGAN)
+
+
+def test_lstm_cell_is_nn_lstmcell_in_float32():
+    """The decoder's hand-written cell (sigmoid-based tanh, one sigmoid over all gates) is nn.LSTMCell's
+    function: outputs and gradients of input, state and weights equal to float rounding."""
+    from pvi.models.social_gan import lstm_cell
+
+    torch.manual_seed(3)
+    cell = torch.nn.LSTMCell(5, 7)
+    x, h, c = torch.randn(11, 5, requires_grad=True), torch.randn(11, 7, requires_grad=True), \
+        3.0 * torch.randn(11, 7, requires_grad=True)  # cell states up to ~9: tanh's tails too
+    ref_h, ref_c = cell(x, (h, c))
+    ref = torch.autograd.grad((ref_h * torch.arange(7.0)).sum() + ref_c.square().sum(), [x, h, c, *cell.parameters()])
+    got_h, got_c = lstm_cell(cell, x, h, c)
+    got = torch.autograd.grad((got_h * torch.arange(7.0)).sum() + got_c.square().sum(), [x, h, c, *cell.parameters()])
+    torch.testing.assert_close(got_h, ref_h, rtol=0, atol=1e-6)
+    torch.testing.assert_close(got_c, ref_c, rtol=0, atol=1e-6)
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    assert got_h.dtype == torch.float32 and got_c.dtype == torch.float32
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # under bf16 autocast: float32 state, bf16 products
+        bh, bc = lstm_cell(cell, x, h, c)
+    assert bh.dtype == torch.float32 and bc.dtype == torch.float32
+    torch.testing.assert_close(bh, ref_h, rtol=0, atol=0.05)

@@ -136,6 +136,26 @@ class TrajDiscriminator(nn.Module):
         return self.classifier(h)[:, 0]
 
 
+def lstm_cell(cell: nn.LSTMCell, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+    """One step of ``cell`` (its weights, ``nn.LSTMCell``'s math): gates [i | f | g | o] = x W_ih^T + b_ih +
+    h W_hh^T + b_hh, c' = sigmoid(f) c + sigmoid(i) tanh(g), h' = sigmoid(o) tanh(c').  Returns (h', c').
+
+    The same function written for this CPU: the two products run at the autocast precision (bfloat16
+    under ``train.precision: bf16``), the gates and the state in float32, every sigmoid in ONE call over
+    the (M, 4H) gates (the g block pre-scaled by 2) and tanh(y) as 2 sigmoid(2y) - 1.  In float32 it is
+    ``nn.LSTMCell`` to float rounding (tests/unit/test_models_social_gan.py); under bf16 autocast
+    ``nn.LSTMCell`` would run its element-wise part in bfloat16, where this torch build's sigmoid is
+    ~10x slower than in float32 and tanh 3-8x slower than sigmoid (docs/performance.md, "LSTM cell").
+    Measured: the Euro-PVI training step of Social-GAN 1.33-1.35x faster, SoPhie's 1.09x."""
+    hd = h.shape[-1]
+    scale = torch.ones(4 * hd, device=x.device)
+    scale[2 * hd : 3 * hd] = 2.0  # tanh(g) = 2 sigmoid(2 g) - 1
+    gates = (F.linear(x, cell.weight_ih, cell.bias_ih) + F.linear(h, cell.weight_hh, cell.bias_hh)).float()
+    i, f, g2, o = torch.sigmoid(gates * scale).chunk(4, dim=1)
+    c_new = f * c + i * (2.0 * g2 - 1.0)
+    return o * (2.0 * torch.sigmoid(2.0 * c_new) - 1.0), c_new
+
+
 class SocialGAN(Predictor):
     Config = SocialGANConfig
 
@@ -198,7 +218,7 @@ class SocialGAN(Predictor):
         v = batch.vel[:, -1][None].expand(n, -1, -1).reshape(n * a, VEL_DIM)  # (n*A, 2) last observed
         out = []
         for _ in range(batch.pred_len):
-            h, c = self.dec_lstm(self.dec_embed(v), (h, c))
+            h, c = lstm_cell(self.dec_lstm, self.dec_embed(v), h, c)
             v = float_head(self.dec_out, h)  # (n*A, 2)
             out.append(v)
         return torch.stack(out, dim=1).reshape(n, a, batch.pred_len, VEL_DIM)
