@@ -70,16 +70,20 @@ def build(folder: Path, gains=(0.0, 2.0), skip: tuple[str, ...] = (), extra_in_d
                 eps -= eps.mean()  # zero mean over a seed's targets: the means are exact
                 fde = BASE[method] + hard + off + eps - (PV_BETTER[g] if pv else 0.0)
                 means.append(fde.mean())
+                # Best-of-3: twice the Best-of-20 errors (P-V gain twice as large); NLL: the Best-of-20 errors on the
+                # targets of the even sequences only (the KDE subset), the rest NaN
+                nll = np.where((np.arange(n) // PER_SEQ) % 2 == 0, fde, np.nan)
                 tables.append(pd.DataFrame({"seed": s, "sequence": [f"q{i // PER_SEQ}" for i in range(n)],
                                             "frame": np.arange(n) % PER_SEQ, "instance": [str(i) for i in range(n)],
-                                            "fde_3s_n20": fde}))
+                                            "fde_3s_n20": fde, "fde_3s_n3": 2.0 * fde, "nll_3s": nll}))
             path = folder / "metrics" / "dose" / f"{ds}-{run}.targets.parquet"
             data_hash = f"d{ds}"  # the windows of one gain: the same test targets for both runs
             write_targets(path, pd.concat(tables, ignore_index=True), {"data_hash": data_hash, "params_hash": "p"})
-            rows.append({"experiment": "dose", "dataset": ds, "train_dataset": ds, "run": run, "method": method,
-                         "pp": "true", "pv": str(pv).lower(), "visual": "none", "metric": "test/fde_3s_n20",
-                         "value": float(np.mean(means)), "spread": float(np.std(means, ddof=1)), "n_seeds": 3,
-                         "group": f"dose:{ds}>{ds}/{run}", "targets": str(path), "data_hash": data_hash})
+            for metric, scale in (("fde_3s_n20", 1.0), ("fde_3s_n3", 2.0), ("nll_3s", math.nan)):
+                rows.append({"experiment": "dose", "dataset": ds, "train_dataset": ds, "run": run, "method": method,
+                             "pp": "true", "pv": str(pv).lower(), "visual": "none", "metric": f"test/{metric}",
+                             "value": float(np.mean(means)) * scale, "spread": float(np.std(means, ddof=1)), "n_seeds": 3,
+                             "group": f"dose:{ds}>{ds}/{run}", "targets": str(path), "data_hash": data_hash})
     if extra_in_domain:
         rows.append({"experiment": "in_domain", "dataset": "europvi", "train_dataset": "europvi", "run": "cv",
                      "method": "cv", "pp": "false", "pv": "false", "visual": "none", "metric": "test/fde_3s_n20",
@@ -239,3 +243,38 @@ def test_the_pv_claim_says_which_parts_a_gain_can_be():
     assert "besides interaction" in with_pv and "gain-0 row" in with_pv
     other = "\n".join(claims_section([Claim("transfer_worse", "transfer")], "fde_3s_n20"))
     assert "gain-0 row" not in other
+
+
+def test_other_metrics_follow_the_evaluate_params():
+    ev = {"evaluate": {"n_samples": [20, 3], "nll_n_samples": 2000}}
+    assert dr.other_metrics("fde_3s_n20", ev) == ["fde_3s_n3", "nll_3s"]
+    assert dr.other_metrics("ade_2s_n20", {"evaluate": {"n_samples": [20, 3], "nll_n_samples": 0}}) == ["ade_2s_n3"]
+    assert dr.other_metrics("fde_3s_n3", {"evaluate": {"n_samples": [3], "nll_n_samples": 50}}) == ["nll_3s"]
+    assert dr.other_metrics("nll_3s", ev) == []
+
+
+def test_the_contrast_is_repeated_under_the_other_metrics(case, tmp_path):
+    """Known answers: Best-of-3 errors are twice the Best-of-20 ones (P-V gain 0.6 at gain 2, interaction part
+    0.6); the NLL column is the Best-of-20 error on half of the sequences (gain 0.3), NaN elsewhere."""
+    long, store, eff = case
+    params = {**_params(), "evaluate": {"n_samples": [20, 3], "nll_n_samples": 50}}
+    res = dr.dose_response(long, store, CFG, params, eff)
+    assert list(res.others) == ["fde_3s_n3", "nll_3s"]
+    n3 = {(r.gain, r.method): r for r in res.others["fde_3s_n3"].rows}
+    nll = {(r.gain, r.method): r for r in res.others["nll_3s"].rows}
+    for method in BASE:
+        assert n3[(2.0, method)].pv_gain.estimate == pytest.approx(0.6, abs=1e-9)
+        assert n3[(2.0, method)].interaction.estimate == pytest.approx(0.6, abs=1e-9)
+        assert n3[(0.0, method)].pv_gain.estimate == pytest.approx(0.0, abs=1e-9)
+        # (the per-target noise is zero-mean over all targets, not over the NLL half: 0.3 to its ~0.002 sd)
+        assert nll[(2.0, method)].pv_gain.estimate == pytest.approx(0.3, abs=0.01)
+        assert nll[(2.0, method)].pv_gain.n_targets == {dataset_name(2.0): N_SEQ * PER_SEQ // 2}
+        assert nll[(2.0, method)].gain_verdict == HOLDS
+    assert res.others["fde_3s_n3"].others == {}  # one level only
+    text = "\n".join(dr.dose_section(res, tmp_path))
+    assert "The same contrast under the other test metrics" in text
+    assert "| `fde_3s_n3` | 2 | joint_beta_cvae |" in text and "| `nll_3s` | 0 | trajectron_pp |" in text
+    rec = dr.record(res)
+    key = f"{dataset_name(2.0)}/joint_beta_cvae"
+    assert rec["other_metrics"]["fde_3s_n3"][key]["pv_gain"]["estimate"] == pytest.approx(0.6, abs=1e-9)
+    assert "other_metrics" not in dr.record(dr.dose_response(long, store, CFG, _params(), eff))  # no evaluate params

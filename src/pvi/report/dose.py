@@ -19,6 +19,10 @@ method:
   monotonically in the estimates when every step's estimate is > 0, and the intervals say so when
   every step holds.
 
+The same P-V gain and interaction part are repeated under ``other_metrics`` (Best-of-fewest-samples and
+the KDE NLL at the same horizon: ``DoseResult.others``, one table in the section), so a missing
+interaction part can be told apart from the Best-of-N metric's blind spot.
+
 Missing evaluations are named (as the claims do), never a crash.  Written: the figure
 ``dose_response.png``, ``<tables>/dose_response.{json,md}`` (the regression check's numbers) and the
 REPORT.md section (``dose_section``).
@@ -29,7 +33,8 @@ import json
 import logging
 import math
 import os
-from dataclasses import dataclass, field
+import re
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -199,6 +204,7 @@ class DoseResult:
     trends: list[Trend] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     figure: Path | None = None  # set by the caller once plotted
+    others: dict[str, "DoseResult"] = field(default_factory=dict)  # the same contrast under ``other_metrics``
 
     @property
     def missing(self) -> list[str]:
@@ -212,12 +218,32 @@ def _seed_aggregated(long: pd.DataFrame) -> pd.DataFrame:
     return long
 
 
+def other_metrics(metric: str, params: Mapping[str, Any]) -> list[str]:
+    """The test metrics the section repeats the contrast under, besides ``metric`` (e.g. ``fde_3s_n20``):
+    the same error under the smallest Best-of-N of params ``evaluate.n_samples`` (with few samples a model
+    is rewarded for knowing which way an agent goes, not for covering every way) and the KDE NLL at the
+    same horizon (the whole predicted distribution), when ``evaluate.nll_n_samples`` is set."""
+    m = re.fullmatch(r"(ade|fde)_(.+)_n(\d+)", metric)
+    if not m:
+        return []
+    ev = params.get("evaluate") or {}
+    ns = sorted(int(n) for n in ev.get("n_samples") or ())
+    out = [f"{m.group(1)}_{m.group(2)}_n{ns[0]}"] if ns and ns[0] != int(m.group(3)) else []
+    return out + ([f"nll_{m.group(2)}"] if ev.get("nll_n_samples") else [])
+
+
 def dose_response(long: pd.DataFrame, store: Any, cfg: ClaimConfig, params: Mapping[str, Any],
-                  effects_dir: str | Path | None) -> DoseResult:
+                  effects_dir: str | Path | None, others: bool = True) -> DoseResult:
     """Every gain's and method's P-V gain and interaction part (module docstring).  ``long``: the
     results long table with the experiments' rows (per-seed or seed-aggregated), ``store``: its
-    ``TargetStore``."""
+    ``TargetStore``; ``others``: also under each of ``other_metrics`` (``DoseResult.others``)."""
     long = _seed_aggregated(long)
+    if others:
+        res = dose_response(long, store, cfg, params, effects_dir, others=False)
+        if res.ran:
+            res.others = {m: dose_response(long, store, replace(cfg, metric=m), params, effects_dir, others=False)
+                          for m in other_metrics(cfg.metric, params)}
+        return res
     dcfg = dose_config(params)
     rows_present = "experiment" in long.columns and bool((long["experiment"] == EXPERIMENT).any())
     res = DoseResult(ran=bool(dcfg.gains) and rows_present, metric=cfg.metric, gains=dcfg.gains)
@@ -371,6 +397,9 @@ def record(res: DoseResult) -> dict[str, Any]:
         out["trends"][t.method] = {"order_by": t.order_by, "order": t.order, "monotone": t.monotone, "verdict": t.verdict,
                                    "steps": [{"from": a, "to": b, **_interval_record(iv, iv.verdict("positive"))}
                                              for a, b, iv in t.steps], "note": t.note}
+    if res.others:
+        out["other_metrics"] = {m: {k: {f: v[f] for f in ("pp", "pv", "pv_gain", "interaction")}
+                                    for k, v in record(o)["rows"].items()} for m, o in res.others.items()}
     return out
 
 
@@ -445,6 +474,28 @@ def not_plateaued(res: DoseResult, budget: pd.DataFrame | None) -> dict[str, str
     return out
 
 
+def other_metrics_lines(res: DoseResult) -> list[str]:
+    """The same P-V gain and interaction part under ``other_metrics`` (one table), so a reader can see
+    whether a missing interaction part is the Best-of-N metric's blind spot."""
+    rows = []
+    for metric, o in res.others.items():
+        for r in o.rows:
+            if r.pv_gain is None and r.interaction is None:
+                continue
+            rows.append({"metric": f"`{metric}`", "gain": f"{r.gain:g}", "method": r.method, "P-P": _f(r.pp),
+                         "P-P+P-V": _f(r.pv), "P-V gain [95 % interval]": _iv(r.pv_gain),
+                         "verdict": r.gain_verdict if r.pv_gain is not None else NOT_EVALUATED,
+                         "interaction part [interval]": "--" if r.interaction is None else _iv(r.interaction),
+                         "interaction verdict": "--" if r.interaction is None else r.interaction_verdict})
+    if not rows:
+        return []
+    return [f"The same contrast under the other test metrics (the table above: `{res.metric}`). With few samples a "
+            "model gains from knowing which way an agent goes rather than from covering every way; the KDE NLL "
+            "scores the whole predicted distribution (on the `evaluate.nll_max_windows` subset of the test windows; "
+            "nats, lower is better, so a positive gain is a better likelihood with P-V):", "",
+            _markdown(pd.DataFrame(rows)).rstrip("\n"), ""]
+
+
 def _shown(path: Path) -> str:
     """``path`` relative to the working directory (the repository root under DVC) when inside it."""
     try:
@@ -486,6 +537,7 @@ def dose_section(res: DoseResult | None, report_dir: Path | None = None, budget:
     if 0.0 not in res.gains:
         lines += ["Gain 0 is not among `dose.gains`: no interaction part (no negative control).", ""]
     lines += ["Does the P-V gain grow with the measured effect?", ""] + trend_lines(res) + [""]
+    lines += other_metrics_lines(res)
     if res.notes:
         lines += ["Notes: " + "; ".join(res.notes) + ".", ""]
     return lines
