@@ -146,7 +146,8 @@ def lstm_cell(cell: nn.LSTMCell, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tenso
     ``nn.LSTMCell`` to float rounding (tests/unit/test_models_social_gan.py); under bf16 autocast
     ``nn.LSTMCell`` would run its element-wise part in bfloat16, where this torch build's sigmoid is
     ~10x slower than in float32 and tanh 3-8x slower than sigmoid (docs/performance.md, "LSTM cell").
-    Measured: the Euro-PVI training step of Social-GAN 1.33-1.35x faster, SoPhie's 1.09x."""
+    Measured (docs/performance.md, "Social-GAN / SoPhie decoder cell"): Social-GAN's Euro-PVI training step
+    1.3-2.1x faster; SoPhie's and Social-GAN's on nuScenes (6 decoder steps) no reliable change."""
     hd = h.shape[-1]
     scale = torch.ones(4 * hd, device=x.device)
     scale[2 * hd : 3 * hd] = 2.0  # tanh(g) = 2 sigmoid(2 g) - 1
