@@ -475,25 +475,24 @@ def not_plateaued(res: DoseResult, budget: pd.DataFrame | None) -> dict[str, str
 
 
 def other_metrics_lines(res: DoseResult) -> list[str]:
-    """The same P-V gain and interaction part under ``other_metrics`` (one table), so a reader can see
-    whether a missing interaction part is the Best-of-N metric's blind spot."""
-    rows = []
+    """The same P-V gain and interaction part under ``other_metrics`` (one table: ``table``'s rows of each
+    metric with an evaluation, without the ego-effect columns), so a reader can see whether a missing
+    interaction part is the Best-of-N metric's blind spot."""
+    parts = []
     for metric, o in res.others.items():
-        for r in o.rows:
-            if r.pv_gain is None and r.interaction is None:
-                continue
-            rows.append({"metric": f"`{metric}`", "gain": f"{r.gain:g}", "method": r.method, "P-P": _f(r.pp),
-                         "P-P+P-V": _f(r.pv), "P-V gain [95 % interval]": _iv(r.pv_gain),
-                         "verdict": r.gain_verdict if r.pv_gain is not None else NOT_EVALUATED,
-                         "interaction part [interval]": "--" if r.interaction is None else _iv(r.interaction),
-                         "interaction verdict": "--" if r.interaction is None else r.interaction_verdict})
-    if not rows:
+        t = table(o)
+        t = t[[r.pv_gain is not None or r.interaction is not None for r in o.rows]]
+        t = t.drop(columns=[c for c in t.columns if c.startswith("ego effect") or c == "share > 0.5 m"])
+        t.insert(0, "metric", f"`{metric}`")
+        parts.append(t)
+    rows = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+    if rows.empty:
         return []
     return [f"The same contrast under the other test metrics (the table above: `{res.metric}`). With few samples a "
             "model gains from knowing which way an agent goes rather than from covering every way; the KDE NLL "
             "scores the whole predicted distribution (on the `evaluate.nll_max_windows` subset of the test windows; "
             "nats, lower is better, so a positive gain is a better likelihood with P-V):", "",
-            _markdown(pd.DataFrame(rows)).rstrip("\n"), ""]
+            _markdown(rows).rstrip("\n"), ""]
 
 
 def _shown(path: Path) -> str:
