@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         effects = args.dose_effects or args.metrics / "dose" / "effect"
         dose = dose_report.dose_response(long, store, ccfg, params, effects)
         dose.figure = dose_report.plot(dose, args.figures / dose_report.FIGURE, cfg.dpi)
-        written += [dose.figure, *dose_report.write_tables(dose, args.tables)]
+        written += [dose.figure, *dose_report.write_tables(dose, args.tables, budget)]
         paper_yaml = PROFILE_DIR / "paper.yaml"
         paper = load_profile("paper") if paper_yaml.exists() else None  # the release schedules (Budget table)
         write_report(args.report, params, stats, claims, long, other, cfg.metric, written, budget, checks, nll, paper,

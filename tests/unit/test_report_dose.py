@@ -278,3 +278,68 @@ def test_the_contrast_is_repeated_under_the_other_metrics(case, tmp_path):
     key = f"{dataset_name(2.0)}/joint_beta_cvae"
     assert rec["other_metrics"]["fde_3s_n3"][key]["pv_gain"]["estimate"] == pytest.approx(0.6, abs=1e-9)
     assert "other_metrics" not in dr.record(dr.dose_response(long, store, CFG, _params(), eff))  # no evaluate params
+
+
+def test_failed_seeds_are_counted_against_the_median_of_their_run(case, tmp_path):
+    """Known answer: Trajectron++ P-P at gain 2 has best validation values 0.50 / 0.52 / 0.63 (median 0.52:
+    0.63 is 21.2 % above, failed), every other run 0.50 / 0.51 / 0.61 (0.61 is 19.6 % above the median 0.51:
+    not failed); a run with one logged value gets no count; the failures are shown, not dropped."""
+    long, store, eff = case
+    res = dr.dose_response(long, store, CFG, _params(), eff)
+    groups = list(long.drop_duplicates("group").itertuples())
+    bad_group = next(r.group for r in groups if r.run == "tpp_pp" and r.dataset == dataset_name(2.0))
+    one_group = next(r.group for r in groups if r.run == "jbcvae_pp" and r.dataset == dataset_name(0.0))
+    rows = []
+    for r in groups:
+        for s, v in zip(SEEDS, (0.50, 0.52, 0.63) if r.group == bad_group else (0.50, 0.51, 0.61)):
+            rows.append({"group": r.group, "experiment": "dose", "dataset": r.dataset, "train_dataset": r.dataset,
+                         "run": r.run, "method": r.method, "seed": s, "max_steps": 600, "steps": 300,
+                         "selected_step": 250, "selected_value": v if r.group != one_group or s == 0 else math.nan,
+                         "plateaued": True, "wall_time_s": 10.0, "git_commit": "a" * 40, "train_run_id": f"{r.group}#{s}"})
+    budget = pd.DataFrame(rows, columns=BUDGET_COLUMNS)
+    failures = dr.seed_failures(res, budget)
+    assert failures[bad_group] == (1, 3) and one_group not in failures
+    assert {v for g, v in failures.items() if g != bad_group} == {(0, 3)}
+    text = "\n".join(dr.dose_section(res, tmp_path, budget))
+    row = next(line for line in text.splitlines() if line.startswith("| 2 | ") and "trajectron_pp" in line)
+    assert row.rstrip().endswith("| 1 of 3 / 0 of 3 |")
+    row0 = next(line for line in text.splitlines() if line.startswith("| 0 | ") and "joint_beta_cvae" in line)
+    assert row0.rstrip().endswith("| n/a / 0 of 3 |")
+    assert "Failed seeds: the seeds of a run whose best validation value" in text and "20 % above the median" in text
+    js, md = dr.write_tables(res, tmp_path / "tables", budget)
+    rec = json.loads(js.read_text())["rows"]
+    assert rec[f"{dataset_name(2.0)}/trajectron_pp"]["failed_seeds"] == {"pp": [1, 3], "pv": [0, 3]}
+    assert rec[f"{dataset_name(0.0)}/joint_beta_cvae"]["failed_seeds"] == {"pp": None, "pv": [0, 3]}
+    assert "failed_seeds" not in json.loads(dr.write_tables(res, tmp_path / "t2")[0].read_text())["rows"][
+        f"{dataset_name(2.0)}/trajectron_pp"]  # no budget: no column
+    assert dr.FAILED_COLUMN in md.read_text()
+
+
+def test_selected_value_is_the_selection_metric_at_the_kept_step(tmp_path, monkeypatch):
+    """collect_budget's selected_value: the logged selection metric (val/fde_3s_n20 under leak_free,
+    test/... under paper, from the run's params) at the step of selected_step, NaN when a part is missing."""
+    import mlflow
+    from mlflow.entities import Metric, Param
+
+    from pvi.report.results import selected_value
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    client = mlflow.MlflowClient()
+    exp = client.create_experiment("t")
+
+    def run(protocol: str | None, selected: int | None, horizons: str = "[1.0, 3.0]"):
+        r = client.create_run(exp)
+        split = "test" if protocol == "paper" else "val"
+        client.log_batch(r.info.run_id, metrics=[
+            Metric(f"{split}/fde_{h}s_n5", v + (0.5 if h == 1 else 0.0), 0, step)
+            for step, v in ((50, 0.9), (100, 0.7), (150, 0.8)) for h in (1, 3)]
+            + ([Metric("selected_step", float(selected), 0, 0)] if selected is not None else []),
+            params=[Param("train.val_horizons_s", horizons), Param("train.val_n_samples", "5")]
+            + ([Param("protocol", protocol)] if protocol else []))
+        return client.get_run(r.info.run_id)
+
+    for protocol in ("leak_free", "paper"):
+        r = run(protocol, 100)
+        assert selected_value(client, r.info.run_id, r.data) == pytest.approx(0.7)
+    for r in (run("leak_free", 75), run(None, 100), run("leak_free", None), run("leak_free", 100, "[1.0, 2.0]")):
+        assert math.isnan(selected_value(client, r.info.run_id, r.data))

@@ -19,6 +19,9 @@ method:
   monotonically in the estimates when every step's estimate is > 0, and the intervals say so when
   every step holds.
 
+Beside each run the **failed seeds** (``seed_failures``): those whose best validation value is more than
+``FAILED_SEED_MARGIN`` (20 %) above the median of the run's seeds; they are counted, never dropped.
+
 The same P-V gain and interaction part are repeated under ``other_metrics`` (Best-of-fewest-samples and
 the KDE NLL at the same horizon: ``DoseResult.others``, one table in the section), so a missing
 interaction part can be told apart from the Best-of-N metric's blind spot.
@@ -55,6 +58,10 @@ NOT_RUN = "Not run in this profile: `make repro PROFILE=dose` runs it (README)"
 FIGURE = "dose_response.png"
 TABLE = "dose_response"
 NOT_PLATEAU_MARK = "*"
+# a seed "failed" when its best validation value (the selection metric at its kept weights) is more than this
+# fraction above the median of its run's seeds; fixed before the 5-seed dose measurement (docs/experiments.md)
+FAILED_SEED_MARGIN = 0.20
+FAILED_COLUMN = "failed seeds P-P / P-P+P-V"
 
 
 @dataclass(frozen=True)
@@ -331,8 +338,9 @@ def horizon_of(res: DoseResult) -> float:
     return hs[-1] if hs else 3.0
 
 
-def table(res: DoseResult, not_plateaued: set[str] | None = None) -> pd.DataFrame:
-    """The section's table (one row per gain and method)."""
+def table(res: DoseResult, not_plateaued: set[str] | None = None,
+          failures: Mapping[str, tuple[int, int]] | None = None) -> pd.DataFrame:
+    """The section's table (one row per gain and method); ``failures`` (``seed_failures``) adds its column."""
     marks = not_plateaued or set()
     h = horizon_of(res)
     rows = []
@@ -350,7 +358,30 @@ def table(res: DoseResult, not_plateaued: set[str] | None = None) -> pd.DataFram
                      "P-V gain [95 % interval]": _iv(r.pv_gain), "verdict": verdict,
                      "interaction part (gain - gain at 0) [interval]": inter,
                      "interaction verdict": "--" if r.interaction is None else r.interaction_verdict})
+        if failures is not None:
+            rows[-1][FAILED_COLUMN] = " / ".join(_failed_text(failures.get(g) if g else None) for g in r.groups)
     return pd.DataFrame(rows)
+
+
+def _failed_text(f: tuple[int, int] | None) -> str:
+    return f"{f[0]} of {f[1]}" if f is not None else "n/a"
+
+
+def seed_failures(res: DoseResult, budget: pd.DataFrame | None) -> dict[str, tuple[int, int]]:
+    """Per compared learned evaluation: (its seeds whose best validation value is more than
+    ``FAILED_SEED_MARGIN`` above the median over its seeds, its seeds with a value); evaluations with
+    fewer than two such seeds are left out.  ``budget``: ``pvi.report.results.collect_budget``."""
+    if budget is None or budget.empty or "selected_value" not in budget:
+        return {}
+    from pvi.report.document import distinct_trainings, learned
+
+    out = {}
+    for g in dict.fromkeys(g for r in res.rows for g in r.groups if g):
+        v = distinct_trainings(budget[(budget["group"] == g) & learned(budget)])["selected_value"].astype(float)
+        v = v[np.isfinite(v)]
+        if len(v) >= 2:
+            out[g] = (int((v > (1.0 + FAILED_SEED_MARGIN) * v.median()).sum()), len(v))
+    return out
 
 
 def _markdown(t: pd.DataFrame) -> str:
@@ -376,8 +407,9 @@ def trend_lines(res: DoseResult) -> list[str]:
     return out
 
 
-def record(res: DoseResult) -> dict[str, Any]:
-    """The machine-readable numbers (``<tables>/dose_response.json``)."""
+def record(res: DoseResult, failures: Mapping[str, tuple[int, int]] | None = None) -> dict[str, Any]:
+    """The machine-readable numbers (``<tables>/dose_response.json``); ``failures``: ``seed_failures``
+    (each row's ``failed_seeds``: [failed, seeds] of P-P and of P-P+P-V, null where unknown)."""
     def fin(x: float) -> float | None:
         return float(x) if math.isfinite(x) else None
 
@@ -393,6 +425,9 @@ def record(res: DoseResult) -> dict[str, Any]:
             "pv_gain": _interval_record(r.pv_gain, r.gain_verdict) if r.pv_gain is not None else None,
             "interaction": (_interval_record(r.interaction, r.interaction_verdict) if r.interaction is not None else None),
             "missing": r.missing, "note": r.note}
+        if failures is not None:
+            out["rows"][f"{r.dataset}/{r.method}"]["failed_seeds"] = {
+                arm: (list(failures[g]) if g in failures else None) for arm, g in zip(("pp", "pv"), r.groups)}
     for t in res.trends:
         out["trends"][t.method] = {"order_by": t.order_by, "order": t.order, "monotone": t.monotone, "verdict": t.verdict,
                                    "steps": [{"from": a, "to": b, **_interval_record(iv, iv.verdict("positive"))}
@@ -403,11 +438,13 @@ def record(res: DoseResult) -> dict[str, Any]:
     return out
 
 
-def write_tables(res: DoseResult, folder: Path) -> list[Path]:
+def write_tables(res: DoseResult, folder: Path, budget: pd.DataFrame | None = None) -> list[Path]:
+    """``<folder>/dose_response.{json,md}``; with ``budget`` (``collect_budget``) the seed failures too."""
     folder.mkdir(parents=True, exist_ok=True)
     js, md = folder / f"{TABLE}.json", folder / f"{TABLE}.md"
-    js.write_text(json.dumps(record(res), indent=1, sort_keys=True) + "\n")
-    t = table(res)
+    failures = seed_failures(res, budget) if budget is not None else None
+    js.write_text(json.dumps(record(res, failures), indent=1, sort_keys=True) + "\n")
+    t = table(res, failures=failures)
     md.write_text((_markdown(t) if len(t) else NOT_RUN if not res.ran else "(no evaluations)") + "\n")
     return [js, md]
 
@@ -523,8 +560,13 @@ def dose_section(res: DoseResult | None, report_dir: Path | None = None, budget:
               "of agents moved more than 0.5 m. **holds** = the interval is above 0, **does not hold** = below 0, "
               "**inconclusive** = it contains 0.", ""]
     plateau = not_plateaued(res, budget)
-    t = table(res, set(plateau))
+    failures = seed_failures(res, budget) if budget is not None else None
+    t = table(res, set(plateau), failures)
     lines += [_markdown(t).rstrip("\n") if len(t) else "(no method with both a P-P and a P-P+P-V run in `dose.runs`)", ""]
+    if failures:
+        lines += [f"Failed seeds: the seeds of a run whose best validation value (its selection metric at the kept "
+                  f"weights) is more than {100 * FAILED_SEED_MARGIN:g} % above the median of its seeds (a margin fixed "
+                  "before the measurement); they stay in every mean and interval above.", ""]
     if plateau:
         lines += [f"{NOT_PLATEAU_MARK} not every seed stopped on the validation plateau (the number may still improve): "
                   + "; ".join(f"{g.split(':', 1)[-1]} ({why})" for g, why in plateau.items()) + ".", ""]

@@ -210,13 +210,33 @@ def _cross_check(path: Path, data: dict, runs: Sequence[Any]) -> None:
 
 
 BUDGET_COLUMNS = ["group", "experiment", "dataset", "train_dataset", "run", "method", "seed", "max_steps", "steps",
-                  "selected_step", "plateaued", "wall_time_s", "git_commit", "train_run_id"]
+                  "selected_step", "selected_value", "plateaued", "wall_time_s", "git_commit", "train_run_id"]
+
+
+def selected_value(client: Any, run_id: str, data: Any) -> float:
+    """A train run's selection metric at its kept weights (``selected_step``): the best validation
+    value, read from the metric's MLflow history (its key from the run's params: the protocol's
+    selection split, ``train.val_horizons_s`` and ``train.val_n_samples``, as
+    ``pvi.train.loop.selection_metric`` names it); NaN when a part is not logged."""
+    from pvi.train.loop import SELECTION_SPLIT
+
+    step, p = data.metrics.get("selected_step"), data.params
+    try:
+        horizons = json.loads(p["train.val_horizons_s"])
+        key = f"{SELECTION_SPLIT[p['protocol']]}/fde_{float(horizons[-1]):g}s_n{int(p['train.val_n_samples'])}"
+    except (KeyError, ValueError, TypeError, IndexError):
+        return math.nan
+    if step is None:
+        return math.nan
+    values = [m.value for m in client.get_metric_history(run_id, key) if m.step == int(step)]
+    return float(values[-1]) if values else math.nan
 
 
 def collect_budget(long: pd.DataFrame) -> pd.DataFrame:
     """What each seed's training did, from its MLflow train run (``long``: the per-seed table):
     ``max_steps`` (param ``train.max_steps``), ``steps``, ``selected_step`` (the validation of the
-    kept weights: the last improvement of the best), ``plateaued`` (bool; NaN-free only for
+    kept weights: the last improvement of the best), ``selected_value`` (the selection metric there:
+    ``selected_value``), ``plateaued`` (bool; NaN-free only for
     runs that logged it), ``wall_time_s`` and ``git_commit`` (the code that trained it, tag
     ``git_commit``); one row per (evaluation, seed).  Runs without a known train run get NaN / ""."""
     import mlflow
@@ -226,18 +246,19 @@ def collect_budget(long: pd.DataFrame) -> pd.DataFrame:
     rows = []
     cache: dict[str, Any] = {}
     for r in long.drop_duplicates(["group", "seed"]).itertuples(index=False):
-        info: dict[str, Any] = {"max_steps": math.nan, "steps": math.nan, "selected_step": math.nan, "plateaued": None,
-                                "wall_time_s": math.nan, "git_commit": ""}
+        info: dict[str, Any] = {"max_steps": math.nan, "steps": math.nan, "selected_step": math.nan,
+                                "selected_value": math.nan, "plateaued": None, "wall_time_s": math.nan, "git_commit": ""}
         if r.train_run_id not in ("", "unknown"):
             if r.train_run_id not in cache:
                 try:
-                    cache[r.train_run_id] = client.get_run(r.train_run_id).data
+                    data = client.get_run(r.train_run_id).data
+                    cache[r.train_run_id] = (data, selected_value(client, r.train_run_id, data))
                 except MlflowException as exc:
                     raise LookupError(f"{r.group} seed {r.seed}: train run {r.train_run_id} not readable ({exc})") from exc
-            data = cache[r.train_run_id]
+            data, value = cache[r.train_run_id]
             m = data.metrics
             info = {"max_steps": float(data.params.get("train.max_steps", math.nan)), "steps": m.get("steps", math.nan),
-                    "selected_step": m.get("selected_step", math.nan),
+                    "selected_step": m.get("selected_step", math.nan), "selected_value": value,
                     "plateaued": bool(m["plateaued"]) if "plateaued" in m else None,
                     "wall_time_s": m.get("wall_time_s", math.nan), "git_commit": data.tags.get("git_commit", "unknown")}
         rows.append({"group": r.group, "experiment": r.experiment, "dataset": r.dataset, "train_dataset": r.train_dataset,
