@@ -695,7 +695,7 @@ stages:
       --windows data/processed/dose/europvi_g${item.gain}/windows
       --splits data/processed/dose/europvi_g${item.gain}/splits.parquet
       --out models/dose/europvi_g${item.gain}/${item.run}
-      --checkpoints checkpoints/dose/europvi_g${item.gain}/${item.run}
+      --checkpoints checkpoints/dose/europvi_g${item.gain}/${item.run} --train-section dose.train
     deps:
       - pipeline/train.py
       - src/pvi/models
@@ -706,6 +706,7 @@ stages:
     params:
       - protocol
       - train
+      - dose.train
       - runs.${item.run}
     outs:
       - models/dose/europvi_g${item.gain}/${item.run}

@@ -742,6 +742,7 @@ dose:
     sensors.enabled: false       # trajectories only: no camera / lidar files (no run of `runs` below reads them)
   runs: [jbcvae_pp, jbcvae_pppv, tpp_pp, tpp_pppv, cv_sampled]   # keys of `runs`: P-P and P-P+P-V of each method, and
                                  #   the sanity reference of every learned run (REPORT.md's sanity rows)
+  train: {}                      # overrides of `train` for the dose_train stages (profiles/dose.yaml: 5 seeds)
   effect:                        # the counterfactual (pvi.sim.counterfactual): the ego hidden from the agents
     sequences: 150               # the first this many sequences of each simulation (plan order: train split first)
     horizons_s: [1.0, 2.0, 3.0]

@@ -2,7 +2,8 @@
 
     python pipeline/train.py --dataset D --run R --windows DIR --splits FILE --out models/D/R
 
-Params: protocol (``--protocol`` overrides it: the paper_protocol stages), train, runs.R (or visual_runs.R, with --features DIR: the render stage's
+Params: protocol (``--protocol`` overrides it: the paper_protocol stages), train (overridden by the mapping at
+``--train-section KEY``: the dose_train stages' ``dose.train``), runs.R (or visual_runs.R, with --features DIR: the render stage's
 folder).  Trains once per seed of train.seeds (train.parallel_seeds at a time, one process each): writes
 <out>/seed_<k>/model.pt and <out>/seed_<k>/config.json and logs one MLflow run <D>/<method> per
 seed (stage train, tag seed; metrics steps, wall_time_s, plateaued).  A killed run resumes from
@@ -22,7 +23,7 @@ import argparse
 import logging
 import sys
 
-from pvi.params import load_params, with_protocol
+from pvi.params import load_params, with_protocol, with_train_section
 from pvi.train.runs import DATA_ERRORS, SeedProcessDied, train_run
 
 log = logging.getLogger("train")
@@ -43,11 +44,13 @@ def main(argv: list[str] | None = None) -> int:
                          "steps of the stage (all seeds counted), leaving the checkpoints")
     ap.add_argument("--protocol", choices=("leak_free", "paper"),
                     help="this stage's protocol instead of params protocol (the paper_protocol stages: --protocol paper)")
+    ap.add_argument("--train-section", help="dotted params key whose entries override params train for this stage "
+                                            "(the dose_train stages: --train-section dose.train)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         train_run(args.dataset, args.run, args.windows, args.splits, args.out,
-                  with_protocol(load_params(), args.protocol),
+                  with_train_section(with_protocol(load_params(), args.protocol), args.train_section),
                   stop_after=args.stop_after_steps, checkpoint_dir=args.checkpoints, features_dir=args.features)
     except (*DATA_ERRORS, SeedProcessDied) as exc:  # a data / params problem, a killed seed process: one clear line
         log.error("%s", exc)

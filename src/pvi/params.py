@@ -29,6 +29,24 @@ def with_protocol(params: dict[str, Any], protocol: str | None) -> dict[str, Any
     return {**params, "protocol": protocol} if protocol else params
 
 
+def with_train_section(params: dict[str, Any], dotted: str | None) -> dict[str, Any]:
+    """``params`` whose ``train`` is overridden by the mapping at the dotted key ``dotted`` (a stage's
+    ``--train-section``, e.g. ``dose.train``: the dose stages' own seeds), or unchanged for None."""
+    if not dotted:
+        return params
+    node: Any = params
+    for key in dotted.split("."):
+        if not isinstance(node, dict) or key not in node:
+            raise KeyError(f"params.yaml: {dotted} missing (--train-section)")
+        node = node[key]
+    if not isinstance(node, dict):
+        raise ValueError(f"params.yaml: {dotted} must be a mapping of train params, got {node!r}")
+    unknown = sorted(set(node) - set(params.get("train") or {}))
+    if unknown:
+        raise ValueError(f"params.yaml: {dotted} overrides {', '.join(unknown)}, not keys of train")
+    return {**params, "train": {**params["train"], **node}}
+
+
 def params_hash(obj: Any) -> str:
     """A short stable hash of a JSON-able params subtree (key order does not matter)."""
     blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()

@@ -114,3 +114,27 @@ def test_profile_gains_render_as_the_folder_names():
     import yaml
     gains = yaml.safe_load((REPO / "profiles" / "dose.yaml").read_text())["dose.gains"]
     assert gains and all(isinstance(g, float) for g in gains) and 0.0 in gains and max(gains) > 1.0
+
+
+def test_dose_train_section_gives_the_dose_runs_their_own_seeds():
+    """dvc.yaml's dose_train stages pass --train-section dose.train: params train overridden by it (the dose
+    profile: 5 seeds), the default run's train untouched; a missing section or an unknown key is an error."""
+    import yaml
+
+    from pvi.params import with_train_section
+
+    params = copy.deepcopy(BASE)
+    assert with_train_section(params, "dose.train")["train"] == params["train"]  # params.yaml: no override
+    assert with_train_section(params, None) is params
+    profile = yaml.safe_load((REPO / "profiles" / "dose.yaml").read_text())
+    params["dose"]["train"] = {"seeds": profile["dose.train.seeds"]}
+    out = with_train_section(params, "dose.train")
+    assert out["train"]["seeds"] == [0, 1, 2, 3, 4] and BASE["train"]["seeds"] == [0, 1, 2]
+    assert {k: v for k, v in out["train"].items() if k != "seeds"} == {k: v for k, v in BASE["train"].items() if k != "seeds"}
+    stage = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["dose_train"]
+    assert "--train-section dose.train" in stage["cmd"] and "dose.train" in stage["params"]
+    with pytest.raises(KeyError, match="dose.nothing missing"):
+        with_train_section(params, "dose.nothing")
+    params["dose"]["train"] = {"seed": [0]}
+    with pytest.raises(ValueError, match="dose.train overrides seed, not keys of train"):
+        with_train_section(params, "dose.train")
