@@ -112,6 +112,28 @@ def test_training_improves_and_selects_the_best_epoch(tmp_path):
     torch.testing.assert_close(saved["gain"], model.gain.detach())
 
 
+def test_each_validation_logs_where_the_seed_is(tmp_path, caplog):
+    """One progress line per validation (no progress bar: the seeds' worker processes share a terminal):
+    the step of the budget, the selection metric now and at its best, the times; values from the history."""
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="pvi.train.loop"):
+        _, res = _fit(tmp_path)
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("seed ")]
+    assert len(lines) == len(res.history) == 4
+    values = [h["val/fde_3s_n5"] for h in res.history]
+    for k, (line, h) in enumerate(zip(lines, res.history)):
+        best = min(range(k + 1), key=lambda i: values[i])
+        assert line.startswith(f"seed 3: step {h['step']} of 4, val/fde_3s_n5 {values[k]:.4f} "
+                               f"(best {values[best]:.4f} at step {res.history[best]['step']}), ")
+        assert " s/step, validation " in line and " min so far, up to ~" in line
+    assert lines[-1].endswith("up to ~0 min of steps left")
+    from pvi.train.loop import progress_line
+    assert progress_line(0, 100, 1500, "val/fde_3s_n20", 0.5, {"value": 0.45, "step": 50}, 0.6, 2.0, 90.0) == (
+        "seed 0: step 100 of 1500, val/fde_3s_n20 0.5000 (best 0.4500 at step 50), 0.600 s/step, validation 2.0 s, "
+        "1.5 min so far, up to ~14 min of steps left")
+
+
 def test_killed_run_resumes_to_the_same_weights(tmp_path):
     full_model, full = _fit(tmp_path / "full")
     _, part = _fit(tmp_path / "resumed", stop_after=2)

@@ -210,6 +210,17 @@ def plateau_reached(values: list[float], patience: int | None, min_rel: float) -
     return bool(before - now <= min_rel * abs(before))
 
 
+def progress_line(seed: int, step: int, max_steps: int, metric: str, value: float, best: dict[str, Any],
+                  s_per_step: float, val_s: float, elapsed_s: float) -> str:
+    """The line ``fit`` logs after each validation: where the seed is, its selection metric now and
+    at its best, and the time per step, per validation and so far; the time left is an upper bound
+    (every step of the budget; the plateau rule may stop the seed earlier)."""
+    left = (max_steps - step) * s_per_step
+    return (f"seed {seed}: step {step} of {max_steps}, {metric} {value:.4f} (best {best['value']:.4f} at step "
+            f"{best['step']}), {s_per_step:.3f} s/step, validation {val_s:.1f} s, {elapsed_s / 60:.1f} min so far, "
+            f"up to ~{left / 60:.0f} min of steps left")
+
+
 def validation_steps(cfg: TrainConfig) -> list[int]:
     """The steps after which training validates: every ``val_every_steps`` and the last (0 alone
     when ``max_steps`` is 0)."""
@@ -226,8 +237,8 @@ def validate(model: Predictor, w: Windows, cfg: TrainConfig, *, protocol: str, s
     device = resolve_device(cfg.device, "train.device")
     samples = sample_targets(
         model, w, protocol, cfg.val_n_samples, cfg.batch_size, derive_seed(seed, PURPOSE_VALIDATE), device,
-        desc=f"validate ({split})", visual=visual,
-    )  # (N, T, pred_len, 2)
+        visual=visual,
+    )  # (N, T, pred_len, 2)  (no progress bar: fit logs one progress line per validation)
     tgt = w.is_target
     return summarize(
         samples, w.fut[tgt], w.cls[tgt], w.agents["window"].to_numpy()[tgt],
@@ -479,13 +490,19 @@ def fit(
         if stop_after is not None and done >= stop_after and history:
             return FitResult(False, done, best["step"] if best else -1, best["value"] if best else math.nan, metric,
                              False, elapsed + time.perf_counter() - t0, history)
+        t_seg, first = time.perf_counter(), done
         metrics = train_steps(model, opt, train_w, cfg, protocol=protocol, seed=seed, first=done, last=step, ddp=ddp,
                               visual=visual) if step > done else {}
+        t_val = time.perf_counter()
         done = step
         metrics.update(validate_all())
         record(step, metrics)
         consider(step, metrics)
         stopped = plateaued()
+        if main:
+            log.info("%s", progress_line(seed, done, cfg.max_steps, metric, metrics.get(metric, math.nan), best,
+                                         (t_val - t_seg) / max(done - first, 1), time.perf_counter() - t_val,
+                                         elapsed + time.perf_counter() - t0))
         if stopped and done < cfg.max_steps and main:
             log.info("plateau at step %d: %s improved by <= %g over the last %d validations; stopping (budget %d)",
                      done, metric, cfg.plateau_min_rel_improvement, cfg.plateau_patience, cfg.max_steps)
