@@ -608,3 +608,24 @@ def test_trajectron_warm_up_is_its_kl_and_logit_clip_ramps_at_99_percent():
     clip = sigmoid_anneal(step, c.z_logit_clip_start, c.z_logit_clip_final, c.z_logit_clip_crossover,
                           c.z_logit_clip_divisor)
     assert clip >= 0.99 * c.z_logit_clip_final
+
+
+def test_a_run_without_steps_validates_its_seeds_in_the_stages_process(repo, monkeypatch):
+    """max_steps 0 (cv_sampled): no worker processes whatever train.parallel_seeds says (their start-ups
+    cost ~20x the validation), the same per-seed results as parallel_seeds 1."""
+    from pvi.train import runs
+
+    root = repo["root"]
+    params = json.loads(json.dumps(repo["params"]))
+    params["train"].update(parallel_seeds=3, threads=1)
+    data = (root / "data/processed/nuscenes/windows", root / "data/processed/nuscenes/splits.parquet")
+
+    def no_pool(*args, **kwargs):
+        raise AssertionError("worker processes started for a run without steps")
+
+    monkeypatch.setattr(runs, "_train_parallel", no_pool)
+    three = runs.train_run("nuscenes", "cv_sampled", *data, root / "models/nosteps3", params)
+    params["train"]["parallel_seeds"] = 1
+    one = runs.train_run("nuscenes", "cv_sampled", *data, root / "models/nosteps1", params)
+    assert len(three) == len(params["train"]["seeds"]) == 3
+    assert [(r.history, r.best_value) for r in three] == [(r.history, r.best_value) for r in one]

@@ -3,8 +3,8 @@
 ``train_run`` resolves the run's params (``runs.<run>`` -> method, pp, pv, visual, model hparams,
 optional ``train`` overrides of params ``train``), loads the windows and splits once, and trains
 and selects (``pvi.train.loop.fit``) once per seed of ``train.seeds``: ``train.parallel_seeds``
-at a time, each in a spawned worker process with ``train.threads`` torch threads (1: one after
-the other in this process; seeds are independent, so a seed's weights do not depend on how many
+at a time, each in a spawned worker process with ``train.threads`` torch threads (1, or a run
+without optimisation steps: one after the other in this process; seeds are independent, so a seed's weights do not depend on how many
 train at once, only on the thread count); seed k writes ``<out>/seed_<k>/model.pt`` and ``<out>/seed_<k>/config.json``
 (``seed_dirs`` lists them).  Each seed is one MLflow run ``<dataset>/<method>[+variant]``
 (``tracking.run_name``; stage ``train``, tag ``seed``) with the budget it used: metrics ``steps``,
@@ -246,7 +246,9 @@ def train_run(
                   None if features_dir is None else str(features_dir), out_dir, ckpt_root)
     results: list[FitResult] = []
     with process_group(cfg.device) as wd:
-        parallel = min(cfg.parallel_seeds, len(cfg.seeds))
+        # no optimisation (max_steps 0: the CV baselines, validated once per seed): worker start-ups would
+        # cost 20x the work (docs/performance.md "Threads and parallel seeds"), so the seeds run here
+        parallel = min(cfg.parallel_seeds, len(cfg.seeds)) if cfg.max_steps > 0 else 1
         if parallel > 1 and wd.world_size == 1 and stop_after is None:
             tracking.setup_experiment()  # once, before the workers log to it
             results = _train_parallel(job, parallel)
