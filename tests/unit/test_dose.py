@@ -138,3 +138,27 @@ def test_dose_train_section_gives_the_dose_runs_their_own_seeds():
     params["dose"]["train"] = {"seed": [0]}
     with pytest.raises(ValueError, match="dose.train overrides seed, not keys of train"):
         with_train_section(params, "dose.train")
+
+
+def test_agent_effects_are_per_agent_at_the_asked_frames(jobs):
+    """agent_effects: a branch at each asked frame where 3 s remain, the agents' positions there as the
+    simulate stage has them (its true boxes, before annotation noise), effects exactly 0 at gain 0 and
+    the same numbers as sequence_effects' effect column at the same branch."""
+    from pvi.sim.counterfactual import agent_effects
+    from pvi.sim.generate import simulate_job
+
+    job = jobs[1.0][0]
+    log = simulate_job(job)
+    nf = log.n_frames
+    asked = [0, 5, 12, nf - 1]  # the last frame has no 3 s left
+    out = agent_effects(job, asked)
+    assert [f for f, _, _ in out] == [f for f in asked if f + 30 < nf]  # 10 Hz, one engine step per frame
+    truth = log.meta["truth"]["center"]  # (F, moving candidates, 3): the agents first
+    for f, xy, eff in out:
+        np.testing.assert_allclose(xy, truth[f, : len(xy), :2], atol=1e-9)
+        assert eff.shape == (len(xy),) and np.all(eff >= 0)
+    assert any(np.any(e > 0.01) for _, _, e in out)
+    rows = sequence_effects(job, [3.0], 0.5, 1e9)  # every agent of every 0.5 s branch: frames 0, 5, 10, ...
+    first = next(e for f, _, e in out if f == 0)
+    np.testing.assert_allclose(rows[: len(first), 1], first)
+    assert all(np.all(e == 0.0) for _, _, e in agent_effects(jobs[0.0][0], asked))

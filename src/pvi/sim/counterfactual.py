@@ -11,12 +11,14 @@ prediction problem).  Agents counted: pedestrians / bicyclists within ``radius_m
 reference point at the branch.  At ``ego_reaction_gain`` 0 every effect is exactly 0.
 
 Used by the dose-response experiment's effect stage (pipeline/effect.py) and
-bench/interaction_strength.py.
+bench/interaction_strength.py (``sequence_effects``: a branch every ``branch_every_s``), and per
+prediction target by bench/pv_where.py (``agent_effects``: a branch at each window's last observed
+frame, every agent's effect with its position, to find the target it is).
 """
 from __future__ import annotations
 
 import copy
-from typing import Any, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 from scipy import stats
@@ -25,43 +27,72 @@ from pvi.sim.engine import Engine, hide_ego
 from pvi.sim.generate import SeqJob, build_scenario
 
 
+def _branches(scn: Any, job: SeqJob, h_steps: Sequence[int], branch_at: Callable[[int], bool], hide: bool = True
+              ) -> Iterator[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Run scenario ``scn`` of ``job`` as the simulate stage does; at every recorded step ``rec`` (steps
+    after the burn-in) with ``branch_at(rec)``, while the last of ``h_steps`` remains, continue a copy of
+    the whole state with the ego hidden from the agents (``hide``; False: visible, a check).  Yields per
+    branch, in order: ``rec``, the agents' positions and velocities at it (N, 2), the ego's (s, d), and
+    the factual and counterfactual positions at each of ``h_steps`` after it (N, H, 2); the engine's
+    street frame."""
+    eng = Engine(scn, job.cfg)
+    pos_hist: dict[int, np.ndarray] = {}
+    branches = []
+    for k in range(eng.n_steps):
+        pos_hist[k] = eng.pos.copy()
+        rec = k - eng.n_burn
+        if eng.n and rec >= 0 and k + h_steps[-1] < eng.n_steps and branch_at(rec):
+            cf = copy.deepcopy(eng, memo={id(scn): scn, id(job.cfg): job.cfg})
+            cf_pos = []
+            for j in range(1, h_steps[-1] + 1):
+                cf.step(k + j - 1, hide_ego if hide else None)
+                if j in h_steps:
+                    cf_pos.append(cf.pos.copy())
+            branches.append((k, eng.pos.copy(), eng.vel.copy(), np.array([eng.vs[0], eng.vd[0]]), np.stack(cf_pos, 1)))
+        if k < eng.n_steps - 1:
+            eng.step(k)
+    for k, pos, vel, ego, cf_pos in branches:
+        yield k - eng.n_burn, pos, vel, ego, np.stack([pos_hist[k + h] for h in h_steps], 1), cf_pos
+
+
 def sequence_effects(job: SeqJob, horizons_s: Sequence[float], branch_every_s: float, radius_m: float,
                      hide: bool = True) -> np.ndarray:
     """Rows (distance to ego, effect at each horizon..., CV error at each horizon...) of one
     sequence, one per (branch, agent within ``radius_m``); ``hide=False`` continues the branches
     with the ego visible (a check: every effect is then exactly 0)."""
     scn, _ = build_scenario(job)
-    eng = Engine(scn, job.cfg)
     dt = scn.dt
     h_steps = [int(round(h / dt)) for h in horizons_s]
     every = max(int(round(branch_every_s / dt)), 1)
-    pos_hist: dict[int, np.ndarray] = {}
-    branches: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    for k in range(eng.n_steps):
-        pos_hist[k] = eng.pos.copy()
-        rec = k - eng.n_burn
-        if eng.n and rec >= 0 and rec % every == 0 and k + h_steps[-1] < eng.n_steps:
-            ego = np.array([eng.vs[0], eng.vd[0]])
-            dist = np.hypot(*(eng.pos - ego).T)
-            keep = dist < radius_m
-            if keep.any():
-                cf = copy.deepcopy(eng, memo={id(scn): scn, id(job.cfg): job.cfg})
-                cf_pos = []
-                for j in range(1, h_steps[-1] + 1):
-                    cf.step(k + j - 1, hide_ego if hide else None)
-                    if j in h_steps:
-                        cf_pos.append(cf.pos[keep].copy())
-                branches.append((k, keep, dist[keep], eng.vel[keep].copy(), np.stack(cf_pos, 1)))
-        if k < eng.n_steps - 1:
-            eng.step(k)
     rows = []
-    for k, keep, dist, vel, cf_pos in branches:
-        fact = np.stack([pos_hist[k + h][keep] for h in h_steps], 1)  # (A, H, 2)
-        effect = np.linalg.norm(fact - cf_pos, axis=-1)  # (A, H)
-        cv = pos_hist[k][keep][:, None] + vel[:, None] * (np.array(h_steps) * dt)[None, :, None]
-        cv_err = np.linalg.norm(fact - cv, axis=-1)
-        rows.append(np.column_stack([dist, effect, cv_err]))
+    for _, pos, vel, ego, fact, cf_pos in _branches(scn, job, h_steps, lambda rec: rec % every == 0, hide):
+        dist = np.hypot(*(pos - ego).T)
+        keep = dist < radius_m
+        if not keep.any():
+            continue
+        effect = np.linalg.norm(fact[keep] - cf_pos[keep], axis=-1)  # (A, H)
+        cv = pos[keep][:, None] + vel[keep][:, None] * (np.array(h_steps) * dt)[None, :, None]
+        cv_err = np.linalg.norm(fact[keep] - cv, axis=-1)
+        rows.append(np.column_stack([dist[keep], effect, cv_err]))
     return np.concatenate(rows) if rows else np.zeros((0, 1 + 2 * len(horizons_s)))
+
+
+def agent_effects(job: SeqJob, frames: Iterable[int], horizon_s: float = 3.0
+                  ) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """The ego's effect on every agent of one sequence from each recorded frame of ``frames`` (e.g.
+    the last observed frames of its windows) at which ``horizon_s`` remains: (frame, the agents' world
+    positions at it (N, 2) -- the positions the simulate stage writes, before the annotation noise --,
+    each agent's factual-counterfactual distance ``horizon_s`` later (N,)).  What P-V could explain
+    of each prediction target at most (module docstring); match a target to its agent by position."""
+    scn, _ = build_scenario(job)
+    spf, want = scn.steps_per_frame, {int(f) for f in frames}
+    h = [int(round(horizon_s / scn.dt))]
+    out = []
+    for rec, pos, _, _, fact, cf_pos in _branches(scn, job, h, lambda rec: rec % spf == 0 and rec // spf in want):
+        xy = scn.world.frame.to_world(pos[:, 0], pos[:, 1])
+        out.append((rec // spf, np.asarray(xy, dtype=np.float64).reshape(-1, 2),
+                    np.linalg.norm(fact[:, 0] - cf_pos[:, 0], axis=-1)))
+    return out
 
 
 def cluster_mean_interval(values: Sequence[np.ndarray], confidence: float) -> tuple[float, float, float]:
