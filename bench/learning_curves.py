@@ -26,21 +26,19 @@ each run's logged validation history, ``steps``, ``plateaued`` and ``wall_time_s
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 from pvi.models import build_model  # noqa: E402
 from pvi.params import load_params  # noqa: E402
-from pvi.train.loop import SELECTION_SPLIT, fit, resolve_train_config, selection_metric  # noqa: E402
+from pvi.train.loop import SELECTION_SPLIT, fit, logged_selection_metric, resolve_train_config  # noqa: E402
 from pvi.train.runs import load_split, load_visual, run_spec  # noqa: E402
 from pvi.train.seeding import PURPOSE_INIT, derive_seed, seed_everything  # noqa: E402
 
@@ -97,8 +95,7 @@ def from_mlflow(uri: str, reference_step: int, commit: str | None = None) -> lis
         if tags.get("protocol") not in SELECTION_SPLIT or not {"train.val_horizons_s", "train.val_n_samples"} <= set(params):
             continue
         # the metric model selection used, named as the training loop names it (leak_free: val/fde_3s_n20)
-        metric = selection_metric(SELECTION_SPLIT[tags["protocol"]], SimpleNamespace(
-            val_horizons_s=json.loads(params["train.val_horizons_s"]), val_n_samples=int(params["train.val_n_samples"])))
+        metric = logged_selection_metric(tags["protocol"], params)
         if metric not in metrics:
             continue
         values = sorted((m.step, m.value) for m in client.get_metric_history(r.info.run_id, metric))

@@ -9,8 +9,8 @@ position (annotation noise is centimetres; a row further than 0.3 m from every a
 as unmatched), and the per-target errors of ``<root>/reports/metrics/dose/<dataset>-<run>.targets.parquet``
 (the mean over the run's seeds) are split by that effect at ``--horizon`` (3 s): <= 0.1 m, 0.1-0.5 m,
 > 0.5 m.  Printed per stratum: targets, the P-P error, the P-V gain (P-P - P-P+P-V) with a 95 %
-cluster bootstrap interval over the test sequences (the seeds averaged first: their spread is not
-in it).  The runs at gain 0 are split by the effect of the SAME (sequence, frame, instance) in the
+cluster t interval over the test sequences (``cluster_mean_interval``, the effect stage's; the seeds
+averaged first: their spread is not in it).  The runs at gain 0 are split by the effect of the SAME (sequence, frame, instance) in the
 stronger gain's simulation (the same plan and agents; the ego's reaction changes their paths): the
 difference between a stratum's gain there and at the stronger gain is the interaction part on the
 targets the ego moves.  Exploratory: not a stage, no verdicts.
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ sys.path.insert(0, str(REPO / "src"))
 
 from pvi.experiments import dose  # noqa: E402
 from pvi.params import load_params  # noqa: E402
-from pvi.sim.counterfactual import agent_effects  # noqa: E402
+from pvi.sim.counterfactual import agent_effects, cluster_mean_interval  # noqa: E402
 from pvi.sim.generate import jobs_from_params  # noqa: E402
 
 KEYS = ["sequence", "frame", "instance"]
@@ -64,18 +65,11 @@ def target_effects(root: Path, params: dict, gain: float, run: str, horizon_s: f
     return pd.DataFrame(out, columns=[*KEYS, "effect"])
 
 
-def seed_mean(root: Path, gain: float, run: str, metric: str) -> pd.Series:
+@lru_cache(maxsize=None)
+def seed_means(root: Path, gain: float, run: str) -> pd.DataFrame:
+    """Every per-target metric of a dose evaluation, the mean over its seeds (read once)."""
     t = pd.read_parquet(root / f"reports/metrics/dose/{dose.dataset_name(gain)}-{run}.targets.parquet")
-    return t.groupby(KEYS)[metric].mean()
-
-
-def cluster_bootstrap(values: pd.Series, clusters: pd.Series, n: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    """Mean of ``values`` and its 95 % percentile interval, resampling whole clusters."""
-    g = pd.DataFrame({"v": values.to_numpy(), "c": clusters.to_numpy()}).groupby("c")["v"].agg(["sum", "count"])
-    s, c = g["sum"].to_numpy(), g["count"].to_numpy()
-    idx = np.random.default_rng(seed).integers(0, len(s), size=(n, len(s)))
-    boot = s[idx].sum(1) / c[idx].sum(1)
-    return float(s.sum() / c.sum()), float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
+    return t.groupby(KEYS).mean(numeric_only=True)
 
 
 def main() -> None:
@@ -91,14 +85,15 @@ def main() -> None:
         eff = target_effects(args.root, params, gain, args.pair[0], args.horizon).set_index(KEYS)["effect"]
         for runs_gain in dict.fromkeys((0.0, gain)):
             print(f"\nruns of gain {runs_gain:g}, targets split by their effect in the gain-{gain:g} simulation "
-                  f"({args.pair[0]} vs {args.pair[1]}; P-V gain = P-P - P-P+P-V, 95 % cluster bootstrap over sequences)")
+                  f"({args.pair[0]} vs {args.pair[1]}; P-V gain = P-P - P-P+P-V, 95 % t interval, test sequences as clusters)")
             for metric in args.metrics:
-                d = pd.concat({"pp": seed_mean(args.root, runs_gain, args.pair[0], metric),
-                               "pv": seed_mean(args.root, runs_gain, args.pair[1], metric)}, axis=1).join(eff, how="inner")
+                d = pd.concat({"pp": seed_means(args.root, runs_gain, args.pair[0])[metric],
+                               "pv": seed_means(args.root, runs_gain, args.pair[1])[metric]}, axis=1).join(eff, how="inner")
                 d = d.reset_index()
                 for lo, hi, name in STRATA:
                     s = d[(d["effect"] > lo) & (d["effect"] <= hi)]
-                    m, a, b = cluster_bootstrap(s["pp"] - s["pv"], s["sequence"])
+                    gain_pv = (s["pp"] - s["pv"]).to_numpy()
+                    m, a, b = cluster_mean_interval([gain_pv[i] for i in s.groupby("sequence").indices.values()], 0.95)
                     print(f"  {metric:11s} {name:16s} targets {len(s):5d}  P-P {s['pp'].mean():.3f}  "
                           f"P-V gain {m:+.3f} [{a:+.3f}, {b:+.3f}]", flush=True)
 

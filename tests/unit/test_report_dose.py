@@ -200,17 +200,22 @@ def test_missing_evaluations_and_effects_are_named_not_a_crash(tmp_path):
     assert res.figure.exists()
 
 
+def _budget(long: pd.DataFrame, change=lambda r, s: {}) -> pd.DataFrame:
+    """collect_budget's table for every evaluation and seed of ``long``: plateaued at 300 of 600 steps, best
+    validation at step 250; ``change(row, seed)`` gives the fields that differ."""
+    return pd.DataFrame([{"group": r.group, "experiment": "dose", "dataset": r.dataset, "train_dataset": r.dataset,
+                          "run": r.run, "method": r.method, "seed": s, "max_steps": 600, "steps": 300,
+                          "selected_step": 250, "plateaued": True, "wall_time_s": 10.0, "git_commit": "a" * 40,
+                          "train_run_id": f"{r.group}#{s}", **change(r, s)}
+                         for r in long.drop_duplicates("group").itertuples() for s in SEEDS], columns=BUDGET_COLUMNS)
+
+
 def test_write_report_places_the_section_after_the_claims(case, tmp_path):
     long, store, eff = case
     res = dr.dose_response(long, store, CFG, _params(), eff)
     res.figure = tmp_path / "reports" / "figures" / "report" / dr.FIGURE
-    budget = pd.DataFrame([{"group": r.group, "experiment": "dose", "dataset": r.dataset, "train_dataset": r.dataset,
-                            "run": r.run, "method": r.method, "seed": s, "max_steps": 600, "steps": 600 if bad else 300,
-                            "selected_step": 250, "plateaued": not bad, "wall_time_s": 10.0, "git_commit": "a" * 40,
-                            "train_run_id": f"{r.group}#{s}"}
-                           for r in long.drop_duplicates("group").itertuples() for s in SEEDS
-                           for bad in [r.run == "tpp_pp" and r.dataset == "europvi_g2.0" and s == 2]],
-                          columns=BUDGET_COLUMNS)
+    budget = _budget(long, lambda r, s: {"steps": 600, "plateaued": False}
+                     if r.run == "tpp_pp" and r.dataset == "europvi_g2.0" and s == 2 else {})
     params = {"datasets": {"europvi": {"source": "simulated", "raw": "data/raw/europvi"}}, "protocol": "leak_free",
               "train": {"max_steps": 600, "batch_size": 64, "val_every_steps": 50, "plateau_patience": 5,
                         "plateau_min_rel_improvement": 0.01, "seeds": list(SEEDS)},
@@ -289,14 +294,11 @@ def test_failed_seeds_are_counted_against_the_median_of_their_run(case, tmp_path
     groups = list(long.drop_duplicates("group").itertuples())
     bad_group = next(r.group for r in groups if r.run == "tpp_pp" and r.dataset == dataset_name(2.0))
     one_group = next(r.group for r in groups if r.run == "jbcvae_pp" and r.dataset == dataset_name(0.0))
-    rows = []
-    for r in groups:
-        for s, v in zip(SEEDS, (0.50, 0.52, 0.63) if r.group == bad_group else (0.50, 0.51, 0.61)):
-            rows.append({"group": r.group, "experiment": "dose", "dataset": r.dataset, "train_dataset": r.dataset,
-                         "run": r.run, "method": r.method, "seed": s, "max_steps": 600, "steps": 300,
-                         "selected_step": 250, "selected_value": v if r.group != one_group or s == 0 else math.nan,
-                         "plateaued": True, "wall_time_s": 10.0, "git_commit": "a" * 40, "train_run_id": f"{r.group}#{s}"})
-    budget = pd.DataFrame(rows, columns=BUDGET_COLUMNS)
+    def value(r, s):
+        v = ((0.50, 0.52, 0.63) if r.group == bad_group else (0.50, 0.51, 0.61))[SEEDS.index(s)]
+        return {"selected_value": v if r.group != one_group or s == 0 else math.nan}
+
+    budget = _budget(long, value)
     failures = dr.seed_failures(res, budget)
     assert failures[bad_group] == (1, 3) and one_group not in failures
     assert {v for g, v in failures.items() if g != bad_group} == {(0, 3)}

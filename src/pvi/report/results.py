@@ -215,15 +215,13 @@ BUDGET_COLUMNS = ["group", "experiment", "dataset", "train_dataset", "run", "met
 
 def selected_value(client: Any, run_id: str, data: Any) -> float:
     """A train run's selection metric at its kept weights (``selected_step``): the best validation
-    value, read from the metric's MLflow history (its key from the run's params: the protocol's
-    selection split, ``train.val_horizons_s`` and ``train.val_n_samples``, as
-    ``pvi.train.loop.selection_metric`` names it); NaN when a part is not logged."""
-    from pvi.train.loop import SELECTION_SPLIT
+    value, read from the metric's MLflow history (its name from the run's protocol and params:
+    ``pvi.train.loop.logged_selection_metric``); NaN when a part is not logged."""
+    from pvi.train.loop import logged_selection_metric
 
-    step, p = data.metrics.get("selected_step"), data.params
+    step = data.metrics.get("selected_step")
     try:
-        horizons = json.loads(p["train.val_horizons_s"])
-        key = f"{SELECTION_SPLIT[p['protocol']]}/fde_{float(horizons[-1]):g}s_n{int(p['train.val_n_samples'])}"
+        key = logged_selection_metric(data.params["protocol"], data.params)
     except (KeyError, ValueError, TypeError, IndexError):
         return math.nan
     if step is None:
@@ -236,7 +234,7 @@ def collect_budget(long: pd.DataFrame) -> pd.DataFrame:
     """What each seed's training did, from its MLflow train run (``long``: the per-seed table):
     ``max_steps`` (param ``train.max_steps``), ``steps``, ``selected_step`` (the validation of the
     kept weights: the last improvement of the best), ``selected_value`` (the selection metric there:
-    ``selected_value``), ``plateaued`` (bool; NaN-free only for
+    function ``selected_value``), ``plateaued`` (bool; NaN-free only for
     runs that logged it), ``wall_time_s`` and ``git_commit`` (the code that trained it, tag
     ``git_commit``); one row per (evaluation, seed).  Runs without a known train run get NaN / ""."""
     import mlflow

@@ -55,12 +55,14 @@
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import math
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Callable
 
 import numpy as np
@@ -193,6 +195,15 @@ class FitResult:
 
 def selection_metric(split: str, cfg: TrainConfig) -> str:
     return f"{split}/fde_{cfg.val_horizons_s[-1]:g}s_n{cfg.val_n_samples}"
+
+
+def logged_selection_metric(protocol: str, params: dict[str, str]) -> str:
+    """``selection_metric`` of a logged train run, from its protocol and its MLflow params
+    (``train.val_horizons_s``, ``train.val_n_samples``); KeyError / ValueError when they are missing
+    or malformed."""
+    horizons = json.loads(params["train.val_horizons_s"])
+    return selection_metric(SELECTION_SPLIT[protocol], SimpleNamespace(  # type: ignore[arg-type]
+        val_horizons_s=[float(h) for h in horizons], val_n_samples=int(params["train.val_n_samples"])))
 
 
 def model_warmup_steps(model: Any) -> int:
