@@ -27,10 +27,10 @@ from pvi.sim.engine import Engine, hide_ego
 from pvi.sim.generate import SeqJob, build_scenario
 
 
-def _branches(scn: Any, job: SeqJob, h_steps: Sequence[int], branch_at: Callable[[int], bool], hide: bool = True
-              ) -> Iterator[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+def _branches(scn: Any, job: SeqJob, h_steps: Sequence[int], branch_at: Callable[[int, Engine], bool],
+              hide: bool = True) -> Iterator[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Run scenario ``scn`` of ``job`` as the simulate stage does; at every recorded step ``rec`` (steps
-    after the burn-in) with ``branch_at(rec)``, while the last of ``h_steps`` remains, continue a copy of
+    after the burn-in) with ``branch_at(rec, engine)``, while the last of ``h_steps`` remains, continue a copy of
     the whole state with the ego hidden from the agents (``hide``; False: visible, a check).  Yields per
     branch, in order: ``rec``, the agents' positions and velocities at it (N, 2), the ego's (s, d), and
     the factual and counterfactual positions at each of ``h_steps`` after it (N, H, 2); the engine's
@@ -41,7 +41,7 @@ def _branches(scn: Any, job: SeqJob, h_steps: Sequence[int], branch_at: Callable
     for k in range(eng.n_steps):
         pos_hist[k] = eng.pos.copy()
         rec = k - eng.n_burn
-        if eng.n and rec >= 0 and k + h_steps[-1] < eng.n_steps and branch_at(rec):
+        if eng.n and rec >= 0 and k + h_steps[-1] < eng.n_steps and branch_at(rec, eng):
             cf = copy.deepcopy(eng, memo={id(scn): scn, id(job.cfg): job.cfg})
             cf_pos = []
             for j in range(1, h_steps[-1] + 1):
@@ -64,12 +64,14 @@ def sequence_effects(job: SeqJob, horizons_s: Sequence[float], branch_every_s: f
     dt = scn.dt
     h_steps = [int(round(h / dt)) for h in horizons_s]
     every = max(int(round(branch_every_s / dt)), 1)
+
+    def branch_at(rec: int, e: Engine) -> bool:  # no branch (no copy) without an agent within radius_m
+        return rec % every == 0 and bool((np.hypot(*(e.pos - np.array([e.vs[0], e.vd[0]])).T) < radius_m).any())
+
     rows = []
-    for _, pos, vel, ego, fact, cf_pos in _branches(scn, job, h_steps, lambda rec: rec % every == 0, hide):
+    for _, pos, vel, ego, fact, cf_pos in _branches(scn, job, h_steps, branch_at, hide):
         dist = np.hypot(*(pos - ego).T)
         keep = dist < radius_m
-        if not keep.any():
-            continue
         effect = np.linalg.norm(fact[keep] - cf_pos[keep], axis=-1)  # (A, H)
         cv = pos[keep][:, None] + vel[keep][:, None] * (np.array(h_steps) * dt)[None, :, None]
         cv_err = np.linalg.norm(fact[keep] - cv, axis=-1)
@@ -88,7 +90,7 @@ def agent_effects(job: SeqJob, frames: Iterable[int], horizon_s: float = 3.0
     spf, want = scn.steps_per_frame, {int(f) for f in frames}
     h = [int(round(horizon_s / scn.dt))]
     out = []
-    for rec, pos, _, _, fact, cf_pos in _branches(scn, job, h, lambda rec: rec % spf == 0 and rec // spf in want):
+    for rec, pos, _, _, fact, cf_pos in _branches(scn, job, h, lambda rec, _: rec % spf == 0 and rec // spf in want):
         xy = scn.world.frame.to_world(pos[:, 0], pos[:, 1])
         out.append((rec // spf, np.asarray(xy, dtype=np.float64).reshape(-1, 2),
                     np.linalg.norm(fact[:, 0] - cf_pos[:, 0], axis=-1)))
