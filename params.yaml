@@ -627,6 +627,17 @@ runs:
     visual: none
     model: {<<: *joint_beta_cvae, loss_classes: [ped, bike]}
     train: {lr: 3.0e-3}
+  # oracle ablation (issue 27; not in the paper): P-P+P-V with the ego's FUTURE (the plan a self-driving car knows)
+  # conditioning every other agent's latents (models.joint_beta_cvae.ego_plan); jbcvae_pp -> _plan is how much the
+  # ego's motion can tell a model at most, jbcvae_pppv -> _plan what its 0.5 s of observation misses of that.
+  # Not selected by any paper row, claim or figure (pvi/report/paper_numbers.json "ablations").
+  jbcvae_pppv_plan:
+    method: joint_beta_cvae
+    pp: true
+    pv: true
+    visual: none
+    model: {<<: *joint_beta_cvae, ego_plan: true}
+    train: {lr: 3.0e-3}
 
 # SoPhie (social + physical attention over the render stage's scene raster, render.scene): the
 # train_scene / evaluate_scene stages, on every dataset, with data/features/<dataset>.  Same fields as runs.

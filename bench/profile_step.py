@@ -21,7 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", default="europvi")
+    ap.add_argument("--dataset", default="europvi", choices=["europvi", "nuscenes", "crowd", "europvi_crowded"],
+                    help="the bench data set (bench/bench_data.py); europvi_crowded: the dense Euro-PVI-format crowd")
     ap.add_argument("--runs", nargs="+", required=True)
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=1)
@@ -43,7 +44,11 @@ def main() -> None:
         import os
 
         os.environ["PVI_BENCH_PRECISION"] = args.precision
-    root = bench_data.default_data(args.dataset, bench_data.data_dir(args.data_dir), 1) / "processed"
+    cache = bench_data.data_dir(args.data_dir)
+    folder = {"crowd": lambda: bench_data.crowd_ethucy(cache),
+              "europvi_crowded": lambda: bench_data.crowded_europvi(cache)}.get(
+        args.dataset, lambda: bench_data.default_data(args.dataset, cache, 1))()
+    root = folder / "processed"
     w = Worker()
     for run in args.runs:
         step, batches = w.stepper({"root": str(root), "run": run, "threads": args.threads,

@@ -243,3 +243,43 @@ def test_joint_posterior_of_the_first_agent_sees_the_last_agents_future(pv):
     _, _, (m1, _), _ = posterior_and_prior(alone, with_future(inp0, last0, (2.0, -3.0)), z0)
     torch.testing.assert_close(m1[0, :-1], m0[0, :-1], rtol=0, atol=0)
     assert changed(m1[0, int(sc0.pad.slot[last0])], m0[0, int(sc0.pad.slot[last0])]) > 1e-6
+
+
+def _bent(b: Batch, row: int) -> Batch:
+    """``b`` with agent ``row``'s future bent away (its observation unchanged)."""
+    fut = b.fut.clone()
+    fut[row] = fut[row] + torch.linspace(0.0, 3.0, b.pred_len)[:, None] * torch.tensor([1.0, -2.0])
+    return dataclasses.replace(b, fut=fut)
+
+
+def test_ego_plan_reads_the_egos_future_and_no_other():
+    """ego_plan (the oracle ablation): the samples follow the ego's future; every other agent's future
+    (NaN and masked here) is never read; without ego_plan the ego's future is never read either."""
+    b = batch_of(2, 3)
+    plan = seeded(M, {**JTINY, "ego_plan": True, "plan_dim": 4}, True, True)
+    out = samples(plan, b, n=4)
+    others = b.cls != EGO
+    fut, fut_mask = b.fut.clone(), b.fut_mask.clone()
+    fut[others], fut_mask[others] = float("nan"), False
+    blind = dataclasses.replace(b, fut=fut, fut_mask=fut_mask)
+    torch.testing.assert_close(samples(plan, blind, n=4), out, rtol=0, atol=0)
+    assert torch.isfinite(out[:, others]).all()
+    ego_row = int(torch.nonzero(~others)[0, 0])
+    assert changed(samples(plan, _bent(b, ego_row), n=4)[:, PED], out[:, PED]) > 1e-6  # the plan reaches a pedestrian
+    plain = seeded(M, JTINY, True, True)
+    torch.testing.assert_close(samples(plain, _bent(b, ego_row), n=4), samples(plain, b, n=4), rtol=0, atol=0)
+
+
+def test_ego_plan_needs_pv_adds_only_its_encoder_and_trains_it():
+    with pytest.raises(ValueError, match="ego_plan needs pv"):
+        build_model(M, {**JTINY, "ego_plan": True}, True, False)
+    plain = seeded(M, JTINY, True, True)
+    plan = seeded(M, {**JTINY, "ego_plan": True, "plan_dim": 4}, True, True)
+    extra = {k for k in plan.state_dict() if k.startswith("plan_encoder.")}
+    assert extra and set(plan.state_dict()) - extra == set(plain.state_dict())
+    assert plan.prior[0].in_features == plain.prior[0].in_features + 4  # [x_i, s_i, plan, context]
+    assert plan.posterior[0].in_features == plain.posterior[0].in_features + 4
+    terms = plan.loss(b := batch_of(2, 3))
+    assert torch.isfinite(terms["loss"])
+    terms["loss"].backward()
+    assert plan.plan_encoder.lstm.weight_ih_l0.grad.abs().sum() > 0 and b.n_agents > 0

@@ -82,6 +82,16 @@ vision and that geometry.  ``bev_frame`` (ablation, issue 27): which BEV the run
 (default: bev.npy, rows along the ego heading at the sweep) or ``north`` (bev_north.npy, world axes,
 written with ``render.bev_north``); the model is the same, ``pvi.train.runs.load_visual`` picks
 the file, so the heading in the BEV's axes can be told apart from what the BEV shows.
+
+``ego_plan`` (an oracle ablation, issue 27; not in the paper): the ego's FUTURE, which a self-driving
+car knows as its own plan, conditions the latents of every other agent: e_i = PlanEncoder (an
+LSTM(``plan_dim``) over the ego's future positions relative to agent i's last observed position, divided
+by ``pos_scale_m``, and their mask; its last hidden state) is concatenated to s_i and s^q_i like the
+visual features; the ego's own row (and a window without an ego) gets a learned "missing" embedding.
+It reads the ego rows' ``fut`` and no other agent's, in training and in ``sample`` (needs ``pv``).  It
+is an upper bound of what the ego's motion can tell a model (Trajectron++'s release conditions on the
+robot's future the same way, ``incl_robot_node``), run beside P-P+P-V to see whether the ego's 0.5 s
+of observed motion is what limits the P-V gain.
 """
 from __future__ import annotations
 
@@ -127,6 +137,8 @@ class JointCVAEConfig(CVAEConfig):
     bev_channels: int | None = None  # channels C of the BEV raster; None: the features' C (pvi.train.runs fills it in)
     cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 32])  # one conv block per entry
     cnn_convs_per_block: int = 1  # 3x3 conv + ReLU layers per block (VGG-16: 2-3)
+    ego_plan: bool = False  # oracle ablation: the ego's future (its plan) conditions the other agents' latents (needs pv)
+    plan_dim: int = 32  # hidden units of the ego plan's LSTM (only read with ego_plan)
 
 
 @dataclass
@@ -138,9 +150,26 @@ class Scene:
     rel: Tensor  # (W, N, N, 2) p_j - p_i at the last observed frame, / pos_scale_m
     allowed: Tensor  # (W, N, N) bool: j may inform i (interaction_mask)
     earlier: Tensor  # (W, N, N) bool: allowed and j < i (the autoregressive order)
-    visual: Tensor | None  # (W, N, V) visual features, or None
-    own: Tensor  # (W, N, H + V) the prior's [s_i, visual]: social attention over every allowed x_j
+    cond: Tensor | None  # (W, N, V) conditioning: the visual features, then the ego plan's embedding; or None
+    own: Tensor  # (W, N, H + V) the prior's [s_i, cond]: social attention over every allowed x_j
     w_prior: Tensor  # (W, N, N) prior attention weights over earlier agents (0 elsewhere)
+
+
+class PlanEncoder(nn.Module):
+    """The ego's plan as one agent sees it: LSTM(``hidden``) over (A, P, 3) [relative position x, y,
+    mask] -> its last hidden state; rows without a plan (``has`` false) get a learned "missing" vector."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.lstm = nn.LSTM(3, hidden, batch_first=True)
+        self.missing = nn.Parameter(torch.zeros(hidden))
+
+    def forward(self, x: Tensor, has: Tensor) -> Tensor:
+        """``x`` (A, P, 3), ``has`` (A,) bool -> (A, hidden)."""
+        if x.shape[0] == 0:
+            return self.missing.expand(0, -1)
+        _, (h_n, _) = self.lstm(x)  # (1, A, hidden)
+        return torch.where(has[:, None], h_n[-1], self.missing.to(h_n.dtype))
 
 
 class JointCVAE(CVAE):
@@ -173,9 +202,13 @@ class JointCVAE(CVAE):
         self.posterior_social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # posterior: over every allowed h_j (futures)
         self.prior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # prior chain over earlier [x_j, z_j]
         self.posterior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # posterior chain over earlier [h_j, z_j]
-        in_dim = h + (h + self.visual_dim) + (h + lat)  # [x_i or h_i, s_i (+ visual), context over [x_j or h_j, z_j]]: 416
+        if cfg.ego_plan and not self.pv:
+            raise ValueError("models.joint_beta_cvae.ego_plan needs pv true (the plan is the ego's future)")
+        cond = self.visual_dim + (cfg.plan_dim if cfg.ego_plan else 0)  # width of Scene.cond
+        in_dim = h + (h + cond) + (h + lat)  # [x_i or h_i, s_i (+ cond), context over [x_j or h_j, z_j]]: 416
         self.prior = mlp([in_dim, cfg.mlp_hidden, 2 * lat])
         self.posterior = mlp([in_dim, cfg.mlp_hidden, 2 * lat])
+        self.plan_encoder = PlanEncoder(cfg.plan_dim) if cfg.ego_plan else None  # built last: other weights' init unchanged
 
     def visual_features(self, batch: Batch) -> Tensor | None:
         """(A, visual_dim) visual conditioning of each agent; None without a visual input."""
@@ -192,6 +225,27 @@ class JointCVAE(CVAE):
             parts.append(self.visual_encoders[m](x, mask))  # (A, visual_dim)
         return torch.cat(parts, dim=-1)
 
+    def plan_features(self, batch: Batch) -> Tensor | None:
+        """(A, plan_dim) the ego's plan as each agent sees it (``ego_plan``; None without): the ego's
+        future positions minus the agent's last observed position, / ``pos_scale_m``, 0 where the
+        ego's future is masked.  Reads ``fut`` of the ego rows only."""
+        if self.plan_encoder is None:
+            return None
+        window = batch.agent_window()  # (A,)
+        is_ego = batch.cls == EGO_CLASS  # (A,)
+        ego_rows = torch.nonzero(is_ego, as_tuple=True)[0]  # (E,)
+        if ego_rows.numel() and int(torch.bincount(window[ego_rows]).max()) > 1:
+            raise ValueError("JointCVAE(ego_plan): a window has more than one ego row")
+        ego_of = torch.full((batch.n_windows,), -1, dtype=torch.int64, device=window.device)  # (W,)
+        ego_of[window[ego_rows]] = ego_rows
+        e = ego_of[window]  # (A,) the ego row of each agent's window, -1: none
+        has = (e >= 0) & ~is_ego  # (A,)
+        e = e.clamp(min=0)
+        m = batch.fut_mask[e] & has[:, None]  # (A, P)
+        rel = (batch.fut[e] - batch.hist[:, -1:]) / self.cfg.pos_scale_m  # (A, P, 2)
+        rel = torch.where(m[..., None], rel, torch.zeros_like(rel))  # masked (and NaN) entries never read
+        return self.plan_encoder(torch.cat([rel, m[..., None].to(rel.dtype)], dim=-1), has & m.any(dim=1))
+
     # -- the scene -----------------------------------------------------------------------------
     def scene(self, batch: Batch, x_enc: Tensor) -> Scene:
         cfg: JointCVAEConfig = self.cfg
@@ -201,18 +255,18 @@ class JointCVAE(CVAE):
         allowed = pad.pad_pairs(self.interaction_mask(batch))  # (W, N, N) j may inform i
         n = pad.n_slots
         earlier = allowed & torch.ones((n, n), dtype=torch.bool, device=batch.device).tril(-1)  # (W, N, N) j < i
-        vis = self.visual_features(batch)
-        visual = None if vis is None else pad.pad(vis)  # (W, N, V)
-        return Scene(pad=pad, x=x, rel=rel, allowed=allowed, earlier=earlier, visual=visual,
-                     own=self._own(self.social, x, rel, allowed, visual),
+        parts = [f for f in (self.visual_features(batch), self.plan_features(batch)) if f is not None]
+        cond = pad.pad(torch.cat(parts, dim=-1)) if parts else None  # (W, N, V)
+        return Scene(pad=pad, x=x, rel=rel, allowed=allowed, earlier=earlier, cond=cond,
+                     own=self._own(self.social, x, rel, allowed, cond),
                      w_prior=self.prior_attn.weights(x, x, rel, earlier))
 
     @staticmethod
-    def _own(attn: AdditiveAttention, enc: Tensor, rel: Tensor, allowed: Tensor, visual: Tensor | None) -> Tensor:
-        """(W, N, H [+ V]) [attention of each agent over EVERY allowed agent's encoding, visual features]."""
+    def _own(attn: AdditiveAttention, enc: Tensor, rel: Tensor, allowed: Tensor, cond: Tensor | None) -> Tensor:
+        """(W, N, H [+ V]) [attention of each agent over EVERY allowed agent's encoding, conditioning]."""
         parts = [attn(enc, enc, rel, allowed, enc)]  # (W, N, H)
-        if visual is not None:
-            parts.append(visual)  # (W, N, V)
+        if cond is not None:
+            parts.append(cond)  # (W, N, V)
         return torch.cat(parts, dim=-1)
 
     @staticmethod
@@ -251,10 +305,10 @@ class JointCVAE(CVAE):
         return self.chain(self.posterior, own, w_post, h, generator)
 
     def posterior_inputs(self, batch: Batch, sc: Scene) -> tuple[Tensor, Tensor, Tensor]:
-        """The posterior chain's [h_i, s^q_i (+ visual)] (W, N, 2H [+ V]), its weights over the earlier
+        """The posterior chain's [h_i, s^q_i (+ visual)] (W, N, 2H [+ V]) (V: Scene.cond), its weights over the earlier
         agents (W, N, N) and its values h (W, N, H)."""
         h = sc.pad.pad(self.encode_posterior(batch))  # (W, N, H)
-        own = torch.cat([h, self._own(self.posterior_social, h, sc.rel, sc.allowed, sc.visual)], dim=-1)
+        own = torch.cat([h, self._own(self.posterior_social, h, sc.rel, sc.allowed, sc.cond)], dim=-1)
         w_post = self.posterior_attn.weights(h, h, sc.rel, sc.earlier)  # (W, N, N) keyed on the future-seeing encodings
         return own, w_post, h
 
@@ -276,7 +330,7 @@ class JointCVAE(CVAE):
         return mu, logvar
 
     def prior_own(self, sc: Scene) -> Tensor:
-        """(W, N, H + H [+ V]) the prior chain's [x_i, s_i (+ visual)]: what it knows of agent i upfront."""
+        """(W, N, H + H [+ V]) the prior chain's [x_i, s_i (+ cond)]: what it knows of agent i upfront."""
         return torch.cat([sc.x, sc.own], dim=-1)
 
     def prior_given(self, sc: Scene, z: Tensor) -> tuple[Tensor, Tensor]:
