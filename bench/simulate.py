@@ -104,6 +104,8 @@ def measure_sensors(dataset: str, params: dict, n: int, out: Path) -> dict:
         return len(sensor_frames(frames, cfg.sensors)) if job.sensors else 0
 
     total = sum(n_sensor_frames(j) for j in jobs)
+    import open3d  # noqa: F401  (the lidar imports it on its first sweep, ~1 s once per process: not a frame's cost)
+
     cam, lidar = _rig(dataset, cfg)
     spec = LidarSpec.from_config(cfg.sensors.lidar)
     c = cfg.sensors.camera

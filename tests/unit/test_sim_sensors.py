@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -19,7 +20,7 @@ from pvi.sim.camera import _clip, _planes, encode_jpeg, render_camera
 from pvi.sim.generate import jobs_from_params, rngs, simulate_dataset, simulate_job
 from pvi.sim.lidar import LidarSpec, cast_lidar, write_pcd
 from pvi.sim.rig import Camera, Lidar, forward_camera_rotation, matrix_to_quat, pinhole, pose_matrix, quat_to_matrix, transform
-from pvi.sim.scene import CLASS_COLOURS, GROUND_COLOURS, SKY, Scene, with_agents
+from pvi.sim.scene import CLASS_COLOURS, GROUND_COLOURS, INTENSITY, SKY, Prism, Scene, rectangle, with_agents
 from pvi.sim.sensors import sensor_frames, write_nuscenes_sensors
 
 REPO = Path(__file__).resolve().parents[2]
@@ -132,30 +133,164 @@ def test_lidar_box_returns_lie_on_its_faces():
     assert np.isclose(pts[near | top, 3], 60.0).all()  # the vehicle material's intensity
 
 
-def test_lidar_broad_phase_changes_nothing(monkeypatch):
-    """The skip tests of cast_lidar (occlusion, ray slope) only leave out rays that cannot change
-    the sweep: with them disabled (an infinite margin) every return is the same, bit for bit, on
-    a cluttered street (buildings the sensor stands beside, poles, cars, pedestrians)."""
-    from pvi.sim import lidar as sim_lidar
+def _ray_prism(o: np.ndarray, d: np.ndarray, fp: np.ndarray, z0: float, z1: float) -> np.ndarray:
+    """Test oracle: entry distance (R,) of the rays o + t d (d (R, 3)) into a convex prism (CCW
+    footprint ``fp`` (K, 2), base z0, top z1) by float64 Cyrus-Beck clipping, inf where missed or
+    where ``o`` is inside (the entry must be at t > 0)."""
+    eps = 1e-9
+    edges = np.roll(fp, -1, axis=0) - fp
+    normals = np.column_stack([edges[:, 1], -edges[:, 0]])  # outward
+    num = np.sum(normals * (fp - o[:2]), axis=1)
+    den = d[:, :2] @ normals.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = num[None, :] / den
+        ta, tb = (z0 - o[2]) / d[:, 2], (z1 - o[2]) / d[:, 2]
+    t_out = np.where(den > eps, t, np.inf).min(axis=1)
+    t_in = np.maximum(0.0, np.where(den < -eps, t, -np.inf).max(axis=1))
+    never = ((np.abs(den) <= eps) & (num[None, :] < 0)).any(axis=1)
+    flat = np.abs(d[:, 2]) <= eps
+    t_in = np.maximum(t_in, np.where(flat, -np.inf, np.minimum(ta, tb)))
+    t_out = np.minimum(t_out, np.where(flat, np.inf, np.maximum(ta, tb)))
+    never |= flat & ((o[2] < z0) | (o[2] > z1))
+    return np.where(~never & (t_in <= t_out) & (t_in > 0), t_in, np.inf)
+
+
+def _noise_free(spec: LidarSpec) -> LidarSpec:
+    return dataclasses.replace(spec, range_noise_m=0.0, dropout_prob=0.0, intensity_noise=0.0)
+
+
+def _per_ray(pts: np.ndarray, spec: LidarSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Range and intensity (R,) of each ray (beam-major, as ``LidarSpec.directions``) of a
+    noise-free sweep, NaN where it has no return (ring and azimuth column from each point)."""
+    n_a = len(np.arange(0.0, 360.0, spec.azimuth_step_deg))
+    col = np.round(np.degrees(np.arctan2(pts[:, 1], pts[:, 0])) / spec.azimuth_step_deg).astype(int) % n_a
+    idx = pts[:, 4].astype(int) * n_a + col
+    assert len(np.unique(idx)) == len(idx)
+    r, it = np.full(spec.beams * n_a, np.nan), np.full(spec.beams * n_a, np.nan)
+    r[idx], it[idx] = np.linalg.norm(pts[:, :3].astype(np.float64), axis=1), pts[:, 3]
+    return r, it
+
+
+def _oracle_sweep(scene: Scene, pose: np.ndarray, lidar: Lidar, spec: LidarSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Per-ray range and intensity of a noise-free sweep with the prisms by ``_ray_prism`` (every
+    ray against every prism, float64) and the ground by cast_lidar on the scene without prisms (its
+    road materials are not comparable: ``_ground_material``'s raster is aligned to the set of road
+    hits)."""
+    bare = dataclasses.replace(scene, prisms=[], agents=[])
+    r_g, it_g = _per_ray(cast_lidar(bare, pose, lidar, spec, np.random.default_rng(0)), spec)
+    to_world = pose @ lidar.extrinsic
+    o, d = to_world[:3, 3], spec.directions().reshape(-1, 3) @ to_world[:3, :3].T
+    t, inten = np.full(len(d), np.inf), np.full(len(d), np.nan)
+    for p in scene.solids:
+        tp = _ray_prism(o, d, p.footprint, p.z0, p.z1)
+        nearer = tp < t
+        t[nearer], inten[nearer] = tp[nearer], INTENSITY[p.material]
+    ground = np.where(np.isnan(r_g), np.inf, r_g)  # no ground return within range: a prism must be nearer
+    prism = t < ground
+    keep = prism & (t >= spec.min_range_m) & (t <= spec.max_range_m)
+    return np.where(prism, np.where(keep, t, np.nan), r_g), np.where(prism, np.where(keep, inten, np.nan), it_g)
+
+
+def test_lidar_embree_matches_exact_prism_clipping():
+    """The prisms cast by Embree (float32) give the returns of the exact float64 Cyrus-Beck test on
+    a cluttered street (buildings the sensor stands beside, poles, trees, cars, pedestrians): the
+    same rays return, with the same material (intensity), but for a bounded share of grazing rays
+    (measured: 1 of 7.1 M prism hits on 656 simulated sweeps), and the ranges agree to float32
+    precision (measured: max 2.9e-4 m, 99.9th percentile 2.5e-5 m)."""
     from pvi.sim.scene import scene_from_world
+    from pvi.sim.sensors import europvi_rig, scene_at
 
     job = [j for j in jobs_from_params("europvi", tiny_params()) if j.sensors][0]
     lg = simulate_job(job)
     static = scene_from_world(lg.world)
-    from pvi.sim.sensors import europvi_rig, scene_at
-
     _, lidar = europvi_rig(job.cfg.sensors)
-    spec = LidarSpec.from_config(PARAMS_LIDAR)  # the default sweep (tiny_params thins it)
+    spec = _noise_free(LidarSpec.from_config(PARAMS_LIDAR))  # the default sweep (tiny_params thins it)
     for f in (4, 9, 14):
         yaw = float(lg.ego_yaw[f])
         pose = pose_matrix(lg.ego_xyz[f], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
         scene = scene_at(static, lg, f)
-        fast = cast_lidar(scene, pose, lidar, spec, np.random.default_rng(f))
-        with monkeypatch.context() as m:
-            m.setattr(sim_lidar, "BROAD_PHASE_MARGIN_M", np.inf)
-            full = cast_lidar(scene, pose, lidar, spec, np.random.default_rng(f))
-        assert len(scene.solids) > 10 and len(fast) > 20_000
-        assert fast.tobytes() == full.tobytes()
+        r, it = _per_ray(cast_lidar(scene, pose, lidar, spec, np.random.default_rng(f)), spec)
+        r_x, it_x = _oracle_sweep(scene, pose, lidar, spec)
+        solid_codes = [INTENSITY[p.material] for p in scene.solids]  # no ground material has these
+        solid, solid_x = np.isin(it, solid_codes), np.isin(it_x, solid_codes)
+        assert len(scene.solids) > 10 and solid_x.sum() > 2_000 and np.isfinite(r).sum() > 20_000
+        differ = (np.isnan(r) != np.isnan(r_x)) | (solid != solid_x) | (solid_x & (it != it_x))
+        assert differ.mean() <= 1e-4  # <= 2 of 28,800 rays
+        same = ~differ & ~np.isnan(r)
+        assert np.abs(r - r_x)[same].max() <= 5e-4
+        assert np.percentile(np.abs(r - r_x)[same & solid], 99.9) <= 1e-4
+
+
+def test_lidar_box_known_ranges_and_materials():
+    """Hand-computed returns: a vehicle box whose near face is 10 m ahead of the sensor (range
+    10 / (cos elevation cos azimuth)), a bicyclist box beside and behind it (its near face at 19 m,
+    with the bicyclist's intensity), and a pole within min_range: its rays return nothing (the
+    nearest hit is dropped, not the ground behind it)."""
+    spec = LidarSpec(beams=21, elevation_deg=(-10.0, 10.0), azimuth_step_deg=1.0, min_range_m=1.5,
+                     max_range_m=60.0, range_noise_m=0.0, dropout_prob=0.0, intensity_noise=0.0)
+    pose, lidar = ego_pose(), Lidar((0.0, 0.0, 1.5), (1.0, 0.0, 0.0, 0.0))
+    centre_v = np.array([[11.0, 0.0, 1.5], [20.0, 5.0, 1.5], [0.0, -1.0, 1.5]])  # vehicle frame
+    size = np.array([[4.0, 2.0, 3.0], [2.0, 2.0, 3.0], [0.4, 0.4, 3.0]])  # [w, l, h]
+    yaw = 0.7  # the ego's: the boxes are aligned with the vehicle
+    scene = with_agents(EMPTY, ["vehicle", "bike", "ped"], transform(pose, centre_v), size, np.full(3, yaw))
+    r, it = _per_ray(cast_lidar(scene, pose, lidar, spec, np.random.default_rng(0)), spec)
+    grid = np.meshgrid(np.linspace(-10.0, 10.0, 21), np.arange(0.0, 360.0), indexing="ij")  # as directions()
+    el, az = (np.radians(a).ravel() for a in grid)
+    d = np.column_stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+    def on_face(x: float, y0: float, y1: float) -> np.ndarray:  # rays through the face x = const, 0 <= z <= 3
+        with np.errstate(divide="ignore", invalid="ignore"):
+            y, z = x * d[:, 1] / d[:, 0], x * d[:, 2] / d[:, 0]
+        return (d[:, 0] > 0) & (y > y0 + 1e-3) & (y < y1 - 1e-3) & (np.abs(z) < 1.5 - 1e-3)
+
+    car, bike = on_face(10.0, -2.0, 2.0), on_face(19.0, 4.0, 6.0)
+    assert car.sum() == 17 * 23 and bike.sum() == 9 * 6  # azimuths -11..11 / 12..17 deg
+    for face, x, material in ((car, 10.0, "vehicle"), (bike, 19.0, "bike")):
+        np.testing.assert_allclose(r[face], x / d[face, 0], atol=1e-4, rtol=0)
+        assert (it[face] == INTENSITY[material]).all()
+        assert (it == INTENSITY[material]).sum() == face.sum()  # nothing else of it is seen
+    to_pole = np.abs(np.degrees(az) - 270.0)  # the pole: 1 m to the right, 0.2 m radius
+    assert np.isnan(r[to_pole <= 10.0]).all()
+    assert np.isfinite(r[(to_pole > 12.0) & (el < np.radians(-2.0))]).all()  # elsewhere the ground (< 43 m)
+
+
+def test_lidar_prism_around_the_sensor_is_not_seen():
+    """As in the exact test (entry at t > 0): a prism that contains the sensor (or has it on its
+    surface) does not stop its rays -- the sweep is the sweep without it.  An agent of zero size
+    (no triangle of it has an area) or with NaN coordinates is not seen either."""
+    replace = dataclasses.replace
+    pose, lidar = ego_pose(), Lidar((1.0, 0.0, 1.8), (1.0, 0.0, 0.0, 0.0))
+    spec = _noise_free(SPEC)
+    base = with_agents(EMPTY, ["vehicle"], transform(pose, np.array([[11.0, 0.0, 0.75]])), np.array([[4.0, 2.0, 1.5]]),
+                       np.array([0.7]))
+    want = cast_lidar(base, pose, lidar, spec, np.random.default_rng(0))
+    sensor = transform(pose, np.array([[1.0, 0.0, 1.8]]))[0]
+    around = Prism(rectangle(sensor, 3.0, 2.0, 0.3), 0.0, 3.0, (0, 0, 0), "building")  # the sensor inside
+    below = Prism(rectangle(sensor, 3.0, 2.0, 0.3), 0.0, 1.8, (0, 0, 0), "building")  # the sensor on its roof
+    odd = with_agents(base, ["ped", "vehicle"], np.array([[*sensor[:2] + 4.0, 0.5], [np.nan, 0.0, 0.75]]),
+                      np.array([[0.0, 0.0, 1.0], [2.0, 4.0, 1.5]]), np.zeros(2))  # (Cyrus-Beck: a slab at z = 1)
+    for scene in (replace(base, prisms=[around]), replace(base, prisms=[below]), odd):
+        assert len(scene.solids) > len(base.solids)
+        assert cast_lidar(scene, pose, lidar, spec, np.random.default_rng(0)).tobytes() == want.tobytes()
+    assert len(want) > 1000  # the ground and the vehicle
+    ceiling = replace(base, prisms=[Prism(rectangle(sensor, 6.0, 6.0, 0.3), 1.9, 3.0, (0, 0, 0), "building")])
+    seen = cast_lidar(ceiling, pose, lidar, spec, np.random.default_rng(0))  # just above the sensor: seen
+    roof = seen[:, 3] == INTENSITY["building"]
+    assert roof.sum() > 100 and np.abs(seen[roof, 2] - 0.1).max() < 1e-4  # its base, 0.1 m above the sensor
+
+
+def test_lidar_sweeps_are_deterministic():
+    """The same inputs give the same bytes, on every call and after another scene was cast (the
+    static-scene cache, Embree's scene per sweep), and a scene without prisms is the ground alone."""
+    scene = with_agents(EMPTY, ["ped", "vehicle"], np.array([[8.0, 1.0, 0.9], [15.0, -3.0, 0.75]]),
+                        np.array([[0.6, 0.6, 1.8], [1.8, 4.5, 1.5]]), np.array([0.0, 0.4]))
+    pose, lidar = ego_pose(0, 0, 0), Lidar((0.0, 0.0, 1.8), (1.0, 0, 0, 0))
+    spec = LidarSpec(16, (-15.0, 5.0), 1.0, 1.0, 60.0, 0.02, 0.1, 5.0)
+    a = cast_lidar(scene, pose, lidar, spec, np.random.default_rng(3))
+    ground = cast_lidar(EMPTY, pose, lidar, spec, np.random.default_rng(3))
+    b = cast_lidar(scene, pose, lidar, spec, np.random.default_rng(3))
+    assert a.tobytes() == b.tobytes() and len(a) > 1000
+    assert np.abs(ground[:, 2] + 1.8).max() < 0.1 and len(ground) > 1000  # all on z = 0 (noisy ranges)
 
 
 def test_clip_and_wall_fast_paths_match_the_plain_construction():

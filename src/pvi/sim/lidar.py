@@ -1,16 +1,23 @@
-"""Spinning-lidar ray casting against a ``Scene`` (vectorised numpy), and the point file formats.
+"""Spinning-lidar ray casting against a ``Scene`` (numpy for the ground, open3d's Embree
+``RaycastingScene`` for the prisms), and the point file formats.
 
 A sweep is one ray per (beam, azimuth): ``beams`` elevations evenly spaced from
 ``elevation_deg[0]`` (lowest, ring 0) to ``elevation_deg[1]`` (highest) -- HDL-64E: -24.9 to +2 deg,
 HDL-32E: -30.67 to +10.67 deg (the real beams are not quite evenly spaced) -- times azimuths every
 ``azimuth_step_deg`` over 360 deg, all cast at one instant (no motion during the sweep).
-Each ray keeps its nearest hit among:
+Each ray keeps its nearest hit among (the ground on a tie):
 
-* the ground: z = 0, or the kerb height where a raised surface (sidewalk, plaza) lies under the
-  hit (a ray that passes the kerb height outside a raised surface and lands on one at z = 0 hit the
-  kerb's face: it returns half way up, at the kerb);
-* every convex prism of the scene (Cyrus-Beck clipping of the ray by the footprint's edge planes
-  and the base/top planes), tested only on the azimuth columns its footprint spans.
+* the ground, analytically in float64: z = 0, or the kerb height where a raised surface (sidewalk,
+  plaza) lies under the hit (a ray that passes the kerb height outside a raised surface and lands on
+  one at z = 0 hit the kerb's face: it returns half way up, at the kerb);
+* every convex prism of the scene, as a triangle mesh (caps and side quads) in one Embree scene per
+  sweep (``_cast_prisms``): float32, vertices relative to the sensor, one thread (the same inputs
+  give the same bytes).  Against the exact float64 ray-prism clipping (the test oracle in
+  ``tests/unit/test_sim_sensors.py``) the same prism is hit on all but 1 of 7.1 M prism hits
+  within 70 m of 656 simulated sweeps (a ray grazing an edge); the ranges differ by <= 3e-4 m
+  (99.9th percentile 2e-5 m: float32, worst at grazing incidence).  A prism that contains
+  the sensor (or has it on its surface) is left out: from inside its walls are not seen.  The
+  static prisms' mesh is built once per scene, the agents' per sweep.
 
 Returns beyond ``max_range_m`` or within ``min_range_m`` (the own vehicle) are discarded; each
 return is dropped with probability ``dropout_prob``; ranges get Gaussian noise
@@ -36,7 +43,6 @@ from pvi.sim.scene import INTENSITY, Prism, Scene
 NUSCENES_COLUMNS = 5  # x, y, z, intensity, ring
 RAISED_RES_M = 0.1  # resolution of the raised-surface lookup raster
 EPS = 1e-9
-BROAD_PHASE_MARGIN_M = 1e-3  # slack of the conservative skip tests of cast_lidar (m)
 MATERIALS = tuple(INTENSITY)  # material names <-> small integer codes (cheaper than strings per ray)
 MATERIAL_CODE = {m: i for i, m in enumerate(MATERIALS)}
 MATERIAL_INTENSITY = np.array([INTENSITY[m] for m in MATERIALS])
@@ -93,36 +99,63 @@ class _RaisedMap:
         return out
 
 
-@dataclass(frozen=True)
-class _Solid:
-    """A prism's per-scene constants for the ray test: the footprint with z = 0 appended (K, 3) and
-    the outward edge normals (K, 2) (the same arithmetic as ``_ray_prism`` would do per call)."""
+def _prism_mesh(prisms: list[Prism]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangle mesh of prisms: vertices (V, 3) float64 (world), triangles (T, 3) and the index of
+    each triangle's prism (T,).  A prism with a K-gon footprint has 2K vertices (base, then top) and
+    4K - 4 triangles: two fan-triangulated caps and two per side quad."""
+    verts, tris, owner = [np.zeros((0, 3))], [np.zeros((0, 3), np.int64)], [np.zeros(0, np.int64)]
+    n_v = 0
+    sizes = np.array([len(p.footprint) for p in prisms], np.int64)
+    for k in np.unique(sizes):  # prisms with the same footprint size at once
+        idx = np.flatnonzero(sizes == k)
+        fp = np.stack([prisms[i].footprint for i in idx])  # (P, K, 2)
+        z = np.array([(prisms[i].z0, prisms[i].z1) for i in idx])  # (P, 2)
+        v = np.concatenate([np.concatenate([fp, np.broadcast_to(z[:, j, None, None], (len(idx), k, 1))], axis=2)
+                            for j in (0, 1)], axis=1)  # (P, 2K, 3)
+        i, fan = np.arange(k), np.arange(1, k - 1)
+        j = (i + 1) % k
+        t = np.concatenate([np.column_stack([np.zeros(k - 2, np.int64), fan + 1, fan]),  # base
+                            np.column_stack([np.full(k - 2, k), fan + k, fan + k + 1]),  # top
+                            np.column_stack([i, j, j + k]), np.column_stack([i, j + k, i + k])])  # sides
+        verts.append(v.reshape(-1, 3))
+        tris.append((n_v + 2 * k * np.arange(len(idx))[:, None, None] + t[None]).reshape(-1, 3))
+        owner.append(np.repeat(idx, len(t)))
+        n_v += 2 * k * len(idx)
+    return np.concatenate(verts), np.concatenate(tris), np.concatenate(owner)
 
-    fp3: np.ndarray
-    normals: np.ndarray
+
+def _footprints(prisms: list[Prism]) -> tuple[np.ndarray, np.ndarray]:
+    """(P, K, 2) footprints padded to the longest by repeating their last vertex, and (P, 2) base
+    and top heights."""
+    k = max((len(p.footprint) for p in prisms), default=1)
+    fp = np.zeros((len(prisms), k, 2))
+    for i, p in enumerate(prisms):
+        fp[i, :len(p.footprint)] = p.footprint
+        fp[i, len(p.footprint):] = p.footprint[-1]
+    return fp, np.array([(p.z0, p.z1) for p in prisms]).reshape(-1, 2)
 
 
-def _solid(p: Prism) -> _Solid:
-    edges = np.roll(p.footprint, -1, axis=0) - p.footprint
-    return _Solid(np.column_stack([p.footprint, np.zeros(len(p.footprint))]),
-                  np.column_stack([edges[:, 1], -edges[:, 0]]))
+def _contains(fp: np.ndarray, z: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """(P,) whether the point ``o`` lies in (or on) each prism (``_footprints``: convex CCW)."""
+    a, e = fp - o[:2], np.roll(fp, -1, axis=1) - fp
+    return (a[..., 0] * e[..., 1] - a[..., 1] * e[..., 0] >= 0).all(axis=1) & (z[:, 0] <= o[2]) & (o[2] <= z[:, 1])
 
 
 class _StaticCache:
     """Per-scene work on the static parts (one sequence casts many sweeps over the same scene): the
-    raised-surface raster and the prisms' constants, rebuilt when another scene comes."""
+    raised-surface raster and the static prisms' mesh, rebuilt when another scene comes."""
 
     def __init__(self) -> None:
         self.key: tuple | None = None
 
-    def get(self, scene: Scene) -> tuple[_RaisedMap, list[_Solid], np.ndarray]:
+    def get(self, scene: Scene) -> tuple[_RaisedMap, tuple]:
         key = (id(scene.prisms), id(scene.raised), len(scene.prisms), len(scene.raised), scene.raised_z)
         if key != self.key:
             self.refs = (scene.prisms, scene.raised)  # keep the ids alive
-            self.raised, self.solids = _RaisedMap(scene), [_solid(p) for p in scene.prisms]
-            self.padded = _padded([p.footprint for p in scene.prisms])
+            self.raised = _RaisedMap(scene)
+            self.prisms = (*_prism_mesh(scene.prisms), *_footprints(scene.prisms))
             self.key = key
-        return self.raised, self.solids, self.padded
+        return self.raised, self.prisms
 
 
 _STATIC = _StaticCache()
@@ -135,73 +168,49 @@ def _directions(spec: LidarSpec) -> np.ndarray:
     return d
 
 
-def _ray_prism(o: np.ndarray, d: np.ndarray, fp: np.ndarray, z0: float, z1: float,
-               normals: np.ndarray | None = None) -> np.ndarray:
-    """Entry distance (R,) of rays o + t d (d (R, 3)) into a convex prism, inf where missed
-    (``normals``: the footprint's outward edge normals, when precomputed)."""
-    t_in = np.zeros(len(d))
-    t_out = np.full(len(d), np.inf)
-    if normals is None:
-        edges = np.roll(fp, -1, axis=0) - fp
-        normals = np.column_stack([edges[:, 1], -edges[:, 0]])  # outward (CCW footprint)
-    num = np.sum(normals * (fp - o[:2]), axis=1)  # (K,)
-    den = d[:, :2] @ normals.T  # (R, K)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = num[None, :] / den
-    t_out = np.minimum(t_out, np.where(den > EPS, t, np.inf).min(axis=1))
-    t_in = np.maximum(t_in, np.where(den < -EPS, t, -np.inf).max(axis=1))
-    never = ((np.abs(den) <= EPS) & (num[None, :] < 0)).any(axis=1)
-    dz = d[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ta, tb = (z0 - o[2]) / dz, (z1 - o[2]) / dz
-    flat = np.abs(dz) <= EPS
-    t_in = np.maximum(t_in, np.where(flat, -np.inf, np.minimum(ta, tb)))
-    t_out = np.minimum(t_out, np.where(flat, np.inf, np.maximum(ta, tb)))
-    never |= flat & ((o[2] < z0) | (o[2] > z1))
-    hit = (~never) & (t_in <= t_out) & (t_in > 0)
-    return np.where(hit, t_in, np.inf)
+def _cast_prisms(scene: Scene, static: tuple, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest prism hit of the rays o + t d (d (R, 3) world, unit): distance (R,) float64 (inf
+    where none) and the index of the prism in ``scene.solids`` (-1 where none).  One Embree scene
+    per call (open3d ``RaycastingScene``, float32, one thread: the same inputs give the same bytes),
+    vertices relative to ``o`` so float32 keeps ~1e-5 m at 100 m.  Prisms that contain ``o`` are
+    left out (their walls are not seen from inside)."""
+    import open3d as o3d  # here: ~1 s to import, only where sweeps are cast
 
-
-def _padded(footprints: list[np.ndarray]) -> np.ndarray:
-    """(S, K, 2) footprints padded to the longest by repeating their last vertex."""
-    k = max((len(f) for f in footprints), default=1)
-    out = np.zeros((len(footprints), k, 2))
-    for i, f in enumerate(footprints):
-        out[i, :len(f)] = f
-        out[i, len(f):] = f[-1]
-    return out
-
-
-def _horizontal_range(o: np.ndarray, fp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(S,) min and max horizontal distance from ``o`` (xy) to each convex CCW polygon of ``fp``
-    (S, K, 2; padded by repeating a vertex); min 0 where ``o`` is inside (or on) one."""
-    a = fp - o
-    e = np.roll(fp, -1, axis=1) - fp
-    cross = a[..., 0] * e[..., 1] - a[..., 1] * e[..., 0]  # >= 0 for every edge: o is inside
-    far = np.sqrt((a * a).sum(axis=-1).max(axis=1))
-    ee = (e * e).sum(axis=-1)
-    u = np.clip(-(a * e).sum(axis=-1) / np.where(ee > 0, ee, 1.0), 0.0, 1.0)
-    q = a + u[..., None] * e  # nearest point of each edge, relative to o
-    near = np.sqrt((q * q).sum(axis=-1).min(axis=1))
-    return np.where((cross >= 0).all(axis=1), 0.0, near), far
+    sv, st, so, sfp, sz = static  # the static prisms' mesh and footprints (_StaticCache)
+    av, at, ao = _prism_mesh(scene.agents)
+    owner = np.concatenate([so, ao + len(scene.prisms)])
+    tris = np.concatenate([st, at + len(sv)])
+    inside = np.concatenate([_contains(sfp, sz, o), _contains(*_footprints(scene.agents), o)])
+    if inside.any():
+        tris, owner = tris[~inside[owner]], owner[~inside[owner]]
+    if not len(tris):
+        return np.full(len(d), np.inf), np.full(len(d), -1, np.int64)
+    rs = o3d.t.geometry.RaycastingScene(nthreads=1)
+    rs.add_triangles(o3d.core.Tensor((np.concatenate([sv, av]) - o).astype(np.float32)),
+                     o3d.core.Tensor(tris.astype(np.uint32)))
+    rays = np.zeros((len(d), 6), np.float32)
+    rays[:, 3:] = d
+    ans = rs.cast_rays(o3d.core.Tensor(rays), nthreads=1)
+    t = ans["t_hit"].numpy().astype(np.float64)
+    hit = np.isfinite(t)
+    who = np.full(len(d), -1, np.int64)
+    who[hit] = owner[ans["primitive_ids"].numpy()[hit].astype(np.int64)]
+    return t, who
 
 
 def cast_lidar(scene: Scene, ego_pose: np.ndarray, lidar: Lidar, spec: LidarSpec,
                rng: np.random.Generator) -> np.ndarray:
     """(N, 5) float32 returns of one sweep: x, y, z in the LIDAR frame, intensity, ring.
 
-    Speed (the result is the same as testing every ray of a prism's azimuth columns): a prism is
-    only tested on the rays of its columns that could still change the sweep -- rays that already
-    hit something nearer than the prism's nearest footprint point, and rays whose slope passes
-    above or below the prism over its horizontal distance range, are skipped (both bounds are
-    conservative by ``BROAD_PHASE_MARGIN_M``).  The static scene's raster and prism constants are
-    computed once per scene."""
+    The ground is intersected analytically (float64); the prisms by Embree (``_cast_prisms``); each
+    ray keeps the nearer of the two (the ground on a tie).  The static scene's raster and prism mesh
+    are built once per scene, the agents' mesh per sweep."""
     to_world = ego_pose @ lidar.extrinsic
     rot, o = to_world[:3, :3], to_world[:3, 3]
     d_l = _directions(spec)  # (B, A, 3)
     n_b, n_a = d_l.shape[:2]
     d = d_l.reshape(-1, 3) @ rot.T  # (R, 3) world
-    raised, static_solids, static_padded = _STATIC.get(scene)
+    raised, static = _STATIC.get(scene)
     # ground
     down = d[:, 2] < -EPS
     with np.errstate(divide="ignore"):
@@ -215,41 +224,12 @@ def cast_lidar(scene: Scene, ego_pose: np.ndarray, lidar: Lidar, spec: LidarSpec
     mat = np.full(len(d), MATERIAL_CODE["far_ground"], np.int16)
     mat[r1] = MATERIAL_CODE["sidewalk"]
     mat[~r1 & r0] = MATERIAL_CODE["kerb"]
-    # prisms, on the azimuth columns they span
-    az_cols = np.arange(n_a)
-    beam_idx = np.arange(n_b)[:, None] * n_a
-    step = np.radians(spec.azimuth_step_deg)
-    inv = np.linalg.inv(to_world)
-    hxy = np.hypot(d[:, 0], d[:, 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        slope = np.where(hxy > EPS, d[:, 2] / hxy, np.nan)  # dz per metre of horizontal distance
-    solids = static_solids + [_solid(p) for p in scene.agents]
-    ranges = [_horizontal_range(o[:2], static_padded), _horizontal_range(o[:2], _padded([p.footprint for p in scene.agents]))]
-    near_all, far_all = (np.concatenate([r[k] for r in ranges]) for k in (0, 1))
-    m = BROAD_PHASE_MARGIN_M
-    for p, s, near, far in zip(scene.solids, solids, near_all, far_all):
-        loc = (s.fp3 @ inv[:3, :3].T + inv[:3, 3])[:, :2]
-        if np.min(np.hypot(loc[:, 0], loc[:, 1])) > spec.max_range_m:
-            continue
-        ang = np.arctan2(loc[:, 1], loc[:, 0])
-        centre = np.arctan2(*loc.mean(axis=0)[::-1])
-        rel = (ang - centre + np.pi) % (2 * np.pi) - np.pi
-        if np.ptp(rel) > np.pi * 0.95:  # the sensor is (nearly) inside: test every column
-            cols = az_cols
-        else:
-            lo, hi = centre + rel.min(), centre + rel.max()
-            cols = np.arange(int(np.floor(lo / step)) - 1, int(np.ceil(hi / step)) + 2) % n_a
-        idx = (beam_idx + cols[None, :]).ravel()
-        k = slope[idx]
-        z_a, z_b = o[2] + k * near, o[2] + k * far  # ray height at the nearest / farthest distance
-        miss = (np.minimum(z_a, z_b) > p.z1 + m) | (np.maximum(z_a, z_b) < p.z0 - m)
-        cand = idx[~miss & ~(best[idx] < near - m)]  # (NaN slope: never skipped)
-        if not len(cand):
-            continue
-        t = _ray_prism(o, d[cand], p.footprint, p.z0, p.z1, s.normals)
-        closer = t < best[cand]
-        best[cand[closer]] = t[closer]
-        mat[cand[closer]] = MATERIAL_CODE[p.material]
+    # prisms
+    t, who = _cast_prisms(scene, static, o, d)
+    closer = t < best
+    codes = np.array([MATERIAL_CODE[p.material] for p in scene.solids], np.int16)
+    best[closer] = t[closer]
+    mat[closer] = codes[who[closer]]
     # the ground's material under road-level hits
     road = (mat == MATERIAL_CODE["far_ground"]) & (best <= spec.max_range_m)
     if road.any():
