@@ -746,13 +746,14 @@ paper_protocol:
 # Euro-PVI simulator once per ego_reaction_gain of `gains` (0: the pedestrians and bicyclists ignore the ego;
 # 1: the default profile; 2: stronger reactions), each simulation ingested, extracted, split, trained on and
 # evaluated like Euro-PVI (dvc.yaml dose_* stages), plus the ego's counterfactual effect (the dose given).
-# Empty here: its 36 trainings (3 gains x 4 runs x 3 seeds) are `make repro PROFILE=dose` (profiles/dose.yaml).
+# Empty here: its 75 trainings (3 gains x 5 learned runs x 5 seeds) are `make repro PROFILE=dose` (profiles/dose.yaml).
 dose:
   gains: []                      # e.g. [0.0, 1.0, 2.0]; written as floats (the folder names: europvi_g0.0, ...)
   simulate:                      # dotted overrides of simulate.europvi for these simulations (the rest: the default profile's)
     sensors.enabled: false       # trajectories only: no camera / lidar files (no run of `runs` below reads them)
-  runs: [jbcvae_pp, jbcvae_pppv, tpp_pp, tpp_pppv, cv_sampled]   # keys of `runs`: P-P and P-P+P-V of each method, and
-                                 #   the sanity reference of every learned run (REPORT.md's sanity rows)
+  runs: [jbcvae_pp, jbcvae_pppv, jbcvae_pppv_plan, tpp_pp, tpp_pppv, cv_sampled]   # keys of `runs`: P-P and P-P+P-V of
+                                 #   each method (a further P-P+P-V run of a method, here the ego-plan oracle, is its own
+                                 #   comparison with the method's P-P run), and the sanity reference of every learned run
   train: {}                      # overrides of `train` for the dose_train stages (profiles/dose.yaml: 5 seeds)
   effect:                        # the counterfactual (pvi.sim.counterfactual): the ego hidden from the agents
     sequences: 150               # the first this many sequences of each simulation (plan order: train split first)

@@ -200,6 +200,41 @@ def test_missing_evaluations_and_effects_are_named_not_a_crash(tmp_path):
     assert res.figure.exists()
 
 
+def test_a_further_pv_run_of_a_method_is_its_own_comparison_with_the_same_pp_run(case, tmp_path):
+    """An ablation P-P+P-V run (here: Joint-beta-cVAE with the ego's plan, 0.05 m better than jbcvae_pppv on every
+    target at gain 0 and 0.25 m at gain 2) gets its own rows against the method's P-P run; the pair's rows stay."""
+    from pvi.train.evaluation import read_targets
+
+    long, _, eff = case
+    better = {0.0: 0.05, 2.0: 0.25}
+    extra = []
+    for g, d in better.items():
+        rows = long[(long["dataset"] == dataset_name(g)) & (long["run"] == "jbcvae_pppv")].copy()
+        table, meta = read_targets(rows["targets"].iloc[0])
+        for c in ("fde_3s_n20", "fde_3s_n3", "nll_3s"):
+            table[c] = table[c] - d * (2.0 if c == "fde_3s_n3" else 1.0)
+        path = tmp_path / "metrics" / "dose" / f"{dataset_name(g)}-jbcvae_pppv_plan.targets.parquet"
+        write_targets(path, table, meta)
+        rows["run"], rows["targets"] = "jbcvae_pppv_plan", str(path)
+        rows["group"] = rows["group"].str.replace("/jbcvae_pppv", "/jbcvae_pppv_plan")
+        rows["value"] = rows["value"] - d * rows["metric"].map({"test/fde_3s_n20": 1.0, "test/fde_3s_n3": 2.0}).fillna(0)
+        extra.append(rows)
+    long = pd.concat([long, *extra], ignore_index=True)
+    params = _params(runs=(*RUNS, "jbcvae_pppv_plan"))
+    params["runs"] = {**PARAMS_RUNS, "jbcvae_pppv_plan": PARAMS_RUNS["jbcvae_pppv"]}
+    res = dr.dose_response(long, TargetStore(long), CFG, params, eff)
+    label = dr.comparison_label("joint_beta_cvae", "jbcvae_pppv_plan")
+    by = {(r.gain, r.method): r for r in res.rows}
+    assert len(by) == 6 and not res.missing and not res.notes
+    for g, d in better.items():
+        assert by[(g, label)].pv_gain.estimate == pytest.approx(PV_BETTER[g] + d, abs=1e-9)
+        assert by[(g, label)].groups[0] == by[(g, "joint_beta_cvae")].groups[0]  # the same P-P evaluation
+        assert by[(g, "joint_beta_cvae")].pv_gain.estimate == pytest.approx(PV_BETTER[g], abs=1e-9)
+    assert by[(2.0, label)].interaction.estimate == pytest.approx(0.3 + 0.25 - 0.05, abs=1e-9)
+    assert {t.method for t in res.trends} == {"joint_beta_cvae", "trajectron_pp", label}
+    assert f"| {label} |" in "\n".join(dr.dose_section(res))
+
+
 def _budget(long: pd.DataFrame, change=lambda r, s: {}) -> pd.DataFrame:
     """collect_budget's table for every evaluation and seed of ``long``: plateaued at 300 of 600 steps, best
     validation at step 250; ``change(row, seed)`` gives the fields that differ."""

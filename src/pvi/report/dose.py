@@ -8,6 +8,8 @@ method:
 
 * the **P-V gain** = mean FDE(P-P) - mean FDE(P-P+P-V) (``report.claims.metric``; positive: P-V
   helps), paired on the gain's test targets (``pvi.report.intervals``), verdict against "positive";
+  a further P-P+P-V run of a method in ``dose.runs`` (an ablation, e.g. ``jbcvae_pppv_plan``: the ego's
+  future as an input) is its own comparison with the method's P-P run, labelled ``<method> / <run>``;
 * the **interaction part** = gain(g) - gain(0) for every g > 0 when 0 is a gain: the simulations of
   two gains are independent populations, so their variances add (its interval is wider than either
   gain's own).  At gain 0 the pedestrians ignore the ego: whatever P-V gain remains is what the ego
@@ -78,6 +80,7 @@ def dose_config(params: Mapping[str, Any]) -> DoseConfig:
     gains = tuple(sorted(dict.fromkeys(float(g) for g in (dose.get("gains") or []))))
     specs = params.get("runs") or {}
     methods: dict[str, dict[bool, dict[str, str]]] = {}
+    extra: list[tuple[str, str, dict[str, str]]] = []  # (method, run key, selection) of further P-P+P-V runs
     notes = []
     for key in dose.get("runs") or ():
         spec = specs.get(key)
@@ -91,12 +94,22 @@ def dose_config(params: Mapping[str, Any]) -> DoseConfig:
             notes.append(f"run {key} of dose.runs has pp false (the pair is P-P vs P-P+P-V)")
             continue
         arm = methods.setdefault(str(spec["method"]), {})
+        sel = {**_sel(str(spec["method"]), pp, pv, str(spec.get("visual", "none"))), "run": key}
         if pv in arm:
-            notes.append(f"run {key} of dose.runs: {spec['method']} already has a {'P-P+P-V' if pv else 'P-P'} run "
-                         f"({arm[pv]['run']})")
+            if pv:  # a further P-P+P-V run of the method (an ablation): its own comparison with the method's P-P run
+                extra.append((str(spec["method"]), key, sel))
+                continue
+            notes.append(f"run {key} of dose.runs: {spec['method']} already has a P-P run ({arm[pv]['run']})")
             continue
-        arm[pv] = {**_sel(str(spec["method"]), pp, pv, str(spec.get("visual", "none"))), "run": key}
+        arm[pv] = sel
+    for method, key, sel in extra:
+        methods[comparison_label(method, key)] = {True: sel, **{k: v for k, v in methods[method].items() if not k}}
     return DoseConfig(gains, methods, tuple(notes))
+
+
+def comparison_label(method: str, run: str) -> str:
+    """The row label of a further P-P+P-V run ``run`` of ``method`` compared with the method's P-P run."""
+    return f"{method} / {run}"
 
 
 @dataclass(frozen=True)
