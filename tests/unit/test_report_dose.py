@@ -188,7 +188,7 @@ def test_missing_evaluations_and_effects_are_named_not_a_crash(tmp_path):
     assert by[(1.0, "trajectron_pp")].pv_gain.estimate == pytest.approx(0.1)
     assert by[(1.0, "trajectron_pp")].interaction is None  # gain 0 of tpp missing
     assert by[(1.0, "joint_beta_cvae")].interaction.estimate == pytest.approx(0.1)
-    assert len(res.missing) == 2 and any("dose:europvi_g0.0/trajectron_pp(pp=true,pv=true" in m for m in res.missing)
+    assert len(res.missing) == 2 and "dose:europvi_g0.0/trajectron_pp(pp=true,pv=true,visual=none,run=tpp_pppv)" in res.missing
     assert any("europvi_g2.0" in n for n in res.notes)  # its effect file is missing
     trend = {t.method: t for t in res.trends}
     assert trend["joint_beta_cvae"].order_by == "measured effect" and trend["joint_beta_cvae"].order == [0.0, 1.0]

@@ -139,7 +139,10 @@ class Claim:
 
 
 def _describe(sel: Mapping[str, str]) -> str:
-    return f"{sel['method']}(pp={sel['pp']},pv={sel['pv']},visual={sel['visual']})"
+    """The selection as a missing evaluation is named: tags, and the run where it names one (an ablation's
+    tags equal its paper run's)."""
+    run = f",run={sel['run']}" if "run" in sel else ""
+    return f"{sel['method']}(pp={sel['pp']},pv={sel['pv']},visual={sel['visual']}{run})"
 
 
 def _f(x: float) -> str:
