@@ -233,6 +233,7 @@ def test_a_further_pv_run_of_a_method_is_its_own_comparison_with_the_same_pp_run
     assert by[(2.0, label)].interaction.estimate == pytest.approx(0.3 + 0.25 - 0.05, abs=1e-9)
     assert {t.method for t in res.trends} == {"joint_beta_cvae", "trajectron_pp", label}
     assert f"| {label} |" in "\n".join(dr.dose_section(res))
+    assert dr.plot(res, tmp_path / "f.png", 50).exists()  # one series per comparison
 
 
 def _budget(long: pd.DataFrame, change=lambda r, s: {}) -> pd.DataFrame:

@@ -8,8 +8,9 @@ method:
 
 * the **P-V gain** = mean FDE(P-P) - mean FDE(P-P+P-V) (``report.claims.metric``; positive: P-V
   helps), paired on the gain's test targets (``pvi.report.intervals``), verdict against "positive";
-  a further P-P+P-V run of a method in ``dose.runs`` (an ablation, e.g. ``jbcvae_pppv_plan``: the ego's
-  future as an input) is its own comparison with the method's P-P run, labelled ``<method> / <run>``;
+  the first P-P+P-V run of a method in ``dose.runs`` is its pair; each further one (an ablation, e.g.
+  ``jbcvae_pppv_plan``: the ego's future as an input) is its own comparison with the method's P-P run,
+  labelled ``<method> / <run>``;
 * the **interaction part** = gain(g) - gain(0) for every g > 0 when 0 is a gain: the simulations of
   two gains are independent populations, so their variances add (its interval is wider than either
   gain's own).  At gain 0 the pedestrians ignore the ego: whatever P-V gain remains is what the ego
