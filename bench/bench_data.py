@@ -252,20 +252,30 @@ def crowd_ethucy(root: Path, params: dict[str, Any] | None = None) -> Path:
     return _cached(folder, make)
 
 
+DATA_SETS = ("europvi", "nuscenes", "crowd", "europvi_crowded")  # the names ``data_set`` knows
+
+
+def data_set(name: str, root: Path, workers: int = 1) -> Path:
+    """The folder of bench data set ``name`` (``DATA_SETS``), generated once under ``root``."""
+    if name == "crowd":
+        return crowd_ethucy(root)
+    if name == "europvi_crowded":
+        return crowded_europvi(root, workers)
+    if name in ("europvi", "nuscenes"):
+        return default_data(name, root, workers)
+    raise ValueError(f"unknown bench data set {name!r} (known: {', '.join(DATA_SETS)})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data-dir", default=None)
-    ap.add_argument("--which", nargs="+", default=["europvi", "nuscenes", "crowd", "europvi_crowded"])
+    ap.add_argument("--which", nargs="+", default=list(DATA_SETS), choices=DATA_SETS)
     ap.add_argument("--workers", type=int, default=1, help="simulator processes")
     args = ap.parse_args()
     root = data_dir(args.data_dir)
-    makers = {"europvi": lambda: default_data("europvi", root, args.workers),
-              "nuscenes": lambda: default_data("nuscenes", root, args.workers),
-              "crowd": lambda: crowd_ethucy(root),
-              "europvi_crowded": lambda: crowded_europvi(root, args.workers)}
     for name in args.which:
         t0 = time.perf_counter()
-        folder = makers[name]()
+        folder = data_set(name, root, args.workers)
         print(f"{name}: {folder} ({time.perf_counter() - t0:.0f} s) {(folder / DONE).read_text().strip()}")
 
 

@@ -20,8 +20,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def main() -> None:
+    import bench_data
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", default="europvi", choices=["europvi", "nuscenes", "crowd", "europvi_crowded"],
+    ap.add_argument("--dataset", default="europvi", choices=bench_data.DATA_SETS,
                     help="the bench data set (bench/bench_data.py); europvi_crowded: the dense Euro-PVI-format crowd")
     ap.add_argument("--runs", nargs="+", required=True)
     ap.add_argument("--steps", type=int, default=3)
@@ -36,7 +38,6 @@ def main() -> None:
     from torch.profiler import ProfilerActivity, profile
     from torch.utils.flop_counter import FlopCounterMode
 
-    import bench_data
     from train_throughput import Worker, flop_mapping
 
     torch.set_num_threads(args.threads)
@@ -44,11 +45,7 @@ def main() -> None:
         import os
 
         os.environ["PVI_BENCH_PRECISION"] = args.precision
-    cache = bench_data.data_dir(args.data_dir)
-    folder = {"crowd": lambda: bench_data.crowd_ethucy(cache),
-              "europvi_crowded": lambda: bench_data.crowded_europvi(cache)}.get(
-        args.dataset, lambda: bench_data.default_data(args.dataset, cache, 1))()
-    root = folder / "processed"
+    root = bench_data.data_set(args.dataset, bench_data.data_dir(args.data_dir)) / "processed"
     w = Worker()
     for run in args.runs:
         step, batches = w.stepper({"root": str(root), "run": run, "threads": args.threads,

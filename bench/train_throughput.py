@@ -354,10 +354,7 @@ def main() -> None:
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     data = {}
     for ds in args.datasets:
-        if ds == CROWD:
-            data[ds] = bench_data.crowd_ethucy(root) / "processed"
-        else:
-            data[ds] = bench_data.default_data(ds, root, args.workers) / "processed"
+        data[ds] = bench_data.data_set(ds, root, args.workers) / "processed"
     sides = []
     base = None if args.no_base else (args.base or default_base())
     if base is not None:

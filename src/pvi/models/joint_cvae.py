@@ -305,7 +305,7 @@ class JointCVAE(CVAE):
         return self.chain(self.posterior, own, w_post, h, generator)
 
     def posterior_inputs(self, batch: Batch, sc: Scene) -> tuple[Tensor, Tensor, Tensor]:
-        """The posterior chain's [h_i, s^q_i (+ visual)] (W, N, 2H [+ V]) (V: Scene.cond), its weights over the earlier
+        """The posterior chain's [h_i, s^q_i (+ cond)] (W, N, 2H [+ V]), its weights over the earlier
         agents (W, N, N) and its values h (W, N, H)."""
         h = sc.pad.pad(self.encode_posterior(batch))  # (W, N, H)
         own = torch.cat([h, self._own(self.posterior_social, h, sc.rel, sc.allowed, sc.cond)], dim=-1)
