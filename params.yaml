@@ -505,6 +505,10 @@ models:
     acc_scale_mps2: 2.0        # acceleration scale of the encoder inputs (m/s^2)
     sigma_min_m: 0.01          # lower bound of the decoder's per-step displacement sigma (m)
     rho_max: 0.95              # |rho| bound of the decoder's bivariate Gaussian
+    sigma_param: softplus      # sigma = sigma_min_m + softplus(raw) | exp (the release: exp, sigma_min_m 0, rho_max 1)
+    posterior_obs: velocity    # the posterior LSTM's observed steps: velocity | acceleration (the release)
+    class_merge: step          # class embedding at every encoder step | after: merged after the observation
+                               #   LSTM, none in the posterior's (the release)
     sample_noise: true         # sample: true = draw every step's displacement from the decoder's Gaussian
                                # and integrate (the release); false = the integrated means per z
     lr_decay_per_step: 0.9999  # exponential lr decay per optimiser step (paper appendix)
@@ -521,6 +525,8 @@ models:
     pos_scale_m: 10.0          # relative positions are divided by this in the attention keys (m)
     prior_chain: release       # training-time prior of the KL: release = its own chain of draws (released
                                #   JointPrior; no future reaches it) | teacher_forced = at the posterior's latents
+    chain_query: true          # the latent chains' attention scores read x_i / h_i | false: the release's
+                               #   fc_e(enc_j) + fc_l(p_j - p_i) (the social attention keeps its query)
   trajectron_pp: &trajectron_pp   # pvi.models.trajectron (released config/config.json, pedestrians); train.lr 3.0e-3 (nuScenes int_ee)
     history_dim: 32            # enc_rnn_dim_history: LSTM over [position, velocity, acceleration]
     edge_dim: 32               # enc_rnn_dim_edge: one LSTM per edge type (PED-PED if pp, PED-EGO if pv)

@@ -2,7 +2,7 @@
 
     python bench/learning_curves.py --data data/processed [--datasets europvi nuscenes] [--runs R ...]
         [--max-steps 5000] [--val-every 50] [--patience 5] [--min-rel 0.01] [--reference-step 200]
-        [--seed 0] [--threads 2] [--precision fp32|bf16] [--csv FILE]
+        [--seed 0] [--threads 2] [--precision fp32|bf16] [--csv FILE] [--set KEY=VALUE ...]
 
 For every run of params ``runs`` with a trained method (not ``cv`` / ``cv_sampled``; or ``--runs``)
 on every dataset, trains with the training loop of the pipeline (``pvi.train.loop.fit``: the run's
@@ -14,7 +14,9 @@ improved by at most ``--min-rel`` over the last ``--patience`` validations) or `
 Printed per run and dataset: optimiser steps and wall time to the stop, whether it plateaued, the
 plateau value (best val FDE), the best val FDE within the first ``--reference-step`` steps (what a
 ``max_steps: 200`` budget selects: the budget before this issue) and its gap to the plateau, and
-the whole curve when ``--csv`` is given (one row per validation).  The load average is printed
+the whole curve when ``--csv`` is given (one row per validation).  ``--set runs.beta_cvae.model.sigma_param=exp``
+(repeatable; dotted keys into params.yaml, values read as YAML) trains a variant: an A/B of one
+option is two invocations on the same data and seed, one with ``--set``.  The load average is printed
 with the figures: on a shared machine the wall times vary; the steps and values do not.
 
     python bench/learning_curves.py --from-mlflow sqlite:///mlflow.db [--git-commit SHA] [--reference-step 200] [--csv FILE]
@@ -110,6 +112,23 @@ def from_mlflow(uri: str, reference_step: int, commit: str | None = None) -> lis
     return rows
 
 
+def set_param(params: dict, item: str) -> None:
+    """Apply one ``KEY=VALUE`` override (dotted key into ``params``, VALUE parsed as YAML) in place;
+    every key but the last must name an existing mapping."""
+    import yaml
+
+    key, sep, value = item.partition("=")
+    if not sep or not key:
+        raise SystemExit(f"--set {item!r}: expected KEY=VALUE (e.g. runs.cvae.model.class_merge=after)")
+    *path, last = key.split(".")
+    node = params
+    for i, k in enumerate(path):
+        node = node.get(k) if isinstance(node, dict) else None
+        if not isinstance(node, dict):
+            raise SystemExit(f"--set {item!r}: {'.'.join(path[: i + 1])} is not a mapping in params.yaml")
+    node[last] = yaml.safe_load(value)
+
+
 def print_table(rows: list[dict], reference_step: int) -> None:
     metric = rows[0]["metric"] if rows else "val FDE"
     seeded = any("seed" in r for r in rows)
@@ -146,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--precision", default=None, help="fp32 | bf16 (default: params train.precision)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--csv", type=Path, help="write every validation of every curve here")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one params entry (dotted key, YAML value), e.g. runs.cvae.model.class_merge=after")
     ap.add_argument("--from-mlflow", metavar="URI", help="train nothing: the table of the finished train runs "
                                                           "of this MLflow store (e.g. sqlite:///mlflow.db)")
     ap.add_argument("--git-commit", metavar="SHA", help="with --from-mlflow: only the runs of this commit (tag git_commit)")
@@ -161,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     torch.set_num_threads(args.threads)
     params = load_params()
+    for item in args.overrides:
+        set_param(params, item)
     runs = args.runs or [r for r, spec in params["runs"].items() if spec["method"] not in BASELINES]
     load0 = os.getloadavg()
     print(f"load average at start {load0[0]:.2f} {load0[1]:.2f} on {os.cpu_count()} cores; torch threads {args.threads}")

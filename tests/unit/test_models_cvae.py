@@ -469,3 +469,64 @@ def test_cvae_is_the_elbo_on_both_datasets_and_beta_cvae_keeps_its_beta():
     for pred_len in (30, 6):
         assert cvae.kl_weight(pred_len) * pred_len == pytest.approx(1.0)
         assert beta.kl_weight(pred_len) == pytest.approx(0.1) and joint.kl_weight(pred_len) == pytest.approx(0.1)
+
+
+# -- the released variants of the departures (options; docs/models.md measures them) -------------
+def test_sigma_param_exp_is_the_release_parametrisation():
+    raw = torch.tensor([[0.3, -0.2, -2.0, 1.5, 0.7]])
+    mu = raw[..., :2]
+    g = BivariateGaussian.from_raw(raw, mu, 0.0, 1.0, "exp")
+    assert torch.equal(g.sigma, torch.exp(raw[..., 2:4]))
+    assert torch.equal(g.rho, torch.tanh(raw[..., 4]))
+    soft = BivariateGaussian.from_raw(raw, mu, 0.0, 1.0)
+    assert torch.allclose(soft.sigma, torch.nn.functional.softplus(raw[..., 2:4]))
+    with pytest.raises(ValueError, match="sigma_param 'log'"):
+        BivariateGaussian.from_raw(raw, mu, 0.0, 1.0, "log")
+    model = seeded("beta_cvae", {**TINY, "sigma_param": "exp", "sigma_min_m": 0.0, "rho_max": 1.0}, False, False)
+    assert model.decoder.sigma_param == "exp"
+    assert torch.isfinite(model.loss(batch_of())["loss"])
+
+
+def test_posterior_obs_acceleration_reads_observed_accelerations_not_velocities():
+    b = batch_of()
+    other_vel = dataclasses.replace(b, vel=b.vel + 0.5)
+    other_acc = dataclasses.replace(b, acc=b.acc + 0.5)
+    acc = seeded("cvae", {**TINY, "posterior_obs": "acceleration"}, False, False)
+    vel = seeded("cvae", TINY, False, False)
+    with torch.no_grad():
+        assert torch.equal(acc.encode_posterior(b), acc.encode_posterior(other_vel))
+        assert not torch.allclose(acc.encode_posterior(b), acc.encode_posterior(other_acc))
+        assert not torch.allclose(vel.encode_posterior(b), vel.encode_posterior(other_vel))
+        assert torch.equal(vel.encode_posterior(b), vel.encode_posterior(other_acc))
+    with pytest.raises(ValueError, match="posterior_obs 'jerk'"):
+        seeded("cvae", {**TINY, "posterior_obs": "jerk"}, False, False)
+
+
+def test_class_merge_after_feeds_the_class_past_the_lstm_only():
+    torch.manual_seed(0)
+    enc = MaskedEncoder(4, 8, 16, 2, "after")
+    assert enc.lstm.input_size == 8 and enc.merge.in_features == 16 + 2
+    x, mask = torch.randn(5, 6, 4), torch.ones(5, 6, dtype=torch.bool)
+    mask[1, :2] = False
+    ped, bike = torch.full((5,), CLASS_ID["ped"]), torch.full((5,), CLASS_ID["bike"])
+    with torch.no_grad():
+        assert torch.equal(enc._final_state(x, mask, ped), enc._final_state(x, mask, bike))  # the LSTM never sees it
+        h = enc._final_state(x, mask, ped)
+        assert torch.allclose(enc(x, mask, ped), enc.merge(torch.cat([h, enc.class_embed(ped)], dim=-1)))
+        assert not torch.allclose(enc(x, mask, ped), enc(x, mask, bike))
+    model = seeded("cvae", {**TINY, "class_merge": "after"}, False, False)
+    assert model.encoder.merge is not None and model.posterior_encoder.class_embed is None  # as the release's recog LSTM
+    with pytest.raises(ValueError, match="class_merge 'before'"):
+        MaskedEncoder(4, 8, 16, 2, "before")
+
+
+def test_attention_without_query_ignores_it():
+    torch.manual_seed(0)
+    att = AdditiveAttention(6, 6, 2, 8, use_query=False)
+    key, rel = torch.randn(2, 4, 6), torch.randn(2, 3, 4, 2)
+    mask = torch.ones(2, 3, 4, dtype=torch.bool)
+    w1 = att.weights(torch.randn(2, 3, 6), key, rel, mask)
+    w2 = att.weights(torch.randn(2, 3, 6), key, rel, mask)
+    assert torch.equal(w1, w2)
+    att.use_query = True
+    assert not torch.allclose(att.weights(torch.randn(2, 3, 6), key, rel, mask), w1)

@@ -283,3 +283,12 @@ def test_ego_plan_needs_pv_adds_only_its_encoder_and_trains_it():
     assert torch.isfinite(terms["loss"])
     terms["loss"].backward()
     assert plan.plan_encoder.lstm.weight_ih_l0.grad.abs().sum() > 0 and b.n_agents > 0
+
+
+def test_chain_query_false_drops_the_query_from_both_chains_only():
+    torch.manual_seed(0)
+    m = build_model("joint_beta_cvae", {**TINY, "chain_query": False}, True, True)
+    assert not m.prior_attn.use_query and not m.posterior_attn.use_query
+    assert m.social.use_query and m.posterior_social.use_query
+    torch.manual_seed(0)
+    assert build_model("joint_beta_cvae", TINY, True, True).prior_attn.use_query

@@ -73,6 +73,7 @@ from pvi.models.layers import (
 
 OBS_FEATURES = 4  # [vx, vy, ax, ay]
 VEL_FEATURES = 2  # [vx, vy] of the posterior encoder
+POSTERIOR_OBS = ("velocity", "acceleration")  # what the posterior LSTM reads of the observed steps
 
 
 @dataclass
@@ -88,6 +89,9 @@ class CVAEConfig:
     acc_scale_mps2: float = 2.0  # accelerations are divided by this before encoding
     sigma_min_m: float = 0.01  # lower bound of the per-step displacement sigma (m)
     rho_max: float = 0.95  # |rho| bound of the bivariate Gaussian
+    sigma_param: str = "softplus"  # sigma = sigma_min_m + softplus(raw) | exp(raw) (release: exp, sigma_min_m 0, rho_max 1)
+    posterior_obs: str = "velocity"  # the posterior LSTM's observed part: velocity | acceleration (release)
+    class_merge: str = "step"  # class embedding at every encoder step | after: merged after the observation LSTM, none in the posterior's (release)
     loss_classes: list[str] = field(default_factory=lambda: ["ped", "bike"])  # agents whose future NLL is trained
     sample_noise: bool = True  # sample: draw each step's displacement from the decoder's Gaussian (false: its mean per z)
     lr_decay_per_step: float = 0.9999  # exponential lr decay per optimiser step (paper appendix)
@@ -98,18 +102,19 @@ class TrajectoryDecoder(nn.Module):
     step's DISPLACEMENT (metres per step), as the released Joint-beta-cVAE decoder; positions are
     the last observed one plus the cumulative displacements (``CVAE.positions``)."""
 
-    def __init__(self, in_dim: int, hidden: int, vel_scale_mps: float, sigma_min_m: float, rho_max: float) -> None:
+    def __init__(self, in_dim: int, hidden: int, vel_scale_mps: float, sigma_min_m: float, rho_max: float,
+                 sigma_param: str = "softplus") -> None:
         super().__init__()
         self.lstm = nn.LSTM(in_dim, hidden, batch_first=True)
         self.head = nn.Linear(hidden, BIVARIATE_DIM)
-        self.vel_scale, self.sigma_min, self.rho_max = vel_scale_mps, sigma_min_m, rho_max
+        self.vel_scale, self.sigma_min, self.rho_max, self.sigma_param = vel_scale_mps, sigma_min_m, rho_max, sigma_param
 
     def forward(self, ctx: Tensor, pred_len: int, dt: float) -> BivariateGaussian:
         """``ctx`` (B, in_dim) -> per-step displacement Gaussians, mu (B, pred_len, 2) in metres."""
         out, _ = self.lstm(ctx[:, None].expand(-1, pred_len, -1))  # (B, pred_len, hidden)
         raw = float_head(self.head, out)  # (B, pred_len, 5)
         mu = raw[..., :2] * (self.vel_scale * dt)  # (B, pred_len, 2) a velocity (units of vel_scale) times dt
-        return BivariateGaussian.from_raw(raw, mu, self.sigma_min, self.rho_max)
+        return BivariateGaussian.from_raw(raw, mu, self.sigma_min, self.rho_max, self.sigma_param)
 
 
 class CVAE(Predictor):
@@ -126,9 +131,13 @@ class CVAE(Predictor):
         unknown = sorted(set(cfg.loss_classes) - set(CLASS_ID))
         if unknown:
             raise ValueError(f"{name}: loss_classes has unknown class(es) {unknown} (known: {sorted(CLASS_ID)})")
-        self.encoder = MaskedEncoder(OBS_FEATURES, cfg.embed_dim, cfg.hidden, cfg.class_dim)  # x_i
-        self.posterior_encoder = MaskedEncoder(VEL_FEATURES, cfg.embed_dim, cfg.hidden, cfg.class_dim)  # (x_i, y_i)
-        self.decoder = TrajectoryDecoder(cfg.hidden + cfg.latent_dim, cfg.hidden, cfg.vel_scale_mps, cfg.sigma_min_m, cfg.rho_max)
+        if cfg.posterior_obs not in POSTERIOR_OBS:
+            raise ValueError(f"{name}: posterior_obs {cfg.posterior_obs!r} unknown (known: {', '.join(POSTERIOR_OBS)})")
+        self.encoder = MaskedEncoder(OBS_FEATURES, cfg.embed_dim, cfg.hidden, cfg.class_dim, cfg.class_merge)  # x_i
+        post_class = 0 if cfg.class_merge == "after" else cfg.class_dim  # the release's posterior LSTM has no class input
+        self.posterior_encoder = MaskedEncoder(VEL_FEATURES, cfg.embed_dim, cfg.hidden, post_class)  # (x_i, y_i)
+        self.decoder = TrajectoryDecoder(cfg.hidden + cfg.latent_dim, cfg.hidden, cfg.vel_scale_mps, cfg.sigma_min_m, cfg.rho_max,
+                                         cfg.sigma_param)
         self._build_latents()
 
     def _build_latents(self) -> None:
@@ -144,10 +153,15 @@ class CVAE(Predictor):
         return self.encoder(x, batch.hist_mask, batch.cls)
 
     def encode_posterior(self, batch: Batch) -> Tensor:
-        """(A, hidden) the posterior LSTM over observed then future velocities (reads the future)."""
+        """(A, hidden) the posterior LSTM over the observed velocities (``posterior_obs`` "acceleration":
+        accelerations / ``acc_scale_mps2``, the release's) then the future velocities (reads the future)."""
+        cfg: CVAEConfig = self.cfg
         fut_vel, fut_mask = future_velocity(batch)  # (A, pred_len, 2), (A, pred_len)
-        obs_vel = batch.vel * batch.hist_mask[..., None]  # (A, obs_len, 2)
-        seq = torch.cat([obs_vel, fut_vel], dim=1) / self.cfg.vel_scale_mps  # (A, obs_len + pred_len, 2)
+        if cfg.posterior_obs == "acceleration":
+            obs = observation_features(batch, cfg.vel_scale_mps, cfg.acc_scale_mps2)[..., 2:4]  # (A, obs_len, 2) a / acc_scale
+        else:
+            obs = batch.vel * batch.hist_mask[..., None] / cfg.vel_scale_mps  # (A, obs_len, 2)
+        seq = torch.cat([obs, fut_vel / cfg.vel_scale_mps], dim=1)  # (A, obs_len + pred_len, 2)
         mask = torch.cat([batch.hist_mask, fut_mask], dim=1)  # (A, obs_len + pred_len)
         return self.posterior_encoder(seq, mask, batch.cls)
 

@@ -137,6 +137,7 @@ class JointCVAEConfig(CVAEConfig):
     bev_channels: int | None = None  # channels C of the BEV raster; None: the features' C (pvi.train.runs fills it in)
     cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 32])  # one conv block per entry
     cnn_convs_per_block: int = 1  # 3x3 conv + ReLU layers per block (VGG-16: 2-3)
+    chain_query: bool = True  # the chains' attention scores read the query (x_i / h_i); false: the release's fc_e(enc_j) + fc_l(p_j - p_i)
     ego_plan: bool = False  # oracle ablation: the ego's future (its plan) conditions the other agents' latents (needs pv)
     plan_dim: int = 32  # hidden units of the ego plan's LSTM (only read with ego_plan)
 
@@ -200,8 +201,8 @@ class JointCVAE(CVAE):
         })
         self.social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # prior: over every allowed x_j
         self.posterior_social = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # posterior: over every allowed h_j (futures)
-        self.prior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # prior chain over earlier [x_j, z_j]
-        self.posterior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden)  # posterior chain over earlier [h_j, z_j]
+        self.prior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden, cfg.chain_query)  # prior chain over earlier [x_j, z_j]
+        self.posterior_attn = AdditiveAttention(h, h, REL_DIM, cfg.attn_hidden, cfg.chain_query)  # posterior chain over earlier [h_j, z_j]
         if cfg.ego_plan and not self.pv:
             raise ValueError("models.joint_beta_cvae.ego_plan needs pv true (the plan is the ego's future)")
         cond = self.visual_dim + (cfg.plan_dim if cfg.ego_plan else 0)  # width of Scene.cond

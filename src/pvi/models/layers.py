@@ -33,6 +33,8 @@ from torch.nn import functional as F
 from pvi.data.schema import CLASSES
 
 BIVARIATE_DIM = 5  # raw outputs per step: mu_x, mu_y, sigma_x, sigma_y, rho
+SIGMA_PARAMS = ("softplus", "exp")  # sigma from its raw output: softplus (ours) or exp (the released Joint-beta-cVAE)
+CLASS_MERGES = ("step", "after")  # MaskedEncoder's class input: at every step, or merged after the LSTM (release)
 N_CLASSES = len(CLASSES)
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -47,12 +49,18 @@ class BivariateGaussian:
     rho: Tensor  # (...) in (-1, 1)
 
     @classmethod
-    def from_raw(cls, raw: Tensor, mu: Tensor, sigma_min: float, rho_max: float) -> "BivariateGaussian":
+    def from_raw(cls, raw: Tensor, mu: Tensor, sigma_min: float, rho_max: float,
+                 sigma_param: str = "softplus") -> "BivariateGaussian":
         """``raw`` (..., 5) network outputs of which [2:5] give sigma and rho; ``mu`` (..., 2) the mean
         (the caller decides how raw[..., :2] becomes the mean, e.g. integrated displacements).
-        sigma = sigma_min + softplus(raw), rho = rho_max * tanh(raw): bounded away from degeneracy."""
+        sigma = sigma_min + softplus(raw) (``sigma_param`` "exp": sigma_min + exp(raw), the release's
+        with sigma_min 0), rho = rho_max * tanh(raw): bounded away from degeneracy for sigma_min > 0,
+        rho_max < 1."""
+        if sigma_param not in SIGMA_PARAMS:
+            raise ValueError(f"sigma_param {sigma_param!r} unknown (known: {', '.join(SIGMA_PARAMS)})")
         raw, mu = raw.float(), mu.float()  # float32 likelihoods and draws also under bf16 autocast
-        sigma = sigma_min + F.softplus(raw[..., 2:4])  # (..., 2)
+        pos = torch.exp if sigma_param == "exp" else F.softplus
+        sigma = sigma_min + pos(raw[..., 2:4])  # (..., 2)
         rho = rho_max * torch.tanh(raw[..., 4])  # (...)
         return cls(mu=mu, sigma=sigma, rho=rho)
 
@@ -120,19 +128,32 @@ def mlp(dims: list[int]) -> nn.Sequential:
 class MaskedEncoder(nn.Module):
     """Linear(in_dim -> embed_dim) + ReLU, concatenated with a class embedding, into an
     LSTM(hidden); the final hidden state (A, hidden) is the encoding.  Steps where ``mask`` is
-    False do not update the state.  ``class_dim = 0`` disables the class embedding."""
+    False do not update the state.  ``class_dim = 0`` disables the class embedding.
+    ``class_merge`` "after" (the released Joint-beta-cVAE's ``encode_x``): the LSTM reads the
+    embedded steps only and the encoding is Linear(hidden + class_dim -> hidden)([h, class
+    embedding])."""
 
-    def __init__(self, in_dim: int, embed_dim: int, hidden: int, class_dim: int) -> None:
+    def __init__(self, in_dim: int, embed_dim: int, hidden: int, class_dim: int, class_merge: str = "step") -> None:
         super().__init__()
+        if class_merge not in CLASS_MERGES:
+            raise ValueError(f"class_merge {class_merge!r} unknown (known: {', '.join(CLASS_MERGES)})")
         self.embed = nn.Linear(in_dim, embed_dim)
         self.class_embed = nn.Embedding(N_CLASSES, class_dim) if class_dim > 0 else None
-        self.lstm = nn.LSTM(embed_dim + class_dim, hidden, batch_first=True)
+        self.after = class_merge == "after" and class_dim > 0
+        self.lstm = nn.LSTM(embed_dim + (0 if self.after else class_dim), hidden, batch_first=True)
+        self.merge = nn.Linear(hidden + class_dim, hidden) if self.after else None
         self.hidden = hidden
 
     def forward(self, x: Tensor, mask: Tensor, cls: Tensor) -> Tensor:
         """``x`` (A, T, in_dim), ``mask`` (A, T) bool, ``cls`` (A,) int64 -> (A, hidden)."""
+        h = self._final_state(x, mask, cls)  # (A, hidden)
+        if self.merge is None:
+            return h
+        return self.merge(torch.cat([h, self.class_embed(cls).to(h.dtype)], dim=-1))  # (A, hidden)
+
+    def _final_state(self, x: Tensor, mask: Tensor, cls: Tensor) -> Tensor:
         e = F.relu(self.embed(x))  # (A, T, embed_dim)
-        if self.class_embed is not None:
+        if self.class_embed is not None and not self.after:
             c = self.class_embed(cls)[:, None].expand(-1, x.shape[1], -1)  # (A, T, class_dim)
             e = torch.cat([e, c], dim=-1)  # (A, T, embed_dim + class_dim)
         if bool(mask.all()):  # every step observed: the final state of one fused LSTM call
@@ -216,8 +237,10 @@ class AdditiveAttention(nn.Module):
     relative position r_ij, with one learned "nobody" slot (value zero).  Returns the weights so a
     caller can attend over values that are filled in later (the autoregressive latent chain)."""
 
-    def __init__(self, query_dim: int, key_dim: int, rel_dim: int, hidden: int) -> None:
+    def __init__(self, query_dim: int, key_dim: int, rel_dim: int, hidden: int, use_query: bool = True) -> None:
         super().__init__()
+        self.use_query = use_query  # false: the scores ignore the query (its Linear's bias only), as the
+        # released Joint-beta-cVAE's chain attention fc_e(enc_j) + fc_l(p_j - p_i)
         self.q = nn.Linear(query_dim, hidden)
         self.k = nn.Linear(key_dim, hidden, bias=False)
         self.r = nn.Linear(rel_dim, hidden, bias=False)
@@ -228,7 +251,7 @@ class AdditiveAttention(nn.Module):
         """``query`` (..., Nq, Dq), ``key`` (..., Nk, Dk), ``rel`` (..., Nq, Nk, R), ``mask``
         (..., Nq, Nk) bool -> (..., Nq, Nk) weights, zero where masked; each row sums to 1 minus
         the weight of the "nobody" slot."""
-        q = self.q(query)  # (..., Nq, H)
+        q = self.q(query if self.use_query else torch.zeros_like(query))  # (..., Nq, H) without the query: its bias
         pair = q[..., :, None, :] + self.k(key)[..., None, :, :] + self.r(rel)  # (..., Nq, Nk, H)
         score = self.v(torch.tanh(pair))[..., 0]  # (..., Nq, Nk)
         score = score.masked_fill(~mask, float("-inf"))
