@@ -7,7 +7,10 @@ drawn in one ``model.sample`` call per batch (``max_sample_rows`` null, before) 
     .venv/bin/python bench/evaluate_passes.py [--dataset europvi] [--runs tpp_pppv jbcvae_pppv sgan_pp] [--threads 1]
 
 Data: the default-profile windows of ``bench/bench_data.py``. Prints seconds per seed and pass;
-the KDE itself (numpy) is timed apart.
+the KDE itself (numpy) is timed apart.  ``--flops``: also the GFLOP of each chunked pass (matrix
+products and LSTM layers, counted as ``bench/train_throughput.py`` counts a step, in an extra
+untimed pass) and its GFLOP/s against this machine's 2048^3 product rate at the precision's dtype
+(measured after each run's row), so "at the arithmetic" is a number.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ def main() -> None:
     ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--data-dir", default=None)
+    ap.add_argument("--flops", action="store_true", help="count each chunked pass's GFLOP (an extra pass per row)")
     args = ap.parse_args()
 
     import torch
@@ -76,6 +80,25 @@ def main() -> None:
                         kde_s += time.perf_counter() - t1
             print(f"{run:<14}{precision:<10}{best_s[None]:>23.1f}{best_s[ecfg.max_sample_rows]:>10.1f}{nll_s[None]:>17.1f}"
                   f"{nll_s[ecfg.max_sample_rows]:>10.1f}{kde_s:>7.1f}", flush=True)
+            if args.flops:
+                from torch.utils.flop_counter import FlopCounterMode
+
+                from train_throughput import flop_mapping, matmul_rate
+
+                with FlopCounterMode(display=False, custom_mapping=flop_mapping()) as fc:
+                    sample_targets(model, test_w, protocol, n_best, ecfg.batch_size, 0, max_rows=ecfg.max_sample_rows)
+                g_best = fc.get_total_flops() / 1e9
+                with FlopCounterMode(display=False, custom_mapping=flop_mapping()) as fc:
+                    for i, ids in enumerate(batches):
+                        sample_targets(model, test_w.select(ids), protocol, ecfg.nll_n_samples, len(ids), i,
+                                       max_rows=ecfg.max_sample_rows)
+                g_nll = fc.get_total_flops() / 1e9
+                rate = matmul_rate(args.threads, "bfloat16" if precision == "bf16" else "float32")
+                b_s, n_s = best_s[ecfg.max_sample_rows], nll_s[ecfg.max_sample_rows]
+                print(f"    chunked: Best-of-N {g_best:.0f} GFLOP = {g_best / b_s:.0f} GFLOP/s, NLL pass {g_nll:.0f} GFLOP = "
+                      f"{g_nll / n_s:.0f} GFLOP/s; 2048^3 {'bfloat16' if precision == 'bf16' else 'float32'} product "
+                      f"{rate:.0f} GFLOP/s at {args.threads} thread(s): {g_best / b_s / rate:.0%} / {g_nll / n_s / rate:.0%}",
+                      flush=True)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@ hook through the training loop (including kill + resume), determinism and state_
 The ``check_*`` helpers are shared with test_models_sophie.py (SoPhie is a SocialGAN subclass)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -353,3 +355,51 @@ def test_lstm_cell_is_nn_lstmcell_in_float32():
         bh, bc = lstm_cell(cell, x, h, c)
     assert bh.dtype == torch.float32 and bc.dtype == torch.float32
     torch.testing.assert_close(bh, ref_h, rtol=0, atol=0.05)
+
+
+# -- the released variants of two departures (options; docs/models.md) ---------------------------
+@pytest.mark.parametrize("method", ["social_gan", "sophie"])
+def test_displacement_units_are_velocity_units_with_rescaled_first_and_last_layers(method):
+    """input_units displacement feeds v * dt (metres per step) to every sequence layer and reads the
+    decoder's output as a displacement: the velocity model with its input embeddings scaled by dt
+    and its output layer by 1 / dt is the same function (samples and discriminator scores)."""
+    w = straight_windows(n_windows=3, agents_per_window=3, seed=2)
+    b, dt = batch_of(w), float(w.dt)
+    cfg = {**TINY, **({"scene_channels": 3} if method == "sophie" else {})}
+    if method == "sophie":
+        b = dataclasses.replace(b, scene=torch.rand(b.n_agents, 3, 32, 32), scene_mask=torch.ones(b.n_agents, dtype=torch.bool))
+    torch.manual_seed(0)
+    disp = build_model(method, {**cfg, "input_units": "displacement"}, True, True, "scene" if method == "sophie" else "none")
+    vel = build_model(method, cfg, True, True, "scene" if method == "sophie" else "none")
+    state = {k: v.clone() for k, v in disp.state_dict().items()}
+    for k in ("encoder.embed.weight", "dec_embed.weight", "discriminator.encoder.embed.weight"):
+        state[k] = state[k] * dt
+    for k in ("dec_out.weight", "dec_out.bias"):
+        state[k] = state[k] / dt
+    vel.load_state_dict(state)
+    for m in (disp, vel):
+        m.eval()
+    with torch.no_grad():
+        a = disp.sample(b, 4, torch.Generator().manual_seed(5))
+        c = vel.sample(b, 4, torch.Generator().manual_seed(5))
+        assert torch.allclose(a, c, atol=1e-4)
+        real, _ = future_velocity(b)
+        assert torch.allclose(disp._discriminate(b, real), vel._discriminate(b, real), atol=1e-5)
+        assert not torch.allclose(disp.sample(b, 4, torch.Generator().manual_seed(5)),
+                                  build_model(method, cfg, True, True, "scene" if method == "sophie" else "none")
+                                  .eval().sample(b, 4, torch.Generator().manual_seed(5)))
+    with pytest.raises(ValueError, match="input_units 'pixels'"):
+        build_model("social_gan", {**TINY, "input_units": "pixels"}, True, True)
+
+
+def test_d_logit_relu_scores_never_below_zero():
+    b = batch_of(straight_windows(n_windows=4, agents_per_window=3, seed=1))
+    real, _ = future_velocity(b)
+    scores = {}
+    for relu in (False, True):
+        torch.manual_seed(0)
+        m = build_model("social_gan", {**TINY, "d_logit_relu": relu}, True, False)
+        with torch.no_grad():
+            scores[relu] = torch.cat([m._discriminate(b, real * s) for s in (-3.0, 0.0, 1.0, 5.0)])
+    assert (scores[True] >= 0).all() and torch.equal(scores[True], scores[False].clamp(min=0))
+    assert (scores[False] < 0).any()  # the case the ReLU changes is present

@@ -44,7 +44,9 @@ stepping; ``training_step`` adds ``d_loss`` (the last discriminator step's BCE).
 Departures from the released code (agrimgupta92/sgan), all deliberate:
 
 * inputs are the protocol's velocity features (m/s) instead of raw displacements (the
-  discriminator reads velocities too): the same model sizes then suit 10 Hz and 2 Hz data;
+  discriminator reads velocities too): the same model sizes then suit 10 Hz and 2 Hz data
+  (``input_units: displacement`` is the release's: v dt in and out, the same function up to the
+  scale of the first and last layers, so what differs is the initialisation and Adam's step);
 * the variety loss is on displacements over the release's 0.4 s frame step, not over the data's
   step: a displacement error over dt is dt x the velocity error, so over the data's own step the
   variety term's weight against the adversarial BCE would scale with dt^2: 1/16 of the release's
@@ -57,7 +59,7 @@ Departures from the released code (agrimgupta92/sgan), all deliberate:
   missing observed steps leave the encoder state unchanged (``layers.MaskedEncoder``, which also
   puts a ReLU after the input embedding; the release has none) where the release has no gaps;
 * the discriminator's last layer has no ReLU (the release's ``make_mlp`` puts one after the logit,
-  so its scores cannot go below 0);
+  so its scores cannot go below 0; ``d_logit_relu: true`` restores it);
 * every batch is used for the ``d_steps`` discriminator updates and then for the generator update;
   the release spends ``d_steps`` batches on the discriminator and the next one on the generator;
 * the losses cover target agents only (pedestrians/bicyclists with a full future); the ego and
@@ -78,6 +80,7 @@ from pvi.models.layers import MaskedEncoder, WindowPadding, float_head, future_v
 
 VEL_DIM = 2  # per-step input/output: velocity (vx, vy)
 NOISE_MIX_TYPES = ("global", "agent")
+INPUT_UNITS = ("velocity", "displacement")
 
 
 @dataclass
@@ -100,6 +103,8 @@ class SocialGANConfig:
     d_clip_norm: float | None = None  # discriminator gradient clip (released: none)
     real_label_min: float = 0.7  # label smoothing: real targets ~ U(min, max)
     real_label_max: float = 1.2
+    input_units: str = "velocity"  # encoder / decoder / discriminator sequences: velocity (m/s) | displacement (m per data step, the release's)
+    d_logit_relu: bool = False  # a ReLU after the discriminator's logit, as the release's make_mlp (its scores >= 0)
 
 
 class PoolHiddenNet(nn.Module):
@@ -123,10 +128,10 @@ class PoolHiddenNet(nn.Module):
 class TrajDiscriminator(nn.Module):
     """LSTM over observed + future velocities of each agent -> one real/fake logit."""
 
-    def __init__(self, embedding_dim: int, h_dim: int, mlp_dim: int) -> None:
+    def __init__(self, embedding_dim: int, h_dim: int, mlp_dim: int, logit_relu: bool = False) -> None:
         super().__init__()
         self.encoder = MaskedEncoder(VEL_DIM, embedding_dim, h_dim, class_dim=0)
-        self.classifier = mlp([h_dim, mlp_dim, 1])
+        self.classifier = nn.Sequential(mlp([h_dim, mlp_dim, 1]), nn.ReLU()) if logit_relu else mlp([h_dim, mlp_dim, 1])
 
     def forward(self, obs_vel: Tensor, obs_mask: Tensor, fut_vel: Tensor) -> Tensor:
         """``obs_vel`` (R, obs_len, 2), ``obs_mask`` (R, obs_len), ``fut_vel`` (R, pred_len, 2) -> (R,)."""
@@ -168,6 +173,8 @@ class SocialGAN(Predictor):
         if cfg.variety_step_s is not None and not cfg.variety_step_s > 0:
             raise ValueError(f"{type(self).__name__}: variety_step_s must be a positive number of seconds or null "
                              f"(the data's frame step), got {cfg.variety_step_s!r}")
+        if cfg.input_units not in INPUT_UNITS:
+            raise ValueError(f"{type(self).__name__}: input_units {cfg.input_units!r} unknown (known: {', '.join(INPUT_UNITS)})")
         if cfg.decoder_h_dim <= cfg.noise_dim:
             raise ValueError(f"{type(self).__name__}: decoder_h_dim ({cfg.decoder_h_dim}) must exceed noise_dim ({cfg.noise_dim})")
         self.encoder = MaskedEncoder(VEL_DIM, cfg.embedding_dim, cfg.encoder_h_dim, class_dim=0)
@@ -178,7 +185,7 @@ class SocialGAN(Predictor):
         self.dec_embed = nn.Linear(VEL_DIM, cfg.embedding_dim)
         self.dec_lstm = nn.LSTMCell(cfg.embedding_dim, cfg.decoder_h_dim)
         self.dec_out = nn.Linear(cfg.decoder_h_dim, VEL_DIM)
-        self.discriminator = TrajDiscriminator(cfg.embedding_dim, cfg.disc_h_dim, cfg.mlp_dim)
+        self.discriminator = TrajDiscriminator(cfg.embedding_dim, cfg.disc_h_dim, cfg.mlp_dim, cfg.d_logit_relu)
 
     # -- the social module (SoPhie overrides build_social and social_context) ---------------------
     def build_social(self) -> nn.Module:
@@ -198,9 +205,14 @@ class SocialGAN(Predictor):
         return wp.unpad(self.social(wp.pad(h), rel, allowed))  # (A, B)
 
     # -- generator --------------------------------------------------------------------------------
+    def unit(self, batch: Batch) -> float:
+        """The factor from velocities (m/s) to the model's sequence units: 1, or the data's frame
+        step dt (``input_units: displacement``, metres per step as the release reads them)."""
+        return batch.dt if self.cfg.input_units == "displacement" else 1.0
+
     def encode(self, batch: Batch) -> Tensor:
         """(A, decoder_h_dim - noise_dim): the noise-free part of the decoder's initial state."""
-        vel = batch.vel * batch.hist_mask[..., None]  # (A, obs_len, 2)
+        vel = batch.vel * batch.hist_mask[..., None] * self.unit(batch)  # (A, obs_len, 2)
         h = self.encoder(vel, batch.hist_mask, batch.cls)  # (A, H)
         return self.context(torch.cat([h, self.social_context(batch, h)], dim=-1))  # (A, D - Z)
 
@@ -212,17 +224,20 @@ class SocialGAN(Predictor):
         return z[:, batch.agent_window()] if cfg.noise_mix_type == "global" else z  # (n, A, Z)
 
     def decode(self, batch: Batch, ctx: Tensor, z: Tensor) -> Tensor:
-        """Future velocities (n, A, pred_len, 2) from ``ctx`` (A, D - Z) and noise ``z`` (n, A, Z)."""
+        """Future velocities (n, A, pred_len, 2) from ``ctx`` (A, D - Z) and noise ``z`` (n, A, Z)
+        (the decoder runs in the model's units, ``unit``)."""
         n, a = z.shape[:2]
+        u = self.unit(batch)
         h = torch.cat([ctx[None].expand(n, -1, -1), z], dim=-1).reshape(n * a, -1)  # (n*A, D)
         c = torch.zeros_like(h)
-        v = batch.vel[:, -1][None].expand(n, -1, -1).reshape(n * a, VEL_DIM)  # (n*A, 2) last observed
+        v = batch.vel[:, -1][None].expand(n, -1, -1).reshape(n * a, VEL_DIM) * u  # (n*A, 2) last observed
         out = []
         for _ in range(batch.pred_len):
             h, c = lstm_cell(self.dec_lstm, self.dec_embed(v), h, c)
             v = float_head(self.dec_out, h)  # (n*A, 2)
             out.append(v)
-        return torch.stack(out, dim=1).reshape(n, a, batch.pred_len, VEL_DIM)
+        vel = torch.stack(out, dim=1).reshape(n, a, batch.pred_len, VEL_DIM)
+        return vel if u == 1.0 else vel / u
 
     @staticmethod
     def integrate(batch: Batch, vel: Tensor) -> Tensor:
@@ -240,8 +255,9 @@ class SocialGAN(Predictor):
 
     def _discriminate(self, batch: Batch, fut_vel: Tensor) -> Tensor:
         """(T,) logits of the target agents with future velocities ``fut_vel`` (A, pred_len, 2)."""
-        tgt = batch.is_target
-        return self.discriminator((batch.vel * batch.hist_mask[..., None])[tgt], batch.hist_mask[tgt], fut_vel[tgt]).float()
+        tgt, u = batch.is_target, self.unit(batch)
+        obs = batch.vel * batch.hist_mask[..., None] * u  # (A, obs_len, 2)
+        return self.discriminator(obs[tgt], batch.hist_mask[tgt], (fut_vel * u if u != 1.0 else fut_vel)[tgt]).float()
 
     def _loss(self, batch: Batch) -> dict[str, Tensor]:
         """The generator objective: adversarial BCE of one sample + l2_weight * best-of-k variety.
