@@ -695,8 +695,10 @@ train:
                                #   (a second torch thread buys 1.0-1.5x: docs/performance.md "Threads and parallel seeds")
   threads: 1                   # torch threads per training process; null: torch's default (all cores) when serial, cores / parallel_seeds
                                #   (the thread count can change the last bits of float sums: part of what "same params" means)
-  precision: bf16              # bf16: forward passes under bfloat16 autocast, float32 weights, optimiser, losses and samples
-                               #   (1.1-2.5x faster steps on this CPU, the float32 plateau to 0-1.3 %); fp32: float32 throughout
+  precision: auto              # auto: bf16 where the device has native bfloat16 kernels (CPU: AVX-512 BF16 or AMX), fp32 elsewhere
+                               #   (recorded resolved in config.json and MLflow); bf16: forward passes under bfloat16 autocast,
+                               #   float32 weights, optimiser, losses and samples (1.1-2.5x faster steps on a Zen 5 CPU, the
+                               #   float32 plateau to 0-1.3 %; an error without native bf16); fp32: float32 throughout
                                #   (docs/performance.md "Precision"); a model is evaluated at the precision it was trained with
   batch_size: 64               # windows per step
   lr: 1.0e-3                   # Adam (each run's train.lr: one rule, runs below)

@@ -26,7 +26,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", default="europvi")
     ap.add_argument("--runs", nargs="+", default=["tpp_pppv", "jbcvae_pppv", "sgan_pp"])
-    ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    ap.add_argument("--precisions", nargs="+", default=None, help="default: fp32, and bf16 where it is native")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--data-dir", default=None)
     ap.add_argument("--flops", action="store_true", help="count each chunked pass's GFLOP (an extra pass per row)")
@@ -37,6 +37,7 @@ def main() -> None:
     import bench_data
     from pvi.metrics.summary import per_target_nll
     from pvi.models import build_model, sample_targets
+    from pvi.models.base import native_bf16, resolve_precision
     from pvi.params import load_params
     from pvi.train.evaluation import evaluate_config, nll_windows, target_batches
     from pvi.train.runs import load_split, run_spec
@@ -57,7 +58,8 @@ def main() -> None:
     n_best = max(ecfg.n_samples)
     for run in args.runs:
         spec = run_spec(params, run)
-        for precision in args.precisions:
+        for precision in args.precisions or (["fp32", "bf16"] if native_bf16() else ["fp32"]):
+            precision = resolve_precision(precision)
             torch.manual_seed(0)
             model = build_model(spec.method, spec.model, spec.pp, spec.pv, spec.visual).set_precision(precision).eval()
             best_s = {}

@@ -2,7 +2,7 @@
 
     python bench/learning_curves.py --data data/processed [--datasets europvi nuscenes] [--runs R ...]
         [--max-steps 5000] [--val-every 50] [--patience 5] [--min-rel 0.01] [--reference-step 200]
-        [--seed 0] [--threads 2] [--precision fp32|bf16] [--csv FILE] [--set KEY=VALUE ...]
+        [--seed 0] [--threads 2] [--precision auto|fp32|bf16] [--csv FILE] [--set KEY=VALUE ...]
 
 For every run of params ``runs`` with a trained method (not ``cv`` / ``cv_sampled``; or ``--runs``)
 on every dataset, trains with the training loop of the pipeline (``pvi.train.loop.fit``: the run's
@@ -71,7 +71,7 @@ def curve(params: dict, dataset: str, run: str, data: Path, args: argparse.Names
               out_dir=out / dataset / run, fingerprint=f"bench-{dataset}-{run}", log_fn=log_fn, visual=visual)
     values = [(h["step"], h[res.select_metric]) for h in res.history]
     early = [v for s, v in values if s <= args.reference_step]
-    return {"dataset": dataset, "run": run, "method": spec.method, "steps": res.steps_done,
+    return {"dataset": dataset, "run": run, "seed": args.seed, "method": spec.method, "steps": res.steps_done,
             "wall_s": res.wall_time_s, "plateaued": res.plateaued, "plateau": res.best_value,
             "best_step": res.best_step, "at_reference": min(early) if early else math.nan,
             "curve": [(s, v, times.get(s, math.nan)) for s, v in values], "metric": res.select_metric}
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-rel", type=float, default=None, help="default: params train.plateau_min_rel_improvement")
     ap.add_argument("--reference-step", type=int, default=200, help="the budget to compare with (steps)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--precision", default=None, help="fp32 | bf16 (default: params train.precision)")
+    ap.add_argument("--precision", default=None, help="auto | fp32 | bf16 (default: params train.precision)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--csv", type=Path, help="write every validation of every curve here")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

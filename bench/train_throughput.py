@@ -145,6 +145,10 @@ class Worker:
         torch.manual_seed(0)
         model = build_model(run.method, model_cfg, run.pp, run.pv, run.visual)
         precision = os.environ.get("PVI_BENCH_PRECISION") or getattr(cfg, "precision", "fp32")
+        import pvi.models.base as model_base  # the benched tree's
+
+        if hasattr(model_base, "resolve_precision"):  # bf16 where it is not native: an error saying so, not oneDNN's
+            precision = model_base.resolve_precision(precision)
         if hasattr(model, "set_precision"):  # (a base commit before train.precision runs float32)
             model.set_precision(precision)
         opt = make_optimizers(model, cfg)

@@ -22,6 +22,8 @@ train.seeds: [0, 1]            # two seeds: the across-seeds path (mean, spread,
 train.parallel_seeds: 1        # one after the other in the stage's process (the test harness's fork server; the
 train.threads: null            #   parallel-seeds path is tested in tests/unit/test_train.py), torch's default threads
 train.val_max_windows: 16
+train.precision: fp32          # the regression check compares float32 arithmetic: the same on CPUs with and without
+                               #   native bfloat16 (train.precision auto would run bf16 on one and fp32 on the other)
 train.lr_warmup_steps: 0       # the cosine schedule's code path at a constant lr: in 4 steps a decay (or the 50-step
 train.lr_final_fraction: 1.0   #   warm-up: 2-8 % of lr) leaves too little training to tell cvae from beta_cvae
                                #   (tests/regression: their gap fell to 0.66 of the tolerance); the schedule: test_lr_schedule.py

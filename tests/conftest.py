@@ -42,6 +42,8 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "xdist_group(name): tests that must run on one xdist worker")
     config.addinivalue_line("markers", "mini_run: uses the session's mini run (fixture mini_run_session)"
                                        " without naming it as an argument")
+    config.addinivalue_line("markers", "bf16: runs a model at train.precision bf16; skipped where the CPU has no native"
+                                       " bfloat16 kernels (pvi.models.base.native_bf16), where bf16 is refused")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -52,6 +54,15 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     mini-run tests, ``LONG_MINI_TESTS`` first.  A worker that reaches those while the repro still
     runs waits for it (``mini_run_session``); each worker runs them on its own copy of the run."""
     items[:] = mini_run.schedule(items, _uses_mini_run, BUILDER_TESTS, LONG_MINI_TESTS)
+    if any(item.get_closest_marker("bf16") for item in items):
+        from pvi.models.base import native_bf16
+
+        if not native_bf16():
+            skip = pytest.mark.skip(reason="no native bfloat16 kernels on this CPU (AVX-512 BF16 / AMX): oneDNN's bf16 "
+                                           "LSTM cannot run, and train.precision auto runs fp32 here")
+            for item in items:
+                if item.get_closest_marker("bf16"):
+                    item.add_marker(skip)
     for item in items:
         if _uses_mini_run(item) and item.originalname in BUILDER_TESTS:
             item.add_marker(pytest.mark.xdist_group(MINI_RUN_GROUP))

@@ -50,6 +50,7 @@ def model_and_batch(run: str):
     return model, dataclasses.replace(batch, **fields), spec
 
 
+@pytest.mark.bf16
 @pytest.mark.parametrize("run", LEARNED)
 def test_bf16_forward_is_float32_out_and_the_fp32_function(run):
     model, batch, spec = model_and_batch(run)
@@ -77,6 +78,7 @@ def test_bf16_forward_is_float32_out_and_the_fp32_function(run):
     assert torch.isfinite(s[:, kept]).all(), run
 
 
+@pytest.mark.bf16
 @pytest.mark.parametrize("run", ["cvae", "tpp_pp", "sgan_pp"])
 def test_bf16_training_step_moves_the_weights(run):
     model, batch, _ = model_and_batch(run)
@@ -146,4 +148,61 @@ def test_precision_param_is_checked_and_recorded():
     model, _, _ = model_and_batch("cvae")
     with pytest.raises(ValueError, match="train.precision"):
         model.set_precision("half")
-    assert resolve_train_config({**PARAMS["train"], "precision": "bf16"}).precision == "bf16"
+    with pytest.raises(ValueError, match="train.precision"):
+        model.set_precision("auto")  # a model runs at a resolved precision (resolve_precision)
+    assert resolve_train_config({**PARAMS["train"], "precision": "fp32"}).precision == "fp32"
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_precision_is_bf16_only_where_bf16_is_native(monkeypatch, native):
+    """train.precision auto resolves to bf16 on a device with native bfloat16 kernels and to fp32
+    elsewhere (a CPU without AVX-512 BF16 / AMX, where oneDNN's bf16 LSTM cannot run); an explicit
+    bf16 there is an error that says what to set; the resolved value is what the run records."""
+    import pvi.models.base as base
+
+    monkeypatch.setattr(base, "native_bf16", lambda device="cpu": native)
+    assert resolve_train_config({**PARAMS["train"], "precision": "auto"}).precision == ("bf16" if native else "fp32")
+    if native:
+        assert resolve_train_config({**PARAMS["train"], "precision": "bf16"}).precision == "bf16"
+    else:
+        with pytest.raises(ValueError, match="train.precision: bf16 needs native bfloat16 kernels.*auto"):
+            resolve_train_config({**PARAMS["train"], "precision": "bf16"})
+    assert base.resolve_precision("fp32") == "fp32"
+
+
+def test_native_bf16_is_the_kernels_that_run():
+    """native_bf16() is never True where a bfloat16 LSTM fails under CPU autocast (as on a CPU
+    without AVX-512 BF16: what made a bf16 run crash there before ``auto``)."""
+    from pvi.models.base import native_bf16
+
+    lstm = torch.nn.LSTM(4, 8, batch_first=True)
+    try:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            lstm(torch.randn(2, 3, 4))
+        runs = True
+    except RuntimeError:
+        runs = False
+    assert runs or not native_bf16(), "native_bf16() is True where a bf16 LSTM cannot run"
+
+
+def test_a_bf16_model_where_bf16_is_not_native_is_an_error_naming_its_config(monkeypatch, tmp_path):
+    """A model trained at bf16 is evaluated at bf16 (config.json); on a machine without native bf16
+    that is a ValueError naming the file and the field, not oneDNN's primitive-descriptor crash."""
+    import json
+
+    import pvi.models.base as base
+    from pvi.train.evaluation import load_model
+    from pvi.train.loop import MODEL_FILE
+    from pvi.train.runs import CONFIG_FILE
+
+    model, _, spec = model_and_batch("cvae")
+    torch.save(model.state_dict(), tmp_path / MODEL_FILE)
+    config = {"method": spec["method"], "cfg": dict(spec["model"]), "pp": spec["pp"], "pv": spec["pv"],
+              "visual": spec["visual"], "protocol": "leak_free", "dataset": "europvi", "run": "cvae", "seed": 0,
+              "params_hash": "x", "data_hash": "y", "train": {"precision": "bf16"}}
+    (tmp_path / CONFIG_FILE).write_text(json.dumps(config))
+    monkeypatch.setattr(base, "native_bf16", lambda device="cpu": False)
+    with pytest.raises(ValueError, match=f"{CONFIG_FILE}: train.precision: bf16 needs native bfloat16"):
+        load_model(tmp_path, torch.device("cpu"))
+    monkeypatch.setattr(base, "native_bf16", lambda device="cpu": True)
+    assert load_model(tmp_path, torch.device("cpu"))[0].precision == "bf16"

@@ -348,7 +348,7 @@ def test_decoder_rows_spread_matches_indexing():
     assert rows.n_rows == 6
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize("precision", ["fp32", pytest.param("bf16", marks=pytest.mark.bf16)])
 def test_rollout_in_row_blocks_is_the_whole_rollout(monkeypatch, precision):
     """The decoder rows are independent: run in blocks of ROLLOUT_CHUNK_ROWS with the noise drawn
     as the whole rollout draws it, the loss, its gradients and the samples are the unblocked ones."""

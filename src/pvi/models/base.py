@@ -16,7 +16,8 @@ Interaction flags shared by all methods (the paper's P-P / P-V columns):
 * ``pp=False``: no information may flow between pedestrians/bicyclists; models that pool over
   neighbours use ``Predictor.interaction_mask`` which encodes both flags.
 
-Precision (``Predictor.precision``, set from params ``train.precision``): ``fp32`` runs every
+Precision (``Predictor.precision``, from params ``train.precision`` through ``resolve_precision``:
+``auto`` is ``bf16`` where the device has native bfloat16 kernels, ``fp32`` elsewhere): ``fp32`` runs every
 operation in float32; ``bf16`` runs ``_loss`` and ``_sample`` under ``torch.autocast`` with bfloat16
 (matrix products, convolutions and RNN layers in bfloat16, float32 accumulation) while the
 weights, the optimiser state, the losses and the returned samples stay float32: each method
@@ -44,13 +45,41 @@ from pvi.data.windows import Windows
 PROTOCOLS = ("leak_free", "paper")  # DESIGN.md, "Evaluation protocol"
 VISUAL_KINDS = ("none", "camera", "lidar", "camera+lidar", "scene")  # scene: SoPhie's top-view raster
 EGO_CLASS = CLASS_ID[EGO_INSTANCE]
-PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}  # params train.precision -> the autocast dtype (None: off)
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}  # a model's precision -> the autocast dtype (None: off)
+AUTO_PRECISION = "auto"  # params train.precision: bf16 where the device has native bfloat16 kernels, else fp32
 
 
-def check_precision(precision: str) -> str:
-    """``precision`` if it is a key of ``PRECISIONS``, else a ValueError naming params train.precision."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"train.precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+def check_precision(precision: str, *, allow_auto: bool = False) -> str:
+    """``precision`` if it is a key of ``PRECISIONS`` (or ``auto`` where allowed), else a ValueError
+    naming params train.precision."""
+    if precision not in PRECISIONS and not (allow_auto and precision == AUTO_PRECISION):
+        known = [*PRECISIONS, *([AUTO_PRECISION] if allow_auto else [])]
+        raise ValueError(f"train.precision: expected one of {', '.join(known)}, got {precision!r}")
+    return precision
+
+
+def native_bf16(device: str | torch.device = "cpu") -> bool:
+    """Whether bfloat16 autocast runs on native kernels of ``device``: on CUDA the GPU's bf16 support;
+    on the CPU oneDNN's (AVX-512 BF16 or AMX).  Without them oneDNN's bfloat16 LSTM cannot run at all
+    (``could not create a primitive descriptor``) and the products are emulated, slower than float32."""
+    if torch.device(device).type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch build without oneDNN
+        return False
+
+
+def resolve_precision(precision: str, device: str | torch.device = "cpu", owner: str = "train.precision") -> str:
+    """The precision a model runs at on ``device``: ``auto`` -> ``bf16`` where ``native_bf16``, else
+    ``fp32``; ``bf16`` where it is not native -> a ValueError saying what to set instead."""
+    check_precision(precision, allow_auto=True)
+    if precision == AUTO_PRECISION:
+        return "bf16" if native_bf16(device) else "fp32"
+    if precision == "bf16" and not native_bf16(device):
+        what = "this GPU" if torch.device(device).type == "cuda" else "this CPU (no AVX-512 BF16 or AMX)"
+        raise ValueError(f"{owner}: bf16 needs native bfloat16 kernels, which {what} lacks; set train.precision: "
+                         f"auto (bf16 where native, fp32 elsewhere) or fp32")
     return precision
 
 

@@ -55,7 +55,7 @@ from pvi.data.features import SOURCE_ROW
 from pvi.data.windows import Windows
 from pvi.metrics import aggregate, per_target_errors, per_target_nll
 from pvi.models import build_model, sample_targets
-from pvi.models.base import config_from_dict
+from pvi.models.base import config_from_dict, resolve_precision
 from pvi.params import params_hash
 from pvi.train import tracking
 from pvi.train.loop import MODEL_FILE, resolve_device
@@ -126,7 +126,8 @@ def load_model(model_dir: str | Path, device: torch.device) -> tuple[Any, dict[s
         if key not in config:
             raise ValueError(f"{cfg_path}: field {key!r} missing")
     model = build_model(config["method"], config["cfg"], config["pp"], config["pv"], config["visual"])
-    model.set_precision(config.get("train", {}).get("precision", "fp32"))  # evaluated as trained
+    # evaluated as trained (a bf16 model on a device without native bf16: an error naming the file)
+    model.set_precision(resolve_precision(config.get("train", {}).get("precision", "fp32"), device, f"{cfg_path}: train.precision"))
     model.load_state_dict(torch.load(weights, weights_only=True, map_location=device))
     return model.to(device), config
 

@@ -71,7 +71,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from pvi.data.windows import Windows
 from pvi.metrics import summarize
-from pvi.models.base import Batch, Predictor, check_precision, config_from_dict, sample_targets
+from pvi.models.base import Batch, Predictor, config_from_dict, resolve_precision, sample_targets
 from pvi.train.distributed import (
     GradSync, LossModule, World, all_reduce_sums, barrier, broadcast_from_main, check_shardable, shard_weight, world,
 )
@@ -107,7 +107,7 @@ class TrainConfig:
     seeds: list[int] = field(default_factory=lambda: [0])  # one training per seed (pvi.train.runs)
     parallel_seeds: int = 1  # seeds trained at the same time, one process each (pvi.train.runs)
     threads: int | None = None  # torch threads per training process; None: torch's default (serial) or cores / parallel
-    precision: str = "fp32"  # fp32 | bf16: the forward passes under bfloat16 autocast (pvi.models.base "Precision")
+    precision: str = "fp32"  # fp32 | bf16: the forward passes under bfloat16 autocast | auto (pvi.models.base "Precision")
     lr_schedule: str = "release"  # release: each method's own (constant or its exponential decay); cosine: lr_factor
     lr_warmup_steps: int = 0  # cosine: linear warm-up over these first steps
     lr_final_fraction: float = 1.0  # cosine: the lr at the last step (max_steps - 1) as a fraction of train.lr
@@ -127,7 +127,8 @@ def resolve_train_config(train: dict[str, Any], overrides: dict[str, Any] | None
     for name in ("plateau_patience", "threads"):
         if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
             raise ValueError(f"train.{name}: must be >= 1 or null, got {getattr(cfg, name)}")
-    check_precision(cfg.precision)
+    # auto -> the precision this device runs (recorded resolved: config.json, MLflow, the fingerprint)
+    cfg.precision = resolve_precision(cfg.precision, cfg.device)
     if cfg.lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"train.lr_schedule: expected one of {', '.join(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
     if cfg.lr_warmup_steps < 0:
