@@ -114,7 +114,9 @@ def from_mlflow(uri: str, reference_step: int, commit: str | None = None) -> lis
 
 def set_param(params: dict, item: str) -> None:
     """Apply one ``KEY=VALUE`` override (dotted key into ``params``, VALUE parsed as YAML) in place;
-    every key but the last must name an existing mapping."""
+    every key but the last must name an existing mapping.  The mappings on the key's path are copied
+    first: params.yaml's anchors make several runs share one ``model`` mapping (``*trajectron_pp``),
+    and the override is for the run it names only."""
     import yaml
 
     key, sep, value = item.partition("=")
@@ -123,9 +125,11 @@ def set_param(params: dict, item: str) -> None:
     *path, last = key.split(".")
     node = params
     for i, k in enumerate(path):
-        node = node.get(k) if isinstance(node, dict) else None
-        if not isinstance(node, dict):
+        child = node.get(k) if isinstance(node, dict) else None
+        if not isinstance(child, dict):
             raise SystemExit(f"--set {item!r}: {'.'.join(path[: i + 1])} is not a mapping in params.yaml")
+        node[k] = dict(child)
+        node = node[k]
     node[last] = yaml.safe_load(value)
 
 
