@@ -579,7 +579,8 @@ models:
     d_clip_norm: null          # discriminator clip (released: none)
     real_label_min: 0.7        # label smoothing: real targets ~ U(0.7, 1.2)
     real_label_max: 1.2
-    input_units: velocity      # sequences of encoder / decoder / discriminator: velocity (m/s) | displacement (m per step, the release)
+    input_units: displacement  # sequences of encoder / decoder / discriminator: displacement (m per data step, the release) |
+                               #   velocity (m/s): Euro-PVI sgan_pp plateaus 14.5 % worse (docs/models.md, A/B)
     d_logit_relu: false        # true: a ReLU after the discriminator's logit, as the release's make_mlp
   sophie: &sophie              # pvi.models.sophie: Social-GAN losses, social + physical attention (visual: scene)
     <<: *social_gan

@@ -370,7 +370,7 @@ def test_displacement_units_are_velocity_units_with_rescaled_first_and_last_laye
         b = dataclasses.replace(b, scene=torch.rand(b.n_agents, 3, 32, 32), scene_mask=torch.ones(b.n_agents, dtype=torch.bool))
     torch.manual_seed(0)
     disp = build_model(method, {**cfg, "input_units": "displacement"}, True, True, "scene" if method == "sophie" else "none")
-    vel = build_model(method, cfg, True, True, "scene" if method == "sophie" else "none")
+    vel = build_model(method, {**cfg, "input_units": "velocity"}, True, True, "scene" if method == "sophie" else "none")
     state = {k: v.clone() for k, v in disp.state_dict().items()}
     for k in ("encoder.embed.weight", "dec_embed.weight", "discriminator.encoder.embed.weight"):
         state[k] = state[k] * dt
@@ -386,7 +386,8 @@ def test_displacement_units_are_velocity_units_with_rescaled_first_and_last_laye
         real, _ = future_velocity(b)
         assert torch.allclose(disp._discriminate(b, real), vel._discriminate(b, real), atol=1e-5)
         assert not torch.allclose(disp.sample(b, 4, torch.Generator().manual_seed(5)),
-                                  build_model(method, cfg, True, True, "scene" if method == "sophie" else "none")
+                                  build_model(method, {**cfg, "input_units": "velocity"}, True, True,
+                                              "scene" if method == "sophie" else "none")
                                   .eval().sample(b, 4, torch.Generator().manual_seed(5)))
     with pytest.raises(ValueError, match="input_units 'pixels'"):
         build_model("social_gan", {**TINY, "input_units": "pixels"}, True, True)

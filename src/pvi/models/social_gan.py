@@ -2,8 +2,8 @@
 
 Generator, per agent i of a window (all agents of the batch at once):
 
-* encoder: Linear(2 -> 16) + LSTM(32) over the observed per-step displacements, here the
-  protocol's velocity feature (displacement / dt, so 10 Hz and 2 Hz data share one scale);
+* encoder: Linear(2 -> 16) + LSTM(32) over the observed per-step displacements (metres per data
+  step, the protocol's velocity feature times dt: ``input_units: displacement``, the release's);
 * pooling module (PoolHiddenNet): for every agent j that may inform i (``interaction_mask``) and
   i itself, the relative last observed position p_j - p_i is embedded (Linear(2 -> 16)),
   concatenated with j's encoding and passed through MLP(48 -> 512 -> 32) (ReLU after both
@@ -13,12 +13,12 @@ Generator, per agent i of a window (all agents of the batch at once):
   noise into the decoder's initial hidden state (cell state 0).  Noise is "global" as in the
   released SGAN-20VP-20: one vector per window shared by its agents (``noise_mix_type: agent``
   draws one per agent);
-* decoder: LSTM(32) fed Linear(2 -> 16) of the previous step's velocity (the last observed one
-  first), Linear(32 -> 2) to the next velocity; positions integrate ``dt * velocity`` from the last
-  observed position.  No pooling inside the decoder (released ``pool_every_timestep 0``).
+* decoder: LSTM(32) fed Linear(2 -> 16) of the previous step's displacement (the last observed one
+  first), Linear(32 -> 2) to the next displacement; positions add them up from the last observed
+  position.  No pooling inside the decoder (released ``pool_every_timestep 0``).
 
 Discriminator ("local", released ``d_type local``): Linear(2 -> 16) + LSTM(64) over the observed
-velocities followed by the real or generated future velocities of each target agent, then
+displacements followed by the real or generated future displacements of each target agent, then
 MLP(64 -> 64 -> 1) to a logit.
 
 Training (``training_step``, called by the training loop per batch; see ``pvi.train.loop``):
@@ -43,10 +43,12 @@ stepping; ``training_step`` adds ``d_loss`` (the last discriminator step's BCE).
 
 Departures from the released code (agrimgupta92/sgan), all deliberate:
 
-* inputs are the protocol's velocity features (m/s) instead of raw displacements (the
-  discriminator reads velocities too): the same model sizes then suit 10 Hz and 2 Hz data
-  (``input_units: displacement`` is the release's: v dt in and out, the same function up to the
-  scale of the first and last layers, so what differs is the initialisation and Adam's step);
+* (not a departure by default) ``input_units: velocity`` feeds the protocol's velocity features
+  (m/s) instead of the release's displacements (metres per step) to every sequence layer: the same
+  function up to the scale of the first and last layers, so what differs is the initialisation and
+  Adam's step.  Measured (docs/models.md, "The released variants, A/B"): Euro-PVI ``sgan_pp``,
+  3 seeds, the displacement default plateaus at a 14.5 % lower val Best-of-20 FDE@3s
+  (-0.115 m, 95 % t [-0.167, -0.063]) and 2-3x sooner;
 * the variety loss is on displacements over the release's 0.4 s frame step, not over the data's
   step: a displacement error over dt is dt x the velocity error, so over the data's own step the
   variety term's weight against the adversarial BCE would scale with dt^2: 1/16 of the release's
@@ -103,7 +105,7 @@ class SocialGANConfig:
     d_clip_norm: float | None = None  # discriminator gradient clip (released: none)
     real_label_min: float = 0.7  # label smoothing: real targets ~ U(min, max)
     real_label_max: float = 1.2
-    input_units: str = "velocity"  # encoder / decoder / discriminator sequences: velocity (m/s) | displacement (m per data step, the release's)
+    input_units: str = "displacement"  # encoder / decoder / discriminator sequences: displacement (m per data step, the release's) | velocity (m/s)
     d_logit_relu: bool = False  # a ReLU after the discriminator's logit, as the release's make_mlp (its scores >= 0)
 
 

@@ -49,7 +49,7 @@ Departures from the public re-implementation (coolsunxu/sophie) and the paper:
   decoder step as in the paper;
 * the generator's gradient is clipped to ``g_clip_norm`` (Social-GAN's 1.5; the public code does
   not clip), and the losses are Social-GAN's (see its module for the remaining departures that
-  SoPhie shares: velocity inputs, masked encoders, a linear discriminator logit, every batch used
+  SoPhie shares: masked encoders, a linear discriminator logit, every batch used
   for both updates, losses on target agents only); the discriminator does not see the scene.
 """
 from __future__ import annotations
