@@ -80,7 +80,7 @@ from torch.nn import functional as F
 from pvi.models.base import Batch, Predictor
 from pvi.models.layers import MaskedEncoder, WindowPadding, float_head, future_velocity, mlp, relative_last_positions
 
-VEL_DIM = 2  # per-step input/output: velocity (vx, vy)
+VEL_DIM = 2  # per-step input/output: (x, y) displacement or velocity (input_units)
 NOISE_MIX_TYPES = ("global", "agent")
 INPUT_UNITS = ("velocity", "displacement")
 
@@ -128,7 +128,7 @@ class PoolHiddenNet(nn.Module):
 
 
 class TrajDiscriminator(nn.Module):
-    """LSTM over observed + future velocities of each agent -> one real/fake logit."""
+    """LSTM over observed + future steps of each agent (in the model's input_units) -> one real/fake logit."""
 
     def __init__(self, embedding_dim: int, h_dim: int, mlp_dim: int, logit_relu: bool = False) -> None:
         super().__init__()
@@ -239,7 +239,7 @@ class SocialGAN(Predictor):
             v = float_head(self.dec_out, h)  # (n*A, 2)
             out.append(v)
         vel = torch.stack(out, dim=1).reshape(n, a, batch.pred_len, VEL_DIM)
-        return vel if u == 1.0 else vel / u
+        return vel / u
 
     @staticmethod
     def integrate(batch: Batch, vel: Tensor) -> Tensor:
@@ -259,7 +259,7 @@ class SocialGAN(Predictor):
         """(T,) logits of the target agents with future velocities ``fut_vel`` (A, pred_len, 2)."""
         tgt, u = batch.is_target, self.unit(batch)
         obs = batch.vel * batch.hist_mask[..., None] * u  # (A, obs_len, 2)
-        return self.discriminator(obs[tgt], batch.hist_mask[tgt], (fut_vel * u if u != 1.0 else fut_vel)[tgt]).float()
+        return self.discriminator(obs[tgt], batch.hist_mask[tgt], (fut_vel * u)[tgt]).float()
 
     def _loss(self, batch: Batch) -> dict[str, Tensor]:
         """The generator objective: adversarial BCE of one sample + l2_weight * best-of-k variety.
