@@ -27,7 +27,7 @@ def ped_view(model, b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
     rel = samples(model, b)[:, PED] - b.hist[PED, -1]
     inp, _ = model.inputs(b)
     with torch.no_grad():
-        z = model.latents_prior(inp, model.encode(inp), 6, torch.Generator().manual_seed(3))  # (n, A', L)
+        z = model.latents_prior(model.prior_state(inp, model.encode(inp)), 6, torch.Generator().manual_seed(3))  # (n, A', L)
     row = int(torch.nonzero(inp.rows == b.rows[PED])[0, 0])
     return rel, z[:, row]
 

@@ -404,3 +404,81 @@ def test_d_logit_relu_scores_never_below_zero():
             scores[relu] = torch.cat([m._discriminate(b, real * s) for s in (-3.0, 0.0, 1.0, 5.0)])
     assert (scores[True] >= 0).all() and torch.equal(scores[True], scores[False].clamp(min=0))
     assert (scores[False] < 0).any()  # the case the ReLU changes is present
+
+
+def reference_training_step(model, batch, opts) -> None:
+    """The training step as three separate encodings compute it: d_steps x (discriminator_loss,
+    Adam), then loss, clipped Adam -- the public pieces, each encoding the batch itself."""
+    for _ in range(model.cfg.d_steps):
+        d_loss = model.discriminator_loss(batch)
+        opts["discriminator"].zero_grad(set_to_none=True)
+        d_loss.backward()
+        opts["discriminator"].step()
+    gen = model.generator_parameters()
+    loss = model.loss(batch)["loss"]
+    opts["generator"].zero_grad(set_to_none=True)
+    loss.backward(inputs=gen)
+    torch.nn.utils.clip_grad_norm_(gen, model.cfg.g_clip_norm)
+    opts["generator"].step()
+
+
+@pytest.mark.parametrize("precision", ["fp32", pytest.param("bf16", marks=pytest.mark.bf16)])
+@pytest.mark.parametrize("run", ["sgan_pp", "sophie_pppv"])
+def test_training_step_encodes_once_and_trains_as_three_encodings(run, precision):
+    """training_step shares one encoding between the discriminator's steps and the generator's
+    loss: the generator's encoder runs once per step, and three steps leave every weight and Adam
+    moment bit-identical to the step with three separate encodings."""
+    from test_bf16 import model_and_batch
+
+    model, batch, _ = model_and_batch(run)
+    ref, _, _ = model_and_batch(run)
+    for m in (model, ref):
+        m.set_precision(precision).train()
+    opts, ref_opts = model.configure_optimizers(train_cfg()), ref.configure_optimizers(train_cfg())
+    calls = [0]
+    model.encoder.register_forward_hook(lambda *_: calls.__setitem__(0, calls[0] + 1))
+    for step in range(3):
+        torch.manual_seed(step)
+        model.training_step(batch, opts, step)
+        torch.manual_seed(step)
+        reference_training_step(ref, batch, ref_opts)
+    assert calls[0] == 3, f"{run}: the encoder ran {calls[0]} times in 3 steps"
+    for (name, p), q in zip(model.state_dict().items(), ref.state_dict().values()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0, msg=lambda m, name=name: f"{run} {name}: {m}")
+    for key in ("generator", "discriminator"):
+        for a, b in zip(opts[key].state.values(), ref_opts[key].state.values()):
+            for k in ("exp_avg", "exp_avg_sq"):
+                torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_pooling_on_the_allowed_pairs_is_the_dense_pooling():
+    """PoolHiddenNet runs its MLP on the allowed pairs only: the values and gradients of the dense
+    formulation (the MLP on every (W, N, N) slot, masked to -inf before the max) to float rounding,
+    also with padding slots, empty windows and pairs that are not allowed."""
+    from pvi.models.social_gan import PoolHiddenNet
+
+    torch.manual_seed(0)
+    net = PoolHiddenNet(8, 16, 32, 8)
+    h, rel = torch.randn(3, 5, 16, requires_grad=True), torch.randn(3, 5, 5, 2)
+    allowed = torch.rand(3, 5, 5) < 0.4
+    allowed[2] = False  # a window without any allowed pair
+    got = net(h, rel, allowed)
+    pair = torch.cat([net.embed(rel), h[:, None].expand(-1, 5, -1, -1)], dim=-1)
+    want = net.mlp(pair).masked_fill(~allowed[..., None], float("-inf")).amax(dim=2).clamp(min=0.0)
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
+    assert bool((got[2] == 0).all())
+    g_got = torch.autograd.grad(got.square().sum(), [h, *net.parameters()])
+    g_want = torch.autograd.grad(want.square().sum(), [h, *net.parameters()])
+    for a, b in zip(g_got, g_want):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_on_rows_fills_the_other_positions():
+    from pvi.models.layers import on_rows
+
+    x, y = torch.arange(12.0).reshape(2, 3, 2), torch.ones(2, 3, 1)
+    mask = torch.tensor([[True, False, True], [False, False, True]])
+    out = on_rows(lambda a, b: torch.cat([a.sum(-1, keepdim=True), b], dim=-1), (x, y), mask, -7.0)
+    assert out.shape == (2, 3, 2)
+    assert out[0, 0].tolist() == [1.0, 1.0] and out[0, 2].tolist() == [9.0, 1.0] and out[1, 2].tolist() == [21.0, 1.0]
+    assert bool((out[~mask] == -7.0).all())

@@ -212,3 +212,36 @@ def test_physical_attention_cells_and_masking():
     out = att(h, x, torch.tensor([True, False, True]))
     assert out.shape == (3, 6) and torch.equal(out[1], att.missing.detach())
     assert torch.equal(att(h, x, torch.zeros(3, dtype=torch.bool)), att.missing.expand(3, -1))
+
+
+def test_social_attention_on_the_valid_slots_is_the_dense_attention():
+    """The slot MLP runs on the valid slots only: the values and gradients of the dense formulation
+    (the MLP on every slot, multiplied by the valid mask) to float rounding."""
+    torch.manual_seed(1)
+    att = SocialAttention(8, 16, 32, 8, n_slots=6)
+    h, rel = torch.randn(2, 4, 5, 16, requires_grad=True), torch.randn(2, 4, 5, 2)
+    valid = torch.rand(2, 4, 5) < 0.5
+    valid[1, 3] = False  # a query row without any valid slot
+    got = att(h, rel, valid)
+    feat = att.mlp(torch.cat([att.embed(rel), h], dim=-1)) * valid[..., None]
+    feat = torch.nn.functional.pad(feat, (0, 0, 0, 1))
+    logits = att.score(feat.flatten(-2)).masked_fill(~torch.nn.functional.pad(valid, (0, 1)), torch.finfo(torch.float32).min)
+    want = (torch.softmax(logits, dim=-1)[..., None] * feat).sum(-2)
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
+    g_got = torch.autograd.grad(got.square().sum(), [h, *att.parameters()])
+    g_want = torch.autograd.grad(want.square().sum(), [h, *att.parameters()])
+    for a, b in zip(g_got, g_want):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_cnn_inputs_are_channels_last_with_the_same_values():
+    """``layers.resized`` hands the CNNs their input in the channels-last layout (faster convolutions
+    and max-pools on this CPU) with the values of the plain resize."""
+    from pvi.models.layers import resized
+
+    x = torch.rand(3, 4, 16, 16)
+    for px in (16, 8):
+        y = resized(x, px)
+        assert y.is_contiguous(memory_format=torch.channels_last)
+        want = x if px == 16 else torch.nn.functional.interpolate(x, size=(px, px), mode="bilinear", align_corners=False)
+        torch.testing.assert_close(y, want, rtol=0, atol=0)

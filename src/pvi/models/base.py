@@ -363,24 +363,38 @@ class Predictor(nn.Module):
         return same & allowed
 
     # -- the interface ---------------------------------------------------------------------------
-    def loss(self, batch: Batch) -> dict[str, Tensor]:
+    def loss(self, batch: Batch, **state: Any) -> dict[str, Tensor]:
+        """``_loss`` of the model's inputs under its precision, float32 terms (``state``: what a
+        model's own ``training_step`` computed of the same inputs, passed on to ``_loss``)."""
         inp, _ = self.inputs(batch)
         with self.autocast():
-            terms = self._loss(inp)
+            terms = self._loss(inp, **state)
         if "loss" not in terms:
             raise KeyError(f"{type(self).__name__}._loss must return the total under key 'loss'")
         return {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in terms.items()}
 
     def sample(self, batch: Batch, n: int, generator: torch.Generator | None = None) -> Tensor:
         """(n, A, pred_len, 2) absolute positions; NaN for rows removed from the inputs."""
+        return next(self.sample_chunks(batch, [n], generator))
+
+    def sample_chunks(self, batch: Batch, sizes: Sequence[int], generator: torch.Generator | None = None
+                      ) -> Iterator[Tensor]:
+        """For each k of ``sizes`` in turn, (k, A, pred_len, 2) samples as ``sample`` returns them,
+        drawn from ``generator`` one chunk after the other: the same values as ``sample`` called once
+        per size, with the work that does not depend on the draws (``_sample_state``: the
+        observation encodings, the social context) done once for the batch."""
         inp, keep = self.inputs(batch)
         with self.autocast():
-            out = self._sample(inp, n, generator).float()  # (n, A', pred_len, 2)
-        if keep is None:
-            return out
-        full = out.new_full((n, batch.n_agents, batch.pred_len, 2), float("nan"))  # (n, A, pred_len, 2)
-        full[:, keep] = out
-        return full
+            state = self._sample_state(inp)
+        for n in sizes:
+            with self.autocast():
+                out = self._sample_from(inp, state, n, generator).float()  # (n, A', pred_len, 2)
+            if keep is None:
+                yield out
+                continue
+            full = out.new_full((n, batch.n_agents, batch.pred_len, 2), float("nan"))  # (n, A, pred_len, 2)
+            full[:, keep] = out
+            yield full
 
     def warmup_steps(self) -> int:
         """Optimiser steps of this model's own warm-up (annealing ramps of its loss): the training
@@ -395,7 +409,17 @@ class Predictor(nn.Module):
         raise NotImplementedError
 
     def _sample(self, batch: Batch, n: int, generator: torch.Generator | None) -> Tensor:
+        """(n, A, pred_len, 2) of the model's inputs: a model implements this, or the pair below."""
         raise NotImplementedError
+
+    def _sample_state(self, batch: Batch) -> Any:
+        """What ``_sample_from`` needs of ``batch`` that does not depend on the draws (computed once
+        per batch by ``sample_chunks``; it must not draw random numbers).  Default: nothing."""
+        return None
+
+    def _sample_from(self, batch: Batch, state: Any, n: int, generator: torch.Generator | None) -> Tensor:
+        """(n, A, pred_len, 2) draws given ``state = _sample_state(batch)``.  Default: ``_sample``."""
+        return self._sample(batch, n, generator)
 
 
 def masked_ade(pred: Tensor, batch: Batch) -> Tensor:
@@ -429,7 +453,8 @@ def sample_targets(
     see ``Batch.from_windows``.  ``max_rows``: at most this many (sample, agent) rows per
     ``model.sample`` call; a batch whose n x agents is larger draws its n samples in consecutive
     chunks from the same generator (the KDE pass: 2000 samples x ~75 agents would otherwise stream
-    gigabyte-sized decoder temporaries through memory).  None: all n in one call."""
+    gigabyte-sized decoder temporaries through memory), the batch's encodings computed once for all
+    its chunks (``Predictor.sample_chunks``).  None: all n in one call."""
     device = torch.device(device)
     was_training = model.training
     model.eval()
@@ -447,10 +472,11 @@ def sample_targets(
             cols = where[batch.rows[tgt].numpy()]
             tgt = tgt.to(device)
             step = n if max_rows is None else max(1, min(n, max_rows // max(batch.n_agents, 1)))
-            for first in range(0, n, step):
-                k = min(step, n - first)
-                samples = model.sample(batch, k, generator=gen)  # (k, A, pred_len, 2)
+            first = 0
+            for samples in model.sample_chunks(batch, [min(step, n - f) for f in range(0, n, step)], gen):
+                k = samples.shape[0]  # (k, A, pred_len, 2)
                 out[first : first + k, cols] = samples[:, tgt].double().cpu().numpy()
+                first += k
     model.train(was_training)
     bad = ~np.isfinite(out).all(axis=(0, 2, 3))  # (T,)
     if bad.any():

@@ -175,9 +175,13 @@ class CVAE(Predictor):
         z = sample_diag_gaussian(mu_q, logvar_q)  # (A, L)
         return z, kl_diag_gaussian(mu_q, logvar_q, mu_p, logvar_p)
 
-    def latents_prior(self, batch: Batch, x_enc: Tensor, n: int, generator: torch.Generator | None) -> Tensor:
-        """(n, A, latent) z drawn from the prior."""
-        mu_p, logvar_p = self.prior(x_enc).chunk(2, dim=-1)  # (A, L) each
+    def prior_state(self, batch: Batch, x_enc: Tensor) -> Any:
+        """What the prior's draws need that does not depend on them: mean and log-variance (A, L)."""
+        return self.prior(x_enc).chunk(2, dim=-1)
+
+    def latents_prior(self, prior: Any, n: int, generator: torch.Generator | None) -> Tensor:
+        """(n, A, latent) z drawn from the prior (``prior``: ``prior_state``)."""
+        mu_p, logvar_p = prior  # (A, L) each
         shape = (n, *mu_p.shape)
         return sample_diag_gaussian(mu_p.expand(shape), logvar_p.expand(shape), generator)
 
@@ -220,9 +224,13 @@ class CVAE(Predictor):
         pred_len -- the same objective on every dataset whatever its horizon in steps)."""
         return self.cfg.beta / pred_len if self.cfg.beta_over_pred_len else self.cfg.beta
 
-    def _sample(self, batch: Batch, n: int, generator: torch.Generator | None) -> Tensor:
+    def _sample_state(self, batch: Batch) -> tuple[Tensor, Any]:
         x_enc = self.encode(batch)  # (A, H)
-        z = self.latents_prior(batch, x_enc, n, generator)  # (n, A, L)
+        return x_enc, self.prior_state(batch, x_enc)
+
+    def _sample_from(self, batch: Batch, state: tuple[Tensor, Any], n: int, generator: torch.Generator | None) -> Tensor:
+        x_enc, prior = state
+        z = self.latents_prior(prior, n, generator)  # (n, A, L)
         g = self.decode(batch, x_enc, z)  # mu (n, A, pred_len, 2) per-step displacements
         disp = g.sample(generator) if self.cfg.sample_noise else g.mu  # (n, A, pred_len, 2)
         return self.positions(batch, disp)

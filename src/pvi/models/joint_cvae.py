@@ -341,8 +341,11 @@ class JointCVAE(CVAE):
         mu, logvar = self.prior(torch.cat([self.prior_own(sc), ctx], dim=-1)).chunk(2, dim=-1)
         return mu, logvar
 
-    def latents_prior(self, batch: Batch, x_enc: Tensor, n: int, generator: torch.Generator | None) -> Tensor:
-        sc = self.scene(batch, x_enc)
+    def prior_state(self, batch: Batch, x_enc: Tensor) -> Scene:
+        return self.scene(batch, x_enc)
+
+    def latents_prior(self, prior: Scene, n: int, generator: torch.Generator | None) -> Tensor:
+        sc = prior
         w_, n_ = sc.pad.n_windows, sc.pad.n_slots
 
         def rep(t: Tensor) -> Tensor:  # (W, ...) -> (n * W, ...) sample-major

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -115,6 +116,15 @@ def relative_last_positions(last: Tensor) -> Tensor:
 
 
 # -- encoders and heads --------------------------------------------------------------------------
+def on_rows(f: Any, xs: tuple[Tensor, ...], mask: Tensor, fill: float) -> Tensor:
+    """``f`` (row-wise: (R, D_1), (R, D_2), ... -> (R, D')) applied to the rows of ``xs`` (each
+    (..., D_k)) where ``mask`` (...) holds, ``fill`` at the other positions -> (..., D'): the values
+    of ``f(*xs)`` where ``mask`` holds, for a padded pair layout (W, N, N) whose slots are mostly
+    padding at the cost of the real pairs only."""
+    rows = f(*(x[mask] for x in xs))  # (R, D')
+    return rows.new_full((*mask.shape, rows.shape[-1]), fill).index_put((mask,), rows)  # (..., D')
+
+
 def mlp(dims: list[int]) -> nn.Sequential:
     """Linear layers of sizes ``dims`` with ReLU between them (none after the last)."""
     layers: list[nn.Module] = []
@@ -284,10 +294,12 @@ def check_px(owner: str, in_px: int, blocks: int) -> None:
 
 
 def resized(x: Tensor, px: int) -> Tensor:
-    """``x`` (B, C, S, S) bilinearly resized to ``px`` when S differs."""
-    if x.shape[-1] == px:
-        return x
-    return F.interpolate(x, size=(px, px), mode="bilinear", align_corners=False)
+    """``x`` (B, C, S, S) bilinearly resized to ``px`` when S differs, in the channels-last memory
+    layout (the same tensor values; the convolutions and max-pools after it keep that layout, where
+    this CPU's oneDNN kernels run them faster: docs/performance.md, "The real pairs only, ...")."""
+    if x.shape[-1] != px:
+        x = F.interpolate(x, size=(px, px), mode="bilinear", align_corners=False)
+    return x.contiguous(memory_format=torch.channels_last)
 
 
 class SmallVGG(nn.Module):

@@ -70,6 +70,7 @@ Departures from the released code (agrimgupta92/sgan), all deliberate:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,7 +79,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from pvi.models.base import Batch, Predictor
-from pvi.models.layers import MaskedEncoder, WindowPadding, float_head, future_velocity, mlp, relative_last_positions
+from pvi.models.layers import MaskedEncoder, WindowPadding, float_head, future_velocity, mlp, on_rows, relative_last_positions
 
 VEL_DIM = 2  # per-step input/output: (x, y) displacement or velocity (input_units)
 NOISE_MIX_TYPES = ("global", "agent")
@@ -121,10 +122,13 @@ class PoolHiddenNet(nn.Module):
     def forward(self, h: Tensor, rel: Tensor, allowed: Tensor) -> Tensor:
         """``h`` (W, N, H) encodings, ``rel`` (W, N, N, 2) p_j - p_i, ``allowed`` (W, N, N) bool
         with the diagonal of real slots set -> (W, N, B)."""
-        n = h.shape[1]
-        pair = torch.cat([self.embed(rel), h[:, None].expand(-1, n, -1, -1)], dim=-1)  # (W, N, N, E + H)
-        feat = self.mlp(pair).masked_fill(~allowed[..., None], float("-inf"))  # (W, N, N, B)
+        h_j = h[:, None].expand(-1, h.shape[1], -1, -1)  # (W, N, N, H) [w, i, j] = h_j
+        feat = on_rows(self.pair_mlp, (rel, h_j), allowed, float("-inf"))  # (W, N, N, B) the allowed pairs' only
         return feat.amax(dim=2).clamp(min=0.0)  # (W, N, B); empty padding slots -inf -> 0
+
+    def pair_mlp(self, rel: Tensor, h_j: Tensor) -> Tensor:
+        """(R, 2) p_j - p_i, (R, H) h_j -> (R, B) MLP([embed(p_j - p_i), h_j])."""
+        return self.mlp(torch.cat([self.embed(rel), h_j], dim=-1))
 
 
 class TrajDiscriminator(nn.Module):
@@ -246,9 +250,11 @@ class SocialGAN(Predictor):
         """Absolute positions (n, A, pred_len, 2) from future velocities ``vel`` (n, A, pred_len, 2)."""
         return batch.hist[None, :, -1:] + batch.dt * torch.cumsum(vel, dim=2)
 
-    def _sample(self, batch: Batch, n: int, generator: torch.Generator | None) -> Tensor:
-        ctx = self.encode(batch)  # (A, D - Z)
-        return self.integrate(batch, self.decode(batch, ctx, self.noise(batch, n, generator)))
+    def _sample_state(self, batch: Batch) -> Tensor:
+        return self.encode(batch)  # (A, D - Z)
+
+    def _sample_from(self, batch: Batch, state: Tensor, n: int, generator: torch.Generator | None) -> Tensor:
+        return self.integrate(batch, self.decode(batch, state, self.noise(batch, n, generator)))
 
     # -- losses ------------------------------------------------------------------------------------
     def _real_label(self, device: torch.device) -> Tensor:
@@ -256,20 +262,27 @@ class SocialGAN(Predictor):
         return torch.empty((), device=device).uniform_(cfg.real_label_min, cfg.real_label_max)
 
     def _discriminate(self, batch: Batch, fut_vel: Tensor) -> Tensor:
-        """(T,) logits of the target agents with future velocities ``fut_vel`` (A, pred_len, 2)."""
+        """(..., T) logits of the target agents with future velocities ``fut_vel`` (..., A, pred_len, 2)
+        (several futures of the batch, e.g. real and generated, judged in ONE discriminator call)."""
         tgt, u = batch.is_target, self.unit(batch)
-        obs = batch.vel * batch.hist_mask[..., None] * u  # (A, obs_len, 2)
-        return self.discriminator(obs[tgt], batch.hist_mask[tgt], (fut_vel * u)[tgt]).float()
+        obs = (batch.vel * batch.hist_mask[..., None] * u)[tgt]  # (T, obs_len, 2)
+        fut = (fut_vel * u)[..., tgt, :, :]  # (..., T, pred_len, 2)
+        lead = fut.shape[:-3]
+        n = math.prod(lead)
+        logits = self.discriminator(obs.repeat(n, 1, 1), batch.hist_mask[tgt].repeat(n, 1),
+                                    fut.reshape(-1, *fut.shape[-2:]))  # (n * T,)
+        return logits.float().reshape(*lead, -1)
 
-    def _loss(self, batch: Batch) -> dict[str, Tensor]:
+    def _loss(self, batch: Batch, ctx: Tensor | None = None) -> dict[str, Tensor]:
         """The generator objective: adversarial BCE of one sample + l2_weight * best-of-k variety.
 
         The gradient of a minimum over k samples is the gradient of the best sample, so the k
         samples are decoded without gradient, and only the best one of each window (and the last
         one, which the discriminator judges as in the release) is decoded again with gradient:
-        the released loss and gradient at a fraction of the cost of k differentiable decodes."""
+        the released loss and gradient at a fraction of the cost of k differentiable decodes.
+        ``ctx``: ``encode(batch)`` (with its gradient) when the caller has it already."""
         cfg: SocialGANConfig = self.cfg
-        ctx = self.encode(batch)  # (A, D - Z)
+        ctx = self.encode(batch) if ctx is None else ctx  # (A, D - Z)
         z = self.noise(batch, cfg.best_k)  # (k, A, Z)
         real, real_mask = future_velocity(batch)  # (A, pred_len, 2), (A, pred_len)
         mask = real_mask & batch.is_target[:, None]  # (A, pred_len)
@@ -295,20 +308,22 @@ class SocialGAN(Predictor):
             g_adv = vel.sum() * 0.0
         return {"loss": cfg.l2_weight * variety + g_adv, "variety": variety.detach(), "g_adv": g_adv.detach()}
 
-    def discriminator_loss(self, batch: Batch) -> Tensor:
+    def discriminator_loss(self, batch: Batch, ctx: Tensor | None = None) -> Tensor:
         """BCE of the discriminator on the real futures and one generated future per target (float32;
-        the forward under the model's precision, like ``loss``)."""
+        the forward under the model's precision, like ``loss``).  ``ctx``: the generator's
+        ``encode`` of the model's inputs of ``batch`` when the caller has it (used detached)."""
         with self.autocast():
-            return self._discriminator_loss(batch).float()
+            return self._discriminator_loss(batch, ctx).float()
 
-    def _discriminator_loss(self, batch: Batch) -> Tensor:
+    def _discriminator_loss(self, batch: Batch, ctx: Tensor | None) -> Tensor:
         inp, _ = self.inputs(batch)
         if not bool(inp.is_target.any()):
             return sum(p.sum() * 0.0 for p in self.discriminator.parameters())
         with torch.no_grad():
-            fake = self.decode(inp, self.encode(inp), self.noise(inp, 1))[0]  # (A, pred_len, 2)
+            ctx = self.encode(inp) if ctx is None else ctx.detach()  # (A, D - Z)
+            fake = self.decode(inp, ctx, self.noise(inp, 1))[0]  # (A, pred_len, 2)
         real, _ = future_velocity(inp)  # (A, pred_len, 2)
-        s_real, s_fake = self._discriminate(inp, real), self._discriminate(inp, fake)  # (T,), (T,)
+        s_real, s_fake = self._discriminate(inp, torch.stack([real, fake]))  # (T,), (T,)
         return (F.binary_cross_entropy_with_logits(s_real, self._real_label(s_real.device).expand_as(s_real))
                 + F.binary_cross_entropy_with_logits(s_fake, torch.zeros_like(s_fake)))
 
@@ -331,18 +346,27 @@ class SocialGAN(Predictor):
         }
 
     def training_step(self, batch: Batch, optimizers: dict[str, torch.optim.Optimizer], step: int) -> dict[str, Tensor]:
-        """``d_steps`` discriminator updates, then one generator update, on ``batch``."""
+        """``d_steps`` discriminator updates, then one generator update, on ``batch``.
+
+        The generator's encoding of the batch (``encode``: its encoder LSTM and its social module,
+        SoPhie's attention and scene CNN) is computed ONCE, with its gradient: the discriminator's
+        updates do not change the generator, so the fakes of every discriminator step (detached)
+        and the generator's loss read the same values the three separate encodings gave (bit for
+        bit: tests/unit/test_models_social_gan.py)."""
         cfg: SocialGANConfig = self.cfg
         opt_g, opt_d = optimizers["generator"], optimizers["discriminator"]
+        inp, _ = self.inputs(batch)
+        with self.autocast():
+            ctx = self.encode(inp)  # (A, D - Z)
         d_loss = torch.zeros(())
         for _ in range(cfg.d_steps):
-            d_loss = self.discriminator_loss(batch)
+            d_loss = self.discriminator_loss(batch, ctx)
             opt_d.zero_grad(set_to_none=True)
             d_loss.backward()
             if cfg.d_clip_norm is not None:
                 nn.utils.clip_grad_norm_(self.discriminator.parameters(), cfg.d_clip_norm)
             opt_d.step()
-        terms = self.loss(batch)
+        terms = self.loss(batch, ctx=ctx)
         gen = self.generator_parameters()
         opt_g.zero_grad(set_to_none=True)
         terms["loss"].backward(inputs=gen)  # the discriminator's gradients are not needed here

@@ -642,13 +642,18 @@ class Trajectron(Predictor):
         return {"loss": loss, "nll": -log_lik.detach(), "kl": kl.detach(), "mi_p": mi_p.detach(),
                 "kl_weight": torch.tensor(kl_weight)}
 
-    def _sample(self, batch: Batch, n: int, generator: torch.Generator | None) -> Tensor:
+    def _sample_state(self, batch: Batch) -> tuple[Tensor, Tensor, Tensor] | None:
+        if batch.n_agents == 0:
+            return None
+        x, now_st = self._encode(batch, torch.arange(batch.n_agents, device=batch.device))  # (A, 64), (A, 6)
+        return x, now_st, self._log_probs(self.p_z_x, x, None)  # log_p (A, K)
+
+    def _sample_from(self, batch: Batch, state: tuple[Tensor, Tensor, Tensor] | None, n: int,
+                     generator: torch.Generator | None) -> Tensor:
         n_rows, pred_len = batch.n_agents, batch.pred_len
-        if n_rows == 0:
+        if state is None:
             return batch.hist.new_zeros((n, 0, pred_len, 2))
-        rows = torch.arange(n_rows, device=batch.device)  # (A,)
-        x, now_st = self._encode(batch, rows)  # (A, 64), (A, 6)
-        log_p = self._log_probs(self.p_z_x, x, None)  # (A, K)
+        x, now_st, log_p = state
         draws = torch.multinomial(log_p.exp(), n, replacement=True, generator=generator)  # (A, n) z ~ p(z|x)
         layout = DecoderRows(n_rows, self.cfg.n_latent, latent=draws.T)  # row s*A + a: sample s of agent a
         raw = self._decode(x, now_st, layout, pred_len, generator)  # (n*A, P, 5)
