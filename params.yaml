@@ -527,6 +527,7 @@ models:
                                #   JointPrior; no future reaches it) | teacher_forced = at the posterior's latents
     chain_query: true          # the latent chains' attention scores read x_i / h_i | false: the release's
                                #   fc_e(enc_j) + fc_l(p_j - p_i) (the social attention keeps its query)
+    social_self: false         # true: the social attentions also attend over agent i itself (the release's window incl. i)
   trajectron_pp: &trajectron_pp   # pvi.models.trajectron (released config/config.json, pedestrians); train.lr 3.0e-3 (nuScenes int_ee)
     history_dim: 32            # enc_rnn_dim_history: LSTM over [position, velocity, acceleration]
     edge_dim: 32               # enc_rnn_dim_edge: one LSTM per edge type (PED-PED if pp, PED-EGO if pv)
@@ -582,6 +583,7 @@ models:
     input_units: displacement  # sequences of encoder / decoder / discriminator: displacement (m per data step, the release) |
                                #   velocity (m/s): Euro-PVI sgan_pp plateaus 14.5 % worse (docs/models.md, A/B)
     d_logit_relu: false        # true: a ReLU after the discriminator's logit, as the release's make_mlp
+    alternate_batches: false   # true: the release's schedule, d_steps batches update D once each, the next one G
   sophie: &sophie              # pvi.models.sophie: Social-GAN losses, social + physical attention (visual: scene)
     <<: *social_gan
     encoder_h_dim: 64          # SoPhie: hidden 64

@@ -292,3 +292,29 @@ def test_chain_query_false_drops_the_query_from_both_chains_only():
     assert m.social.use_query and m.posterior_social.use_query
     torch.manual_seed(0)
     assert build_model("joint_beta_cvae", TINY, True, True).prior_attn.use_query
+
+
+@pytest.mark.parametrize("pp, pv", [(False, False), (True, True)])
+def test_social_self_adds_agent_i_to_its_own_social_attentions_only(pp, pv):
+    """social_self (the release's attention over the window including i): the same parameters; the
+    social attentions s_i / s^q_i get agent i as one more key (their weights over i are > 0), the
+    chains' earlier-agent attentions do not; without P-P and P-V still nothing flows between agents."""
+    plain = seeded(M, JTINY, pp, pv)
+    with_self = seeded(M, {**JTINY, "social_self": True}, pp, pv)
+    assert set(plain.state_dict()) == set(with_self.state_dict())
+    b = batch_of(2, 3)
+    inp, _ = with_self.inputs(b)
+    with torch.no_grad():
+        for model, expect in ((plain, False), (with_self, True)):
+            sc = model.scene(inp, model.encode(inp))
+            eye = torch.diag_embed(sc.pad.valid)
+            assert torch.equal(sc.social, sc.allowed | eye if expect else sc.allowed)
+            assert not bool((sc.earlier & eye).any())  # the chains never attend over i itself
+            w = model.social.weights(sc.x, sc.x, sc.rel, sc.social)
+            assert bool((w[eye] > 0).all()) == expect and bool((w[eye] == 0).all()) != expect
+    if not pp and not pv:
+        assert_moves(with_self, b, moved(b, OTHER, (3.0, -4.0)), expect=False)
+        assert_moves(with_self, b, moved(b, 0, (3.0, -4.0)), expect=False)
+    terms = with_self.loss(b)
+    terms["loss"].backward()
+    assert torch.isfinite(terms["loss"]) and with_self.social.k.weight.grad.abs().sum() > 0

@@ -482,3 +482,54 @@ def test_on_rows_fills_the_other_positions():
     assert out.shape == (2, 3, 2)
     assert out[0, 0].tolist() == [1.0, 1.0] and out[0, 2].tolist() == [9.0, 1.0] and out[1, 2].tolist() == [21.0, 1.0]
     assert bool((out[~mask] == -7.0).all())
+
+
+def test_alternate_batches_updates_the_discriminator_then_the_generator():
+    """alternate_batches (the release's schedule): steps 0 .. d_steps - 1 update the discriminator
+    only (one update each), step d_steps the generator only; the discriminator-only steps return
+    d_loss alone."""
+    torch.manual_seed(0)
+    model = build_model("social_gan", {**TINY, "alternate_batches": True}, True, True)
+    opts = model.configure_optimizers(train_cfg())
+    b = batch_of(straight_windows(n_windows=3, agents_per_window=3, pred_len=6))
+    gen_names = {n for n, _ in model.named_parameters() if not n.startswith("discriminator.")}
+
+    def snapshot():
+        return {n: p.detach().clone() for n, p in model.named_parameters()}
+
+    for step in range(2 * (model.cfg.d_steps + 1)):
+        before = snapshot()
+        terms = model.training_step(b, opts, step)
+        moved = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+        if step % (model.cfg.d_steps + 1) < model.cfg.d_steps:
+            assert set(terms) == {"d_loss"} and moved and not (moved & gen_names), step
+        else:
+            assert "loss" in terms and "d_loss" not in terms and moved and moved <= gen_names, step
+    assert len(opts["discriminator"].state) and all(int(s["step"]) == 4 for s in opts["discriminator"].state.values())
+    assert all(int(s["step"]) == 2 for s in opts["generator"].state.values())
+
+
+def test_train_steps_averages_each_term_over_the_steps_that_returned_it(monkeypatch):
+    """With alternate_batches the generator's terms come from one step in d_steps + 1: the loop's
+    train/<term> is the mean over the steps that returned the term (not divided by every step)."""
+    from pvi.train.loop import train_steps
+
+    torch.manual_seed(0)
+    model = build_model("social_gan", {**TINY, "alternate_batches": True}, True, True)
+    cfg = train_cfg(batch_size=2)
+    opts = model.configure_optimizers(cfg)
+    w = straight_windows(n_windows=4, agents_per_window=2, pred_len=6)
+    seen: dict[str, list[float]] = {}
+    step_of = model.training_step
+
+    def recorded(batch, optimizers, step):
+        terms = step_of(batch, optimizers, step)
+        for k, v in terms.items():
+            seen.setdefault(k, []).append(float(v))
+        return terms
+
+    monkeypatch.setattr(model, "training_step", recorded)
+    out = train_steps(model, opts, w, cfg, protocol="leak_free", seed=0, first=0, last=6)
+    assert len(seen["d_loss"]) == 4 and len(seen["variety"]) == 2
+    for k, values in seen.items():
+        assert out[f"train/{k}"] == pytest.approx(float(np.mean(values)), rel=1e-12), k

@@ -58,8 +58,8 @@ model reduces to a cVAE with zero contexts.
 Departures (measured effects where known: docs/models.md): as in ``cvae`` (bounded sigma / rho,
 velocity inputs of the posterior encoder, class embedding per step, lr decay per step through the
 training loop's hook); the social attentions leave agent i out of its own softmax (the release
-attends over the window including i; h_i / x_i enter the MLPs directly) and have the "nobody"
-slot; the release's chain attention scores [enc_j, p_j - p_i] without a query term, ours add the
+attends over the window including i, ``social_self: true``; h_i / x_i enter the MLPs directly) and
+have the "nobody" slot; the release's chain attention scores [enc_j, p_j - p_i] without a query term, ours add the
 query (x_i or h_i); the release masks agents by non-zero encodings, ours by P-P / P-V.
 
 Visual conditioning (Joint-beta-cVAE + {Camera, Lidar}; ``visual: camera | lidar | camera+lidar``):
@@ -138,6 +138,7 @@ class JointCVAEConfig(CVAEConfig):
     cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 32])  # one conv block per entry
     cnn_convs_per_block: int = 1  # 3x3 conv + ReLU layers per block (VGG-16: 2-3)
     chain_query: bool = True  # the chains' attention scores read the query (x_i / h_i); false: the release's fc_e(enc_j) + fc_l(p_j - p_i)
+    social_self: bool = False  # the social attentions s_i / s^q_i also attend over agent i itself (the release: over its window including i)
     ego_plan: bool = False  # oracle ablation: the ego's future (its plan) conditions the other agents' latents (needs pv)
     plan_dim: int = 32  # hidden units of the ego plan's LSTM (only read with ego_plan)
 
@@ -150,6 +151,7 @@ class Scene:
     x: Tensor  # (W, N, H) observation encodings
     rel: Tensor  # (W, N, N, 2) p_j - p_i at the last observed frame, / pos_scale_m
     allowed: Tensor  # (W, N, N) bool: j may inform i (interaction_mask)
+    social: Tensor  # (W, N, N) bool: the keys of the social attentions s_i / s^q_i (allowed, with i itself under social_self)
     earlier: Tensor  # (W, N, N) bool: allowed and j < i (the autoregressive order)
     cond: Tensor | None  # (W, N, V) conditioning: the visual features, then the ego plan's embedding; or None
     own: Tensor  # (W, N, H + V) the prior's [s_i, cond]: social attention over every allowed x_j
@@ -258,8 +260,9 @@ class JointCVAE(CVAE):
         earlier = allowed & torch.ones((n, n), dtype=torch.bool, device=batch.device).tril(-1)  # (W, N, N) j < i
         parts = [f for f in (self.visual_features(batch), self.plan_features(batch)) if f is not None]
         cond = pad.pad(torch.cat(parts, dim=-1)) if parts else None  # (W, N, V)
-        return Scene(pad=pad, x=x, rel=rel, allowed=allowed, earlier=earlier, cond=cond,
-                     own=self._own(self.social, x, rel, allowed, cond),
+        social = allowed | torch.diag_embed(pad.valid) if cfg.social_self else allowed  # (W, N, N)
+        return Scene(pad=pad, x=x, rel=rel, allowed=allowed, social=social, earlier=earlier, cond=cond,
+                     own=self._own(self.social, x, rel, social, cond),
                      w_prior=self.prior_attn.weights(x, x, rel, earlier))
 
     @staticmethod
@@ -309,7 +312,7 @@ class JointCVAE(CVAE):
         """The posterior chain's [h_i, s^q_i (+ cond)] (W, N, 2H [+ V]), its weights over the earlier
         agents (W, N, N) and its values h (W, N, H)."""
         h = sc.pad.pad(self.encode_posterior(batch))  # (W, N, H)
-        own = torch.cat([h, self._own(self.posterior_social, h, sc.rel, sc.allowed, sc.cond)], dim=-1)
+        own = torch.cat([h, self._own(self.posterior_social, h, sc.rel, sc.social, sc.cond)], dim=-1)
         w_post = self.posterior_attn.weights(h, h, sc.rel, sc.earlier)  # (W, N, N) keyed on the future-seeing encodings
         return own, w_post, h
 

@@ -63,7 +63,10 @@ Departures from the released code (agrimgupta92/sgan), all deliberate:
 * the discriminator's last layer has no ReLU (the release's ``make_mlp`` puts one after the logit,
   so its scores cannot go below 0; ``d_logit_relu: true`` restores it);
 * every batch is used for the ``d_steps`` discriminator updates and then for the generator update;
-  the release spends ``d_steps`` batches on the discriminator and the next one on the generator;
+  the release spends ``d_steps`` batches on the discriminator and the next one on the generator
+  (``alternate_batches: true``: training step s updates the discriminator once when
+  s mod (d_steps + 1) < d_steps, else the generator, so a budget of S steps makes S / (d_steps + 1)
+  generator updates, as the release's S batches do);
 * the losses cover target agents only (pedestrians/bicyclists with a full future); the ego and
   partially observed agents are inputs (and pooled neighbours) but are not supervised;
 * label smoothing draws from the seeded torch RNG instead of python's ``random``.
@@ -108,6 +111,7 @@ class SocialGANConfig:
     real_label_max: float = 1.2
     input_units: str = "displacement"  # encoder / decoder / discriminator sequences: displacement (m per data step, the release's) | velocity (m/s)
     d_logit_relu: bool = False  # a ReLU after the discriminator's logit, as the release's make_mlp (its scores >= 0)
+    alternate_batches: bool = False  # true: the release's schedule, d_steps batches update the discriminator once each, the next the generator
 
 
 class PoolHiddenNet(nn.Module):
@@ -346,7 +350,9 @@ class SocialGAN(Predictor):
         }
 
     def training_step(self, batch: Batch, optimizers: dict[str, torch.optim.Optimizer], step: int) -> dict[str, Tensor]:
-        """``d_steps`` discriminator updates, then one generator update, on ``batch``.
+        """``d_steps`` discriminator updates, then one generator update, on ``batch`` (with
+        ``alternate_batches``: one of the two, by ``step``; the discriminator-only steps return
+        ``d_loss`` alone, the training loop averages each term over the steps that returned it).
 
         The generator's encoding of the batch (``encode``: its encoder LSTM and its social module,
         SoPhie's attention and scene CNN) is computed ONCE, with its gradient: the discriminator's
@@ -355,21 +361,29 @@ class SocialGAN(Predictor):
         bit: tests/unit/test_models_social_gan.py)."""
         cfg: SocialGANConfig = self.cfg
         opt_g, opt_d = optimizers["generator"], optimizers["discriminator"]
+        if cfg.alternate_batches and step % (cfg.d_steps + 1) < cfg.d_steps:  # this batch: one discriminator update
+            return {"d_loss": self._discriminator_step(batch, None, opt_d).detach()}
         inp, _ = self.inputs(batch)
         with self.autocast():
             ctx = self.encode(inp)  # (A, D - Z)
-        d_loss = torch.zeros(())
-        for _ in range(cfg.d_steps):
-            d_loss = self.discriminator_loss(batch, ctx)
-            opt_d.zero_grad(set_to_none=True)
-            d_loss.backward()
-            if cfg.d_clip_norm is not None:
-                nn.utils.clip_grad_norm_(self.discriminator.parameters(), cfg.d_clip_norm)
-            opt_d.step()
+        d_loss = None
+        for _ in range(0 if cfg.alternate_batches else cfg.d_steps):
+            d_loss = self._discriminator_step(batch, ctx, opt_d)
         terms = self.loss(batch, ctx=ctx)
         gen = self.generator_parameters()
         opt_g.zero_grad(set_to_none=True)
         terms["loss"].backward(inputs=gen)  # the discriminator's gradients are not needed here
         nn.utils.clip_grad_norm_(gen, cfg.g_clip_norm)
         opt_g.step()
-        return {**terms, "loss": terms["loss"].detach(), "d_loss": d_loss.detach()}
+        out = {**terms, "loss": terms["loss"].detach()}
+        return out if d_loss is None else {**out, "d_loss": d_loss.detach()}
+
+    def _discriminator_step(self, batch: Batch, ctx: Tensor | None, opt_d: torch.optim.Optimizer) -> Tensor:
+        """One discriminator update on ``batch`` (``ctx``: the generator's encoding, when at hand); its BCE."""
+        d_loss = self.discriminator_loss(batch, ctx)
+        opt_d.zero_grad(set_to_none=True)
+        d_loss.backward()
+        if self.cfg.d_clip_norm is not None:
+            nn.utils.clip_grad_norm_(self.discriminator.parameters(), self.cfg.d_clip_norm)
+        opt_d.step()
+        return d_loss

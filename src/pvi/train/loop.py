@@ -359,6 +359,7 @@ def train_steps(model: Predictor, opt: Optimizers | None, w: Windows, cfg: Train
     device = resolve_device(cfg.device, "train.device")
     model.train()
     sums: dict[str, float] = {}
+    counts: dict[str, int] = {}  # steps that returned each term (a hook may return some terms on some steps only)
     hook = getattr(model, "training_step", None)
     for step in range(first, last):
         ids = step_windows(w.n_windows, cfg, seed, step)
@@ -386,9 +387,10 @@ def train_steps(model: Predictor, opt: Optimizers | None, w: Windows, cfg: Train
             opt.step()
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + (float(v.detach()) if ddp is None else float(v.detach()) * weight)
+            counts[k] = counts.get(k, 0) + 1
     if ddp is not None:
         sums = all_reduce_sums(sums, device)
-    return {f"train/{k}": v / max(last - first, 1) for k, v in sorted(sums.items())}
+    return {f"train/{k}": v / counts[k] for k, v in sorted(sums.items())}
 
 
 def _setup_distributed(model: Predictor, opt: Optimizers | None, train_w: Windows, cfg: TrainConfig) -> _Distributed | None:
