@@ -472,11 +472,9 @@ def sample_targets(
             cols = where[batch.rows[tgt].numpy()]
             tgt = tgt.to(device)
             step = n if max_rows is None else max(1, min(n, max_rows // max(batch.n_agents, 1)))
-            first = 0
-            for samples in model.sample_chunks(batch, [min(step, n - f) for f in range(0, n, step)], gen):
-                k = samples.shape[0]  # (k, A, pred_len, 2)
-                out[first : first + k, cols] = samples[:, tgt].double().cpu().numpy()
-                first += k
+            firsts = range(0, n, step)
+            for first, samples in zip(firsts, model.sample_chunks(batch, [min(step, n - f) for f in firsts], gen)):
+                out[first : first + samples.shape[0], cols] = samples[:, tgt].double().cpu().numpy()  # (k, A, pred_len, 2)
     model.train(was_training)
     bad = ~np.isfinite(out).all(axis=(0, 2, 3))  # (T,)
     if bad.any():

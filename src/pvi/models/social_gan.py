@@ -75,6 +75,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import torch
@@ -127,12 +128,14 @@ class PoolHiddenNet(nn.Module):
         """``h`` (W, N, H) encodings, ``rel`` (W, N, N, 2) p_j - p_i, ``allowed`` (W, N, N) bool
         with the diagonal of real slots set -> (W, N, B)."""
         h_j = h[:, None].expand(-1, h.shape[1], -1, -1)  # (W, N, N, H) [w, i, j] = h_j
-        feat = on_rows(self.pair_mlp, (rel, h_j), allowed, float("-inf"))  # (W, N, N, B) the allowed pairs' only
+        feat = on_rows(partial(pair_mlp, self), (rel, h_j), allowed, float("-inf"))  # (W, N, N, B) the allowed pairs' only
         return feat.amax(dim=2).clamp(min=0.0)  # (W, N, B); empty padding slots -inf -> 0
 
-    def pair_mlp(self, rel: Tensor, h_j: Tensor) -> Tensor:
-        """(R, 2) p_j - p_i, (R, H) h_j -> (R, B) MLP([embed(p_j - p_i), h_j])."""
-        return self.mlp(torch.cat([self.embed(rel), h_j], dim=-1))
+
+def pair_mlp(net: nn.Module, rel: Tensor, h_j: Tensor) -> Tensor:
+    """(R, 2) p_j - p_i, (R, H) h_j -> (R, B) ``net.mlp([net.embed(p_j - p_i), h_j])``: the pair
+    features of Social-GAN's pooling and SoPhie's social attention."""
+    return net.mlp(torch.cat([net.embed(rel), h_j], dim=-1))
 
 
 class TrajDiscriminator(nn.Module):

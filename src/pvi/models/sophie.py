@@ -55,13 +55,14 @@ Departures from the public re-implementation (coolsunxu/sophie) and the paper:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import torch
 from torch import Tensor, nn
 
 from pvi.models.base import Batch
 from pvi.models.layers import AdditiveAttention, WindowPadding, check_px, conv_blocks, mlp, on_rows, relative_last_positions, resized
-from pvi.models.social_gan import SocialGAN, SocialGANConfig
+from pvi.models.social_gan import SocialGAN, SocialGANConfig, pair_mlp
 
 GRID_DIM = 2  # a cell's (row, col) position in the raster, in [-1, 1]
 
@@ -93,7 +94,7 @@ class SocialAttention(nn.Module):
     def forward(self, h: Tensor, rel: Tensor, valid: Tensor) -> Tensor:
         """``h`` (..., S, H) slot encodings, ``rel`` (..., S, 2) p_j - p_i, ``valid`` (..., S) bool,
         S <= n_slots slots in distance order -> (..., B)."""
-        feat = on_rows(self.slot_mlp, (rel, h), valid, 0.0)  # (..., S, B) the valid slots' only, zero elsewhere
+        feat = on_rows(partial(pair_mlp, self), (rel, h), valid, 0.0)  # (..., S, B) the valid slots' only, zero elsewhere
         pad = self.n_slots - feat.shape[-2]
         feat = nn.functional.pad(feat, (0, 0, 0, pad))  # (..., n_slots, B) empty slots are zero
         valid = nn.functional.pad(valid, (0, pad), value=False)  # (..., n_slots)
@@ -103,10 +104,6 @@ class SocialAttention(nn.Module):
         logits = logits.masked_fill(~valid, torch.finfo(logits.dtype).min)
         weights = torch.softmax(logits, dim=-1)  # (..., n_slots)
         return (weights[..., None] * feat).sum(-2)  # (..., B)
-
-    def slot_mlp(self, rel: Tensor, h: Tensor) -> Tensor:
-        """(R, 2) p_j - p_i, (R, H) h_j -> (R, B) MLP([embed(p_j - p_i), h_j])."""
-        return self.mlp(torch.cat([self.embed(rel), h], dim=-1))
 
 
 class PhysicalAttention(nn.Module):
